@@ -1,0 +1,216 @@
+"""Typed configuration: `conf/radar-bias.toml` loaded into frozen dataclasses.
+
+The TOML file shipped with the package holds every default, with a comment on each
+key; the dataclasses below hold the names and types. A user file overrides any
+subset; command-line options override both (``Config.override``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from pipeline import resource_dir
+
+
+class ConfigError(ValueError):
+    """A configuration file or option that cannot be used; the message says what to fix."""
+
+
+@dataclass(frozen=True)
+class WarehouseConfig:
+    path: str
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    chunk_rows: int
+    max_range_m: float
+    min_altitude_ft: float
+    max_altitude_ft: float
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    cell_size_m: float
+    origin_lat_deg: float
+    origin_lon_deg: float
+
+
+@dataclass(frozen=True)
+class TracksConfig:
+    gap_limit_s: float
+
+
+@dataclass(frozen=True)
+class EncountersConfig:
+    min_overlap_s: float
+    min_plots_per_radar: int
+    mode3a_max_distance_m: float
+    partitions: int
+
+
+@dataclass(frozen=True)
+class SegmentsConfig:
+    max_turn_rate_deg_s: float
+    heading_window_plots: int
+    min_duration_s: float
+    min_plots: int
+
+
+@dataclass(frozen=True)
+class ParametricConfig:
+    knot_spacing_s: float
+    sigma_acceleration_mps2: float
+    max_speed_mps: float
+    huber_threshold: float
+    max_rounds: int
+    tolerance_sd: float
+    trajectory_iterations: int
+    prior_range_bias_m: float
+    prior_azimuth_bias_deg: float
+    prior_range_gain_ppm: float
+    prior_time_bias_s: float
+    starts: int
+    encounter_outlier_sd: float
+    weak_direction_ratio: float
+    warn_correlation: float
+
+
+@dataclass(frozen=True)
+class GaugeConfig:
+    kind: str
+    reference_radar: str
+
+
+@dataclass(frozen=True)
+class DaskConfig:
+    n_workers: int
+    threads_per_worker: int
+    memory_limit: str
+
+
+@dataclass(frozen=True)
+class Config:
+    warehouse: WarehouseConfig
+    ingest: IngestConfig
+    grid: GridConfig
+    tracks: TracksConfig
+    encounters: EncountersConfig
+    segments: SegmentsConfig
+    parametric: ParametricConfig
+    gauge: GaugeConfig
+    dask: DaskConfig
+
+    def override(self, **dotted: Any) -> "Config":
+        """A copy with ``section__key=value`` replaced (None values are ignored)."""
+        result = self
+        for name, value in dotted.items():
+            if value is None:
+                continue
+            section, key = name.split("__", 1)
+            sub = getattr(result, section)
+            if key not in {f.name for f in fields(sub)}:
+                raise ConfigError(f"unknown configuration key {section}.{key}")
+            result = dataclasses.replace(result, **{section: dataclasses.replace(sub, **{key: value})})
+        _check(result)
+        return result
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, default=_json_default)
+
+    def sha256(self) -> str:
+        return hashlib.sha256(self.to_json().encode()).hexdigest()
+
+
+def _json_default(value):
+    raise TypeError(f"cannot record {value!r} in the configuration")
+
+
+DEFAULT_FILE = resource_dir("conf") / "radar-bias.toml"
+
+
+def _build(cls, data: dict, where: str):
+    hints = get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"unknown configuration key(s) in [{where}]: {', '.join(unknown)}")
+    missing = sorted(known - set(data))
+    if missing:
+        raise ConfigError(f"missing configuration key(s) in [{where}]: {', '.join(missing)}")
+    values = {}
+    for name in known:
+        value, kind = data[name], hints[name]
+        if dataclasses.is_dataclass(kind):
+            if not isinstance(value, dict):
+                raise ConfigError(f"[{name}] must be a table")
+            values[name] = _build(kind, value, name)
+            continue
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kind) or isinstance(value, bool) != (kind is bool):
+            raise ConfigError(f"{where}.{name} must be {kind.__name__}, not {value!r}")
+        values[name] = value
+    return cls(**values)
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read_toml(path: Path) -> dict:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"configuration file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"configuration file {path} is not valid TOML: {exc}") from None
+
+
+def _check(config: Config) -> None:
+    if config.grid.cell_size_m <= 0:
+        raise ConfigError("grid.cell_size_m must be positive")
+    if config.tracks.gap_limit_s <= 0:
+        raise ConfigError("tracks.gap_limit_s must be positive")
+    if config.gauge.kind not in ("mean", "reference"):
+        raise ConfigError('gauge.kind must be "mean" or "reference"')
+    if config.gauge.kind == "reference" and not config.gauge.reference_radar:
+        raise ConfigError('gauge.kind = "reference" needs gauge.reference_radar')
+    if config.encounters.partitions < 1 or config.dask.n_workers < 1:
+        raise ConfigError("encounters.partitions and dask.n_workers must be at least 1")
+    if math.isnan(config.grid.origin_lat_deg) != math.isnan(config.grid.origin_lon_deg):
+        raise ConfigError("set both grid.origin_lat_deg and grid.origin_lon_deg, or neither")
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """The defaults, overlaid by the user's file if given."""
+    data = _read_toml(DEFAULT_FILE)
+    if path is not None:
+        data = _merge(data, _read_toml(Path(path)))
+    config = _build(Config, data, "config")
+    _check(config)
+    return config
+
+
+def config_from_json(text: str) -> Config:
+    """The configuration a run recorded (versions.config_json)."""
+    config = _build(Config, json.loads(text), "config")
+    _check(config)
+    return config

@@ -1,0 +1,204 @@
+"""Plot geometry: radar measurements <-> ECEF, geodetic and local East-North-Up.
+
+Pure, vectorised functions over numpy arrays; nothing here reads a file.
+Conventions (contract section 1): WGS-84; slant range is the ECEF distance from
+the site; azimuth is clockwise from true north in the site's local ENU frame, in
+[0, 360); altitude is height above the ellipsoid.
+
+The ellipsoid transforms (geodetic <-> ECEF) come from PROJ through pyproj. The
+rest is rigid rotations, which are a few lines of numpy.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+from pyproj import Transformer
+
+FT_TO_M = 0.3048
+_MEAN_EARTH_RADIUS_M = 6_371_008.8
+
+_local = threading.local()  # pyproj transformers are not thread-safe
+
+
+def _transformers() -> tuple[Transformer, Transformer]:
+    if not hasattr(_local, "pair"):
+        _local.pair = (
+            Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True),
+            Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True),
+        )
+    return _local.pair
+
+
+def geodetic_to_ecef(lat_deg, lon_deg, height_m) -> np.ndarray:
+    """WGS-84 geodetic -> ECEF metres, shape (..., 3)."""
+    to_ecef, _ = _transformers()
+    x, y, z = to_ecef.transform(
+        np.asarray(lon_deg, float), np.asarray(lat_deg, float), np.asarray(height_m, float)
+    )
+    return np.stack([x, y, z], axis=-1)
+
+
+def ecef_to_geodetic(ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ECEF metres (..., 3) -> (lat_deg, lon_deg, height_m)."""
+    _, to_geo = _transformers()
+    ecef = np.asarray(ecef, float)
+    lon, lat, h = to_geo.transform(ecef[..., 0], ecef[..., 1], ecef[..., 2])
+    return np.asarray(lat), np.asarray(lon), np.asarray(h)
+
+
+def enu_rotation(lat_deg, lon_deg) -> np.ndarray:
+    """Rotation ECEF -> local ENU at (lat, lon): rows are east, north, up. Shape (..., 3, 3)."""
+    lat = np.radians(np.asarray(lat_deg, float))
+    lon = np.radians(np.asarray(lon_deg, float))
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    zero = np.zeros_like(lat)
+    east = np.stack([-sl, cl, zero], axis=-1)
+    north = np.stack([-sp * cl, -sp * sl, cp], axis=-1)
+    up = np.stack([cp * cl, cp * sl, sp], axis=-1)
+    return np.stack([east, north, up], axis=-2)
+
+
+def _apply(rotation: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    return np.einsum("...ij,...j->...i", rotation, vectors)
+
+
+def _apply_transposed(rotation: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    return np.einsum("...ji,...j->...i", rotation, vectors)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A local ENU tangent frame: at a radar site, or at the network reference point."""
+
+    lat_deg: float
+    lon_deg: float
+    height_m: float = 0.0
+
+    @property
+    def origin_ecef(self) -> np.ndarray:
+        return geodetic_to_ecef(self.lat_deg, self.lon_deg, self.height_m)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return enu_rotation(self.lat_deg, self.lon_deg)
+
+    def to_enu(self, ecef) -> np.ndarray:
+        return _apply(self.rotation, np.asarray(ecef, float) - self.origin_ecef)
+
+    def from_enu(self, enu) -> np.ndarray:
+        return _apply_transposed(self.rotation, np.asarray(enu, float)) + self.origin_ecef
+
+
+def direction_enu(azimuth_deg, elevation_rad) -> np.ndarray:
+    """Unit line-of-sight vector in a site's ENU frame."""
+    az = np.radians(azimuth_deg)
+    ce = np.cos(elevation_rad)
+    return np.stack([ce * np.sin(az), ce * np.cos(az), np.sin(elevation_rad)], axis=-1)
+
+
+def wrap_azimuth_deg(azimuth_deg) -> np.ndarray:
+    """Into [0, 360)."""
+    a = np.mod(azimuth_deg, 360.0)
+    return np.where(a >= 360.0, a - 360.0, a)
+
+
+def wrap_difference_deg(delta_deg) -> np.ndarray:
+    """Angle difference into (-180, 180]."""
+    d = np.mod(np.asarray(delta_deg, float) + 180.0, 360.0) - 180.0
+    return np.where(d == -180.0, 180.0, d)
+
+
+def plot_to_ecef(
+    site_ecef, site_rotation, range_m, azimuth_deg, height_m, iterations: int = 8
+) -> np.ndarray:
+    """Target ECEF position from a plot: slant range, azimuth and ellipsoidal height.
+
+    Solves for the elevation so that the point ``site + range * u(azimuth, elevation)``
+    has the given height (Newton on the elevation, started from the spherical-earth
+    formula). ``site_ecef`` is (n, 3) and ``site_rotation`` (n, 3, 3), or broadcastable.
+    Raises ValueError where no elevation reaches the height (range shorter than the
+    height difference).
+    """
+    range_m = np.asarray(range_m, float)
+    height_m = np.asarray(height_m, float)
+    site_ecef = np.asarray(site_ecef, float)
+    _, _, site_h = ecef_to_geodetic(site_ecef)
+    r_site = _MEAN_EARTH_RADIUS_M + site_h
+    r_target = _MEAN_EARTH_RADIUS_M + height_m
+    sin_e = (r_target**2 - r_site**2 - range_m**2) / (2.0 * range_m * r_site)
+    if np.any(np.abs(sin_e) > 1.0 + 1e-9):
+        raise ValueError("a plot's range is shorter than its height difference from the site")
+    elevation = np.arcsin(np.clip(sin_e, -1.0, 1.0))
+    for _ in range(iterations):
+        los = _apply_transposed(site_rotation, direction_enu(azimuth_deg, elevation))
+        point = site_ecef + range_m[..., None] * los
+        lat, lon, h = ecef_to_geodetic(point)
+        error = h - height_m
+        if np.all(np.abs(error) < 1e-6):
+            break
+        normal = enu_rotation(lat, lon)[..., 2, :]
+        az = np.radians(azimuth_deg)
+        d_los = np.stack(
+            [-np.sin(elevation) * np.sin(az), -np.sin(elevation) * np.cos(az), np.cos(elevation)], axis=-1
+        )
+        dh_de = range_m * np.einsum("...i,...i->...", normal, _apply_transposed(site_rotation, d_los))
+        elevation = np.clip(elevation - error / dh_de, -np.pi / 2, np.pi / 2)
+    los = _apply_transposed(site_rotation, direction_enu(azimuth_deg, elevation))
+    return site_ecef + range_m[..., None] * los
+
+
+def ecef_to_plot(site_ecef, site_rotation, ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Slant range (m), azimuth (deg, [0, 360)) and ellipsoidal height (m) of a point."""
+    ecef = np.asarray(ecef, float)
+    enu = _apply(site_rotation, ecef - site_ecef)
+    range_m = np.linalg.norm(enu, axis=-1)
+    azimuth = wrap_azimuth_deg(np.degrees(np.arctan2(enu[..., 0], enu[..., 1])))
+    _, _, h = ecef_to_geodetic(ecef)
+    return range_m, azimuth, h
+
+
+def height_slopes(frame: Frame, lat_deg, lon_deg) -> np.ndarray:
+    """d(up)/d(east, north) in ``frame`` along the surface of constant height at a point.
+
+    Moving a point horizontally in the frame's tangent plane by (de, dn) at fixed
+    ellipsoidal height changes its frame 'up' coordinate by ``slopes @ (de, dn)``
+    (to first order; the second-order term is d^2 / (2 R), 2 mm for 160 m).
+    """
+    normal = _apply(frame.rotation, enu_rotation(lat_deg, lon_deg)[..., 2, :])
+    return -normal[..., :2] / normal[..., 2:3]
+
+
+def horizontal_to_ecef(frame: Frame, east_m, north_m, height_m, iterations: int = 4) -> np.ndarray:
+    """ECEF of the point at horizontal (east, north) in ``frame`` with the given ellipsoidal height."""
+    east_m = np.asarray(east_m, float)
+    north_m = np.asarray(north_m, float)
+    height_m = np.asarray(height_m, float)
+    r = _MEAN_EARTH_RADIUS_M + frame.height_m
+    up = np.sqrt(np.maximum((r + height_m - frame.height_m) ** 2 - east_m**2 - north_m**2, 0.0)) - r
+    for _ in range(iterations):
+        point = frame.from_enu(np.stack([east_m, north_m, up], axis=-1))
+        lat, lon, h = ecef_to_geodetic(point)
+        error = h - height_m
+        if np.all(np.abs(error) < 1e-6):
+            break
+        normal_in_frame = _apply(frame.rotation, enu_rotation(lat, lon)[..., 2, :])
+        up = up - error / normal_in_frame[..., 2]
+    return frame.from_enu(np.stack([east_m, north_m, up], axis=-1))
+
+
+def network_frame(site_lats, site_lons) -> Frame:
+    """The default network reference point: the mean site position, at height 0.
+
+    The mean of unit vectors, so that it is right across the antimeridian too.
+    """
+    lat = np.radians(np.asarray(site_lats, float))
+    lon = np.radians(np.asarray(site_lons, float))
+    v = np.stack([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)], -1).mean(0)
+    return Frame(
+        float(np.degrees(np.arctan2(v[2], np.hypot(v[0], v[1])))),
+        float(np.degrees(np.arctan2(v[1], v[0]))),
+        0.0,
+    )

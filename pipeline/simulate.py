@@ -1,0 +1,308 @@
+"""Radar network simulator with known injected errors.
+
+Flights (straight legs, coordinated turns, climbs and descents) are integrated at
+1 s; each radar's beam rotates at its own period and makes a plot whenever it
+sweeps over an aircraft (the plot time is that crossing). Measurements then get
+the radar's systematic errors (contract sign: measured = true + bias) and noise.
+
+Pure: returns data frames and dataclasses; `simulation_files.py` writes them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+
+import numpy as np
+import polars as pl
+
+from pipeline import geometry
+from pipeline.sites import Site
+
+
+@dataclass(frozen=True)
+class RadarTruth:
+    """One simulated radar: its site, its sensor limits and its true systematic errors."""
+
+    site: Site
+    max_range_m: float = 250_000.0
+    min_elevation_deg: float = -0.5
+    max_elevation_deg: float = 40.0
+    detection_probability: float = 0.95
+    range_bias_m: float = 0.0
+    range_gain_ppm: float = 0.0
+    azimuth_bias_deg: float = 0.0
+    time_bias_s: float = 0.0
+    # position-dependent terms: azimuth error A sin(azimuth + phase) (encoder
+    # eccentricity), and a range error growing with ground range: c (ground/max_range)^2
+    azimuth_sine_deg: float = 0.0
+    azimuth_sine_phase_deg: float = 0.0
+    range_quadratic_m: float = 0.0
+
+    def range_error_m(self, true_range_m, ground_range_m):
+        return (
+            true_range_m * self.range_gain_ppm * 1e-6
+            + self.range_bias_m
+            + self.range_quadratic_m * (ground_range_m / self.max_range_m) ** 2
+        )
+
+    def azimuth_error_deg(self, true_azimuth_deg):
+        return self.azimuth_bias_deg + self.azimuth_sine_deg * np.sin(
+            np.radians(true_azimuth_deg + self.azimuth_sine_phase_deg)
+        )
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    radars: tuple[RadarTruth, ...]
+    start: datetime = datetime(2026, 3, 1, 0, 0, tzinfo=timezone.utc)
+    hours: float = 4.0
+    n_flights: int = 430
+    area_half_size_m: float = 180_000.0
+    speed_mps: tuple[float, float] = (100.0, 300.0)
+    mode_s_fraction: float = 0.85
+    outlier_fraction: float = 0.0
+    one_way_headings_deg: tuple[float, ...] = field(default=())  # corridors; empty = any heading
+
+
+def _site(i, rid, lat, lon, alt, rot, sr, sa):
+    return Site(rid, lat, lon, alt, rot, sr, sa, sac=25, sic=i + 1)
+
+
+_SITES = (
+    _site(0, "KOLT", 56.920868, 59.322184, 310.0, 6.0, 40.0, 0.05),
+    _site(1, "BERZ", 57.750000, 60.900000, 250.0, 4.8, 55.0, 0.07),
+    _site(2, "SYSE", 56.100000, 61.300000, 280.0, 10.0, 35.0, 0.04),
+    _site(3, "MIAS", 55.100000, 60.100000, 330.0, 5.0, 60.0, 0.06),
+)
+
+_CONSTANT = (
+    RadarTruth(_SITES[0], range_bias_m=120.0, azimuth_bias_deg=0.15),
+    RadarTruth(_SITES[1], range_bias_m=-60.0, azimuth_bias_deg=-0.08),
+    RadarTruth(_SITES[2], range_bias_m=40.0, azimuth_bias_deg=0.2),
+)
+
+
+def _with(radars, **per_radar_lists):
+    out = []
+    for i, radar in enumerate(radars):
+        out.append(dataclasses.replace(radar, **{k: v[i] for k, v in per_radar_lists.items()}))
+    return tuple(out)
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("constant", "3 radars, 4 hours, constant range and azimuth biases (~250k plots)", _CONSTANT),
+        Scenario(
+            "gain",
+            "as 'constant', plus range gains of -250..+400 ppm",
+            _with(_CONSTANT, range_gain_ppm=[400.0, -250.0, 150.0]),
+        ),
+        Scenario(
+            "time",
+            "as 'constant', plus time-stamp biases of +1.5 s and -2 s, aircraft at 170-250 m/s",
+            _with(_CONSTANT, time_bias_s=[1.5, -2.0, 0.0]),
+            speed_mps=(170.0, 250.0),
+        ),
+        Scenario(
+            "outliers",
+            "as 'constant', with 1% gross outlier plots",
+            _CONSTANT,
+            outlier_fraction=0.01,
+        ),
+        Scenario(
+            "position",
+            "3 radars, 4 hours: azimuth sinusoids of 0.15-0.25 deg and range errors growing with range",
+            _with(
+                _CONSTANT,
+                azimuth_sine_deg=[0.2, 0.15, 0.25],
+                azimuth_sine_phase_deg=[30.0, 200.0, 110.0],
+                range_quadratic_m=[250.0, -200.0, 300.0],
+            ),
+        ),
+        Scenario(
+            "demo",
+            "4 radars, 2 hours, constant biases: the demo's network",
+            (*_CONSTANT, RadarTruth(_SITES[3], range_bias_m=-90.0, azimuth_bias_deg=0.1)),
+            hours=2.0,
+            n_flights=130,
+        ),
+        Scenario("tiny", "3 radars, 40 minutes, constant biases: for tests", _CONSTANT, hours=0.67, n_flights=40),
+    )
+}
+
+
+@dataclass(frozen=True)
+class Simulation:
+    scenario: Scenario
+    seed: int
+    plots: pl.DataFrame  # contract raw-log columns + truth columns (true_*)
+    trajectories: pl.DataFrame
+    frame: geometry.Frame
+
+
+def _fly(rng: np.random.Generator, scenario: Scenario, duration_s: int) -> dict[str, np.ndarray]:
+    """One flight at 1 s steps in the network frame: legs, coordinated turns, climbs."""
+    half = scenario.area_half_size_m
+    e0, n0 = rng.uniform(-half, half, 2)
+    if scenario.one_way_headings_deg:
+        heading0 = np.radians(rng.choice(scenario.one_way_headings_deg) + rng.normal(0, 5))
+    else:
+        heading0 = rng.uniform(0, 2 * np.pi)
+    speed = rng.uniform(*scenario.speed_mps)
+    turn_rate = np.zeros(duration_s)
+    climb = np.zeros(duration_s)
+    t, turning = 0, False
+    while t < duration_s:  # manoeuvres: straight legs and coordinated turns, climbs on some
+        if not turning and rng.random() < 0.5 and not scenario.one_way_headings_deg:
+            rate = np.radians(rng.choice([-1, 1]) * rng.uniform(1.0, 3.0))
+            length = int(rng.uniform(np.radians(30), np.radians(120)) / abs(rate))
+            turn_rate[t : t + length] = rate
+            turning = True
+        else:
+            length = int(rng.uniform(240, 900))
+            turning = False
+        climb[t : t + length] = rng.choice([0.0, 0.0, rng.uniform(5, 15), -rng.uniform(5, 15)])
+        t += max(length, 1)
+    heading = heading0 + np.cumsum(turn_rate)
+    mid = heading - 0.5 * turn_rate
+    east = e0 + np.cumsum(speed * np.sin(mid))
+    north = n0 + np.cumsum(speed * np.cos(mid))
+    height = np.clip(rng.uniform(3_000.0, 12_000.0) + np.cumsum(climb), 1_000.0, 13_000.0)
+    return {
+        "east_m": east,
+        "north_m": north,
+        "height_m": height,
+        "v_east_mps": speed * np.sin(heading),
+        "v_north_mps": speed * np.cos(heading),
+        "v_up_mps": np.gradient(height),
+    }
+
+
+def _hermite(p0, v0, p1, v1, tau):
+    """Cubic Hermite interpolation between 1 s samples (tau in [0, 1])."""
+    h00 = 2 * tau**3 - 3 * tau**2 + 1
+    h10 = tau**3 - 2 * tau**2 + tau
+    h01 = -2 * tau**3 + 3 * tau**2
+    h11 = tau**3 - tau**2
+    return h00 * p0 + h10 * v0 + h01 * p1 + h11 * v1
+
+
+def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
+    rng = np.random.default_rng(seed)
+    frame = geometry.network_frame([r.site.lat_deg for r in scenario.radars], [r.site.lon_deg for r in scenario.radars])
+    horizon_s = scenario.hours * 3600.0
+    # flights: start times over the horizon, 30-90 minutes each
+    flights = []
+    for k in range(scenario.n_flights):
+        start = rng.uniform(-1800.0, horizon_s - 600.0)
+        duration = int(rng.uniform(1800, 5400))
+        t = start + np.arange(duration, dtype=float)
+        keep = (t >= 0) & (t <= horizon_s)
+        if keep.sum() < 60:
+            continue
+        traj = {key: v[keep] for key, v in _fly(rng, scenario, duration).items()}
+        traj["t_s"] = t[keep]
+        traj["flight"] = np.full(keep.sum(), k)
+        flights.append(traj)
+    traj = {key: np.concatenate([f[key] for f in flights]) for key in flights[0]}
+    mode_s = rng.random(scenario.n_flights) < scenario.mode_s_fraction
+    addresses = np.array([f"{a:06X}" for a in rng.choice(2**24, scenario.n_flights, replace=False)])
+    mode3a = np.array([f"{c:04o}" for c in rng.integers(0, 4096, scenario.n_flights)])
+
+    sample_ecef = geometry.horizontal_to_ecef(frame, traj["east_m"], traj["north_m"], traj["height_m"])
+    same_flight = traj["flight"][1:] == traj["flight"][:-1]
+    tables = []
+    for radar in scenario.radars:
+        site = radar.site
+        enu = geometry.Frame(site.lat_deg, site.lon_deg, site.alt_m).to_enu(sample_ecef)
+        az = np.degrees(np.arctan2(enu[:, 0], enu[:, 1]))
+        az_unwrapped = np.concatenate(
+            [np.degrees(np.unwrap(np.radians(az[traj["flight"] == f]))) for f in np.unique(traj["flight"])]
+        )
+        phase0 = rng.uniform(0, 360)
+        beam = phase0 + 360.0 * traj["t_s"] / site.rotation_s
+        k = (beam - az_unwrapped) / 360.0
+        crossing = same_flight & (np.floor(k[1:]) != np.floor(k[:-1]))
+        i0 = np.nonzero(crossing)[0]
+        frac = (np.ceil(k[i0]) - k[i0]) / (k[i0 + 1] - k[i0])
+        t_true = traj["t_s"][i0] + frac
+        pos = {}
+        for key, vkey in (("east_m", "v_east_mps"), ("north_m", "v_north_mps"), ("height_m", "v_up_mps")):
+            pos[key] = _hermite(traj[key][i0], traj[vkey][i0], traj[key][i0 + 1], traj[vkey][i0 + 1], frac)
+        ecef = geometry.horizontal_to_ecef(frame, pos["east_m"], pos["north_m"], pos["height_m"])
+        sframe = site.frame
+        true_range, true_az, _ = geometry.ecef_to_plot(sframe.origin_ecef, sframe.rotation, ecef)
+        local = sframe.to_enu(ecef)
+        ground = np.hypot(local[:, 0], local[:, 1])
+        elevation = np.degrees(np.arcsin(local[:, 2] / true_range))
+        seen = (
+            (true_range <= radar.max_range_m)
+            & (elevation >= radar.min_elevation_deg)
+            & (elevation <= radar.max_elevation_deg)
+            & (rng.random(true_range.size) < radar.detection_probability)
+        )
+        n = int(seen.sum())
+        true_range, true_az, ground, t_true = true_range[seen], true_az[seen], ground[seen], t_true[seen]
+        flight = traj["flight"][i0][seen]
+        height = pos["height_m"][seen]
+        meas_range = true_range + radar.range_error_m(true_range, ground) + rng.normal(0, site.sigma_range_m, n)
+        meas_az = true_az + radar.azimuth_error_deg(true_az) + rng.normal(0, site.sigma_azimuth_deg, n)
+        outlier = rng.random(n) < scenario.outlier_fraction
+        n_out = int(outlier.sum())
+        meas_range[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(500, 3000, n_out)
+        meas_az[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(0.5, 2.0, n_out)
+        meas_range = np.maximum(meas_range, 1.0)
+        fmode_s = mode_s[flight]
+        step_ft = np.where(fmode_s, 25.0, 100.0)
+        altitude_ft = np.round(height / geometry.FT_TO_M / step_ft) * step_ft
+        track_number = (flight * 7 + sum(map(ord, site.id))) % 4096 + 1
+        epoch = scenario.start.timestamp()
+        tables.append(
+            pl.DataFrame(
+                {
+                    "radar": np.full(n, site.id),
+                    "time_s": epoch + t_true + radar.time_bias_s,
+                    "range_m": meas_range,
+                    "azimuth_deg": geometry.wrap_azimuth_deg(meas_az),
+                    "altitude_ft": altitude_ft,
+                    "address": np.where(fmode_s, addresses[flight], None),
+                    "mode3a": mode3a[flight],
+                    "track_number": track_number.astype(np.int64),
+                    "flight": flight.astype(np.int64),
+                    "true_time_s": epoch + t_true,
+                    "true_range_m": true_range,
+                    "true_azimuth_deg": geometry.wrap_azimuth_deg(true_az),
+                    "true_height_m": height,
+                    "outlier": outlier,
+                }
+            )
+        )
+    plots = pl.concat(tables).sort("time_s")
+    trajectories = pl.DataFrame(
+        {
+            "flight": traj["flight"].astype(np.int64),
+            "time_s": scenario.start.timestamp() + traj["t_s"],
+            "east_m": traj["east_m"],
+            "north_m": traj["north_m"],
+            "height_m": traj["height_m"],
+            "v_east_mps": traj["v_east_mps"],
+            "v_north_mps": traj["v_north_mps"],
+        }
+    )
+    return Simulation(scenario, seed, plots, trajectories, frame)
+
+
+def scenario_by_name(name: str, hours: float | None = None, flights: int | None = None) -> Scenario:
+    if name not in SCENARIOS:
+        raise KeyError(f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}")
+    scenario = SCENARIOS[name]
+    if hours is not None:
+        scenario = dataclasses.replace(scenario, hours=hours)
+    if flights is not None:
+        scenario = dataclasses.replace(scenario, n_flights=flights)
+    return scenario
