@@ -52,7 +52,7 @@ class TracksConfig:
 class EncountersConfig:
     min_overlap_s: float
     min_plots_per_radar: int
-    mode3a_max_distance_m: float
+    max_separation_m: float
     partitions: int
 
 

@@ -1,0 +1,289 @@
+"""Ingest: raw plot logs -> validated, placed plots in the warehouse; every row accounted for.
+
+``validate`` and ``place`` are pure (frames in, frames out); ``ingest`` is the edge
+that reads the files and hands the results to the warehouse.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from pipeline import geometry, rawlogs, schemas
+from pipeline.config import Config
+from pipeline.sites import Site
+from pipeline.warehouse import Warehouse, utcnow
+
+log = logging.getLogger(__name__)
+
+REQUIRED = ("radar", "time", "range_m", "azimuth_deg")
+OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number")
+
+
+@dataclass
+class FileResult:
+    source: str
+    status: str  # "ingested", "already ingested", "unreadable"
+    n_read: int = 0
+    n_accepted: int = 0
+    n_rejected: int = 0
+    message: str = ""
+
+
+@dataclass
+class IngestResult:
+    files: list[FileResult] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    changed_sites: list[str] = field(default_factory=list)
+
+    @property
+    def n_read(self) -> int:
+        return sum(f.n_read for f in self.files)
+
+    @property
+    def n_accepted(self) -> int:
+        return sum(f.n_accepted for f in self.files)
+
+    @property
+    def n_rejected(self) -> int:
+        return sum(f.n_rejected for f in self.files)
+
+
+def _parse_time(col: pl.Expr) -> pl.Expr:
+    """ISO 8601 (Z, +hh:mm or no zone = UTC) or seconds since the epoch -> UTC timestamp."""
+    text = col.str.strip_chars()
+    epoch = text.cast(pl.Float64, strict=False)
+    from_epoch = pl.when(epoch.is_finite()).then(
+        pl.from_epoch((epoch * 1e6).round().cast(pl.Int64, strict=False), time_unit="us").dt.replace_time_zone("UTC")
+    )
+    naive = text.str.strip_suffix("Z").str.replace(" ", "T").str.to_datetime(
+        "%Y-%m-%dT%H:%M:%S%.f", strict=False, time_unit="us", time_zone="UTC"
+    )
+    zoned = text.str.replace(" ", "T").str.to_datetime(
+        "%Y-%m-%dT%H:%M:%S%.f%:z", strict=False, time_unit="us", time_zone="UTC"
+    )
+    return pl.coalesce(from_epoch, naive, zoned)
+
+
+def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Typed accepted rows (with ``location``) and rejected rows (``location``, ``reason``, ``raw``)."""
+    missing = [c for c in REQUIRED if c not in raw.columns]
+    if missing:
+        reason = f"file lacks required column(s) {', '.join(missing)} (has: {', '.join(c for c in raw.columns if c != 'location') or 'none'})"
+        rejects = raw.select(
+            "location", pl.lit(reason).alias("reason"), _raw_json(raw).alias("raw")
+        )
+        return pl.DataFrame(), rejects
+    for c in OPTIONAL:
+        if c not in raw.columns:
+            raw = raw.with_columns(pl.lit(None, pl.Utf8).alias(c))
+    ing = config.ingest
+    known = [s.id for s in sites]
+    flags = [(pl.col(c).str.strip_chars().fill_null("") != "").alias(f"_given_{c}") for c in (*REQUIRED, *OPTIONAL)]
+    typed = raw.with_columns(*flags, pl.col("time").str.slice(0, 40).alias("_time_text")).with_columns(
+        pl.col("radar").str.strip_chars().alias("radar"),
+        _parse_time(pl.col("time")).alias("time"),
+        pl.col("range_m").str.strip_chars().cast(pl.Float64, strict=False).alias("range_m"),
+        pl.col("azimuth_deg").str.strip_chars().cast(pl.Float64, strict=False).alias("azimuth_deg"),
+        pl.col("altitude_ft").str.strip_chars().cast(pl.Float64, strict=False).alias("altitude_ft"),
+        pl.col("address").str.strip_chars().str.to_uppercase().alias("address"),
+        pl.col("mode3a").str.strip_chars().alias("mode3a"),
+        pl.col("track_number").str.strip_chars().cast(pl.Int64, strict=False).alias("track_number"),
+    )
+    given = {c: pl.col(f"_given_{c}") for c in (*REQUIRED, *OPTIONAL)}
+    r, a, alt = pl.col("range_m"), pl.col("azimuth_deg"), pl.col("altitude_ft")
+    checks = [
+        (~given["radar"], "radar is empty"),
+        (given["radar"] & ~pl.col("radar").is_in(known), pl.format("unknown radar '{}'", pl.col("radar"))),
+        (~given["time"], "time is empty"),
+        (given["time"] & pl.col("time").is_null(), pl.format("unparseable time '{}'", pl.col("_time_text"))),
+        (~given["range_m"], "range_m is empty"),
+        (given["range_m"] & r.is_null(), "range_m is not a number"),
+        (r.is_not_null() & ~r.is_finite(), "range_m is not finite"),
+        (r.is_finite() & ((r <= 0) | (r > ing.max_range_m)), f"range_m outside (0, {ing.max_range_m:g}]"),
+        (~given["azimuth_deg"], "azimuth_deg is empty"),
+        (given["azimuth_deg"] & a.is_null(), "azimuth_deg is not a number"),
+        (a.is_not_null() & ~a.is_finite(), "azimuth_deg is not finite"),
+        (a.is_finite() & ((a < 0) | (a >= 360)), "azimuth_deg outside [0, 360)"),
+        (given["altitude_ft"] & alt.is_null(), "altitude_ft is not a number"),
+        (alt.is_not_null() & ~alt.is_finite(), "altitude_ft is not finite"),
+        (
+            alt.is_finite() & ((alt < ing.min_altitude_ft) | (alt > ing.max_altitude_ft)),
+            f"altitude_ft outside [{ing.min_altitude_ft:g}, {ing.max_altitude_ft:g}]",
+        ),
+        (given["address"] & ~pl.col("address").str.contains(r"^[0-9A-F]{6}$"), "address is not 6 hex digits"),
+        (given["mode3a"] & ~pl.col("mode3a").str.contains(r"^[0-7]{4}$"), "mode3a is not 4 octal digits"),
+        (given["track_number"] & pl.col("track_number").is_null(), "track_number is not an integer"),
+    ]
+    reasons = pl.concat_list(
+        [pl.when(cond.fill_null(False)).then(pl.lit(m) if isinstance(m, str) else m) for cond, m in checks]
+    ).list.drop_nulls()
+    typed = typed.with_columns(reasons.alias("_reasons"))
+    bad = typed["_reasons"].list.len() > 0
+    rejects = pl.concat([raw.filter(bad), typed.filter(bad).select("_reasons")], how="horizontal").select(
+        "location", pl.col("_reasons").list.join("; ").alias("reason"), _raw_json(raw).alias("raw")
+    )
+    accepted = typed.filter(~bad).select(
+        "location", "radar", "time", "range_m", "azimuth_deg", "altitude_ft",
+        pl.when(given["address"]).then(pl.col("address")).alias("address"),
+        pl.when(given["mode3a"]).then(pl.col("mode3a")).alias("mode3a"),
+        "track_number",
+    )
+    return accepted, rejects
+
+
+def _raw_json(raw: pl.DataFrame) -> pl.Expr:
+    cols = [c for c in raw.columns if c != "location"]
+    if not cols:
+        return pl.lit("{}")
+    return pl.struct([pl.col(c).cast(pl.Utf8) for c in cols]).struct.json_encode()
+
+
+def aircraft_key() -> pl.Expr:
+    """S:<address>; else A:<mode3a>:<radar>:<track>; else T:<radar>:<track>; else NULL."""
+    track = pl.col("track_number").cast(pl.Utf8)
+    return (
+        pl.when(pl.col("address").is_not_null())
+        .then(pl.format("S:{}", pl.col("address")))
+        .when(pl.col("mode3a").is_not_null() & pl.col("track_number").is_not_null())
+        .then(pl.format("A:{}:{}:{}", pl.col("mode3a"), pl.col("radar"), track))
+        .when(pl.col("track_number").is_not_null())
+        .then(pl.format("T:{}:{}", pl.col("radar"), track))
+    )
+
+
+def place(accepted: pl.DataFrame, sites: list[Site], frame: geometry.Frame) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Add positions; plots whose range cannot reach their altitude are returned as rejects.
+
+    A plot without altitude (primary only) is kept with NULL positions: without a
+    height its elevation, and so its position, is unknown.
+    """
+    if accepted.height == 0:
+        return accepted, pl.DataFrame()
+    index = {s.id: i for i, s in enumerate(sites)}
+    radar_idx = np.array([index[r] for r in accepted["radar"].to_list()]) if accepted.height else np.zeros(0, int)
+    origins = np.stack([s.frame.origin_ecef for s in sites])[radar_idx]
+    rotations = np.stack([s.frame.rotation for s in sites])[radar_idx]
+    site_alt = np.array([s.alt_m for s in sites])[radar_idx]
+    rng = accepted["range_m"].to_numpy()
+    az = accepted["azimuth_deg"].to_numpy()
+    height = accepted["altitude_ft"].to_numpy(allow_copy=True).astype(float) * geometry.FT_TO_M
+    has_alt = np.isfinite(height)
+    reachable = ~has_alt | (rng > np.abs(height - site_alt) + 1.0)
+    ok = has_alt & reachable
+    lat = np.full(rng.size, np.nan)
+    lon, enu = lat.copy(), np.full((rng.size, 3), np.nan)
+    if ok.any():
+        ecef = geometry.plot_to_ecef(origins[ok], rotations[ok], rng[ok], az[ok], height[ok])
+        lat[ok], lon[ok], _ = geometry.ecef_to_geodetic(ecef)
+        enu[ok] = frame.to_enu(ecef)
+    placed = accepted.with_columns(
+        pl.Series("lat_deg", lat).fill_nan(None),
+        pl.Series("lon_deg", lon).fill_nan(None),
+        pl.Series("height_m", np.where(ok, height, np.nan)).fill_nan(None),
+        pl.Series("east_m", enu[:, 0]).fill_nan(None),
+        pl.Series("north_m", enu[:, 1]).fill_nan(None),
+        pl.Series("up_m", enu[:, 2]).fill_nan(None),
+    )
+    rejects = placed.filter(~pl.Series(reachable)).select(
+        "location",
+        pl.lit("range shorter than the height difference between site and reported altitude").alias("reason"),
+        pl.struct(["radar", "range_m", "azimuth_deg", "altitude_ft"]).struct.json_encode().alias("raw"),
+    )
+    return placed.filter(pl.Series(reachable)), rejects
+
+
+def ingest(
+    paths: list[str | Path],
+    sites: list[Site],
+    warehouse: Warehouse,
+    config: Config,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> IngestResult:
+    """Ingest files and folders; re-ingesting a file already in the manifest is a no-op."""
+    files, skipped = rawlogs.discover(paths)
+    result = IngestResult(skipped=[str(p) for p in skipped])
+    with warehouse.lock("ingest"):
+        result.changed_sites = warehouse.record_sites(sites)
+        all_sites = warehouse.read_sites()
+        if math.isnan(config.grid.origin_lat_deg):
+            frame = geometry.network_frame([s.lat_deg for s in sites], [s.lon_deg for s in sites])
+        else:
+            frame = geometry.Frame(config.grid.origin_lat_deg, config.grid.origin_lon_deg, 0.0)
+        frame = warehouse.set_network_frame(frame)
+        manifest = warehouse.read_manifest()
+        done = set(manifest.column("source_sha256").to_pylist())
+        next_number = max(manifest.column("file_number").to_pylist() + [0]) + 1
+        total_bytes = sum(p.stat().st_size for p in files) or 1
+        bytes_done = 0
+        for path in files:
+            raw_file = rawlogs.describe(path)
+            if progress:
+                progress(str(path), bytes_done, total_bytes)
+            bytes_done += raw_file.size_bytes
+            if raw_file.sha256 in done:
+                result.files.append(FileResult(str(path), "already ingested"))
+                continue
+            try:
+                text = rawlogs.read_text_columns(raw_file)
+            except rawlogs.RawLogError as exc:
+                rejects = pl.DataFrame(
+                    {"location": ["file"], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8}
+                )
+                warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file))
+                warehouse.commit_files([_manifest_row(raw_file, next_number, 0, 0, 0)])
+                result.files.append(FileResult(str(path), "unreadable", message=str(exc)))
+                done.add(raw_file.sha256)
+                next_number += 1
+                continue
+            accepted, rejects = validate(text, all_sites, config)
+            placed, unreachable = place(accepted, all_sites, frame)
+            if unreachable.height:
+                rejects = pl.concat([rejects, unreachable]) if rejects.height else unreachable
+            plots = _plots_table(placed, next_number, raw_file)
+            n_read, n_rej = text.height, rejects.height
+            if plots.num_rows + n_rej != n_read:
+                raise RuntimeError(f"{path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_rej})")
+            warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None)
+            warehouse.commit_files([_manifest_row(raw_file, next_number, n_read, plots.num_rows, n_rej)])
+            done.add(raw_file.sha256)
+            next_number += 1
+            result.files.append(FileResult(str(path), "ingested", n_read, plots.num_rows, n_rej))
+        if progress:
+            progress("", total_bytes, total_bytes)
+    return result
+
+
+def _plots_table(placed: pl.DataFrame, file_number: int, raw_file: rawlogs.RawFile) -> pa.Table:
+    if placed.height == 0:
+        return schemas.PLOTS.schema.empty_table()
+    row = placed["location"].str.extract(r"(\d+)$").cast(pl.Int64)
+    frame = placed.with_columns(
+        (pl.lit(file_number, pl.Int64) * (1 << 32) + row).alias("plot_id"),
+        aircraft_key().alias("aircraft_key"),
+        pl.lit(raw_file.sha256).alias("source_sha256"),
+    )
+    return schemas.check(frame.to_arrow(), schemas.PLOTS)
+
+
+def _rejects_table(rejects: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table:
+    frame = rejects.with_columns(
+        pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
+    )
+    return schemas.check(frame.to_arrow(), schemas.REJECTS)
+
+
+def _manifest_row(raw_file: rawlogs.RawFile, number: int, n_read: int, n_acc: int, n_rej: int) -> dict:
+    return {
+        "source_sha256": raw_file.sha256, "file_number": number, "source": str(raw_file.path),
+        "size_bytes": raw_file.size_bytes, "ingested_at": utcnow(), "n_read": n_read,
+        "n_accepted": n_acc, "n_rejected": n_rej,
+    }
+

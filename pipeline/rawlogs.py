@@ -1,0 +1,93 @@
+"""Reading raw plot logs (contract section 2) as text columns, ready for validation.
+
+Every column is read as text so that a bad value becomes a reject with its reason,
+not a parse error for the whole file. Mode 3/A codes keep their leading zeros.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import polars as pl
+
+SUFFIXES = (".csv", ".csv.gz", ".parquet")
+
+
+class RawLogError(ValueError):
+    """A whole file that cannot be read; the message says why."""
+
+
+@dataclass(frozen=True)
+class RawFile:
+    path: Path
+    sha256: str
+    size_bytes: int
+    kind: str  # "csv" or "parquet"
+
+
+def kind_of(path: Path) -> str | None:
+    name = path.name.lower()
+    if name.endswith(".csv") or name.endswith(".csv.gz"):
+        return "csv"
+    if name.endswith(".parquet"):
+        return "parquet"
+    return None
+
+
+def discover(paths: list[str | Path]) -> tuple[list[Path], list[Path]]:
+    """Files to ingest (folders searched recursively), and files skipped for their format."""
+    found, skipped = [], []
+    for given in paths:
+        p = Path(given)
+        if not p.exists():
+            raise RawLogError(f"{p} does not exist")
+        candidates = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+        for q in candidates:
+            if q.name.startswith("."):
+                continue
+            (found if kind_of(q) else skipped).append(q)
+    unique = list(dict.fromkeys(q.resolve() for q in found))
+    return unique, skipped
+
+
+def describe(path: Path) -> RawFile:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return RawFile(path, digest.hexdigest(), path.stat().st_size, kind_of(path) or "unknown")
+
+
+def read_text_columns(raw: RawFile) -> pl.DataFrame:
+    """All columns as text, with the row's location ('line N' or 'row N')."""
+    try:
+        if raw.kind == "csv":
+            if raw.path.name.lower().endswith(".gz"):
+                with gzip.open(raw.path, "rb") as fh:
+                    data = fh.read()
+            else:
+                data = raw.path.read_bytes()
+            if not data.strip():
+                return pl.DataFrame({"location": pl.Series([], dtype=pl.Utf8)})
+            frame = pl.read_csv(data, infer_schema=False, truncate_ragged_lines=False)
+            location = pl.format("line {}", pl.int_range(2, pl.len() + 2))
+        else:
+            frame = pl.read_parquet(raw.path)
+            frame = frame.with_columns(
+                [
+                    (pl.col(c).dt.epoch("us") / 1e6).cast(pl.Utf8)
+                    if isinstance(dtype, pl.Datetime)
+                    else pl.col(c).cast(pl.Utf8)
+                    for c, dtype in frame.schema.items()
+                ]
+            )
+            location = pl.format("row {}", pl.int_range(0, pl.len()))
+    except (OSError, EOFError, gzip.BadGzipFile) as exc:
+        raise RawLogError(f"cannot read {raw.path}: {exc}") from None
+    except (pl.exceptions.PolarsError, UnicodeDecodeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise RawLogError(f"cannot parse {raw.path}: {first}") from None
+    return frame.with_columns(location.alias("location"))

@@ -1,0 +1,264 @@
+"""Every table the pipeline writes: its columns and types, its grain, one line on what it is.
+
+Stages check their output against these (``check``); the README's table reference
+is generated from them (``markdown``), and a test keeps the two equal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pyarrow as pa
+
+TS = pa.timestamp("us", tz="UTC")
+
+
+@dataclass(frozen=True)
+class Table:
+    name: str
+    grain: str
+    description: str
+    columns: tuple[tuple[str, pa.DataType, str], ...]
+
+    @property
+    def schema(self) -> pa.Schema:
+        return pa.schema([(name, kind) for name, kind, _ in self.columns])
+
+    @property
+    def names(self) -> list[str]:
+        return [name for name, _, _ in self.columns]
+
+
+def _t(name, grain, description, *columns):
+    return Table(name, grain, description, tuple(columns))
+
+
+PLOTS = _t(
+    "plots",
+    "one row per accepted plot",
+    "Accepted plots, partitioned by day and radar, with geodetic and network-frame positions.",
+    ("plot_id", pa.int64(), "unique plot id: ingest file number * 2^32 + row"),
+    ("radar", pa.string(), "radar id, as in the sites file"),
+    ("time", TS, "plot time (UTC) as reported"),
+    ("range_m", pa.float64(), "measured slant range, metres"),
+    ("azimuth_deg", pa.float64(), "measured azimuth, degrees clockwise from true north"),
+    ("altitude_ft", pa.float64(), "reported altitude, feet; NULL for a primary-only plot"),
+    ("address", pa.string(), "Mode S address, 6 upper-case hex digits"),
+    ("mode3a", pa.string(), "Mode 3/A code, 4 octal digits"),
+    ("track_number", pa.int64(), "the radar's own track number"),
+    ("aircraft_key", pa.string(), "S:<address>, else A:<mode3a>:<radar>:<track>, else T:<radar>:<track>"),
+    ("lat_deg", pa.float64(), "WGS-84 latitude of the measured position; NULL without altitude"),
+    ("lon_deg", pa.float64(), "WGS-84 longitude"),
+    ("height_m", pa.float64(), "height above the ellipsoid, metres (from altitude_ft)"),
+    ("east_m", pa.float64(), "network-frame east, metres"),
+    ("north_m", pa.float64(), "network-frame north, metres"),
+    ("up_m", pa.float64(), "network-frame up, metres"),
+    ("source_sha256", pa.string(), "content hash of the file the plot came from"),
+)
+
+REJECTS = _t(
+    "rejects",
+    "one row per rejected input row (or per unreadable file)",
+    "Input that was not accepted, with where it was and why.",
+    ("source", pa.string(), "input file path"),
+    ("location", pa.string(), "'line N' (CSV, header is line 1), 'row N' (Parquet, from 0) or 'file'"),
+    ("reason", pa.string(), "why it was rejected; several reasons are joined by '; '"),
+    ("raw", pa.string(), "the row's values as JSON"),
+    ("source_sha256", pa.string(), "content hash of the input file"),
+)
+
+MANIFEST = _t(
+    "manifest",
+    "one row per ingested file content",
+    "Files ingested, by content hash; re-ingesting a listed hash is a no-op.",
+    ("source_sha256", pa.string(), "content hash"),
+    ("file_number", pa.int64(), "sequence number of the ingest (high bits of plot_id)"),
+    ("source", pa.string(), "path as given at ingest"),
+    ("size_bytes", pa.int64(), "file size"),
+    ("ingested_at", TS, "when"),
+    ("n_read", pa.int64(), "rows read"),
+    ("n_accepted", pa.int64(), "rows accepted"),
+    ("n_rejected", pa.int64(), "rows rejected (n_read = n_accepted + n_rejected)"),
+)
+
+SITES = _t(
+    "sites",
+    "one row per site record; a changed site is a new record",
+    "Radar sites as ingested; the newest record per radar is in force.",
+    ("radar", pa.string(), "radar id"),
+    ("lat_deg", pa.float64(), "site latitude"),
+    ("lon_deg", pa.float64(), "site longitude"),
+    ("alt_m", pa.float64(), "site height above the ellipsoid, metres"),
+    ("rotation_s", pa.float64(), "antenna rotation period, seconds"),
+    ("sigma_range_m", pa.float64(), "range noise, 1 sigma"),
+    ("sigma_azimuth_deg", pa.float64(), "azimuth noise, 1 sigma"),
+    ("sac", pa.int64(), "ASTERIX SAC"),
+    ("sic", pa.int64(), "ASTERIX SIC"),
+    ("recorded_at", TS, "when this record was first ingested"),
+    ("site_sha256", pa.string(), "hash of the record's values"),
+)
+
+TRACKS = _t(
+    "tracks",
+    "one row per track (one aircraft seen by one radar, no gap over tracks.gap_limit_s)",
+    "Tracks from sql/tracks.sql.",
+    ("track_id", pa.string(), "stable id: hash of radar, aircraft key and first plot time"),
+    ("radar", pa.string(), "radar id"),
+    ("aircraft_key", pa.string(), "as in plots"),
+    ("address", pa.string(), "Mode S address, if any"),
+    ("mode3a", pa.string(), "Mode 3/A code of the first plot that has one"),
+    ("time_start", TS, "first plot"),
+    ("time_end", TS, "last plot"),
+    ("n_plots", pa.int64(), "plots in the track"),
+)
+
+GRID = _t(
+    "grid",
+    "one row per placed plot",
+    "Grid cell of each plot in the network frame, from sql/grid.sql.",
+    ("plot_id", pa.int64(), "plot"),
+    ("cell", pa.string(), "cell id '<size_m>_E<col>_N<row>', stable for a grid configuration"),
+    ("cell_col", pa.int64(), "floor(east_m / cell_size_m)"),
+    ("cell_row", pa.int64(), "floor(north_m / cell_size_m)"),
+)
+
+ENCOUNTERS = _t(
+    "encounters",
+    "one row per track in an encounter",
+    "One aircraft seen by two or more radars over a common span, from sql/encounters.sql.",
+    ("encounter_id", pa.string(), "stable id"),
+    ("track_id", pa.string(), "a track taking part"),
+    ("radar", pa.string(), "its radar"),
+    ("aircraft_key", pa.string(), "its aircraft key"),
+    ("time_start", TS, "the track's first plot"),
+    ("time_end", TS, "the track's last plot"),
+    ("median_separation_m", pa.float64(), "median time-aligned distance to its partner tracks"),
+    ("n_radars", pa.int64(), "radars in the encounter"),
+)
+
+ENCOUNTER_PLOTS = _t(
+    "encounter_plots",
+    "one row per plot of an encounter; partitioned by part",
+    "The input of the per-encounter fits: each Dask task reads one part.",
+    ("encounter_id", pa.string(), "encounter"),
+    ("part", pa.int64(), "partition (hash of encounter_id mod encounters.partitions)"),
+    ("plot_id", pa.int64(), "plot"),
+    ("radar", pa.string(), "radar id"),
+    ("time_s", pa.float64(), "plot time, seconds since the Unix epoch"),
+    ("range_m", pa.float64(), "measured slant range"),
+    ("azimuth_deg", pa.float64(), "measured azimuth"),
+    ("height_m", pa.float64(), "height from the reported altitude"),
+    ("lat_deg", pa.float64(), "measured position"),
+    ("lon_deg", pa.float64(), "measured position"),
+    ("east_m", pa.float64(), "network frame"),
+    ("north_m", pa.float64(), "network frame"),
+    ("up_m", pa.float64(), "network frame"),
+    ("cell", pa.string(), "grid cell"),
+)
+
+SEGMENTS = _t(
+    "segments",
+    "one row per straight segment of a track",
+    "Nearly straight pieces of tracks, from sql/segments.sql (time-robust estimator).",
+    ("segment_id", pa.string(), "stable id"),
+    ("track_id", pa.string(), "track"),
+    ("radar", pa.string(), "radar id"),
+    ("aircraft_key", pa.string(), "aircraft key"),
+    ("time_start", TS, "first plot"),
+    ("time_end", TS, "last plot"),
+    ("n_plots", pa.int64(), "plots"),
+    ("heading_deg", pa.float64(), "direction from first to last plot, clockwise from north"),
+    ("length_m", pa.float64(), "distance from first to last plot"),
+)
+
+RADAR_BIAS = _t(
+    "radar_bias",
+    "one row per radar per version",
+    "Constant biases per radar (contract section 4).",
+    ("version", pa.int64(), "version"),
+    ("algorithm", pa.string(), "parametric, nonparametric or time-robust"),
+    ("radar", pa.string(), "radar id"),
+    ("range_bias_m", pa.float64(), "constant range bias, metres"),
+    ("range_bias_sd_m", pa.float64(), "its standard deviation"),
+    ("range_gain_ppm", pa.float64(), "range gain; NULL where not estimated"),
+    ("range_gain_sd_ppm", pa.float64(), "its standard deviation"),
+    ("azimuth_bias_deg", pa.float64(), "constant azimuth bias, degrees"),
+    ("azimuth_bias_sd_deg", pa.float64(), "its standard deviation"),
+    ("time_bias_s", pa.float64(), "time-stamp bias, seconds (relative: see versions.gauge); NULL where not estimated"),
+    ("time_bias_sd_s", pa.float64(), "its standard deviation"),
+    ("n_tracks", pa.int64(), "tracks of this radar used"),
+    ("n_plots", pa.int64(), "plots of this radar used"),
+)
+
+BIAS_FIELD = _t(
+    "bias_field",
+    "one row per radar per grid cell per version",
+    "Position-dependent bias as a horizontal shift per cell (contract section 4).",
+    ("version", pa.int64(), "version"),
+    ("algorithm", pa.string(), "estimator"),
+    ("radar", pa.string(), "radar id"),
+    ("cell", pa.string(), "grid cell id"),
+    ("center_lat_deg", pa.float64(), "cell centre latitude"),
+    ("center_lon_deg", pa.float64(), "cell centre longitude"),
+    ("shift_east_m", pa.float64(), "measured minus true horizontal position, east, metres"),
+    ("shift_north_m", pa.float64(), "north, metres"),
+    ("sd_east_m", pa.float64(), "standard deviation of shift_east_m"),
+    ("sd_north_m", pa.float64(), "standard deviation of shift_north_m"),
+    ("range_bias_m", pa.float64(), "the shift as this radar's local slant-range bias at the cell centre"),
+    ("azimuth_bias_deg", pa.float64(), "the shift as this radar's local azimuth bias: degrees(across / ground_range)"),
+    ("n_samples", pa.int64(), "measurements behind the estimate"),
+)
+
+VERSIONS = _t(
+    "versions",
+    "one row per published version (the catalog)",
+    "What each version was computed from, how, and with which gauge.",
+    ("version", pa.int64(), "version number, from 1"),
+    ("created_at", TS, "publication time"),
+    ("algorithm", pa.string(), "estimator"),
+    ("variant", pa.string(), "estimator variant (parametric: nonlinear or linearized)"),
+    ("terms", pa.string(), "estimated constants, comma-separated"),
+    ("time_from", TS, "first plot time used"),
+    ("time_to", TS, "last plot time used"),
+    ("n_plots", pa.int64(), "plots used"),
+    ("n_encounters", pa.int64(), "encounters used"),
+    ("gauge", pa.string(), "how the unobservable part was fixed"),
+    ("warnings", pa.string(), "observability and data warnings, one per line"),
+    ("config_sha256", pa.string(), "hash of the configuration"),
+    ("config_json", pa.string(), "the configuration itself"),
+    ("input_fingerprint", pa.string(), "hash of the ingested files' content hashes"),
+    ("code_version", pa.string(), "radar-bias version"),
+    ("residual_sd", pa.float64(), "normalised residual standard deviation of the fit (1 = as the site sigmas)"),
+)
+
+TABLES: dict[str, Table] = {
+    t.name: t
+    for t in (
+        PLOTS, REJECTS, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, SEGMENTS,
+        RADAR_BIAS, BIAS_FIELD, VERSIONS,
+    )
+}
+
+
+class SchemaError(RuntimeError):
+    pass
+
+
+def check(table: pa.Table, spec: Table) -> pa.Table:
+    """The table cast to the spec's schema, in its column order; raises if a column is missing."""
+    missing = [n for n in spec.names if n not in table.column_names]
+    if missing:
+        raise SchemaError(f"{spec.name}: missing column(s) {', '.join(missing)}")
+    return table.select(spec.names).cast(spec.schema)
+
+
+def markdown() -> str:
+    """The README's table reference."""
+    out = []
+    for t in TABLES.values():
+        out.append(f"### `{t.name}`\n\n{t.description} Grain: {t.grain}.\n")
+        out.append("| column | type | meaning |\n|---|---|---|")
+        for name, kind, meaning in t.columns:
+            out.append(f"| `{name}` | {kind} | {meaning} |")
+        out.append("")
+    return "\n".join(out)

@@ -1,0 +1,419 @@
+"""The Parquet warehouse: layout, locks, atomic writes, DuckDB views, and versions.
+
+Only this module (and ``jobs/``) reads or writes warehouse files. Layout:
+
+    network.json                          the network reference point (set once)
+    sites/sites.parquet                   site records (a changed site is a new record)
+    manifest.parquet                      ingested files by content hash (the ingest commit record)
+    plots/day=D/radar=R/part-<sha>.parquet
+    rejects/part-<sha>.parquet
+    stages/<stage>/...                    SQL stage outputs, each replaced whole by a rename
+    bias/radar_bias/version=N/part-0.parquet
+    bias/bias_field/version=N/part-0.parquet
+    bias/versions.parquet                 the catalog: a version exists once it is listed here
+
+Visibility rules that make every write all-or-nothing: a plot file is visible only
+when its source hash is in the manifest; a version only when it is in the catalog;
+the manifest and the catalog are replaced by ``os.replace`` of a complete file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import time
+import uuid
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import duckdb
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline import schemas
+from pipeline.geometry import Frame
+from pipeline.sites import Site
+
+
+class WarehouseError(RuntimeError):
+    """A warehouse that cannot be used as asked; the message says what to do."""
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def write_table_atomic(table: pa.Table, path: Path) -> None:
+    """Write a Parquet file so that readers see the old file or the new one, never half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        pq.write_table(table, tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class Warehouse:
+    root: Path
+
+    @classmethod
+    def open(cls, path: str | Path, create: bool = False) -> "Warehouse":
+        root = Path(path).resolve()
+        if not root.exists():
+            if not create:
+                raise WarehouseError(f"no warehouse at {root}: run `radar-bias ingest ... --warehouse {path}` first")
+            root.mkdir(parents=True)
+        elif not root.is_dir():
+            raise WarehouseError(f"{root} is not a directory")
+        return cls(root)
+
+    # ---- paths -------------------------------------------------------------
+    @property
+    def plots_dir(self) -> Path:
+        return self.root / "plots"
+
+    @property
+    def rejects_dir(self) -> Path:
+        return self.root / "rejects"
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / "manifest.parquet"
+
+    @property
+    def sites_path(self) -> Path:
+        return self.root / "sites" / "sites.parquet"
+
+    @property
+    def catalog_path(self) -> Path:
+        return self.root / "bias" / "versions.parquet"
+
+    def stage_dir(self, name: str) -> Path:
+        return self.root / "stages" / name
+
+    def version_dir(self, table: str, version: int) -> Path:
+        return self.root / "bias" / table / f"version={version}"
+
+    def tmp_dir(self) -> Path:
+        d = self.root / "_tmp" / uuid.uuid4().hex
+        d.mkdir(parents=True)
+        return d
+
+    # ---- lock ----------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self, what: str, wait_s: float = 600.0):
+        """An exclusive lock on the warehouse (ingest, stages, publish)."""
+        path = self.root / ".lock"
+        with open(path, "a+") as fh:
+            deadline = time.monotonic() + wait_s
+            while True:
+                try:
+                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        fh.seek(0)
+                        raise WarehouseError(f"warehouse {self.root} is locked by: {fh.read().strip()}") from None
+                    time.sleep(0.2)
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"{what} (pid {os.getpid()}, since {utcnow().isoformat()})\n")
+            fh.flush()
+            try:
+                yield
+            finally:
+                fh.seek(0)
+                fh.truncate()
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    # ---- network frame and sites ---------------------------------------------
+    def network_frame(self) -> Frame:
+        path = self.root / "network.json"
+        if not path.exists():
+            raise WarehouseError(f"warehouse {self.root} has no network frame yet: ingest plots first")
+        data = json.loads(path.read_text())
+        return Frame(data["lat_deg"], data["lon_deg"], 0.0)
+
+    def set_network_frame(self, frame: Frame) -> Frame:
+        """Store the network reference point once; later calls return the stored one."""
+        path = self.root / "network.json"
+        if path.exists():
+            return self.network_frame()
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"lat_deg": frame.lat_deg, "lon_deg": frame.lon_deg}))
+        os.replace(tmp, path)
+        return frame
+
+    def read_sites(self) -> list[Site]:
+        """The site record in force (the newest) for every radar."""
+        if not self.sites_path.exists():
+            return []
+        rows = pq.read_table(self.sites_path).to_pylist()
+        newest: dict[str, dict] = {}
+        for row in rows:
+            if row["radar"] not in newest or row["recorded_at"] >= newest[row["radar"]]["recorded_at"]:
+                newest[row["radar"]] = row
+        out = []
+        for radar in sorted(newest):
+            r = newest[radar]
+            out.append(
+                Site(
+                    radar, r["lat_deg"], r["lon_deg"], r["alt_m"], r["rotation_s"], r["sigma_range_m"],
+                    r["sigma_azimuth_deg"], r["sac"], r["sic"],
+                )
+            )
+        return out
+
+    def record_sites(self, sites: list[Site]) -> list[str]:
+        """Append a record for each new or changed site; returns the ids that changed."""
+        existing = pq.read_table(self.sites_path).to_pylist() if self.sites_path.exists() else []
+        in_force = {s.id: s for s in self.read_sites()}
+        now = utcnow()
+        changed, rows = [], list(existing)
+        for site in sites:
+            values = site.to_dict()
+            values.pop("name", None)
+            sha = hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
+            old = in_force.get(site.id)
+            if old is not None and old == Site(**{**values, "name": None}):
+                continue
+            changed.append(site.id)
+            rows.append(
+                {
+                    "radar": site.id, "lat_deg": site.lat_deg, "lon_deg": site.lon_deg, "alt_m": site.alt_m,
+                    "rotation_s": site.rotation_s, "sigma_range_m": site.sigma_range_m,
+                    "sigma_azimuth_deg": site.sigma_azimuth_deg, "sac": site.sac, "sic": site.sic,
+                    "recorded_at": now, "site_sha256": sha,
+                }
+            )
+        if changed:
+            write_table_atomic(pa.Table.from_pylist(rows, schema=schemas.SITES.schema), self.sites_path)
+        return changed
+
+    # ---- manifest ------------------------------------------------------------
+    def read_manifest(self) -> pa.Table:
+        if not self.manifest_path.exists():
+            return schemas.MANIFEST.schema.empty_table()
+        return pq.read_table(self.manifest_path)
+
+    def commit_files(self, entries: list[dict]) -> None:
+        """Append ingested files to the manifest: from now on their plots are visible."""
+        table = pa.concat_tables(
+            [self.read_manifest(), pa.Table.from_pylist(entries, schema=schemas.MANIFEST.schema)]
+        )
+        write_table_atomic(table, self.manifest_path)
+
+    def write_ingested(self, raw_file, plots: pa.Table | None, rejects: pa.Table | None) -> None:
+        """Write one input file's plots (by day and radar) and rejects; invisible until committed.
+
+        File names carry the source hash, so a re-run after a crash overwrites, never duplicates.
+        """
+        name = f"part-{raw_file.sha256[:16]}.parquet"
+        if plots is not None and plots.num_rows:
+            frame = pl.from_arrow(plots).with_columns(pl.col("time").dt.strftime("%Y-%m-%d").alias("_day"))
+            for (day, radar), part in frame.partition_by(["_day", "radar"], as_dict=True).items():
+                path = self.plots_dir / f"day={day}" / f"radar={radar}" / name
+                write_table_atomic(schemas.check(part.drop("_day").to_arrow(), schemas.PLOTS), path)
+        if rejects is not None and rejects.num_rows:
+            write_table_atomic(schemas.check(rejects, schemas.REJECTS), self.rejects_dir / name)
+
+    def input_fingerprint(self) -> str:
+        hashes = sorted(self.read_manifest().column("source_sha256").to_pylist())
+        return hashlib.sha256("\n".join(hashes).encode()).hexdigest()
+
+    # ---- stages ----------------------------------------------------------------
+    def replace_stage(self, name: str, built: Path) -> None:
+        """Swap a freshly built stage folder in place of the old one."""
+        target = self.stage_dir(name)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        old = target.with_name(f".{name}.old.{uuid.uuid4().hex}")
+        if target.exists():
+            os.replace(target, old)
+        os.replace(built, target)
+        shutil.rmtree(old, ignore_errors=True)
+
+    def has_stage(self, name: str) -> bool:
+        return self.stage_dir(name).exists()
+
+    def stage_view(self, name: str) -> str:
+        files = list(self.stage_dir(name).rglob("*.parquet")) if self.stage_dir(name).exists() else []
+        if not files:
+            return f"CREATE OR REPLACE VIEW {name} AS {_empty_select(schemas.TABLES[name])}"
+        glob = _sql_str(str(self.stage_dir(name) / "**" / "*.parquet"))
+        cols = ", ".join(schemas.TABLES[name].names)
+        return f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM read_parquet('{glob}', hive_partitioning = false)"
+
+    def run_stages(self, stages, config, progress=None) -> dict[str, dict]:
+        """Run the SQL stages in order; each output replaces its table whole. Returns rows and seconds."""
+        stats = {}
+        with self.lock("stages"):
+            con = self.connect()
+            try:
+                for stage in stages:
+                    if progress:
+                        progress(stage.name)
+                    start = time.perf_counter()
+                    for key, value in stage.parameters(config).items():
+                        con.execute(f"SET VARIABLE {key} = {value!r}")
+                    built = self.tmp_dir() / stage.name
+                    options = "FORMAT parquet"
+                    if stage.partition_by:
+                        options += f", PARTITION_BY ({stage.partition_by}), WRITE_PARTITION_COLUMNS true"
+                        built.mkdir(parents=True)
+                        target = _sql_str(str(built))
+                    else:
+                        built.mkdir(parents=True)
+                        target = _sql_str(str(built / "part-0.parquet"))
+                    query = stage.sql().strip().rstrip(";")
+                    con.execute(f"COPY ({query}) TO '{target}' ({options})")
+                    self.replace_stage(stage.name, built)
+                    shutil.rmtree(built.parent, ignore_errors=True)
+                    con.execute(self.stage_view(stage.name))
+                    rows = con.execute(f"SELECT count(*) FROM {stage.name}").fetchone()[0]
+                    stats[stage.name] = {"rows": rows, "seconds": time.perf_counter() - start}
+            finally:
+                con.close()
+        return stats
+
+    # ---- versions ----------------------------------------------------------
+    def read_catalog(self) -> pa.Table:
+        if not self.catalog_path.exists():
+            return schemas.VERSIONS.schema.empty_table()
+        return pq.read_table(self.catalog_path)
+
+    def publish(self, radar_bias: pa.Table, bias_field: pa.Table, version_row: dict) -> int:
+        """Publish a new immutable version; returns its number. All or nothing."""
+        staging = self.tmp_dir()
+        try:
+            with self.lock("publish"):
+                catalog = self.read_catalog()
+                listed = catalog.column("version").to_pylist()
+                on_disk = [
+                    int(p.name.split("=", 1)[1])
+                    for t in ("radar_bias", "bias_field")
+                    for p in (self.root / "bias" / t).glob("version=*")
+                ]
+                version = max(listed + on_disk + [0]) + 1
+                for name, table, spec in (
+                    ("radar_bias", radar_bias, schemas.RADAR_BIAS),
+                    ("bias_field", bias_field, schemas.BIAS_FIELD),
+                ):
+                    table = table.set_column(
+                        table.column_names.index("version"), "version", pa.array([version] * table.num_rows, pa.int64())
+                    )
+                    part = staging / name / "part-0.parquet"
+                    part.parent.mkdir(parents=True)
+                    pq.write_table(schemas.check(table, spec), part)
+                for name in ("radar_bias", "bias_field"):
+                    target = self.version_dir(name, version)
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(staging / name, target)
+                row = {**version_row, "version": version, "created_at": utcnow()}
+                new_catalog = pa.concat_tables([catalog, pa.Table.from_pylist([row], schema=schemas.VERSIONS.schema)])
+                write_table_atomic(new_catalog, self.catalog_path)
+                return version
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+
+    # ---- DuckDB ------------------------------------------------------------
+    def connect(self, read_only_sql: bool = False) -> duckdb.DuckDBPyConnection:
+        """An in-memory DuckDB with the contract's views over the warehouse files."""
+        con = duckdb.connect(":memory:")
+        con.execute("SET TimeZone = 'UTC'")
+        for statement in self.view_statements():
+            con.execute(statement)
+        if read_only_sql:
+            con.execute(f"SET allowed_directories = ['{_sql_str(str(self.root))}/']")
+            con.execute("SET enable_external_access = false")
+            con.execute("SET lock_configuration = true")
+        return con
+
+    def view_statements(self) -> list[str]:
+        out = []
+        manifest = _sql_str(str(self.manifest_path))
+
+        empty = _empty_select
+        plots_files = list(self.plots_dir.glob("day=*/radar=*/*.parquet")) if self.plots_dir.exists() else []
+        if plots_files and self.manifest_path.exists():
+            glob = _sql_str(str(self.plots_dir / "*" / "*" / "*.parquet"))
+            cols = ", ".join(f"p.{n}" for n in schemas.PLOTS.names)
+            out.append(
+                f"CREATE VIEW plots AS SELECT {cols} FROM read_parquet('{glob}', hive_partitioning = false) p "
+                f"WHERE p.source_sha256 IN (SELECT source_sha256 FROM read_parquet('{manifest}'))"
+            )
+        else:
+            out.append(f"CREATE VIEW plots AS {empty(schemas.PLOTS)}")
+        rejects_files = list(self.rejects_dir.glob("*.parquet")) if self.rejects_dir.exists() else []
+        if rejects_files and self.manifest_path.exists():
+            glob = _sql_str(str(self.rejects_dir / "*.parquet"))
+            out.append(
+                f"CREATE VIEW rejects AS SELECT * FROM read_parquet('{glob}') r "
+                f"WHERE r.source_sha256 IN (SELECT source_sha256 FROM read_parquet('{manifest}'))"
+            )
+        else:
+            out.append(f"CREATE VIEW rejects AS {empty(schemas.REJECTS)}")
+        out.append(
+            f"CREATE VIEW manifest AS SELECT * FROM read_parquet('{manifest}')"
+            if self.manifest_path.exists()
+            else f"CREATE VIEW manifest AS {empty(schemas.MANIFEST)}"
+        )
+        out.append(
+            f"CREATE VIEW sites AS SELECT * FROM read_parquet('{_sql_str(str(self.sites_path))}')"
+            if self.sites_path.exists()
+            else f"CREATE VIEW sites AS {empty(schemas.SITES)}"
+        )
+        for name in STAGE_TABLES:
+            out.append(self.stage_view(name))
+        catalog = self.read_catalog()
+        listed = catalog.column("version").to_pylist()
+        if listed:
+            out.append(f"CREATE VIEW versions AS SELECT * FROM read_parquet('{_sql_str(str(self.catalog_path))}')")
+            for name in ("radar_bias", "bias_field"):
+                files = ", ".join(
+                    f"'{_sql_str(str(self.version_dir(name, v) / 'part-0.parquet'))}'" for v in sorted(listed)
+                )
+                cols = ", ".join(n for n in schemas.TABLES[name].names)
+                out.append(f"CREATE VIEW {name} AS SELECT {cols} FROM read_parquet([{files}], hive_partitioning = false)")
+        else:
+            out.append(f"CREATE VIEW versions AS {empty(schemas.VERSIONS)}")
+            for name in ("radar_bias", "bias_field"):
+                out.append(f"CREATE VIEW {name} AS {empty(schemas.TABLES[name])}")
+        for name in ("radar_bias", "bias_field"):
+            out.append(
+                f"CREATE VIEW {name}_latest AS SELECT t.* FROM {name} t JOIN "
+                f"(SELECT algorithm, max(version) AS version FROM versions GROUP BY algorithm) v USING (algorithm, version)"
+            )
+        return out
+
+
+STAGE_TABLES = ("tracks", "grid", "encounters", "encounter_plots", "segments")
+
+
+def _empty_select(spec: schemas.Table) -> str:
+    cols = ", ".join(f"NULL::{_duck_type(kind)} AS {name}" for name, kind, _ in spec.columns)
+    return f"SELECT {cols} WHERE false"
+
+
+def _sql_str(text: str) -> str:
+    return text.replace("'", "''")
+
+
+def _duck_type(kind: pa.DataType) -> str:
+    if pa.types.is_timestamp(kind):
+        return "TIMESTAMPTZ"
+    return {
+        pa.int64(): "BIGINT",
+        pa.float64(): "DOUBLE",
+        pa.string(): "VARCHAR",
+        pa.bool_(): "BOOLEAN",
+    }[kind]

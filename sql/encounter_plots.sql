@@ -1,0 +1,29 @@
+-- encounter_plots: the plots of every encounter, the input of the per-encounter fits.
+-- Grain: one row per plot of an encounter (encounter_id, plot_id); written partitioned by
+-- part, so that each Dask task reads its own partition.
+-- Inputs: encounters, plots, grid.
+-- Parameters:
+--   partitions  number of partitions; part = md5 of the encounter id modulo this
+SELECT
+    e.encounter_id,
+    (md5_number(e.encounter_id) % getvariable('partitions'))::BIGINT AS part,
+    p.plot_id,
+    p.radar,
+    epoch_us(p.time) / 1e6 AS time_s,
+    p.range_m,
+    p.azimuth_deg,
+    p.height_m,
+    p.lat_deg,
+    p.lon_deg,
+    p.east_m,
+    p.north_m,
+    p.up_m,
+    g.cell
+FROM encounters AS e
+JOIN plots AS p
+    ON p.radar = e.radar
+    AND p.aircraft_key = e.aircraft_key
+    AND p.time BETWEEN e.time_start AND e.time_end
+JOIN grid AS g USING (plot_id)
+WHERE p.east_m IS NOT NULL
+ORDER BY part, e.encounter_id, time_s, p.plot_id

@@ -1,0 +1,155 @@
+-- encounters: one aircraft seen by two or more radars over a common time span.
+-- Grain: one row per track taking part in an encounter (encounter_id, track_id).
+-- Inputs: tracks, plots.
+-- Parameters:
+--   min_overlap_s        two tracks of different radars pair up only if they overlap this long
+--   min_plots_per_radar  a track needs this many plots to take part
+--   max_separation_m     and the median distance between its plots and its partner's
+--                        (interpolated at the same instants) must not exceed this
+-- Identity: Mode S tracks pair by address; Mode 3/A-only tracks by code, and then only if
+-- they are close in space, so two aircraft squawking one code far apart stay apart.
+WITH eligible AS (
+    SELECT *
+    FROM tracks
+    WHERE n_plots >= getvariable('min_plots_per_radar')
+),
+
+candidate_pairs AS (
+    SELECT
+        a.track_id AS track_a,
+        b.track_id AS track_b,
+        greatest(a.time_start, b.time_start) AS overlap_start,
+        least(a.time_end, b.time_end) AS overlap_end
+    FROM eligible AS a
+    JOIN eligible AS b
+        ON a.radar < b.radar
+        AND (
+            a.address = b.address
+            OR (a.address IS NULL AND b.address IS NULL AND a.mode3a = b.mode3a)
+        )
+        AND epoch(least(a.time_end, b.time_end)) - epoch(greatest(a.time_start, b.time_start))
+            >= getvariable('min_overlap_s')
+),
+
+track_plots AS (
+    SELECT t.track_id, p.time, p.east_m, p.north_m
+    FROM eligible AS t
+    JOIN plots AS p
+        ON p.radar = t.radar
+        AND p.aircraft_key = t.aircraft_key
+        AND p.time BETWEEN t.time_start AND t.time_end
+    WHERE p.east_m IS NOT NULL
+        AND t.track_id IN (SELECT track_a FROM candidate_pairs UNION SELECT track_b FROM candidate_pairs)
+),
+
+a_side AS (
+    SELECT c.track_a, c.track_b, tp.time, tp.east_m, tp.north_m
+    FROM candidate_pairs AS c
+    JOIN track_plots AS tp ON tp.track_id = c.track_a
+    WHERE tp.time BETWEEN c.overlap_start AND c.overlap_end
+),
+
+b_side AS (
+    SELECT c.track_a, c.track_b, tp.time, tp.east_m, tp.north_m
+    FROM candidate_pairs AS c
+    JOIN track_plots AS tp ON tp.track_id = c.track_b
+),
+
+-- time alignment: track b's plots just before and just after each plot of track a
+aligned AS (
+    SELECT
+        a.track_a, a.track_b, a.time, a.east_m, a.north_m,
+        before.time AS time_0, before.east_m AS east_0_m, before.north_m AS north_0_m
+    FROM a_side AS a
+    ASOF JOIN b_side AS before
+        ON a.track_a = before.track_a AND a.track_b = before.track_b AND a.time >= before.time
+),
+
+bracketed AS (
+    SELECT
+        al.*,
+        after.time AS time_1, after.east_m AS east_1_m, after.north_m AS north_1_m
+    FROM aligned AS al
+    ASOF JOIN b_side AS after
+        ON al.track_a = after.track_a AND al.track_b = after.track_b AND al.time <= after.time
+),
+
+separations AS (
+    SELECT
+        track_a,
+        track_b,
+        coalesce((epoch(time) - epoch(time_0)) / nullif(epoch(time_1) - epoch(time_0), 0), 0) AS w,
+        sqrt(
+            (east_m - (east_0_m + w * (east_1_m - east_0_m))) ^ 2
+            + (north_m - (north_0_m + w * (north_1_m - north_0_m))) ^ 2
+        ) AS separation_m
+    FROM bracketed
+    WHERE epoch(time_1) - epoch(time_0) <= getvariable('gap_limit_s')
+),
+
+valid_pairs AS (
+    SELECT track_a, track_b, median(separation_m) AS median_separation_m
+    FROM separations
+    GROUP BY track_a, track_b
+    HAVING median(separation_m) <= getvariable('max_separation_m')
+),
+
+linked AS (
+    SELECT track_a AS track_id, track_b AS partner, median_separation_m FROM valid_pairs
+    UNION ALL
+    SELECT track_b AS track_id, track_a AS partner, median_separation_m FROM valid_pairs
+),
+
+-- one aircraft: Mode S by address; Mode 3/A-only through its validated partners
+grouped AS (
+    SELECT
+        t.track_id, t.radar, t.aircraft_key, t.time_start, t.time_end,
+        coalesce('S:' || t.address, 'L:' || least(t.track_id, min(l.partner))) AS group_key,
+        median(l.median_separation_m) AS median_separation_m
+    FROM eligible AS t
+    JOIN linked AS l USING (track_id)
+    GROUP BY t.track_id, t.radar, t.aircraft_key, t.time_start, t.time_end, t.address
+),
+
+-- islands of tracks of one aircraft that overlap in time
+ordered AS (
+    SELECT
+        *,
+        max(time_end) OVER (
+            PARTITION BY group_key ORDER BY time_start, track_id
+            ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING
+        ) AS previous_end
+    FROM grouped
+),
+
+islands AS (
+    SELECT
+        *,
+        sum(CASE WHEN previous_end IS NULL OR time_start > previous_end THEN 1 ELSE 0 END)
+            OVER (PARTITION BY group_key ORDER BY time_start, track_id ROWS UNBOUNDED PRECEDING) AS island
+    FROM ordered
+),
+
+encounter_sizes AS (
+    SELECT
+        group_key,
+        island,
+        substr(md5(group_key || '|' || strftime(min(time_start), '%Y-%m-%dT%H:%M:%S.%f')), 1, 16) AS encounter_id,
+        count(DISTINCT radar) AS n_radars
+    FROM islands
+    GROUP BY group_key, island
+    HAVING count(DISTINCT radar) >= 2
+)
+
+SELECT
+    s.encounter_id,
+    i.track_id,
+    i.radar,
+    i.aircraft_key,
+    i.time_start,
+    i.time_end,
+    i.median_separation_m,
+    s.n_radars
+FROM islands AS i
+JOIN encounter_sizes AS s USING (group_key, island)
+ORDER BY s.encounter_id, i.radar, i.time_start

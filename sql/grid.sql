@@ -1,0 +1,22 @@
+-- grid: the grid cell of each placed plot, in the network-local East-North plane.
+-- Grain: one row per plot with a position (plot_id).
+-- Inputs: plots.
+-- Parameters:
+--   cell_size_m  square cell size, metres; the cell id carries it, so ids are stable for a
+--                given grid configuration: '<cell_size_m>_E<col>_N<row>', col = floor(east_m / size).
+WITH placed AS (
+    SELECT
+        plot_id,
+        floor(east_m / getvariable('cell_size_m'))::BIGINT AS cell_col,
+        floor(north_m / getvariable('cell_size_m'))::BIGINT AS cell_row
+    FROM plots
+    WHERE east_m IS NOT NULL
+)
+
+SELECT
+    plot_id,
+    printf('%d_E%d_N%d', getvariable('cell_size_m')::BIGINT, cell_col, cell_row) AS cell,
+    cell_col,
+    cell_row
+FROM placed
+ORDER BY plot_id
