@@ -70,6 +70,7 @@ class ParametricConfig:
     sigma_acceleration_mps2: float
     max_speed_mps: float
     huber_threshold: float
+    reject_sd: float
     max_rounds: int
     tolerance_sd: float
     trajectory_iterations: int

@@ -1,0 +1,102 @@
+"""Dask: the local cluster or a given scheduler, and warehouse partitions as Dask tasks.
+
+The only module that starts or connects to Dask. Tasks get the path of their own
+Parquet partition and read it on the worker; only small arguments (the current
+biases, the site geometry, the settings) and small results travel through the
+scheduler. Results come back in partition order, so a run is deterministic
+whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from pathlib import Path
+from typing import Any, Callable
+
+import pyarrow.parquet as pq
+
+from pipeline.config import Config
+from pipeline.estimators.measurement import NetworkGeometry
+from pipeline.warehouse import Warehouse, WarehouseError
+
+
+@contextlib.contextmanager
+def dask_client(config: Config, scheduler: str | None = None):
+    """A distributed Client: to ``scheduler`` if given, else to a new LocalCluster of worker processes."""
+    from distributed import Client, LocalCluster
+
+    for name in ("distributed", "distributed.worker", "distributed.scheduler", "distributed.nanny"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="20s")
+        except OSError as exc:
+            raise WarehouseError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    cluster = LocalCluster(
+        n_workers=config.dask.n_workers,
+        threads_per_worker=config.dask.threads_per_worker,
+        processes=True,
+        memory_limit=config.dask.memory_limit,
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    )
+    client = Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()
+
+
+def _run_part(path: str, fn: Callable[..., list], args: tuple) -> list:
+    return fn(pq.read_table(path), *args)
+
+
+class WarehouseParts:
+    """A PartSource over the warehouse's stage tables: serial in-process, or one Dask task per partition."""
+
+    def __init__(self, warehouse: Warehouse, config: Config, client=None):
+        self.warehouse = warehouse
+        self.client = client
+        self.frame = warehouse.network_frame()
+        sites = warehouse.read_sites()
+        if not sites:
+            raise WarehouseError("the warehouse has no sites: ingest plots with --radars SITES.toml first")
+        self.geometry = NetworkGeometry.from_sites(sites, self.frame)
+        self.cell_size_m = config.grid.cell_size_m
+
+    def part_files(self, table: str) -> list[str]:
+        root = self.warehouse.stage_dir(table)
+        if not root.exists():
+            raise WarehouseError(f"stage table {table} is missing: run the SQL stages first")
+        files = sorted(root.rglob("*.parquet"), key=lambda p: (_part_number(p), str(p)))
+        return [str(p) for p in files]
+
+    def map_parts(self, table: str, fn: Callable[..., list], *args: Any) -> list:
+        files = self.part_files(table)
+        if self.client is None:
+            parts = [_run_part(f, fn, args) for f in files]
+        else:
+            futures = self.client.map(_run_part, files, fn=fn, args=args, pure=False)
+            parts = self.client.gather(futures)
+        return [item for part in parts for item in part]
+
+    def query(self, sql: str):
+        con = self.warehouse.connect()
+        try:
+            return con.sql(sql).pl()
+        finally:
+            con.close()
+
+
+def _part_number(path: Path) -> int:
+    for piece in path.parts:
+        if piece.startswith("part="):
+            return int(piece.split("=", 1)[1])
+    return -1

@@ -1,0 +1,271 @@
+"""One encounter: the trajectory and the radars' bias constants, by Gauss-Newton.
+
+Unknowns: the horizontal trajectory as a uniform cubic B-spline in time (2 coefficients
+per knot) and the bias constants of the radars in the encounter. For given biases the
+trajectory is fitted (robust Gauss-Newton, a roughness penalty standing for the limits
+on acceleration); then the trajectory is eliminated by the Schur complement, leaving
+the encounter's reduced normal equations for the biases: information ``S`` and
+gradient ``g`` (``S db = g`` is this encounter's Gauss-Newton step for the biases).
+
+The trajectory block is banded (each plot touches 4 consecutive knots: half-bandwidth
+7 in interleaved east/north order), so the elimination is a banded Cholesky: O(plots).
+The uniform cubic B-spline basis is four closed-form polynomials; it is written out
+here because that form gives the band structure directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import solveh_banded
+
+from pipeline.estimators.measurement import NetworkGeometry, PlotPoints, predict
+from pipeline.geometry import wrap_difference_deg
+
+TERMS = ("range", "gain", "azimuth", "time")  # canonical order of the constants per radar
+BAND = 7  # upper bandwidth of the trajectory block
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    terms: tuple[str, ...]
+    knot_spacing_s: float
+    sigma_acceleration_mps2: float
+    huber_threshold: float
+    reject_sd: float | None  # residuals beyond this (normalised) drop the plot; None: no rejection
+    trajectory_iterations: int
+    prior_sd: dict[str, float]  # weak prior per term, for each encounter's own estimate
+    max_speed_mps: float
+
+
+@dataclass(frozen=True)
+class EncounterData:
+    encounter_id: str
+    time_s: np.ndarray  # measured plot times
+    range_m: np.ndarray
+    azimuth_deg: np.ndarray
+    points: PlotPoints  # radar index, measured position, height surface
+
+    @property
+    def n_plots(self) -> int:
+        return self.time_s.size
+
+
+@dataclass
+class EncounterResult:
+    encounter_id: str
+    radars: np.ndarray  # global radar indices taking part
+    params: np.ndarray  # global parameter indices of S and g
+    S: np.ndarray
+    g: np.ndarray
+    own_step: np.ndarray  # (S + prior)^-1 g: this encounter's own estimate minus the current biases
+    own_cov: np.ndarray  # (S + prior)^-1
+    rss: float  # weighted sum of squared normalised residuals, trajectory re-optimised (quadratic model)
+    n_residuals: int  # residuals with non-zero weight
+    n_trajectory: int  # trajectory unknowns
+    n_plots_by_radar: dict[int, int] = field(default_factory=dict)
+    n_rejected: int = 0
+    max_speed_mps: float = 0.0
+
+
+class Spline:
+    """Uniform cubic B-spline on [t0, t0 + h K]: K intervals, K + 3 coefficients per coordinate."""
+
+    def __init__(self, t_min: float, t_max: float, spacing: float, margin: float):
+        self.t0 = t_min - margin
+        self.h = spacing
+        self.k = max(1, int(np.ceil((t_max + margin - self.t0) / spacing)))
+        self.n_coef = self.k + 3
+
+    def basis(self, t: np.ndarray):
+        u = (np.asarray(t) - self.t0) / self.h
+        i = np.clip(np.floor(u), 0, self.k - 1).astype(np.int64)
+        f = np.clip(u - i, 0.0, 1.0)
+        f2, f3 = f * f, f * f * f
+        b = np.stack([(1 - f) ** 3, 3 * f3 - 6 * f2 + 4, -3 * f3 + 3 * f2 + 3 * f + 1, f3], axis=1) / 6.0
+        db = np.stack([-3 * (1 - f) ** 2, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], axis=1) / (6.0 * self.h)
+        return i, b, db
+
+    def penalty_band(self, scale: float) -> np.ndarray:
+        """Upper band of D^T D for second differences of the coefficients (each coordinate), times scale^2."""
+        n = 2 * self.n_coef
+        ab = np.zeros((BAND + 1, n))
+        weights = np.array([1.0, -2.0, 1.0])
+        j = np.arange(self.n_coef - 2)
+        for d in (0, 1):
+            for u in range(3):
+                for v in range(u, 3):
+                    col = 2 * (j + v) + d
+                    np.add.at(ab, (BAND - 2 * (v - u), col), scale**2 * weights[u] * weights[v])
+        return ab
+
+    def second_differences(self, coef: np.ndarray, scale: float) -> np.ndarray:
+        """(P c) for the penalty: D^T D c times scale^2, flattened like the coefficients."""
+        acc = coef[:-2] - 2 * coef[1:-1] + coef[2:]
+        out = np.zeros_like(coef)
+        out[:-2] += acc
+        out[1:-1] -= 2 * acc
+        out[2:] += acc
+        return scale**2 * out.ravel()
+
+
+def _band_accumulate(n: int, base: np.ndarray, jac: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Upper band of sum_p jac_p^T W_p jac_p, jac (n_plots, n_res, 8) on columns base_p .. base_p + 7."""
+    wj = jac * w[:, :, None]
+    local = np.matmul(wj.transpose(0, 2, 1), jac)
+    a_idx, b_idx = np.triu_indices(8)
+    flat = (BAND + a_idx - b_idx)[None, :] * n + base[:, None] + b_idx[None, :]
+    return np.bincount(flat.ravel(), weights=local[:, a_idx, b_idx].ravel(), minlength=(BAND + 1) * n).reshape(
+        BAND + 1, n
+    )
+
+
+def _scatter_rows(n: int, base: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """sum over plots of values (n_plots, 8, ...) into rows base_p + 0..7 of an (n, ...) array."""
+    rows = (base[:, None] + np.arange(8)[None, :]).ravel()
+    flat = values.reshape(rows.size, -1)
+    out = np.zeros((n, flat.shape[1]))
+    for col in range(flat.shape[1]):
+        out[:, col] = np.bincount(rows, weights=flat[:, col], minlength=n)
+    return out.reshape((n,) + values.shape[2:])
+
+
+class EncounterModel:
+    """The measurement model of one encounter at given biases, with its derivatives."""
+
+    def __init__(self, data: EncounterData, geom: NetworkGeometry, settings: FitSettings):
+        self.data, self.geom, self.settings = data, geom, settings
+        self.radars = np.unique(data.points.radar)
+        self.local_radar = np.searchsorted(self.radars, data.points.radar)
+        nt = len(settings.terms)
+        self.params = (self.radars[:, None] * nt + np.arange(nt)[None, :]).ravel()
+        self.nb = self.params.size
+        margin = 3.0 * settings.prior_sd.get("time", 0.0) if "time" in settings.terms else 0.0
+        self.spline = Spline(float(data.time_s.min()), float(data.time_s.max()), settings.knot_spacing_s, margin)
+        self.nc = 2 * self.spline.n_coef
+        self.penalty_scale = 1.0 / (settings.knot_spacing_s**2 * settings.sigma_acceleration_mps2)
+        self.penalty = self.spline.penalty_band(self.penalty_scale)
+        self.sigma_r = geom.sigma_range_m[data.points.radar]
+        self.sigma_a = geom.sigma_azimuth_deg[data.points.radar]
+
+    def term_values(self, b_local: np.ndarray, term: str) -> np.ndarray:
+        """Per-plot value of one bias term (0 if the term is not estimated)."""
+        if term not in self.settings.terms:
+            return np.zeros(self.data.n_plots)
+        nt = len(self.settings.terms)
+        return b_local.reshape(-1, nt)[self.local_radar, self.settings.terms.index(term)]
+
+    def evaluate(self, coef: np.ndarray, b_local: np.ndarray):
+        """Normalised residuals (n, 2), Jacobians wrt the trajectory (n, 2, 8) and the biases (n, 2, nb)."""
+        d = self.data
+        s = d.time_s - self.term_values(b_local, "time")
+        base_idx, basis, dbasis = self.spline.basis(s)
+        c = coef.reshape(-1, 2)
+        window = c[base_idx[:, None] + np.arange(4)[None, :]]  # (n, 4, 2)
+        xy = np.einsum("nk,nkd->nd", basis, window)
+        velocity = np.einsum("nk,nkd->nd", dbasis, window)
+        rho, az, d_rho, d_az = predict(self.geom, d.points, xy)
+        gain = 1.0 + self.term_values(b_local, "gain") * 1e-6
+        pred_r = rho * gain + self.term_values(b_local, "range")
+        pred_a = az + self.term_values(b_local, "azimuth")
+        e = np.stack(
+            [(d.range_m - pred_r) / self.sigma_r, wrap_difference_deg(d.azimuth_deg - pred_a) / self.sigma_a], axis=1
+        )
+        jx = np.stack([d_rho * (gain / self.sigma_r)[:, None], d_az / self.sigma_a[:, None]], axis=1)  # (n, 2, 2)
+        jc = (jx[:, :, None, :] * basis[:, None, :, None]).reshape(-1, 2, 8)  # column 2k + d
+        jb = np.zeros((d.n_plots, 2, self.nb))
+        nt = len(self.settings.terms)
+        rows = np.arange(d.n_plots)
+        for t_idx, term in enumerate(self.settings.terms):
+            col = self.local_radar * nt + t_idx
+            if term == "range":
+                jb[rows, 0, col] = 1.0 / self.sigma_r
+            elif term == "gain":
+                jb[rows, 0, col] = rho * 1e-6 / self.sigma_r
+            elif term == "azimuth":
+                jb[rows, 1, col] = 1.0 / self.sigma_a
+            elif term == "time":
+                jb[rows, :, col] = -np.einsum("nrd,nd->nr", jx, velocity)
+        return e, jc, jb, 2 * base_idx, velocity
+
+    def weights(self, e: np.ndarray) -> np.ndarray:
+        """Huber weights per residual; a plot with any residual beyond reject_sd gets weight 0."""
+        k = self.settings.huber_threshold
+        a = np.abs(e)
+        w = np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+        if self.settings.reject_sd is not None:
+            w[(a > self.settings.reject_sd).any(axis=1)] = 0.0
+        return w
+
+    def initial_trajectory(self, b_local: np.ndarray) -> np.ndarray:
+        """Least-squares spline through the measured positions (the linearisation point)."""
+        d = self.data
+        s = d.time_s - self.term_values(b_local, "time")
+        base_idx, basis, _ = self.spline.basis(s)
+        sigma = np.hypot(self.sigma_r, np.radians(self.sigma_a) * np.linalg.norm(d.points.measured_xy, axis=1))
+        jac = (np.eye(2)[None, :, None, :] * basis[:, None, :, None]).reshape(-1, 2, 8) / sigma[:, None, None]
+        w = np.ones((d.n_plots, 2))
+        ab = _band_accumulate(self.nc, 2 * base_idx, jac, w) + self.penalty
+        rhs = _scatter_rows(self.nc, 2 * base_idx, np.einsum("prc,pr->pc", jac, d.points.measured_xy / sigma[:, None]))
+        return solveh_banded(ab, rhs, lower=False)
+
+    def normal_equations(self, coef: np.ndarray, b_local: np.ndarray, robust: bool = True, with_bias: bool = True):
+        e, jc, jb, base, velocity = self.evaluate(coef, b_local)
+        w = self.weights(e) if robust else np.ones_like(e)
+        ab = _band_accumulate(self.nc, base, jc, w) + self.penalty
+        ab[BAND] += 1e-12 * (ab[BAND].max() or 1.0)
+        we = w * e
+        g_c = _scatter_rows(self.nc, base, np.matmul(we[:, None, :], jc)[:, 0, :]) - self.spline.second_differences(
+            coef.reshape(-1, 2), self.penalty_scale
+        )
+        if not with_bias:
+            return e, w, ab, g_c, None, None, None, velocity
+        wjb = jb * w[:, :, None]
+        h_cb = _scatter_rows(self.nc, base, np.matmul(jc.transpose(0, 2, 1), wjb))
+        h_bb = np.tensordot(jb, wjb, axes=([0, 1], [0, 1]))
+        g_b = np.tensordot(jb, we, axes=([0, 1], [0, 1]))
+        return e, w, ab, g_c, h_cb, h_bb, g_b, velocity
+
+
+def fit_encounter(
+    data: EncounterData, geom: NetworkGeometry, settings: FitSettings, b_global: np.ndarray, linearized: bool
+) -> EncounterResult:
+    """Fit the trajectory at the given biases and return the encounter's reduced normal equations.
+
+    ``linearized``: the model is linearised once at the measured positions (one
+    closed-form least-squares solve, no robust weights); otherwise the trajectory is
+    refined by ``trajectory_iterations`` robust Gauss-Newton steps first.
+    """
+    model = EncounterModel(data, geom, settings)
+    b_local = b_global[model.params]
+    coef = model.initial_trajectory(b_local).ravel()
+    iterations = 0 if linearized else settings.trajectory_iterations
+    robust = not linearized
+    for _ in range(iterations):
+        _, _, ab, g_c, _, _, _, _ = model.normal_equations(coef, b_local, robust, with_bias=False)
+        coef = coef + solveh_banded(ab, g_c, lower=False)
+    e, w, ab, g_c, h_cb, h_bb, g_b, velocity = model.normal_equations(coef, b_local, robust)
+    solved = solveh_banded(ab, np.column_stack([g_c, h_cb]), lower=False)
+    S = h_bb - h_cb.T @ solved[:, 1:]
+    S = 0.5 * (S + S.T)
+    g = g_b - h_cb.T @ solved[:, 0]
+    prior = np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * model.radars.size)
+    own_cov = np.linalg.inv(S + np.diag(prior))
+    used = w > 0
+    counts = np.bincount(model.local_radar, minlength=model.radars.size)
+    return EncounterResult(
+        encounter_id=data.encounter_id,
+        radars=model.radars,
+        params=model.params,
+        S=S,
+        g=g,
+        own_step=own_cov @ g,
+        own_cov=own_cov,
+        rss=float(np.sum(w * e * e) - g_c @ solved[:, 0]),
+        n_residuals=int(used.sum()),
+        n_trajectory=model.nc,
+        n_plots_by_radar={int(r): int(n) for r, n in zip(model.radars, counts)},
+        n_rejected=int((~used).all(axis=1).sum()),
+        max_speed_mps=float(np.max(np.linalg.norm(velocity, axis=1))),
+    )

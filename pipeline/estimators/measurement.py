@@ -1,0 +1,82 @@
+"""The measurement model in the network frame: a horizontal position -> (range, azimuth).
+
+A target at horizontal network-frame position ``x`` (east, north) with a known
+ellipsoidal height sits at 3-D position ``(x, up(x))``; near a plot's measured
+position ``m`` the surface of constant height is ``up(x) = up_m + slopes . (x - m)``
+(error d^2 / 2R: 2 mm at 160 m). Sites are rigid transforms of the frame, so range
+and azimuth are exact functions of ``x`` with closed-form Jacobians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.geometry import Frame, height_slopes
+from pipeline.sites import Site
+
+RAD_TO_DEG = 180.0 / np.pi
+
+
+@dataclass(frozen=True)
+class NetworkGeometry:
+    """Sites in the network frame: positions (m, 3) and rotations network-ENU -> site-ENU (m, 3, 3)."""
+
+    radars: tuple[str, ...]
+    position: np.ndarray
+    rotation: np.ndarray
+    sigma_range_m: np.ndarray
+    sigma_azimuth_deg: np.ndarray
+
+    @classmethod
+    def from_sites(cls, sites: list[Site], frame: Frame) -> "NetworkGeometry":
+        positions = np.stack([frame.to_enu(s.frame.origin_ecef) for s in sites])
+        rotations = np.stack([s.frame.rotation @ frame.rotation.T for s in sites])
+        return cls(
+            tuple(s.id for s in sites),
+            positions,
+            rotations,
+            np.array([s.sigma_range_m for s in sites]),
+            np.array([s.sigma_azimuth_deg for s in sites]),
+        )
+
+    def index(self, radar_ids) -> np.ndarray:
+        lookup = {r: i for i, r in enumerate(self.radars)}
+        return np.array([lookup[r] for r in radar_ids], dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class PlotPoints:
+    """What the model needs of each plot besides the trajectory."""
+
+    radar: np.ndarray  # index into NetworkGeometry
+    measured_xy: np.ndarray  # (n, 2) measured horizontal position, network frame
+    measured_up: np.ndarray  # (n,)
+    slopes: np.ndarray  # (n, 2) d(up)/d(east, north) at constant height
+
+
+def plot_points(frame: Frame, radar_index, east, north, up, lat_deg, lon_deg) -> PlotPoints:
+    return PlotPoints(
+        np.asarray(radar_index),
+        np.stack([east, north], axis=-1),
+        np.asarray(up, float),
+        height_slopes(frame, lat_deg, lon_deg),
+    )
+
+
+def predict(geom: NetworkGeometry, pts: PlotPoints, xy: np.ndarray):
+    """Range (m), azimuth (deg, unwrapped) and their Jacobians d/d(east, north): (n,), (n,), (n, 2), (n, 2)."""
+    up = pts.measured_up + np.einsum("ij,ij->i", pts.slopes, xy - pts.measured_xy)
+    xyz = np.concatenate([xy, up[:, None]], axis=1)
+    rot = geom.rotation[pts.radar]
+    d = np.einsum("nij,nj->ni", rot, xyz - geom.position[pts.radar])
+    rho = np.linalg.norm(d, axis=1)
+    ground2 = d[:, 0] ** 2 + d[:, 1] ** 2
+    az = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
+    # d(site-ENU)/d(xy) = rot @ T with T = [[1, 0], [0, 1], slopes]
+    m = rot[:, :, :2] + rot[:, :, 2:3] * pts.slopes[:, None, :]
+    d_rho = np.einsum("ni,nij->nj", d / rho[:, None], m)
+    grad_az = np.stack([d[:, 1], -d[:, 0], np.zeros_like(rho)], axis=1) / ground2[:, None]
+    d_az = RAD_TO_DEG * np.einsum("ni,nij->nj", grad_az, m)
+    return rho, az, d_rho, d_az

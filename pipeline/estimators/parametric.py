@@ -1,0 +1,312 @@
+"""Estimator 1, parametric: per-radar constants from per-encounter fits, fused.
+
+Rounds (design.md): the driver holds the global biases ``b``; every encounter, a
+task on the cluster, fits its trajectory at ``b`` and returns its reduced normal
+equations; the driver fuses them into a step of ``b``. Round 0 is linearised at the
+measured positions (the ``linearized`` variant stops there, after re-weighting the
+encounters); the ``nonlinear`` variant goes on with robust Gauss-Newton rounds until
+the step is below ``tolerance_sd`` standard deviations. The exact joint solution
+comes out of it, not a mean of per-encounter estimates.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from pipeline import geometry
+from pipeline.config import GaugeConfig, ParametricConfig
+from pipeline.estimators.base import TERM_COLUMNS, EstimationError, PartSource
+from pipeline.estimators.encounter_fit import TERMS, EncounterData, EncounterResult, FitSettings, fit_encounter
+from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
+from pipeline.estimators.measurement import NetworkGeometry, plot_points, predict
+
+log = logging.getLogger(__name__)
+
+VARIANTS = ("nonlinear", "linearized")
+
+
+def parse_terms(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    items = [t.strip() for t in text.split(",")] if isinstance(text, str) else list(text)
+    unknown = [t for t in items if t not in TERMS]
+    if unknown:
+        raise EstimationError(f"unknown term(s) {', '.join(unknown)}: choose from {', '.join(TERMS)}")
+    if not {"range", "azimuth"} <= set(items):
+        raise EstimationError("--terms must include range and azimuth (gain and time are optional)")
+    return tuple(t for t in TERMS if t in items)
+
+
+def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometry.Frame) -> list[EncounterData]:
+    """Split one encounter_plots partition into encounters (sorted by encounter, then time)."""
+    df = pl.from_arrow(table).sort(["encounter_id", "time_s", "plot_id"])
+    if df.height == 0:
+        return []
+    radar = geom.index(df["radar"].to_list())
+    pts = plot_points(
+        frame, radar, df["east_m"].to_numpy(), df["north_m"].to_numpy(), df["up_m"].to_numpy(),
+        df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy(),
+    )
+    ids = df["encounter_id"].to_numpy()
+    starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [ids.size]])
+    t, r, a = df["time_s"].to_numpy(), df["range_m"].to_numpy(), df["azimuth_deg"].to_numpy()
+    out = []
+    for lo, hi in zip(starts[:-1], starts[1:]):
+        sl = slice(lo, hi)
+        out.append(
+            EncounterData(
+                str(ids[lo]), t[sl], r[sl], a[sl],
+                type(pts)(pts.radar[sl], pts.measured_xy[sl], pts.measured_up[sl], pts.slopes[sl]),
+            )
+        )
+    return out
+
+
+def fit_part(
+    table: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, settings: FitSettings, b: np.ndarray, linearized: bool
+) -> list[EncounterResult]:
+    """The per-partition task: every encounter of the partition, fitted at biases ``b``."""
+    return [fit_encounter(d, geom, settings, b, linearized) for d in encounters_from_table(table, geom, frame)]
+
+
+@dataclass(frozen=True)
+class OwnEstimate:
+    """One encounter's own bias estimate (prior centred on the fused biases), for outlier tests and the field."""
+
+    encounter_id: str
+    params: np.ndarray
+    value: np.ndarray
+    cov: np.ndarray
+    weight: float
+
+
+class ParametricEstimator:
+    name = "parametric"
+
+    def __init__(
+        self,
+        *,
+        terms: tuple[str, ...] = ("range", "azimuth"),
+        variant: str = "nonlinear",
+        config: ParametricConfig,
+        gauge: GaugeConfig,
+        progress=None,
+    ):
+        self.terms = terms
+        self.variant = variant
+        self.config = config
+        self.gauge = gauge
+        self.progress = progress
+
+    def _settings(self, reject: bool) -> FitSettings:
+        c = self.config
+        return FitSettings(
+            terms=self.terms,
+            knot_spacing_s=c.knot_spacing_s,
+            sigma_acceleration_mps2=c.sigma_acceleration_mps2,
+            huber_threshold=c.huber_threshold,
+            reject_sd=c.reject_sd if reject else None,
+            trajectory_iterations=c.trajectory_iterations,
+            prior_sd={
+                "range": c.prior_range_bias_m, "gain": c.prior_range_gain_ppm,
+                "azimuth": c.prior_azimuth_bias_deg, "time": c.prior_time_bias_s,
+            },
+            max_speed_mps=c.max_speed_mps,
+        )
+
+    def fit(self, source: PartSource) -> "ParametricEstimator":
+        terms = parse_terms(self.terms)
+        self.terms = terms
+        if self.variant not in VARIANTS:
+            raise EstimationError(f"unknown variant {self.variant!r}: choose {' or '.join(VARIANTS)}")
+        geom = source.geometry
+        nt, n_radars = len(terms), len(geom.radars)
+        reference = None
+        if self.gauge.kind == "reference":
+            if self.gauge.reference_radar not in geom.radars:
+                raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
+            reference = geom.radars.index(self.gauge.reference_radar)
+        b = np.zeros(n_radars * nt)
+        linearized = self.variant == "linearized"
+        self.warnings_: list[str] = []
+        self.rounds_ = 0
+        max_rounds = 1 if linearized else 1 + self.config.max_rounds
+        fusion: Fusion | None = None
+        results: list[EncounterResult] = []
+        b_eval = b
+        for round_no in range(max_rounds):
+            if self.progress:
+                self.progress(round_no, max_rounds)
+            first = round_no == 0
+            settings = self._settings(reject=not first)
+            results = source.map_parts("encounter_plots", fit_part, geom, source.frame, settings, b, first)
+            if not results:
+                raise EstimationError(
+                    "no encounters: the parametric estimator needs aircraft seen by at least two radars over a "
+                    "common span (run the stages after ingesting plots of two or more radars)"
+                )
+            fast = [r for r in results if r.max_speed_mps > self.config.max_speed_mps]
+            results = [r for r in results if r.max_speed_mps <= self.config.max_speed_mps]
+            if first and fast:
+                self.warnings_.append(
+                    f"{len(fast)} encounter(s) dropped: fitted speed above {self.config.max_speed_mps:g} m/s "
+                    "(split or mislabelled tracks)"
+                )
+            if not results:
+                raise EstimationError("every encounter was dropped as physically impossible (speed limit)")
+            active = np.zeros(b.size, bool)
+            for r in results:
+                active[r.params] = True
+            G = gauge_matrix(n_radars, terms, active, self.gauge.kind, reference)
+            fusion = fuse(results, b, G, self.config.encounter_outlier_sd, self.config.weak_direction_ratio)
+            b_eval = b
+            step = np.nan_to_num(fusion.step)
+            b = b + step
+            self.rounds_ = round_no + 1
+            sd = np.sqrt(np.maximum(np.diag(np.nan_to_num(fusion.cov)), 1e-300))
+            change = float(np.max(np.abs(step[fusion.active]) / sd[fusion.active]))
+            log.info("round %d: %d encounters, largest step %.3g sd", round_no, len(results), change)
+            if not first and change < self.config.tolerance_sd:
+                break
+        assert fusion is not None
+        self._finish(geom, terms, b, b_eval, fusion, results)
+        return self
+
+    def _finish(self, geom, terms, b, b_eval, fusion: Fusion, results: list[EncounterResult]) -> None:
+        nt = len(terms)
+        value = np.where(fusion.active, b, np.nan)
+        sd = np.sqrt(np.diag(fusion.cov))
+        self.bias_ = value.reshape(-1, nt)
+        self.sd_ = sd.reshape(-1, nt)
+        self.cov_ = fusion.cov
+        self.residual_sd_ = float(np.sqrt(fusion.sigma2))
+        self.encounter_results_ = results
+        self.n_encounters_ = int(np.sum(fusion.weights > 0))
+        self.geometry_ = geom
+        names = [f"{geom.radars[i // nt]} {TERM_COLUMNS[terms[i % nt]][0]}" for i in range(b.size)]
+        for rel, loading in fusion.weak_directions:
+            parts = ", ".join(f"{x:+.2f} {names[i]}" for i, x in sorted(loading.items(), key=lambda kv: -abs(kv[1])))
+            self.warnings_.append(f"barely observable direction (relative information {rel:.1e}): {parts}")
+        idx = np.nonzero(fusion.active)[0]
+        corr = fusion.cov[np.ix_(idx, idx)] / np.outer(sd[idx], sd[idx])
+        for a in range(idx.size):
+            for c in range(a + 1, idx.size):
+                if abs(corr[a, c]) > self.config.warn_correlation:
+                    self.warnings_.append(
+                        f"{names[idx[a]]} and {names[idx[c]]} are correlated at {corr[a, c]:+.3f}: "
+                        "the data barely tells them apart"
+                    )
+        n_down = int(np.sum(fusion.weights < 1))
+        if n_down:
+            self.warnings_.append(f"{n_down} of {len(results)} encounters down-weighted as disagreeing with the rest")
+        for w in self.warnings_:
+            log.warning(w)
+        self.own_estimates_ = [
+            OwnEstimate(r.encounter_id, r.params, b[r.params] + r.own_cov @ (r.g - r.S @ (b - b_eval)[r.params]),
+                        r.own_cov * fusion.sigma2, float(w))
+            for r, w in zip(results, fusion.weights)
+        ]
+        self.encounter_weights_ = fusion.weights
+        self.gauge_ = self._gauge_text(terms)
+
+    def _gauge_text(self, terms) -> str:
+        if "time" not in terms:
+            return "none needed: constant range, gain and azimuth biases are observable from distinct sites"
+        if self.gauge.kind == "reference":
+            return f"time: radar {self.gauge.reference_radar} taken as unbiased in time (time_bias_s = 0)"
+        return "time: time biases sum to zero over the radars (only relative time biases are observable)"
+
+    # ---- result tables ---------------------------------------------------
+    def radar_bias_table(self, counts: pl.DataFrame) -> pl.DataFrame:
+        """radar_bias rows (without version); ``counts``: radar, n_tracks, n_plots of the data used."""
+        rows = []
+        count_of = {r["radar"]: r for r in counts.to_dicts()}
+        for i, radar in enumerate(self.geometry_.radars):
+            if np.all(np.isnan(self.bias_[i])):
+                continue
+            row = {"version": 0, "algorithm": self.name, "radar": radar}
+            for term, (col, sd_col) in TERM_COLUMNS.items():
+                if term in self.terms:
+                    j = self.terms.index(term)
+                    row[col], row[sd_col] = float(self.bias_[i, j]), float(self.sd_[i, j])
+                else:
+                    row[col], row[sd_col] = None, None
+            c = count_of.get(radar, {})
+            row["n_tracks"] = int(c.get("n_tracks", 0))
+            row["n_plots"] = int(c.get("n_plots", 0))
+            rows.append(row)
+        return pl.DataFrame(rows)
+
+    def bias_field_table(self, cell_counts: pl.DataFrame, frame: geometry.Frame, cell_size_m: float) -> pl.DataFrame:
+        """Piecewise-constant field: per radar and cell, the encounters' own estimates weighted by their plots there.
+
+        ``cell_counts``: encounter_id, radar, cell, cell_col, cell_row, n_plots, mean_height_m.
+        """
+        geom, nt = self.geometry_, len(self.terms)
+        own = {o.encounter_id: o for o in self.own_estimates_ if o.weight > 0}
+        cc = cell_counts.filter(pl.col("encounter_id").is_in(list(own)))
+        if cc.height == 0:
+            return pl.DataFrame()
+        acc: dict[tuple[str, str], dict] = {}
+        for row in cc.iter_rows(named=True):
+            o = own[row["encounter_id"]]
+            radar_idx = geom.radars.index(row["radar"])
+            sel = np.nonzero(o.params // nt == radar_idx)[0]
+            key = (row["radar"], row["cell"])
+            a = acc.setdefault(
+                key, {"n": 0, "sum": np.zeros(nt), "cov": np.zeros((nt, nt)), "h": 0.0,
+                      "col": row["cell_col"], "row": row["cell_row"], "terms": []}
+            )
+            n = row["n_plots"]
+            a["n"] += n
+            a["h"] += n * row["mean_height_m"]
+            a["sum"] += n * o.value[sel]
+            a["terms"].append((n, o.cov[np.ix_(sel, sel)]))
+        keys = sorted(acc)
+        radar_idx = geom.index([k[0] for k in keys])
+        n_tot = np.array([acc[k]["n"] for k in keys], float)
+        mean = np.stack([acc[k]["sum"] / acc[k]["n"] for k in keys])
+        cov = np.stack([sum((n / acc[k]["n"]) ** 2 * c for n, c in acc[k]["terms"]) for k in keys])
+        height = np.array([acc[k]["h"] / acc[k]["n"] for k in keys])
+        east = (np.array([acc[k]["col"] for k in keys]) + 0.5) * cell_size_m
+        north = (np.array([acc[k]["row"] for k in keys]) + 0.5) * cell_size_m
+        ecef = geometry.horizontal_to_ecef(frame, east, north, height)
+        lat, lon, _ = geometry.ecef_to_geodetic(ecef)
+        up = frame.to_enu(ecef)[:, 2]
+        pts = plot_points(frame, radar_idx, east, north, up, lat, lon)
+        rho, _, d_rho, d_az = predict(geom, pts, pts.measured_xy)
+        t = {term: i for i, term in enumerate(self.terms)}
+        gain = mean[:, t["gain"]] if "gain" in t else 0.0
+        d_range = mean[:, t["range"]] + rho * gain * 1e-6
+        d_azimuth = mean[:, t["azimuth"]]
+        # covariance of (d_range, d_azimuth): J cov J^T, with J from the terms
+        J = np.zeros((len(keys), 2, nt))
+        J[:, 0, t["range"]] = 1.0
+        if "gain" in t:
+            J[:, 0, t["gain"]] = rho * 1e-6
+        J[:, 1, t["azimuth"]] = 1.0
+        cov_ra = np.einsum("kat,kts,kbs->kab", J, cov, J)
+        H = np.stack([d_rho, d_az], axis=1)  # d(range, azimuth)/d(east, north)
+        H_inv = np.linalg.inv(H)
+        shift = np.einsum("kij,kj->ki", H_inv, np.stack([d_range, d_azimuth], axis=1))
+        cov_shift = np.einsum("kij,kjl,kml->kim", H_inv, cov_ra, H_inv)
+        return pl.DataFrame(
+            {
+                "version": 0,
+                "algorithm": self.name,
+                "radar": [k[0] for k in keys],
+                "cell": [k[1] for k in keys],
+                "center_lat_deg": lat,
+                "center_lon_deg": lon,
+                "shift_east_m": shift[:, 0],
+                "shift_north_m": shift[:, 1],
+                "sd_east_m": np.sqrt(cov_shift[:, 0, 0]),
+                "sd_north_m": np.sqrt(cov_shift[:, 1, 1]),
+                "range_bias_m": d_range,
+                "azimuth_bias_deg": d_azimuth,
+                "n_samples": n_tot.astype(np.int64),
+            }
+        )
