@@ -270,7 +270,7 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
                     "range_m": meas_range,
                     "azimuth_deg": geometry.wrap_azimuth_deg(meas_az),
                     "altitude_ft": altitude_ft,
-                    "address": np.where(fmode_s, addresses[flight], None),
+                    "address": pl.Series(addresses[flight], dtype=pl.Utf8).set(pl.Series(~fmode_s), None),
                     "mode3a": mode3a[flight],
                     "track_number": track_number.astype(np.int64),
                     "flight": flight.astype(np.int64),

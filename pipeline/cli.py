@@ -1,0 +1,309 @@
+"""The `radar-bias` command line (contract section 5)."""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+from pathlib import Path
+
+import click
+import duckdb
+import polars as pl
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from pipeline import __version__
+from pipeline.config import Config, ConfigError, load_config
+
+console = Console(stderr=True)
+out = Console(width=None if sys.stdout.isatty() else 120)
+log = logging.getLogger("radar-bias")
+
+# errors whose message is the whole story: printed as one line, no traceback
+from pipeline.estimators.base import EstimationError  # noqa: E402
+from pipeline.rawlogs import RawLogError  # noqa: E402
+from pipeline.sites import SitesError  # noqa: E402
+from pipeline.warehouse import Warehouse, WarehouseError  # noqa: E402
+
+USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, duckdb.Error, KeyError)
+
+
+def _fail(message: str) -> None:
+    console.print(f"[bold red]radar-bias: error:[/] {message}", highlight=False, soft_wrap=True)
+    sys.exit(1)
+
+
+def command(fn):
+    """Load the configuration, set up logging, turn failures into a one-line reason and exit code 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        ctx = click.get_current_context()
+        obj = ctx.find_object(dict) or {}
+        try:
+            config = load_config(obj.get("config"))
+            warehouse = kwargs.pop("warehouse", None)
+            if warehouse is not None:
+                config = config.override(warehouse__path=warehouse)
+            return fn(config, *args, **kwargs)
+        except USER_ERRORS as exc:
+            _fail(str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+        except Exception as exc:  # an unexpected failure: one line, and the traceback with --debug
+            if obj.get("debug"):
+                raise
+            _fail(f"{type(exc).__name__}: {exc} (run with --debug for the traceback)")
+
+    return wrapper
+
+
+warehouse_option = click.option(
+    "--warehouse", type=click.Path(file_okay=False), default=None, help="Warehouse root (default: warehouse.path in the configuration, ./warehouse)."
+)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.option("--config", type=click.Path(exists=True, dir_okay=False), help="TOML file overriding conf/radar-bias.toml.")
+@click.option("-v", "--verbose", is_flag=True, help="More log lines.")
+@click.option("--debug", is_flag=True, help="Show tracebacks of unexpected errors.")
+@click.version_option(__version__, prog_name="radar-bias")
+@click.pass_context
+def main(ctx, config, verbose, debug):
+    """Estimate and correct the systematic errors of ATC radars from their own plots."""
+    ctx.ensure_object(dict)
+    ctx.obj.update(config=config, debug=debug)
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="radar-bias: %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(), console=console, transient=True, disable=not console.is_terminal,
+    )
+
+
+# ---- simulate ---------------------------------------------------------------
+@main.command()
+@click.argument("scenario")
+@click.argument("out_dir", type=click.Path(file_okay=False))
+@click.option("--seed", type=int, default=1, show_default=True, help="Random seed; the same seed gives the same files.")
+@click.option("--hours", type=float, default=None, help="Override the scenario's duration.")
+@click.option("--flights", type=int, default=None, help="Override the scenario's number of flights.")
+@command
+def simulate(config: Config, scenario, out_dir, seed, hours, flights):
+    """Simulate a radar network with known biases: raw logs, a sites file and the truth.
+
+    SCENARIO is one of: constant, gain, time, outliers, position, demo, tiny.
+    """
+    from pipeline.simulate import SCENARIOS, scenario_by_name, simulate as run_simulation
+    from pipeline.simulation_files import write_simulation
+
+    if scenario not in SCENARIOS:
+        raise KeyError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
+    spec = scenario_by_name(scenario, hours, flights)
+    with console.status(f"simulating {spec.name}: {spec.description}"):
+        sim = run_simulation(spec, seed)
+        files = write_simulation(sim, out_dir)
+    out.print(f"simulated {sim.plots.height:,} plots of {len(spec.radars)} radars over {spec.hours:g} h (seed {seed})")
+    out.print(f"logs:  {files['logs']}\nsites: {files['sites']}\ntruth: {files['truth']}")
+
+
+# ---- ingest -------------------------------------------------------------------
+@main.command()
+@click.argument("paths", nargs=-1, required=True, type=click.Path())
+@click.option("--radars", "sites_file", required=True, type=click.Path(), help="Sites TOML (contract section 3).")
+@warehouse_option
+@command
+def ingest(config: Config, paths, sites_file):
+    """Ingest raw plot logs (CSV, CSV.gz, Parquet; folders recursively) into the warehouse.
+
+    Safe to re-run: a file already ingested (same content) is skipped. Every row is
+    accepted or kept in `rejects` with its reason. The SQL stages are rebuilt after.
+    """
+    from pipeline.run import run_ingest
+
+    warehouse = Warehouse.open(config.warehouse.path, create=True)
+    with _progress() as bar:
+        task = bar.add_task("ingest", total=1)
+
+        def on_file(name, done, total):
+            bar.update(task, completed=done, total=total, description=f"ingest {Path(name).name}" if name else "ingest")
+
+        stage_task = None
+
+        def on_stage(name):
+            nonlocal stage_task
+            if stage_task is None:
+                stage_task = bar.add_task("stages", total=None)
+            bar.update(stage_task, description=f"stage {name}")
+
+        result, stats = run_ingest(list(paths), sites_file, warehouse, config, on_file, on_stage)
+    table = Table("file", "status", "read", "accepted", "rejected", title="ingest", title_justify="left")
+    for f in result.files:
+        table.add_row(f.source, f.status + (f": {f.message}" if f.message else ""), f"{f.n_read:,}", f"{f.n_accepted:,}", f"{f.n_rejected:,}")
+    table.add_row("[bold]total", "", f"{result.n_read:,}", f"{result.n_accepted:,}", f"{result.n_rejected:,}")
+    out.print(table)
+    for s in result.skipped:
+        out.print(f"skipped (not .csv, .csv.gz or .parquet): {s}")
+    if result.changed_sites:
+        out.print(f"site records added or changed: {', '.join(result.changed_sites)}")
+    if stats:
+        out.print("stages: " + ", ".join(f"{k} {v['rows']:,} rows ({v['seconds']:.2f} s)" for k, v in stats.items()))
+    out.print(f"warehouse: {warehouse.root}")
+
+
+# ---- estimate -------------------------------------------------------------------
+@main.command()
+@click.option("--algorithm", type=click.Choice(["parametric", "nonparametric", "time-robust"]), required=True)
+@click.option("--terms", default="range,azimuth", show_default=True, help="Parametric constants: range,azimuth[,gain][,time].")
+@click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True)
+@click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
+@warehouse_option
+@command
+def estimate(config: Config, algorithm, terms, variant, scheduler):
+    """Estimate the radars' biases and publish a new version of the bias tables."""
+    from pipeline.estimators.parametric import parse_terms
+    from pipeline.run import run_estimate
+
+    warehouse = Warehouse.open(config.warehouse.path)
+    with _progress() as bar:
+        task = bar.add_task(f"{algorithm} estimate", total=None)
+
+        def on_round(i, n):
+            bar.update(task, completed=i, total=n, description=f"{algorithm}: round {i + 1}")
+
+        outcome = run_estimate(warehouse, config, algorithm, parse_terms(terms), variant, scheduler, progress=on_round)
+    out.print(f"published version {outcome.version} ({algorithm}, {variant}); gauge: {outcome.gauge}")
+    print_radar_bias(outcome.radar_bias)
+    for w in outcome.warnings:
+        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+
+
+def print_radar_bias(frame: pl.DataFrame, truth: dict | None = None) -> None:
+    table = Table("radar", "range bias m", "gain ppm", "azimuth bias deg", "time bias s", "tracks", "plots")
+    for row in frame.iter_rows(named=True):
+        def cell(col, sd_col, fmt):
+            if row[col] is None:
+                return "-"
+            return f"{row[col]:{fmt}} ± {row[sd_col]:{fmt}}"
+
+        table.add_row(
+            row["radar"], cell("range_bias_m", "range_bias_sd_m", ".2f"), cell("range_gain_ppm", "range_gain_sd_ppm", ".1f"),
+            cell("azimuth_bias_deg", "azimuth_bias_sd_deg", ".4f"), cell("time_bias_s", "time_bias_sd_s", ".3f"),
+            f"{row['n_tracks']:,}", f"{row['n_plots']:,}",
+        )
+    out.print(table)
+
+
+# ---- sql ----------------------------------------------------------------------------
+READ_ONLY_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
+
+
+@main.command()
+@click.argument("query")
+@click.option("--format", "fmt", type=click.Choice(["table", "csv", "json"]), default="table", show_default=True)
+@click.option("--max-rows", type=int, default=100, show_default=True, help="Rows shown by --format table.")
+@warehouse_option
+@command
+def sql(config: Config, query, fmt, max_rows):
+    """Run read-only DuckDB SQL over the warehouse views.
+
+    Views: plots, rejects, manifest, sites, tracks, grid, encounters, encounter_plots,
+    segments, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
+    """
+    statements = duckdb.extract_statements(query)
+    if not statements:
+        raise ValueError("no SQL statement given")
+    refused = [s.type.name for s in statements if s.type not in READ_ONLY_STATEMENTS]
+    if refused:
+        raise WarehouseError(f"radar-bias sql is read-only: {', '.join(refused)} statements are not allowed")
+    warehouse = Warehouse.open(config.warehouse.path)
+    con = warehouse.connect(read_only_sql=True)
+    try:
+        result = None
+        for statement in statements:
+            result = con.sql(statement.query)
+        frame = result.pl() if result is not None else pl.DataFrame()
+    finally:
+        con.close()
+    if fmt == "csv":
+        sys.stdout.write(frame.write_csv())
+    elif fmt == "json":
+        sys.stdout.write(frame.write_json() + "\n")
+    else:
+        with pl.Config(tbl_rows=max_rows, tbl_cols=-1, fmt_str_lengths=80, tbl_width_chars=200):
+            print(frame)
+
+
+# ---- commands of later issues --------------------------------------------------------
+def _not_yet(name: str, issue: int):
+    raise WarehouseError(f"`radar-bias {name}` is not available in this version yet (planned in issue #{issue})")
+
+
+@main.command()
+@click.option("--version", "version", type=int, required=True)
+@warehouse_option
+@command
+def correct(config: Config, version):
+    """Apply a published version to the plots (not yet available)."""
+    _not_yet("correct", 6)
+
+
+@main.command()
+@click.option("--version", "version", type=int, required=True)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None)
+@warehouse_option
+@command
+def report(config: Config, version, out_dir):
+    """Write report.html and report.json for a version (not yet available)."""
+    _not_yet("report", 6)
+
+
+@main.command()
+@click.option("--archive", type=click.Path(), required=True)
+@click.option("--radars", "sites_file", type=click.Path(), required=True)
+@warehouse_option
+@command
+def nightly(config: Config, archive, sites_file):
+    """Incremental nightly run over an archive (not yet available)."""
+    _not_yet("nightly", 8)
+
+
+# ---- demo and benchmark ----------------------------------------------------------------
+@main.command()
+@click.option("--keep", type=click.Path(file_okay=False), default=None, help="Keep the simulated files and warehouse here.")
+@click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True)
+@command
+def demo(config: Config, keep, variant):
+    """Simulate a network with known biases, run the whole pipeline, show the estimates beside the truth."""
+    from pipeline.demo import run_demo
+
+    run_demo(config, keep, variant, console, out)
+
+
+@main.command()
+@click.option("--scenario", default="constant", show_default=True, help="Simulated scenario to run.")
+@click.option("--scale", type=float, default=1.0, show_default=True, help="Multiply the scenario's flights by this.")
+@click.option("--hours", type=float, default=None, help="Override the scenario's duration.")
+@click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True)
+@click.option("--workdir", type=click.Path(file_okay=False), default=None, help="Where to put the files (default: a temporary folder).")
+@command
+def benchmark(config: Config, scenario, scale, hours, variant, workdir):
+    """Time every stage on a simulated network: wall and CPU time, plots/s, peak memory of all processes."""
+    from pipeline.benchmark import run_benchmark
+
+    run_benchmark(config, scenario, scale, hours, variant, workdir, out)
+
+
+@main.command()
+def tables():
+    """Print the table reference (Markdown), generated from pipeline/schemas.py."""
+    from pipeline.schemas import markdown
+
+    click.echo(markdown())
+

@@ -1,0 +1,75 @@
+"""`radar-bias demo`: a simulated network with known biases through the whole pipeline."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from rich.table import Table
+
+from pipeline.config import Config
+from pipeline.run import run_estimate, run_ingest
+from pipeline.simulate import SCENARIOS, simulate
+from pipeline.simulation_files import write_simulation
+from pipeline.warehouse import Warehouse
+
+TRUTH_KEYS = {
+    "range_bias_m": ("range_bias_m", "range_bias_sd_m", ".2f", "m"),
+    "azimuth_bias_deg": ("azimuth_bias_deg", "azimuth_bias_sd_deg", ".4f", "deg"),
+}
+
+
+def comparison_rows(radar_bias, truth: dict):
+    """(radar, quantity, estimate, sd, truth, error, error in sd) for every estimated constant."""
+    rows = []
+    by_radar = {r["radar"]: r for r in truth["radars"]}
+    for row in radar_bias.iter_rows(named=True):
+        t = by_radar[row["radar"]]
+        for key, (col, sd_col, _, _) in TRUTH_KEYS.items():
+            err = row[col] - t[key]
+            rows.append((row["radar"], key, row[col], row[sd_col], t[key], err, err / row[sd_col]))
+    return rows
+
+
+def run_demo(config: Config, keep: str | None, variant: str, console, out) -> list[tuple]:
+    work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="radar-bias-demo-"))
+    scenario = SCENARIOS["demo"]
+    config = config.override(warehouse__path=str(work / "warehouse"))
+    t0 = time.perf_counter()
+    with console.status(f"1/3 simulating {scenario.description}"):
+        sim = simulate(scenario, seed=1)
+        files = write_simulation(sim, work / "simulation")
+    console.print(f"1/3 simulated {sim.plots.height:,} plots ({time.perf_counter() - t0:.1f} s)")
+    t1 = time.perf_counter()
+    warehouse = Warehouse.open(config.warehouse.path, create=True)
+    with console.status("2/3 ingesting the logs and building tracks and encounters"):
+        result, stats = run_ingest([files["logs"]], files["sites"], warehouse, config)
+    console.print(
+        f"2/3 ingested {result.n_accepted:,} of {result.n_read:,} plots ({result.n_rejected} rejected); "
+        f"{stats['tracks']['rows']:,} tracks, {stats['encounters']['rows']:,} encounter tracks "
+        f"({time.perf_counter() - t1:.1f} s)"
+    )
+    t2 = time.perf_counter()
+    with console.status("3/3 estimating (parametric, on a local Dask cluster)") as status:
+
+        def on_round(i, n):
+            status.update(f"3/3 estimating (parametric, {variant}): round {i + 1}")
+
+        outcome = run_estimate(warehouse, config, "parametric", ("range", "azimuth"), variant, progress=on_round)
+    console.print(f"3/3 published version {outcome.version} ({time.perf_counter() - t2:.1f} s)")
+    truth = {"radars": [{**r.__dict__, "radar": r.site.id} for r in scenario.radars]}
+    rows = comparison_rows(outcome.radar_bias, truth)
+    table = Table(
+        "radar", "constant", "estimate ± sd", "truth", "error", "error / sd",
+        title=f"parametric ({variant}) estimate beside the truth", title_justify="left",
+    )
+    for radar, key, value, sd, true, err, z in rows:
+        fmt, unit = TRUTH_KEYS[key][2], TRUTH_KEYS[key][3]
+        table.add_row(radar, key, f"{value:{fmt}} ± {sd:{fmt}}", f"{true:{fmt}}", f"{err:+{fmt}} {unit}", f"{z:+.2f}")
+    out.print(table)
+    for w in outcome.warnings:
+        out.print(f"warning: {w}")
+    out.print(f"total {time.perf_counter() - t0:.1f} s; files and warehouse in {work}")
+    out.print(f'try: radar-bias sql "SELECT * FROM radar_bias_latest" --warehouse {work / "warehouse"}')
+    return rows
