@@ -190,7 +190,7 @@ class ParametricEstimator:
         for rel, loading in fusion.weak_directions:
             parts = ", ".join(f"{x:+.2f} {names[i]}" for i, x in sorted(loading.items(), key=lambda kv: -abs(kv[1])))
             self.warnings_.append(f"barely observable direction (relative information {rel:.1e}): {parts}")
-        idx = np.nonzero(fusion.active)[0]
+        idx = np.nonzero(fusion.active & (sd > 0))[0]  # a parameter fixed by the gauge has sd 0
         corr = fusion.cov[np.ix_(idx, idx)] / np.outer(sd[idx], sd[idx])
         for a in range(idx.size):
             for c in range(a + 1, idx.size):

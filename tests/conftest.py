@@ -1,0 +1,65 @@
+"""Shared fixtures: simulated networks written to real files, real warehouses, a real Dask cluster."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from pipeline.config import load_config
+from pipeline.run import run_ingest
+from pipeline.simulate import SCENARIOS, simulate
+from pipeline.simulation_files import write_simulation
+from pipeline.warehouse import Warehouse
+
+
+@pytest.fixture(scope="session")
+def config():
+    return load_config()
+
+
+@pytest.fixture(scope="session")
+def dask_client(config):
+    """A distributed.LocalCluster with two worker processes, shared by the suite."""
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    client = Client(cluster)
+    yield client
+    client.close()
+    cluster.close()
+
+
+def build_network(tmp_path_factory, name: str, scenario, seed: int, config):
+    """Simulate, write the files, ingest them into a fresh warehouse (stages included)."""
+    root = tmp_path_factory.mktemp(name)
+    sim = simulate(scenario, seed)
+    files = write_simulation(sim, root / "sim")
+    cfg = config.override(warehouse__path=str(root / "warehouse"))
+    warehouse = Warehouse.open(cfg.warehouse.path, create=True)
+    result, stats = run_ingest([files["logs"]], files["sites"], warehouse, cfg)
+    truth = json.loads(files["truth"].read_text())
+    return {"root": root, "files": files, "warehouse": warehouse, "config": cfg, "truth": truth,
+            "ingest": result, "stages": stats, "sim": sim}
+
+
+@pytest.fixture(scope="session")
+def tiny_network(tmp_path_factory, config):
+    """3 radars, 40 minutes, constant biases (~15k plots)."""
+    return build_network(tmp_path_factory, "tiny", SCENARIOS["tiny"], 3, config)
+
+
+@pytest.fixture(scope="session")
+def time_gain_network(tmp_path_factory, config):
+    """3 radars, 1 hour: range gains and time-stamp biases on top of constant biases."""
+    base = SCENARIOS["time"]
+    radars = tuple(
+        dataclasses.replace(r, range_gain_ppm=g) for r, g in zip(base.radars, (400.0, -250.0, 150.0))
+    )
+    scenario = dataclasses.replace(base, name="time-gain", radars=radars, hours=1.0, n_flights=110)
+    return build_network(tmp_path_factory, "time_gain", scenario, 5, config)
+
+
+def truth_of(network, radar: str) -> dict:
+    return next(r for r in network["truth"]["radars"] if r["radar"] == radar)

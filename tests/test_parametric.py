@@ -1,0 +1,163 @@
+"""Parametric estimator: terms, variants, outliers, gauge, warnings, and a separately started cluster.
+
+Tolerances are argued from the noise as in test_estimator_contract.py: an error within
+4 reported standard deviations, the standard deviation itself capped by what the
+amount of data allows, so that neither can pass by being loose.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from pipeline.cluster import WarehouseParts
+from pipeline.estimators.base import EstimationError
+from pipeline.estimators.parametric import ParametricEstimator, parse_terms
+from pipeline.run import run_estimate
+from pipeline.simulate import SCENARIOS
+
+from conftest import build_network, truth_of
+
+
+def _fit(network, terms=("range", "azimuth"), variant="nonlinear", client=None, **overrides):
+    cfg = network["config"]
+    if overrides:
+        cfg = cfg.override(**overrides)
+    est = ParametricEstimator(terms=terms, variant=variant, config=cfg.parametric, gauge=cfg.gauge)
+    return est.fit(WarehouseParts(network["warehouse"], cfg, client))
+
+
+def _value(est, radar, term):
+    i = est.geometry_.radars.index(radar)
+    j = est.terms.index(term)
+    return est.bias_[i, j], est.sd_[i, j]
+
+
+def test_range_gain_and_relative_time_biases(time_gain_network, dask_client):
+    est = _fit(time_gain_network, ("range", "gain", "azimuth", "time"), client=dask_client)
+    radars = est.geometry_.radars
+    true_tau = np.array([truth_of(time_gain_network, r)["time_bias_s"] for r in radars])
+    true_tau_gauge = true_tau - true_tau.mean()  # the default gauge: time biases sum to zero
+    for k, radar in enumerate(radars):
+        truth = truth_of(time_gain_network, radar)
+        gain, gain_sd = _value(est, radar, "gain")
+        assert gain_sd < 20.0 and abs(gain - truth["range_gain_ppm"]) < 4 * gain_sd
+        tau, tau_sd = _value(est, radar, "time")
+        assert abs(tau - true_tau_gauge[k]) < 0.1 and abs(tau - true_tau_gauge[k]) < 4 * max(tau_sd, 0.005)
+        for term, key, cap in (("range", "range_bias_m", 3.0), ("azimuth", "azimuth_bias_deg", 0.003)):
+            value, sd = _value(est, radar, term)
+            assert sd < cap and abs(value - truth[key]) < 4 * sd, (radar, term, value, truth[key], sd)
+    assert abs(np.nansum(est.bias_[:, est.terms.index("time")])) < 1e-9
+    assert "sum to zero" in est.gauge_
+
+
+def test_reference_radar_gauge(time_gain_network):
+    est = _fit(time_gain_network, ("range", "azimuth", "time"), gauge__kind="reference", gauge__reference_radar="SYSE")
+    tau = {r: _value(est, r, "time")[0] for r in est.geometry_.radars}
+    assert tau["SYSE"] == pytest.approx(0.0, abs=1e-12)
+    true = {r: truth_of(time_gain_network, r)["time_bias_s"] for r in tau}
+    for r in ("KOLT", "BERZ"):
+        assert abs((tau[r] - tau["SYSE"]) - (true[r] - true["SYSE"])) < 0.1
+    assert "SYSE" in est.gauge_
+
+
+def test_linearized_variant_recovers_the_biases(tiny_network):
+    est = _fit(tiny_network, variant="linearized")
+    assert est.rounds_ == 1
+    for radar in est.geometry_.radars:
+        truth = truth_of(tiny_network, radar)
+        for term, key in (("range", "range_bias_m"), ("azimuth", "azimuth_bias_deg")):
+            value, sd = _value(est, radar, term)
+            assert abs(value - truth[key]) < 4 * sd
+
+
+@pytest.fixture(scope="module")
+def outlier_network(tmp_path_factory, config):
+    scenario = dataclasses.replace(SCENARIOS["outliers"], hours=1.0, n_flights=110)
+    return build_network(tmp_path_factory, "outliers", scenario, 11, config)
+
+
+def test_gross_outliers_are_rejected(outlier_network):
+    """1% of plots off by 0.5-3 km and 0.5-2 deg: the robust fit still meets the noise bounds."""
+    n_outliers = int(outlier_network["sim"].plots["outlier"].sum())
+    assert n_outliers > 100
+    est = _fit(outlier_network)
+    rejected = sum(r.n_rejected for r in est.encounter_results_)
+    # ~97% of plots are in encounters; the smallest outliers (500 m at 60 m noise: 8 sd) all exceed reject_sd
+    assert 0.8 * n_outliers < rejected < 1.2 * n_outliers, (rejected, n_outliers)
+    assert 0.9 < est.residual_sd_ < 1.15
+    for radar in est.geometry_.radars:
+        truth = truth_of(outlier_network, radar)
+        for term, key, cap in (("range", "range_bias_m", 3.0), ("azimuth", "azimuth_bias_deg", 0.003)):
+            value, sd = _value(est, radar, term)
+            assert sd < cap and abs(value - truth[key]) < 4 * sd, (radar, term, value, truth[key], sd)
+
+
+def test_weak_directions_and_correlations_are_reported(tiny_network):
+    # range gain and range bias of one radar are strongly correlated over a 40-minute network
+    est = _fit(tiny_network, ("range", "gain", "azimuth"), parametric__warn_correlation=0.5)
+    assert any("range_gain_ppm" in w and "range_bias_m" in w and "correlated" in w for w in est.warnings_)
+    est = _fit(tiny_network, parametric__weak_direction_ratio=0.5)
+    assert any(w.startswith("barely observable direction") for w in est.warnings_)
+
+
+def test_terms_are_checked():
+    assert parse_terms("time,range,azimuth") == ("range", "azimuth", "time")
+    with pytest.raises(EstimationError, match="unknown term"):
+        parse_terms("range,azimuth,scale")
+    with pytest.raises(EstimationError, match="must include range and azimuth"):
+        parse_terms("range")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_separate_scheduler_gives_the_same_numbers(tiny_network, tmp_path, dask_client):
+    """`dask scheduler` and two `dask worker` processes on loopback, used through --scheduler."""
+    from distributed import Client
+
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    scheduler = subprocess.Popen(
+        [*dask, "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    workers = []
+    try:
+        for _ in range(2):
+            workers.append(subprocess.Popen(
+                [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                 "--no-dashboard", "--local-directory", str(tmp_path)],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            ))
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                with Client(address, timeout="5s") as c:
+                    c.wait_for_workers(2, timeout=30)
+                break
+            except (OSError, TimeoutError):
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+        cfg = tiny_network["config"]
+        remote = run_estimate(tiny_network["warehouse"], cfg, "parametric", scheduler=address)
+        local = run_estimate(tiny_network["warehouse"], cfg, "parametric", client=dask_client)
+        assert remote.version != local.version
+        cols = ["range_bias_m", "azimuth_bias_deg", "range_bias_sd_m", "azimuth_bias_sd_deg"]
+        np.testing.assert_allclose(remote.radar_bias.select(cols).to_numpy(), local.radar_bias.select(cols).to_numpy(), rtol=0, atol=1e-9)
+    finally:
+        for p in [*workers, scheduler]:
+            p.terminate()
+        for p in [*workers, scheduler]:
+            p.wait(timeout=30)
