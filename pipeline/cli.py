@@ -149,7 +149,7 @@ def ingest(config: Config, paths, sites_file):
     table.add_row("[bold]total", "", f"{result.n_read:,}", f"{result.n_accepted:,}", f"{result.n_rejected:,}")
     out.print(table)
     for s in result.skipped:
-        out.print(f"skipped (not .csv, .csv.gz or .parquet): {s}")
+        out.print(f"skipped (not .csv, .csv.gz or .parquet, or inside the warehouse): {s}")
     if result.changed_sites:
         out.print(f"site records added or changed: {', '.join(result.changed_sites)}")
     if stats:
@@ -307,3 +307,7 @@ def tables():
 
     click.echo(markdown())
 
+
+
+if __name__ == "__main__":
+    main()

@@ -208,7 +208,7 @@ def ingest(
     progress: Callable[[str, int, int], None] | None = None,
 ) -> IngestResult:
     """Ingest files and folders; re-ingesting a file already in the manifest is a no-op."""
-    files, skipped = rawlogs.discover(paths)
+    files, skipped = rawlogs.discover(paths, exclude=warehouse.root)
     result = IngestResult(skipped=[str(p) for p in skipped])
     with warehouse.lock("ingest"):
         result.changed_sites = warehouse.record_sites(sites)

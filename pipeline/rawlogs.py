@@ -37,9 +37,10 @@ def kind_of(path: Path) -> str | None:
     return None
 
 
-def discover(paths: list[str | Path]) -> tuple[list[Path], list[Path]]:
-    """Files to ingest (folders searched recursively), and files skipped for their format."""
+def discover(paths: list[str | Path], exclude: Path | None = None) -> tuple[list[Path], list[Path]]:
+    """Files to ingest (folders searched recursively), and files skipped (format, or inside ``exclude``)."""
     found, skipped = [], []
+    exclude = exclude.resolve() if exclude is not None else None
     for given in paths:
         p = Path(given)
         if not p.exists():
@@ -47,6 +48,9 @@ def discover(paths: list[str | Path]) -> tuple[list[Path], list[Path]]:
         candidates = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
         for q in candidates:
             if q.name.startswith("."):
+                continue
+            if exclude is not None and q.resolve().is_relative_to(exclude):
+                skipped.append(q)
                 continue
             (found if kind_of(q) else skipped).append(q)
     unique = list(dict.fromkeys(q.resolve() for q in found))

@@ -1,0 +1,91 @@
+"""The command line, run as a user runs it: real files, real warehouse, one-line errors."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from pipeline.cli import main
+
+COMMANDS = ["simulate", "ingest", "estimate", "sql", "correct", "report", "nightly", "demo", "benchmark", "tables"]
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_every_command_has_help(name):
+    result = CliRunner().invoke(main, [name, "--help"])
+    assert result.exit_code == 0 and "Usage:" in result.output
+
+
+def test_simulate_is_reproducible(tmp_path):
+    runner = CliRunner()
+    for d in ("a", "b"):
+        result = runner.invoke(main, ["simulate", "tiny", str(tmp_path / d), "--seed", "4"])
+        assert result.exit_code == 0, result.output
+    digest = lambda d: hashlib.sha256((tmp_path / d / "truth_plots.parquet").read_bytes()).hexdigest()  # noqa: E731
+    assert digest("a") == digest("b")
+    assert json.loads((tmp_path / "a" / "truth.json").read_text())["seed"] == 4
+
+
+def test_ingest_estimate_sql_end_to_end(tmp_path):
+    runner = CliRunner()
+    sim, wh = tmp_path / "sim", tmp_path / "wh"
+    assert runner.invoke(main, ["simulate", "tiny", str(sim), "--seed", "2"]).exit_code == 0
+    result = runner.invoke(main, ["ingest", str(sim / "logs"), "--radars", str(sim / "sites.toml"), "--warehouse", str(wh)])
+    assert result.exit_code == 0, result.output
+    assert "total" in result.output and "stages:" in result.output
+    again = runner.invoke(main, ["ingest", str(sim / "logs"), "--radars", str(sim / "sites.toml"), "--warehouse", str(wh)])
+    assert again.output.count("already ingested") == 3
+    result = runner.invoke(main, ["estimate", "--algorithm", "parametric", "--variant", "linearized", "--warehouse", str(wh)])
+    assert result.exit_code == 0, result.output
+    assert "published version 1" in result.output
+    result = runner.invoke(main, ["sql", "SELECT radar, algorithm, version FROM radar_bias_latest ORDER BY radar",
+                                  "--format", "csv", "--warehouse", str(wh)])
+    assert result.output.splitlines() == ["radar,algorithm,version", "BERZ,parametric,1", "KOLT,parametric,1", "SYSE,parametric,1"]
+    result = runner.invoke(main, ["sql", "SELECT count(*) AS n FROM plots", "--format", "json", "--warehouse", str(wh)])
+    n_truth = json.loads((sim / "truth.json").read_text())["n_plots"]
+    assert json.loads(result.output) == [{"n": n_truth}]
+
+
+@pytest.mark.parametrize(
+    "query",
+    ["COPY plots TO 'x.csv'", "DROP VIEW plots", "CREATE TABLE t AS SELECT 1", "ATTACH 'x.db'", "SELECT 1; DELETE FROM t"],
+)
+def test_sql_is_read_only(tmp_path, query):
+    (tmp_path / "wh").mkdir()
+    result = CliRunner().invoke(main, ["sql", query, "--warehouse", str(tmp_path / "wh")])
+    assert result.exit_code == 1
+    assert "read-only" in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_sql_cannot_read_outside_the_warehouse(tmp_path):
+    (tmp_path / "wh").mkdir()
+    result = CliRunner().invoke(main, ["sql", "SELECT * FROM read_csv('/etc/passwd')", "--warehouse", str(tmp_path / "wh")])
+    assert result.exit_code == 1 and "Permission Error" in result.output
+
+
+def test_errors_are_one_line(tmp_path):
+    runner = CliRunner()
+    result = runner.invoke(main, ["estimate", "--algorithm", "parametric", "--warehouse", str(tmp_path / "none")])
+    assert result.exit_code == 1
+    assert result.output.strip().splitlines() == [
+        f"radar-bias: error: no warehouse at {tmp_path / 'none'}: run `radar-bias ingest ... --warehouse {tmp_path / 'none'}` first"
+    ]
+    result = runner.invoke(main, ["simulate", "nowhere", str(tmp_path / "x")])
+    assert result.exit_code == 1 and "unknown scenario 'nowhere'" in result.output
+    result = runner.invoke(main, ["correct", "--version", "1", "--warehouse", str(tmp_path)])
+    assert result.exit_code == 1 and "not available in this version yet" in result.output
+
+
+def test_console_script_and_demo():
+    """The README's first command: the installed console script runs the demo, estimates beside the truth."""
+    result = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo"], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "estimate beside the truth" in result.stdout
+    rows = [line.strip("│ ").split("│") for line in result.stdout.splitlines() if line.startswith("│")]
+    assert len(rows) == 8  # 4 radars, range and azimuth
+    assert all(abs(float(row[-1])) < 4 for row in rows)  # every error within 4 reported sd
