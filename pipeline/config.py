@@ -30,7 +30,7 @@ class WarehouseConfig:
 
 @dataclass(frozen=True)
 class IngestConfig:
-    chunk_rows: int
+    threads: int
     max_range_m: float
     min_altitude_ft: float
     max_altitude_ft: float

@@ -62,10 +62,14 @@ def enu_rotation(lat_deg, lon_deg) -> np.ndarray:
 
 
 def _apply(rotation: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    if rotation.ndim == 2:  # one frame for all vectors: a plain matrix product
+        return vectors @ rotation.T
     return np.einsum("...ij,...j->...i", rotation, vectors)
 
 
 def _apply_transposed(rotation: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    if rotation.ndim == 2:
+        return vectors @ rotation
     return np.einsum("...ji,...j->...i", rotation, vectors)
 
 

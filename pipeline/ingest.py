@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -167,30 +168,34 @@ def place(accepted: pl.DataFrame, sites: list[Site], frame: geometry.Frame) -> t
     """
     if accepted.height == 0:
         return accepted, pl.DataFrame()
-    index = {s.id: i for i, s in enumerate(sites)}
-    radar_idx = np.array([index[r] for r in accepted["radar"].to_list()]) if accepted.height else np.zeros(0, int)
-    origins = np.stack([s.frame.origin_ecef for s in sites])[radar_idx]
-    rotations = np.stack([s.frame.rotation for s in sites])[radar_idx]
-    site_alt = np.array([s.alt_m for s in sites])[radar_idx]
+    by_id = {s.id: s for s in sites}
+    masks = {r: (accepted["radar"] == r).to_numpy() for r in accepted["radar"].unique().sort().to_list()}
     rng = accepted["range_m"].to_numpy()
     az = accepted["azimuth_deg"].to_numpy()
     height = accepted["altitude_ft"].to_numpy(allow_copy=True).astype(float) * geometry.FT_TO_M
+    site_alt = np.zeros(rng.size)
+    for radar_id, mask in masks.items():
+        site_alt[mask] = by_id[radar_id].alt_m
     has_alt = np.isfinite(height)
     reachable = ~has_alt | (rng > np.abs(height - site_alt) + 1.0)
     ok = has_alt & reachable
     lat = np.full(rng.size, np.nan)
     lon, enu = lat.copy(), np.full((rng.size, 3), np.nan)
-    if ok.any():
-        ecef = geometry.plot_to_ecef(origins[ok], rotations[ok], rng[ok], az[ok], height[ok])
-        lat[ok], lon[ok], _ = geometry.ecef_to_geodetic(ecef)
-        enu[ok] = frame.to_enu(ecef)
+    for radar_id, mask in masks.items():  # one site frame per radar: plain matrix products
+        sel = ok & mask
+        if not sel.any():
+            continue
+        site = by_id[radar_id].frame
+        ecef = geometry.plot_to_ecef(site.origin_ecef, site.rotation, rng[sel], az[sel], height[sel])
+        lat[sel], lon[sel], _ = geometry.ecef_to_geodetic(ecef)
+        enu[sel] = frame.to_enu(ecef)
     placed = accepted.with_columns(
-        pl.Series("lat_deg", lat).fill_nan(None),
-        pl.Series("lon_deg", lon).fill_nan(None),
-        pl.Series("height_m", np.where(ok, height, np.nan)).fill_nan(None),
-        pl.Series("east_m", enu[:, 0]).fill_nan(None),
-        pl.Series("north_m", enu[:, 1]).fill_nan(None),
-        pl.Series("up_m", enu[:, 2]).fill_nan(None),
+        pl.Series("lat_deg", lat, nan_to_null=True),
+        pl.Series("lon_deg", lon, nan_to_null=True),
+        pl.Series("height_m", np.where(ok, height, np.nan), nan_to_null=True),
+        pl.Series("east_m", enu[:, 0], nan_to_null=True),
+        pl.Series("north_m", enu[:, 1], nan_to_null=True),
+        pl.Series("up_m", enu[:, 2], nan_to_null=True),
     )
     rejects = placed.filter(~pl.Series(reachable)).select(
         "location",
@@ -207,7 +212,11 @@ def ingest(
     config: Config,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> IngestResult:
-    """Ingest files and folders; re-ingesting a file already in the manifest is a no-op."""
+    """Ingest files and folders; re-ingesting a file already in the manifest is a no-op.
+
+    Files are converted in parallel (``ingest.threads``) and committed one by one, in
+    order: a file's plots become visible when its manifest entry is written.
+    """
     files, skipped = rawlogs.discover(paths, exclude=warehouse.root)
     result = IngestResult(skipped=[str(p) for p in skipped])
     with warehouse.lock("ingest"):
@@ -221,44 +230,52 @@ def ingest(
         manifest = warehouse.read_manifest()
         done = set(manifest.column("source_sha256").to_pylist())
         next_number = max(manifest.column("file_number").to_pylist() + [0]) + 1
-        total_bytes = sum(p.stat().st_size for p in files) or 1
-        bytes_done = 0
+        todo = []
         for path in files:
             raw_file = rawlogs.describe(path)
-            if progress:
-                progress(str(path), bytes_done, total_bytes)
-            bytes_done += raw_file.size_bytes
             if raw_file.sha256 in done:
                 result.files.append(FileResult(str(path), "already ingested"))
                 continue
-            try:
-                text = rawlogs.read_text_columns(raw_file)
-            except rawlogs.RawLogError as exc:
-                rejects = pl.DataFrame(
-                    {"location": ["file"], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8}
-                )
-                warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file))
-                warehouse.commit_files([_manifest_row(raw_file, next_number, 0, 0, 0)])
-                result.files.append(FileResult(str(path), "unreadable", message=str(exc)))
-                done.add(raw_file.sha256)
-                next_number += 1
-                continue
-            accepted, rejects = validate(text, all_sites, config)
-            placed, unreachable = place(accepted, all_sites, frame)
-            if unreachable.height:
-                rejects = pl.concat([rejects, unreachable]) if rejects.height else unreachable
-            plots = _plots_table(placed, next_number, raw_file)
-            n_read, n_rej = text.height, rejects.height
-            if plots.num_rows + n_rej != n_read:
-                raise RuntimeError(f"{path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_rej})")
-            warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None)
-            warehouse.commit_files([_manifest_row(raw_file, next_number, n_read, plots.num_rows, n_rej)])
             done.add(raw_file.sha256)
+            todo.append((raw_file, next_number))
             next_number += 1
-            result.files.append(FileResult(str(path), "ingested", n_read, plots.num_rows, n_rej))
+        total_bytes = sum(r.size_bytes for r, _ in todo) or 1
+        bytes_done = 0
+        with ThreadPoolExecutor(max_workers=config.ingest.threads) as pool:
+            futures = [pool.submit(_convert, raw, number, all_sites, frame, config, warehouse) for raw, number in todo]
+            for (raw_file, number), future in zip(todo, futures):
+                if progress:
+                    progress(str(raw_file.path), bytes_done, total_bytes)
+                file_result = future.result()
+                warehouse.commit_files(
+                    [_manifest_row(raw_file, number, file_result.n_read, file_result.n_accepted, file_result.n_rejected)]
+                )
+                result.files.append(file_result)
+                bytes_done += raw_file.size_bytes
         if progress:
             progress("", total_bytes, total_bytes)
     return result
+
+
+def _convert(raw_file: rawlogs.RawFile, number: int, sites: list[Site], frame, config: Config, warehouse: Warehouse) -> FileResult:
+    """Read, validate and place one file, and write its (not yet visible) plots and rejects."""
+    path = str(raw_file.path)
+    try:
+        text = rawlogs.read_text_columns(raw_file)
+    except rawlogs.RawLogError as exc:
+        rejects = pl.DataFrame({"location": ["file"], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
+        warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file))
+        return FileResult(path, "unreadable", message=str(exc))
+    accepted, rejects = validate(text, sites, config)
+    placed, unreachable = place(accepted, sites, frame)
+    if unreachable.height:
+        rejects = pl.concat([rejects, unreachable]) if rejects.height else unreachable
+    plots = _plots_table(placed, number, raw_file)
+    n_read, n_rej = text.height, rejects.height
+    if plots.num_rows + n_rej != n_read:
+        raise RuntimeError(f"{path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_rej})")
+    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None)
+    return FileResult(path, "ingested", n_read, plots.num_rows, n_rej)
 
 
 def _plots_table(placed: pl.DataFrame, file_number: int, raw_file: rawlogs.RawFile) -> pa.Table:

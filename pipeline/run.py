@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -62,6 +63,7 @@ class EstimateOutcome:
     warnings: list[str]
     gauge: str
     estimator: object
+    timings: dict
 
 
 def run_estimate(
@@ -137,7 +139,9 @@ def run_estimate(
         "code_version": __version__,
         "residual_sd": estimator.residual_sd_,
     }
+    t0 = time.perf_counter()
     version = warehouse.publish(radar_bias.to_arrow(), _field_or_empty(bias_field).to_arrow(), version_row)
+    timings = {"publish_s": time.perf_counter() - t0}
     return EstimateOutcome(
         version,
         radar_bias.with_columns(pl.lit(version).alias("version")),
@@ -145,6 +149,7 @@ def run_estimate(
         estimator.warnings_,
         estimator.gauge_,
         estimator,
+        timings,
     )
 
 

@@ -49,12 +49,18 @@ def utcnow() -> datetime:
     return datetime.now(timezone.utc)
 
 
+def write_parquet(table: pa.Table, path) -> None:
+    """Parquet as the warehouse writes it: dictionaries for text columns only, zstd level 1."""
+    text = [f.name for f in table.schema if pa.types.is_string(f.type)]
+    pq.write_table(table, path, use_dictionary=text, compression="zstd", compression_level=1)
+
+
 def write_table_atomic(table: pa.Table, path: Path) -> None:
     """Write a Parquet file so that readers see the old file or the new one, never half."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
-        pq.write_table(table, tmp)
+        write_parquet(table, tmp)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -313,7 +319,7 @@ class Warehouse:
                     )
                     part = staging / name / "part-0.parquet"
                     part.parent.mkdir(parents=True)
-                    pq.write_table(schemas.check(table, spec), part)
+                    write_parquet(schemas.check(table, spec), part)
                 for name in ("radar_bias", "bias_field"):
                     target = self.version_dir(name, version)
                     target.parent.mkdir(parents=True, exist_ok=True)

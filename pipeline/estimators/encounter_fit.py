@@ -110,12 +110,20 @@ class Spline:
         return scale**2 * out.ravel()
 
 
+def _sum_by_base(base: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sum ``values`` (n_plots, ...) over plots sharing a base index: (unique bases, sums)."""
+    order = np.argsort(base, kind="stable")
+    sorted_base = base[order]
+    starts = np.flatnonzero(np.concatenate([[True], sorted_base[1:] != sorted_base[:-1]]))
+    return sorted_base[starts], np.add.reduceat(values[order], starts, axis=0)
+
+
 def _band_accumulate(n: int, base: np.ndarray, jac: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Upper band of sum_p jac_p^T W_p jac_p, jac (n_plots, n_res, 8) on columns base_p .. base_p + 7."""
     wj = jac * w[:, :, None]
-    local = np.matmul(wj.transpose(0, 2, 1), jac)
+    bases, local = _sum_by_base(base, np.matmul(wj.transpose(0, 2, 1), jac))
     a_idx, b_idx = np.triu_indices(8)
-    flat = (BAND + a_idx - b_idx)[None, :] * n + base[:, None] + b_idx[None, :]
+    flat = (BAND + a_idx - b_idx)[None, :] * n + bases[:, None] + b_idx[None, :]
     return np.bincount(flat.ravel(), weights=local[:, a_idx, b_idx].ravel(), minlength=(BAND + 1) * n).reshape(
         BAND + 1, n
     )
@@ -123,12 +131,11 @@ def _band_accumulate(n: int, base: np.ndarray, jac: np.ndarray, w: np.ndarray) -
 
 def _scatter_rows(n: int, base: np.ndarray, values: np.ndarray) -> np.ndarray:
     """sum over plots of values (n_plots, 8, ...) into rows base_p + 0..7 of an (n, ...) array."""
-    rows = (base[:, None] + np.arange(8)[None, :]).ravel()
-    flat = values.reshape(rows.size, -1)
-    out = np.zeros((n, flat.shape[1]))
-    for col in range(flat.shape[1]):
-        out[:, col] = np.bincount(rows, weights=flat[:, col], minlength=n)
-    return out.reshape((n,) + values.shape[2:])
+    bases, sums = _sum_by_base(base, values)
+    out = np.zeros((n,) + values.shape[2:])
+    for k in range(8):  # bases are distinct, so each of these adds hits distinct rows
+        out[bases + k] += sums[:, k]
+    return out
 
 
 class EncounterModel:

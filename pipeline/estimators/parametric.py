@@ -12,6 +12,7 @@ comes out of it, not a mean of per-encounter estimates.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,6 +134,7 @@ class ParametricEstimator:
         linearized = self.variant == "linearized"
         self.warnings_: list[str] = []
         self.rounds_ = 0
+        self.timings_ = {"fits_s": 0.0, "fusion_s": 0.0}
         max_rounds = 1 if linearized else 1 + self.config.max_rounds
         fusion: Fusion | None = None
         results: list[EncounterResult] = []
@@ -142,7 +144,9 @@ class ParametricEstimator:
                 self.progress(round_no, max_rounds)
             first = round_no == 0
             settings = self._settings(reject=not first)
+            t0 = time.perf_counter()
             results = source.map_parts("encounter_plots", fit_part, geom, source.frame, settings, b, first)
+            self.timings_["fits_s"] += time.perf_counter() - t0
             if not results:
                 raise EstimationError(
                     "no encounters: the parametric estimator needs aircraft seen by at least two radars over a "
@@ -161,7 +165,9 @@ class ParametricEstimator:
             for r in results:
                 active[r.params] = True
             G = gauge_matrix(n_radars, terms, active, self.gauge.kind, reference)
+            t0 = time.perf_counter()
             fusion = fuse(results, b, G, self.config.encounter_outlier_sd, self.config.weak_direction_ratio)
+            self.timings_["fusion_s"] += time.perf_counter() - t0
             b_eval = b
             step = np.nan_to_num(fusion.step)
             b = b + step
@@ -246,33 +252,45 @@ class ParametricEstimator:
         ``cell_counts``: encounter_id, radar, cell, cell_col, cell_row, n_plots, mean_height_m.
         """
         geom, nt = self.geometry_, len(self.terms)
-        own = {o.encounter_id: o for o in self.own_estimates_ if o.weight > 0}
-        cc = cell_counts.filter(pl.col("encounter_id").is_in(list(own)))
-        if cc.height == 0:
+        rows = {"encounter_id": [], "radar": []}
+        values, covs = [], []
+        for o in self.own_estimates_:
+            if o.weight <= 0:
+                continue
+            for radar_idx in np.unique(o.params // nt):
+                sel = np.nonzero(o.params // nt == radar_idx)[0]
+                rows["encounter_id"].append(o.encounter_id)
+                rows["radar"].append(geom.radars[radar_idx])
+                values.append(o.value[sel])
+                covs.append(o.cov[np.ix_(sel, sel)].ravel())
+        if not values:
             return pl.DataFrame()
-        acc: dict[tuple[str, str], dict] = {}
-        for row in cc.iter_rows(named=True):
-            o = own[row["encounter_id"]]
-            radar_idx = geom.radars.index(row["radar"])
-            sel = np.nonzero(o.params // nt == radar_idx)[0]
-            key = (row["radar"], row["cell"])
-            a = acc.setdefault(
-                key, {"n": 0, "sum": np.zeros(nt), "cov": np.zeros((nt, nt)), "h": 0.0,
-                      "col": row["cell_col"], "row": row["cell_row"], "terms": []}
+        own = pl.DataFrame(rows).with_columns(
+            [pl.Series(f"v{j}", np.array(values)[:, j]) for j in range(nt)]
+            + [pl.Series(f"c{j}", np.array(covs)[:, j]) for j in range(nt * nt)]
+        )
+        n = pl.col("n_plots").cast(pl.Float64)
+        cells = (
+            cell_counts.join(own, on=["encounter_id", "radar"], how="inner")
+            .group_by(["radar", "cell"])
+            .agg(
+                pl.col("cell_col").first(), pl.col("cell_row").first(), n.sum().alias("n"),
+                (n * pl.col("mean_height_m")).sum().alias("h"),
+                *[(n * pl.col(f"v{j}")).sum().alias(f"v{j}") for j in range(nt)],
+                *[(n * n * pl.col(f"c{j}")).sum().alias(f"c{j}") for j in range(nt * nt)],
             )
-            n = row["n_plots"]
-            a["n"] += n
-            a["h"] += n * row["mean_height_m"]
-            a["sum"] += n * o.value[sel]
-            a["terms"].append((n, o.cov[np.ix_(sel, sel)]))
-        keys = sorted(acc)
-        radar_idx = geom.index([k[0] for k in keys])
-        n_tot = np.array([acc[k]["n"] for k in keys], float)
-        mean = np.stack([acc[k]["sum"] / acc[k]["n"] for k in keys])
-        cov = np.stack([sum((n / acc[k]["n"]) ** 2 * c for n, c in acc[k]["terms"]) for k in keys])
-        height = np.array([acc[k]["h"] / acc[k]["n"] for k in keys])
-        east = (np.array([acc[k]["col"] for k in keys]) + 0.5) * cell_size_m
-        north = (np.array([acc[k]["row"] for k in keys]) + 0.5) * cell_size_m
+            .sort(["radar", "cell"])
+        )
+        if cells.height == 0:
+            return pl.DataFrame()
+        n_tot = cells["n"].to_numpy()
+        keys = list(zip(cells["radar"].to_list(), cells["cell"].to_list()))
+        radar_idx = geom.index(cells["radar"].to_list())
+        mean = np.stack([cells[f"v{j}"].to_numpy() for j in range(nt)], axis=1) / n_tot[:, None]
+        cov = np.stack([cells[f"c{j}"].to_numpy() for j in range(nt * nt)], axis=1).reshape(-1, nt, nt) / (n_tot**2)[:, None, None]
+        height = cells["h"].to_numpy() / n_tot
+        east = (cells["cell_col"].to_numpy() + 0.5) * cell_size_m
+        north = (cells["cell_row"].to_numpy() + 0.5) * cell_size_m
         ecef = geometry.horizontal_to_ecef(frame, east, north, height)
         lat, lon, _ = geometry.ecef_to_geodetic(ecef)
         up = frame.to_enu(ecef)[:, 2]

@@ -1,0 +1,178 @@
+"""`radar-bias benchmark`: every stage timed on a simulated network, with floors to compare.
+
+Per stage: wall time, CPU time of all processes (Dask workers included), plots per
+second, and peak resident memory of the whole process tree, sampled every 20 ms.
+Floors, measured in the same run on the same files: DuckDB's own read_csv -> Parquet
+copy (for ingest) and a DuckDB scan of the plot Parquet (for any stage reading all plots).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import psutil
+from rich.table import Table
+
+from pipeline.cluster import dask_client
+from pipeline.config import Config
+from pipeline.ingest import ingest
+from pipeline.run import run_estimate, run_stages
+from pipeline.simulate import scenario_by_name, simulate
+from pipeline.simulation_files import write_simulation
+from pipeline.sites import load_sites
+from pipeline.warehouse import Warehouse
+
+
+@dataclass
+class Measure:
+    stage: str
+    wall_s: float
+    cpu_s: float
+    plots: int
+    peak_rss_mib: float
+    note: str = ""
+
+    @property
+    def plots_per_s(self) -> float:
+        return self.plots / self.wall_s if self.wall_s > 0 else float("nan")
+
+
+class TreeMeter:
+    """Wall time, CPU time and peak RSS of this process and all its descendants."""
+
+    def __init__(self, interval_s: float = 0.02):
+        self.root = psutil.Process(os.getpid())
+        self.interval = interval_s
+
+    def _tree(self):
+        procs = [self.root]
+        try:
+            procs += self.root.children(recursive=True)
+        except psutil.Error:
+            pass
+        return procs
+
+    def _sample(self):
+        rss, cpu = 0, {}
+        for p in self._tree():
+            try:
+                with p.oneshot():
+                    rss += p.memory_info().rss
+                    t = p.cpu_times()
+                    cpu[p.pid] = t.user + t.system
+            except psutil.Error:
+                continue
+        return rss, cpu
+
+    def __enter__(self):
+        self.peak = 0
+        _, self.cpu_start = self._sample()
+        self.cpu_last = dict(self.cpu_start)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.t0 = time.perf_counter()
+        self.thread.start()
+        return self
+
+    def _run(self):
+        while not self.stop.is_set():
+            rss, cpu = self._sample()
+            self.peak = max(self.peak, rss)
+            self.cpu_last.update(cpu)
+            self.stop.wait(self.interval)
+
+    def __exit__(self, *exc):
+        self.wall = time.perf_counter() - self.t0
+        self.stop.set()
+        self.thread.join()
+        rss, cpu = self._sample()
+        self.peak = max(self.peak, rss)
+        self.cpu_last.update(cpu)
+        self.cpu = sum(v - self.cpu_start.get(pid, 0.0) for pid, v in self.cpu_last.items())
+        return False
+
+
+def run_benchmark(config: Config, scenario_name: str, scale: float, hours, variant: str, workdir, out) -> list[Measure]:
+    base = scenario_by_name(scenario_name, hours)
+    scenario = dataclasses.replace(base, n_flights=max(2, int(round(base.n_flights * scale))))
+    work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="radar-bias-bench-"))
+    config = config.override(warehouse__path=str(work / "warehouse"))
+    rows: list[Measure] = []
+
+    def record(stage, meter, plots, note=""):
+        rows.append(Measure(stage, meter.wall, meter.cpu, plots, meter.peak / 2**20, note))
+
+    with TreeMeter() as m:
+        sim = simulate(scenario, seed=1)
+        files = write_simulation(sim, work / "sim")
+    n = sim.plots.height
+    record("simulate (not part of the pipeline)", m, n)
+    logs = sorted(Path(files["logs"]).glob("*.csv.gz"))
+
+    import duckdb
+
+    with TreeMeter() as m:
+        con = duckdb.connect()
+        floor_dir = work / "floor"
+        floor_dir.mkdir(exist_ok=True)
+        for i, path in enumerate(logs):
+            con.execute(f"COPY (SELECT * FROM read_csv('{path}', all_varchar = true)) TO '{floor_dir}/{i}.parquet' (FORMAT parquet)")
+        con.close()
+    record("floor: DuckDB read_csv -> Parquet", m, n)
+
+    warehouse = Warehouse.open(config.warehouse.path, create=True)
+    with TreeMeter() as m:
+        result = ingest(logs, load_sites(files["sites"]), warehouse, config)
+    record("ingest", m, result.n_read, f"{result.n_accepted:,} accepted, {result.n_rejected:,} rejected")
+
+    with TreeMeter() as m:
+        con = warehouse.connect()
+        con.execute("SELECT count(*), sum(range_m), sum(azimuth_deg), sum(east_m), sum(north_m) FROM plots").fetchall()
+        con.close()
+    record("floor: DuckDB scan of the plots", m, n)
+
+    with TreeMeter() as m:
+        stats = run_stages(warehouse, config, force=True)
+    for name, s in stats.items():
+        rows.append(Measure(f"  sql {name}", s["seconds"], float("nan"), n, float("nan"), f"{s['rows']:,} rows"))
+    record("sql stages (all)", m, n)
+
+    with TreeMeter() as m, dask_client(config) as client:
+        client.wait_for_workers(config.dask.n_workers)
+    record(f"dask: start local cluster ({config.dask.n_workers} workers)", m, 0)
+
+    with dask_client(config) as client:
+        client.wait_for_workers(config.dask.n_workers)
+        with TreeMeter() as m:
+            outcome = run_estimate(warehouse, config, "parametric", ("range", "azimuth"), variant, client=client)
+        est = outcome.estimator
+        n_enc = sum(r.n_plots_by_radar and sum(r.n_plots_by_radar.values()) for r in est.encounter_results_)
+        rows.append(Measure(f"  fits ({est.rounds_} rounds, on Dask)", est.timings_["fits_s"], float("nan"), n_enc * est.rounds_,
+                            float("nan"), "plots x rounds"))
+        rows.append(Measure("  fusion", est.timings_["fusion_s"], float("nan"), n_enc, float("nan")))
+        rows.append(Measure("  publish", outcome.timings["publish_s"], float("nan"), n_enc, float("nan")))
+        record(f"estimate parametric {variant}", m, n_enc, f"version {outcome.version}")
+
+    table = Table(
+        "stage", "wall s", "CPU s", "plots", "plots/s", "peak RSS MiB", "note",
+        title=f"benchmark: scenario {scenario.name}, {scenario.n_flights} flights, {scenario.hours:g} h, {n:,} plots",
+        title_justify="left",
+    )
+    for r in rows:
+        table.add_row(
+            r.stage, f"{r.wall_s:.2f}", "" if r.cpu_s != r.cpu_s else f"{r.cpu_s:.2f}", f"{r.plots:,}",
+            f"{r.plots_per_s:,.0f}" if r.plots else "", "" if r.peak_rss_mib != r.peak_rss_mib else f"{r.peak_rss_mib:,.0f}", r.note,
+        )
+    out.print(table)
+    out.print(
+        f"machine: {platform.machine()}, {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB, "
+        f"Python {platform.python_version()}; files in {work}"
+    )
+    return rows
