@@ -53,6 +53,7 @@ def main() -> int:
     console = Console(width=140)
     table = Table("scenario", "variant", "radar", "constant", "estimate", "sd", "error", "error/sd", "bound", "ok")
     failures = 0
+    notes: list[str] = []
     config = load_config()
     with dask_client(config) as client:
         built: dict[str, tuple] = {}
@@ -68,6 +69,9 @@ def main() -> int:
             t0 = time.perf_counter()
             outcome = run_estimate(warehouse, cfg, "parametric", terms, variant, client=client)
             seconds = time.perf_counter() - t0
+            rejected = sum(r.n_rejected for r in outcome.estimator.encounter_results_)
+            notes.append(f"{scenario} {variant}: {rejected:,} plots rejected as gross outliers "
+                         f"({int(sim.plots['outlier'].sum()):,} injected), residual sd {outcome.estimator.residual_sd_:.3f}")
             truth = {r.site.id: r for r in sim.scenario.radars}
             mean_tau = np.mean([r.time_bias_s for r in truth.values()])
             for row in outcome.radar_bias.iter_rows(named=True):
@@ -89,6 +93,8 @@ def main() -> int:
                         f"{row[col]:.4f}", f"{sd:.4f}", f"{err:+.4f}", f"{err / sd:+.2f}", f"{bound:g}", "yes" if ok else "NO",
                     )
     console.print(table)
+    for note in notes:
+        console.print(note)
     console.print(f"{failures} constant(s) outside their bound; files in {work}")
     return 1 if failures else 0
 

@@ -1,7 +1,7 @@
 """`radar-bias benchmark`: every stage timed on a simulated network, with floors to compare.
 
 Per stage: wall time, CPU time of all processes (Dask workers included), plots per
-second, and peak resident memory of the whole process tree, sampled every 20 ms.
+second, and peak resident memory of the whole process tree, sampled every 50 ms.
 Floors, measured in the same run on the same files: DuckDB's own read_csv -> Parquet
 copy (for ingest) and a DuckDB scan of the plot Parquet (for any stage reading all plots).
 """
@@ -47,7 +47,7 @@ class Measure:
 class TreeMeter:
     """Wall time, CPU time and peak RSS of this process and all its descendants."""
 
-    def __init__(self, interval_s: float = 0.02):
+    def __init__(self, interval_s: float = 0.05):
         self.root = psutil.Process(os.getpid())
         self.interval = interval_s
 

@@ -31,6 +31,7 @@ class WarehouseConfig:
 @dataclass(frozen=True)
 class IngestConfig:
     threads: int
+    chunk_rows: int
     max_range_m: float
     min_altitude_ft: float
     max_altitude_ft: float

@@ -141,7 +141,7 @@ def plot_to_ecef(
         point = site_ecef + range_m[..., None] * los
         lat, lon, h = ecef_to_geodetic(point)
         error = h - height_m
-        if np.all(np.abs(error) < 1e-6):
+        if np.all(np.abs(error) < 1e-5):
             break
         normal = enu_rotation(lat, lon)[..., 2, :]
         az = np.radians(azimuth_deg)

@@ -123,12 +123,12 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
         (given["mode3a"] & ~pl.col("mode3a").str.contains(r"^[0-7]{4}$"), "mode3a is not 4 octal digits"),
         (given["track_number"] & pl.col("track_number").is_null(), "track_number is not an integer"),
     ]
+    bad = typed.select(pl.any_horizontal([cond.fill_null(False) for cond, _ in checks]).alias("bad"))["bad"]
     reasons = pl.concat_list(
         [pl.when(cond.fill_null(False)).then(pl.lit(m) if isinstance(m, str) else m) for cond, m in checks]
     ).list.drop_nulls()
-    typed = typed.with_columns(reasons.alias("_reasons"))
-    bad = typed["_reasons"].list.len() > 0
-    rejects = pl.concat([raw.filter(bad), typed.filter(bad).select("_reasons")], how="horizontal").select(
+    # the reasons are spelt out only for the rows that have one
+    rejects = pl.concat([raw.filter(bad), typed.filter(bad).select(reasons.alias("_reasons"))], how="horizontal").select(
         "location", pl.col("_reasons").list.join("; ").alias("reason"), _raw_json(raw).alias("raw")
     )
     accepted = typed.filter(~bad).select(
@@ -241,8 +241,10 @@ def ingest(
             next_number += 1
         total_bytes = sum(r.size_bytes for r, _ in todo) or 1
         bytes_done = 0
-        with ThreadPoolExecutor(max_workers=config.ingest.threads) as pool:
-            futures = [pool.submit(_convert, raw, number, all_sites, frame, config, warehouse) for raw, number in todo]
+        with ThreadPoolExecutor(config.ingest.threads) as pool, ThreadPoolExecutor(config.ingest.threads) as chunks:
+            futures = [
+                pool.submit(_convert, raw, number, all_sites, frame, config, warehouse, chunks) for raw, number in todo
+            ]
             for (raw_file, number), future in zip(todo, futures):
                 if progress:
                     progress(str(raw_file.path), bytes_done, total_bytes)
@@ -257,8 +259,11 @@ def ingest(
     return result
 
 
-def _convert(raw_file: rawlogs.RawFile, number: int, sites: list[Site], frame, config: Config, warehouse: Warehouse) -> FileResult:
-    """Read, validate and place one file, and write its (not yet visible) plots and rejects."""
+def _convert(
+    raw_file: rawlogs.RawFile, number: int, sites: list[Site], frame, config: Config, warehouse: Warehouse, chunks
+) -> FileResult:
+    """Read, validate and place one file (in chunks, on the ``chunks`` pool), and write its
+    (not yet visible) plots and rejects."""
     path = str(raw_file.path)
     try:
         text = rawlogs.read_text_columns(raw_file)
@@ -266,16 +271,26 @@ def _convert(raw_file: rawlogs.RawFile, number: int, sites: list[Site], frame, c
         rejects = pl.DataFrame({"location": ["file"], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
         warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file))
         return FileResult(path, "unreadable", message=str(exc))
-    accepted, rejects = validate(text, sites, config)
-    placed, unreachable = place(accepted, sites, frame)
-    if unreachable.height:
-        rejects = pl.concat([rejects, unreachable]) if rejects.height else unreachable
+    size = config.ingest.chunk_rows
+    pieces = [text.slice(i, size) for i in range(0, text.height, size)] or [text]
+    done = list(chunks.map(lambda piece: _validate_and_place(piece, sites, frame, config), pieces))
+    placed = pl.concat([p for p, _ in done if p.height]) if any(p.height for p, _ in done) else done[0][0]
+    rejected = [r for _, r in done if r.height]
+    rejects = pl.concat(rejected) if rejected else done[0][1]
     plots = _plots_table(placed, number, raw_file)
     n_read, n_rej = text.height, rejects.height
     if plots.num_rows + n_rej != n_read:
         raise RuntimeError(f"{path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_rej})")
     warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None)
     return FileResult(path, "ingested", n_read, plots.num_rows, n_rej)
+
+
+def _validate_and_place(text: pl.DataFrame, sites, frame, config) -> tuple[pl.DataFrame, pl.DataFrame]:
+    accepted, rejects = validate(text, sites, config)
+    placed, unreachable = place(accepted, sites, frame)
+    if unreachable.height:
+        rejects = pl.concat([rejects, unreachable]) if rejects.height else unreachable
+    return placed, rejects
 
 
 def _plots_table(placed: pl.DataFrame, file_number: int, raw_file: rawlogs.RawFile) -> pa.Table:

@@ -226,10 +226,10 @@ class Warehouse:
         """
         name = f"part-{raw_file.sha256[:16]}.parquet"
         if plots is not None and plots.num_rows:
-            frame = pl.from_arrow(plots).with_columns(pl.col("time").dt.strftime("%Y-%m-%d").alias("_day"))
+            frame = pl.from_arrow(plots).with_columns(pl.col("time").dt.date().alias("_day"))
             for (day, radar), part in frame.partition_by(["_day", "radar"], as_dict=True).items():
-                path = self.plots_dir / f"day={day}" / f"radar={radar}" / name
-                write_table_atomic(schemas.check(part.drop("_day").to_arrow(), schemas.PLOTS), path)
+                path = self.plots_dir / f"day={day.isoformat()}" / f"radar={radar}" / name
+                write_table_atomic(part.drop("_day").to_arrow().cast(schemas.PLOTS.schema), path)
         if rejects is not None and rejects.num_rows:
             write_table_atomic(schemas.check(rejects, schemas.REJECTS), self.rejects_dir / name)
 
@@ -336,6 +336,9 @@ class Warehouse:
         """An in-memory DuckDB with the contract's views over the warehouse files."""
         con = duckdb.connect(":memory:")
         con.execute("SET TimeZone = 'UTC'")
+        # the time alignment's ASOF joins: always the ASOF operator; the nested-loop rewrite that
+        # DuckDB picks when it expects a small left side costs O(n m) when the estimate is wrong
+        con.execute("SET asof_loop_join_threshold = 0")
         for statement in self.view_statements():
             con.execute(statement)
         if read_only_sql:
