@@ -43,7 +43,7 @@ def dask_client(config: Config, scheduler: str | None = None):
         threads_per_worker=config.dask.threads_per_worker,
         processes=True,
         memory_limit=config.dask.memory_limit,
-        dashboard_address=None,
+        dashboard_address=":0",
         silence_logs=logging.ERROR,
     )
     client = Client(cluster)

@@ -159,7 +159,8 @@ def _fly(rng: np.random.Generator, scenario: Scenario, duration_s: int) -> dict[
     t, turning = 0, False
     while t < duration_s:  # manoeuvres: straight legs and coordinated turns, climbs on some
         if not turning and rng.random() < 0.5 and not scenario.one_way_headings_deg:
-            rate = np.radians(rng.choice([-1, 1]) * rng.uniform(1.0, 3.0))
+            # coordinated turn: 1-3 deg/s, at most a 30 degree bank (acceleration g tan 30)
+            rate = rng.choice([-1, 1]) * min(np.radians(rng.uniform(1.0, 3.0)), 9.80665 * np.tan(np.radians(30)) / speed)
             length = int(rng.uniform(np.radians(30), np.radians(120)) / abs(rate))
             turn_rate[t : t + length] = rate
             turning = True
