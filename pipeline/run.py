@@ -52,6 +52,12 @@ def run_ingest(paths, sites_file, warehouse: Warehouse, config: Config, progress
     sites = load_sites(sites_file)
     result: IngestResult = ingest(paths, sites, warehouse, config, progress)
     stats = run_stages(warehouse, config, stage_progress)
+    warehouse.record_run(
+        "ingest",
+        config.to_json(),
+        {"files": [f.__dict__ for f in result.files], "skipped": result.skipped, "n_read": result.n_read,
+         "n_accepted": result.n_accepted, "n_rejected": result.n_rejected, "stages": stats},
+    )
     return result, stats
 
 
@@ -141,7 +147,12 @@ def run_estimate(
     }
     t0 = time.perf_counter()
     version = warehouse.publish(radar_bias.to_arrow(), _field_or_empty(bias_field).to_arrow(), version_row)
-    timings = {"publish_s": time.perf_counter() - t0}
+    timings = {"publish_s": time.perf_counter() - t0, **estimator.timings_}
+    warehouse.record_run(
+        "estimate", config.to_json(),
+        {"version": version, "algorithm": algorithm, "variant": variant, "terms": list(estimator.terms),
+         "rounds": estimator.rounds_, "warnings": estimator.warnings_, "timings": timings},
+    )
     return EstimateOutcome(
         version,
         radar_bias.with_columns(pl.lit(version).alias("version")),

@@ -237,6 +237,15 @@ class Warehouse:
         hashes = sorted(self.read_manifest().column("source_sha256").to_pylist())
         return hashlib.sha256("\n".join(hashes).encode()).hexdigest()
 
+    def record_run(self, command: str, config_json: str, summary: dict) -> Path:
+        """A JSON record of one run (command, configuration, what it did) under runs/."""
+        now = utcnow()
+        path = self.root / "runs" / f"{now.strftime('%Y%m%dT%H%M%S.%fZ')}-{command}-{os.getpid()}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        record = {"command": command, "at": now.isoformat(), "config": json.loads(config_json), "summary": summary}
+        path.write_text(json.dumps(record, indent=1, default=str))
+        return path
+
     # ---- stages ----------------------------------------------------------------
     def replace_stage(self, name: str, built: Path) -> None:
         """Swap a freshly built stage folder in place of the old one."""

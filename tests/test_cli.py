@@ -46,6 +46,9 @@ def test_ingest_estimate_sql_end_to_end(tmp_path):
     result = runner.invoke(main, ["sql", "SELECT radar, algorithm, version FROM radar_bias_latest ORDER BY radar",
                                   "--format", "csv", "--warehouse", str(wh)])
     assert result.output.splitlines() == ["radar,algorithm,version", "BERZ,parametric,1", "KOLT,parametric,1", "SYSE,parametric,1"]
+    records = sorted(json.loads(p.read_text())["command"] for p in (wh / "runs").glob("*.json"))
+    assert records == ["estimate", "ingest", "ingest"]  # every run records its configuration and outcome
+    assert all("config" in json.loads(p.read_text()) for p in (wh / "runs").glob("*.json"))
     result = runner.invoke(main, ["sql", "SELECT count(*) AS n FROM plots", "--format", "json", "--warehouse", str(wh)])
     n_truth = json.loads((sim / "truth.json").read_text())["n_plots"]
     assert json.loads(result.output) == [{"n": n_truth}]

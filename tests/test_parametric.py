@@ -161,3 +161,11 @@ def test_separate_scheduler_gives_the_same_numbers(tiny_network, tmp_path, dask_
             p.terminate()
         for p in [*workers, scheduler]:
             p.wait(timeout=30)
+
+
+def test_several_starts_keep_the_best(tiny_network):
+    one = _fit(tiny_network, parametric__starts=1)
+    three = _fit(tiny_network, parametric__starts=3)
+    assert three.start_ == 0  # the linearised seed has the lowest robust cost on clean data
+    assert three.evaluations_ == one.evaluations_ + 2
+    np.testing.assert_array_equal(one.bias_, three.bias_)

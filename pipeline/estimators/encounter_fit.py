@@ -64,6 +64,7 @@ class EncounterResult:
     rss: float  # weighted sum of squared normalised residuals, trajectory re-optimised (quadratic model)
     n_residuals: int  # residuals with non-zero weight
     n_trajectory: int  # trajectory unknowns
+    cost: float = 0.0  # robust (Huber) cost at the fitted trajectory; a rejected plot counts as at reject_sd
     n_plots_by_radar: dict[int, int] = field(default_factory=dict)
     n_rejected: int = 0
     max_speed_mps: float = 0.0
@@ -260,6 +261,9 @@ def fit_encounter(
     prior = np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * model.radars.size)
     own_cov = np.linalg.inv(S + np.diag(prior))
     used = w > 0
+    k = settings.huber_threshold
+    a = np.abs(e) if settings.reject_sd is None else np.minimum(np.abs(e), settings.reject_sd)
+    cost = float(np.sum(np.where(a <= k, a * a, 2 * k * a - k * k)))
     counts = np.bincount(model.local_radar, minlength=model.radars.size)
     return EncounterResult(
         encounter_id=data.encounter_id,
@@ -272,6 +276,7 @@ def fit_encounter(
         rss=float(np.sum(w * e * e) - g_c @ solved[:, 0]),
         n_residuals=int(used.sum()),
         n_trajectory=model.nc,
+        cost=cost,
         n_plots_by_radar={int(r): int(n) for r, n in zip(model.radars, counts)},
         n_rejected=int((~used).all(axis=1).sum()),
         max_speed_mps=float(np.max(np.linalg.norm(velocity, axis=1))),

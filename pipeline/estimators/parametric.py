@@ -130,37 +130,46 @@ class ParametricEstimator:
             if self.gauge.reference_radar not in geom.radars:
                 raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
             reference = geom.radars.index(self.gauge.reference_radar)
-        b = np.zeros(n_radars * nt)
         linearized = self.variant == "linearized"
         self.warnings_: list[str] = []
         self.rounds_ = 0
+        self.evaluations_ = 0  # passes of fits over all encounters (rounds, plus extra starts)
+        self.start_ = 0
         self.timings_ = {"fits_s": 0.0, "fusion_s": 0.0}
         max_rounds = 1 if linearized else 1 + self.config.max_rounds
-        fusion: Fusion | None = None
-        results: list[EncounterResult] = []
-        b_eval = b
-        for round_no in range(max_rounds):
-            if self.progress:
-                self.progress(round_no, max_rounds)
-            first = round_no == 0
-            settings = self._settings(reject=not first)
+
+        def fits(b: np.ndarray, first: bool) -> list[EncounterResult]:
             t0 = time.perf_counter()
+            settings = self._settings(reject=not first)
             results = source.map_parts("encounter_plots", fit_part, geom, source.frame, settings, b, first)
             self.timings_["fits_s"] += time.perf_counter() - t0
+            self.evaluations_ += 1
             if not results:
                 raise EstimationError(
                     "no encounters: the parametric estimator needs aircraft seen by at least two radars over a "
                     "common span (run the stages after ingesting plots of two or more radars)"
                 )
-            fast = [r for r in results if r.max_speed_mps > self.config.max_speed_mps]
-            results = [r for r in results if r.max_speed_mps <= self.config.max_speed_mps]
-            if first and fast:
+            kept = [r for r in results if r.max_speed_mps <= self.config.max_speed_mps]
+            if first and len(kept) < len(results):
                 self.warnings_.append(
-                    f"{len(fast)} encounter(s) dropped: fitted speed above {self.config.max_speed_mps:g} m/s "
-                    "(split or mislabelled tracks)"
+                    f"{len(results) - len(kept)} encounter(s) dropped: fitted speed above "
+                    f"{self.config.max_speed_mps:g} m/s (split or mislabelled tracks)"
                 )
-            if not results:
+            if not kept:
                 raise EstimationError("every encounter was dropped as physically impossible (speed limit)")
+            return kept
+
+        b = np.zeros(n_radars * nt)
+        results = fits(b, first=True)  # round 0: linearised at the measured positions
+        fusion: Fusion | None = None
+        b_eval = b
+        for round_no in range(max_rounds):
+            if self.progress:
+                self.progress(round_no, max_rounds)
+            if round_no == 1 and self.config.starts > 1:
+                b, results = self._best_start(b, fits)
+            elif round_no > 0:
+                results = fits(b, first=False)
             active = np.zeros(b.size, bool)
             for r in results:
                 active[r.params] = True
@@ -175,11 +184,28 @@ class ParametricEstimator:
             sd = np.sqrt(np.maximum(np.diag(np.nan_to_num(fusion.cov)), 1e-300))
             change = float(np.max(np.abs(step[fusion.active]) / sd[fusion.active]))
             log.info("round %d: %d encounters, largest step %.3g sd", round_no, len(results), change)
-            if not first and change < self.config.tolerance_sd:
+            if round_no > 0 and change < self.config.tolerance_sd:
                 break
         assert fusion is not None
         self._finish(geom, terms, b, b_eval, fusion, results)
         return self
+
+    def _best_start(self, seed: np.ndarray, fits) -> tuple[np.ndarray, list[EncounterResult]]:
+        """Several starts for the bias block: the linearised seed, no bias, the seed mirrored.
+
+        Each start gets one robust round (trajectories fitted at it); the one with the
+        lowest robust cost goes on. Its round is the first nonlinear round.
+        """
+        candidates = [seed, np.zeros_like(seed), -seed][: self.config.starts]
+        best = None
+        for k, start in enumerate(candidates):
+            results = fits(start, first=False)
+            cost = sum(r.cost for r in results)
+            log.info("start %d: robust cost %.6g", k, cost)
+            if best is None or cost < best[0]:
+                best = (cost, k, start, results)
+        self.start_ = best[1]
+        return best[2], best[3]
 
     def _finish(self, geom, terms, b, b_eval, fusion: Fusion, results: list[EncounterResult]) -> None:
         nt = len(terms)
