@@ -18,15 +18,19 @@ def _grid():
     return ranges, az, heights
 
 
-@pytest.mark.parametrize("site", SITES)
-def test_plot_round_trip_within_1mm_and_1e7_deg(site):
+def _placed(site):
+    """The site's frame, the grid's geometrically possible plots (range above the height difference), their ECEF."""
     lat0, lon0, h0 = site
     frame = g.Frame(lat0, lon0, h0)
     ranges, az, heights = _grid()
-    # keep only geometrically possible plots (range at least the height difference)
     ok = ranges > np.abs(heights - h0) + 1.0
     ranges, az, heights = ranges[ok], az[ok], heights[ok]
-    ecef = g.plot_to_ecef(frame.origin_ecef, frame.rotation, ranges, az, heights)
+    return frame, ranges, az, heights, g.plot_to_ecef(frame.origin_ecef, frame.rotation, ranges, az, heights)
+
+
+@pytest.mark.parametrize("site", SITES)
+def test_plot_round_trip_within_1mm_and_1e7_deg(site):
+    frame, ranges, az, heights, ecef = _placed(site)
     r2, az2, h2 = g.ecef_to_plot(frame.origin_ecef, frame.rotation, ecef)
     assert np.max(np.abs(r2 - ranges)) < 1e-3
     assert np.max(np.abs(g.wrap_difference_deg(az2 - az))) < 1e-7
@@ -37,11 +41,7 @@ def test_plot_round_trip_within_1mm_and_1e7_deg(site):
 @pytest.mark.parametrize("site", SITES)
 def test_plot_to_position_matches_pymap3d(site):
     lat0, lon0, h0 = site
-    frame = g.Frame(lat0, lon0, h0)
-    ranges, az, heights = _grid()
-    ok = ranges > np.abs(heights - h0) + 1.0
-    ranges, az, heights = ranges[ok], az[ok], heights[ok]
-    ecef = g.plot_to_ecef(frame.origin_ecef, frame.rotation, ranges, az, heights)
+    frame, ranges, az, heights, ecef = _placed(site)
     lat, lon, h = g.ecef_to_geodetic(ecef)
     # oracle: pymap3d's own slant range and azimuth of that geodetic point from the site
     az_o, _el_o, range_o = pymap3d.geodetic2aer(lat, lon, h, lat0, lon0, h0)
