@@ -178,7 +178,10 @@ def estimate(config: Config, algorithm, terms, variant, scheduler):
             bar.update(task, completed=i, total=n, description=f"{algorithm}: round {i + 1}")
 
         outcome = run_estimate(warehouse, config, algorithm, parse_terms(terms), variant, scheduler, progress=on_round)
-    out.print(f"published version {outcome.version} ({algorithm}, {variant}); gauge: {outcome.gauge}")
+    kind = f"{algorithm}, {variant}" if algorithm == "parametric" else algorithm
+    out.print(f"published version {outcome.version} ({kind}); gauge: {outcome.gauge}")
+    if getattr(outcome.estimator, "lambda_", None) is not None:
+        out.print(f"smoothing lambda {outcome.estimator.lambda_:.4g}: {outcome.estimator.lambda_method_}")
     print_radar_bias(outcome.radar_bias)
     for w in outcome.warnings:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)

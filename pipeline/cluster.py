@@ -54,8 +54,8 @@ def dask_client(config: Config, scheduler: str | None = None):
         cluster.close()
 
 
-def _run_part(path: str, fn: Callable[..., list], args: tuple) -> list:
-    return fn(pq.read_table(path), *args)
+def _run_part(paths: tuple[str | None, ...], fn: Callable[..., list], args: tuple) -> list:
+    return fn(*[pq.read_table(p) if p else None for p in paths], *args)
 
 
 class WarehouseParts:
@@ -78,14 +78,21 @@ class WarehouseParts:
         files = sorted(root.rglob("*.parquet"), key=lambda p: (_part_number(p), str(p)))
         return [str(p) for p in files]
 
-    def map_parts(self, table: str, fn: Callable[..., list], *args: Any) -> list:
-        files = self.part_files(table)
+    def map_parts(self, table: str | tuple[str, ...], fn: Callable[..., list], *args: Any) -> list:
+        """``fn(part_of_table_1, part_of_table_2, ..., *args)`` for every partition number of the first table."""
+        tables = (table,) if isinstance(table, str) else tuple(table)
+        by_number = [{_part_number(Path(f)): f for f in self.part_files(t)} for t in tables]
+        work = [tuple(parts.get(n) for parts in by_number) for n in sorted(by_number[0])]
         if self.client is None:
-            parts = [_run_part(f, fn, args) for f in files]
+            results = [_run_part(paths, fn, args) for paths in work]
         else:
-            futures = self.client.map(_run_part, files, fn=fn, args=args, pure=False)
-            parts = self.client.gather(futures)
-        return [item for part in parts for item in part]
+            futures = self.client.map(_run_part, work, fn=fn, args=args, pure=False)
+            results = self.client.gather(futures)
+        return [item for part in results for item in part]
+
+    def write_stage(self, name: str, table, partition_by: str | None = None) -> None:
+        """Replace a stage table computed by an estimator (tuples, cell_sets)."""
+        self.warehouse.write_stage_table(name, table, partition_by)
 
     def query(self, sql: str):
         con = self.warehouse.connect()
@@ -96,7 +103,9 @@ class WarehouseParts:
 
 
 def _part_number(path: Path) -> int:
+    """The partition number from a hive folder (part=3, cell_group=7); -1 for an unpartitioned file."""
     for piece in path.parts:
-        if piece.startswith("part="):
-            return int(piece.split("=", 1)[1])
+        key, sep, value = piece.partition("=")
+        if sep and value.isdigit():
+            return int(value)
     return -1

@@ -86,6 +86,19 @@ class ParametricConfig:
 
 
 @dataclass(frozen=True)
+class NonparametricConfig:
+    polyline_knot_s: float
+    sigma_acceleration_mps2: float
+    epoch_spacing_s: float
+    epoch_margin_s: float
+    cell_groups: int
+    min_tuples: int
+    lambda_method: str
+    lambda_fallback: float
+    sd_probes: int
+
+
+@dataclass(frozen=True)
 class GaugeConfig:
     kind: str
     reference_radar: str
@@ -107,6 +120,7 @@ class Config:
     encounters: EncountersConfig
     segments: SegmentsConfig
     parametric: ParametricConfig
+    nonparametric: NonparametricConfig
     gauge: GaugeConfig
     dask: DaskConfig
 
@@ -197,6 +211,8 @@ def _check(config: Config) -> None:
         raise ConfigError('gauge.kind = "reference" needs gauge.reference_radar')
     if config.encounters.partitions < 1 or config.dask.n_workers < 1:
         raise ConfigError("encounters.partitions and dask.n_workers must be at least 1")
+    if config.nonparametric.lambda_method not in ("discrepancy", "fixed"):
+        raise ConfigError('nonparametric.lambda_method must be "discrepancy" or "fixed"')
     if math.isnan(config.grid.origin_lat_deg) != math.isnan(config.grid.origin_lon_deg):
         raise ConfigError("set both grid.origin_lat_deg and grid.origin_lon_deg, or neither")
 

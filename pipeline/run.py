@@ -19,8 +19,7 @@ import polars as pl
 from pipeline import __version__
 from pipeline.cluster import WarehouseParts, dask_client
 from pipeline.config import Config
-from pipeline.estimators import ESTIMATORS
-from pipeline.estimators.base import EstimationError
+from pipeline.estimators import make_estimator
 from pipeline.ingest import IngestResult, ingest
 from pipeline.sites import load_sites
 from pipeline.stages import STAGES
@@ -82,24 +81,15 @@ def run_estimate(
     client=None,
     progress=None,
 ) -> EstimateOutcome:
-    if algorithm not in ESTIMATORS:
-        raise EstimationError(f"algorithm {algorithm!r} is not available; choose from {', '.join(ESTIMATORS)}")
+    estimator = make_estimator(algorithm, config, terms=terms, variant=variant, progress=progress)
     run_stages(warehouse, config)
-    estimator = ESTIMATORS[algorithm](
-        terms=terms, variant=variant, config=config.parametric, gauge=config.gauge, progress=progress
-    )
     if client is not None:
         estimator.fit(WarehouseParts(warehouse, config, client))
     else:
         with dask_client(config, scheduler) as own_client:
             estimator.fit(WarehouseParts(warehouse, config, own_client))
     source = WarehouseParts(warehouse, config)
-    used = pl.DataFrame(
-        {
-            "encounter_id": [r.encounter_id for r, w in zip(estimator.encounter_results_, estimator.encounter_weights_) if w > 0]
-        },
-        schema={"encounter_id": pl.Utf8},
-    )
+    used = pl.DataFrame({"encounter_id": estimator.used_encounters_}, schema={"encounter_id": pl.Utf8})
     con = warehouse.connect()
     try:
         con.register("used_encounters", used.to_arrow())
@@ -131,8 +121,8 @@ def run_estimate(
     bias_field = estimator.bias_field_table(cell_counts, source.frame, source.cell_size_m)
     version_row = {
         "algorithm": estimator.name,
-        "variant": variant,
-        "terms": ",".join(estimator.terms),
+        "variant": variant if estimator.name == "parametric" else None,
+        "terms": ",".join(estimator.terms) if estimator.name == "parametric" else None,
         "time_from": _ts(span[0]),
         "time_to": _ts(span[1]),
         "n_plots": int(span[2]),
@@ -144,14 +134,16 @@ def run_estimate(
         "input_fingerprint": warehouse.input_fingerprint(),
         "code_version": __version__,
         "residual_sd": estimator.residual_sd_,
+        "smoothing_lambda": getattr(estimator, "lambda_", None),
+        "lambda_method": getattr(estimator, "lambda_method_", None),
     }
     t0 = time.perf_counter()
     version = warehouse.publish(radar_bias.to_arrow(), _field_or_empty(bias_field).to_arrow(), version_row)
     timings = {"publish_s": time.perf_counter() - t0, **estimator.timings_}
     warehouse.record_run(
         "estimate", config.to_json(),
-        {"version": version, "algorithm": algorithm, "variant": variant, "terms": list(estimator.terms),
-         "rounds": estimator.rounds_, "warnings": estimator.warnings_, "timings": timings},
+        {"version": version, "algorithm": algorithm, "variant": version_row["variant"], "terms": version_row["terms"],
+         "warnings": estimator.warnings_, "timings": timings},
     )
     return EstimateOutcome(
         version,

@@ -156,6 +156,53 @@ ENCOUNTER_PLOTS = _t(
     ("cell", pa.string(), "grid cell"),
 )
 
+EPOCHS = _t(
+    "epochs",
+    "one row per encounter, epoch and covering radar; partitioned by part",
+    "Common instants of an encounter covered by two or more radars, from sql/epochs.sql.",
+    ("encounter_id", pa.string(), "encounter"),
+    ("part", pa.int64(), "partition, as in encounter_plots"),
+    ("epoch_s", pa.float64(), "the instant, seconds since the Unix epoch"),
+    ("radar", pa.string(), "a radar whose track covers it"),
+)
+
+TUPLES = _t(
+    "tuples",
+    "one row per encounter, epoch and radar; partitioned by cell_group",
+    "Artificial simultaneous measurements: each radar's smoothed track at an epoch (nonparametric stage 1).",
+    ("encounter_id", pa.string(), "encounter"),
+    ("epoch_s", pa.float64(), "the instant"),
+    ("radar", pa.string(), "radar"),
+    ("east_m", pa.float64(), "smoothed position, network frame"),
+    ("north_m", pa.float64(), "smoothed position, network frame"),
+    ("w_ee", pa.float64(), "information (inverse covariance) of the position, east-east, 1/m^2"),
+    ("w_en", pa.float64(), "east-north"),
+    ("w_nn", pa.float64(), "north-north"),
+    ("height_m", pa.float64(), "height of the aircraft then"),
+    ("cell", pa.string(), "grid cell of the tuple's mean position"),
+    ("cell_col", pa.int64(), "its column"),
+    ("cell_row", pa.int64(), "its row"),
+    ("cell_group", pa.int64(), "partition of cells: one Dask task each"),
+)
+
+CELL_SETS = _t(
+    "cell_sets",
+    "one row per grid cell",
+    "Uncertainty sets: per cell the quadratic q(s) = s'As - 2b's + c in the stacked shifts of its radars.",
+    ("cell", pa.string(), "grid cell"),
+    ("cell_col", pa.int64(), "column"),
+    ("cell_row", pa.int64(), "row"),
+    ("radars", pa.list_(pa.string()), "radars in the cell, in the order of the unknowns (east, north each)"),
+    ("a", pa.list_(pa.float64()), "A, row-major, (2m)^2 values"),
+    ("b", pa.list_(pa.float64()), "b, 2m values"),
+    ("c", pa.float64(), "c"),
+    ("n_tuples", pa.int64(), "tuples in the cell"),
+    ("n_by_radar", pa.list_(pa.int64()), "tuples each radar takes part in"),
+    ("dof", pa.float64(), "expected value of q at the true shifts: sum over tuples of 2 (radars - 1)"),
+    ("set_dim", pa.int64(), "dimension of the uncertainty set (2 = only the common shift is free)"),
+    ("mean_height_m", pa.float64(), "mean aircraft height of the tuples"),
+)
+
 SEGMENTS = _t(
     "segments",
     "one row per straight segment of a track",
@@ -229,12 +276,14 @@ VERSIONS = _t(
     ("input_fingerprint", pa.string(), "hash of the ingested files' content hashes"),
     ("code_version", pa.string(), "radar-bias version"),
     ("residual_sd", pa.float64(), "normalised residual standard deviation of the fit (1 = as the site sigmas)"),
+    ("smoothing_lambda", pa.float64(), "field estimators: the smoothing weight used"),
+    ("lambda_method", pa.string(), "field estimators: how it was chosen (discrepancy principle or fallback)"),
 )
 
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
-        PLOTS, REJECTS, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, SEGMENTS,
+        PLOTS, REJECTS, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         RADAR_BIAS, BIAS_FIELD, VERSIONS,
     )
 }

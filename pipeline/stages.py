@@ -42,6 +42,15 @@ STAGES: tuple[Stage, ...] = (
     ),
     Stage("encounter_plots", lambda c: {"partitions": c.encounters.partitions}, partition_by="part"),
     Stage(
+        "epochs",
+        lambda c: {
+            "epoch_spacing_s": c.nonparametric.epoch_spacing_s,
+            "epoch_margin_s": c.nonparametric.epoch_margin_s,
+            "partitions": c.encounters.partitions,
+        },
+        partition_by="part",
+    ),
+    Stage(
         "segments",
         lambda c: {
             "heading_window_plots": c.segments.heading_window_plots,

@@ -260,6 +260,22 @@ class Warehouse:
     def has_stage(self, name: str) -> bool:
         return self.stage_dir(name).exists()
 
+    def write_stage_table(self, name: str, table: pa.Table, partition_by: str | None = None) -> None:
+        """Write a whole stage table (one file, or one per value of ``partition_by``) and swap it in."""
+        built = self.tmp_dir() / name
+        built.mkdir(parents=True)
+        table = schemas.check(table, schemas.TABLES[name])
+        if partition_by is None:
+            write_parquet(table, built / "part-0.parquet")
+        else:
+            frame = pl.from_arrow(table)
+            for (value,), part in frame.partition_by(partition_by, as_dict=True, maintain_order=True).items():
+                (built / f"{partition_by}={value}").mkdir()
+                write_parquet(part.to_arrow().cast(table.schema), built / f"{partition_by}={value}" / "part-0.parquet")
+        with self.lock(f"stage {name}"):
+            self.replace_stage(name, built)
+        shutil.rmtree(built.parent, ignore_errors=True)
+
     def stage_view(self, name: str) -> str:
         files = list(self.stage_dir(name).rglob("*.parquet")) if self.stage_dir(name).exists() else []
         if not files:
@@ -414,7 +430,7 @@ class Warehouse:
         return out
 
 
-STAGE_TABLES = ("tracks", "grid", "encounters", "encounter_plots", "segments")
+STAGE_TABLES = ("tracks", "grid", "encounters", "encounter_plots", "epochs", "segments", "tuples", "cell_sets")
 
 
 def _empty_select(spec: schemas.Table) -> str:
@@ -429,6 +445,8 @@ def _sql_str(text: str) -> str:
 def _duck_type(kind: pa.DataType) -> str:
     if pa.types.is_timestamp(kind):
         return "TIMESTAMPTZ"
+    if pa.types.is_list(kind):
+        return _duck_type(kind.value_type) + "[]"
     return {
         pa.int64(): "BIGINT",
         pa.float64(): "DOUBLE",

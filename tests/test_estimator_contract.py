@@ -1,59 +1,85 @@
 """The contract every estimator keeps (style.md): it recovers a known bias from simulated
-data, is deterministic for a seed, and fails clearly on too little data.
+data, is deterministic for a seed (and whatever the number of workers), and fails
+clearly on too little data.
 
-Tolerances. The tiny network has ~15k plots over 3 radars; the Cramer-Rao bound for
-250k plots is about 0.3 m and 0.0003 deg (issue 3), so here it is about 4x larger
-(sqrt(250k / 15k)): ~1.3 m and ~0.0013 deg. Each estimate must lie within 4 of its
-own reported standard deviations of the truth, and the reported standard deviation
-must not exceed twice that bound, so that an inflated sd cannot pass the first test.
+What every estimator publishes is a bias field; radar data sees only the shifts of the
+radars relative to each other, so the field is compared with the truth after removing
+the mean shift of each cell (pipeline/evaluation.py). Tolerances: the tiny network
+(~15k plots, 40 minutes, true relative shifts of ~340 m RMS) must be recovered within
+15% RMS, and the errors must be consistent with the reported standard deviations
+(RMS of error / sd below 3), so that neither a loose fit nor an inflated sd passes.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import polars as pl
 import pytest
 
 from pipeline.cluster import WarehouseParts
-from pipeline.estimators import ESTIMATORS
+from pipeline.estimators import ESTIMATORS, make_estimator
 from pipeline.estimators.base import EstimationError
+from pipeline.evaluation import relative_shift_error
 from pipeline.ingest import ingest
 from pipeline.run import run_stages
+from pipeline.simulate import SCENARIOS, true_shifts
 from pipeline.sites import load_sites
 from pipeline.warehouse import Warehouse
 
-from conftest import truth_of
 
-SD_CAP = {"range_bias_m": 2.6, "azimuth_bias_deg": 0.0026}
-
-
-def _fit(name, network, client=None):
+def fit(name, network, client=None):
     cfg = network["config"]
-    est = ESTIMATORS[name](terms=("range", "azimuth"), config=cfg.parametric, gauge=cfg.gauge)
-    return est.fit(WarehouseParts(network["warehouse"], cfg, client))
+    source = WarehouseParts(network["warehouse"], cfg, client)
+    est = make_estimator(name, cfg).fit(source)
+    cells = source.query(
+        "SELECT ep.encounter_id, ep.radar, ep.cell, any_value(g.cell_col) AS cell_col, any_value(g.cell_row) AS cell_row,"
+        " count(*) AS n_plots, avg(ep.height_m) AS mean_height_m FROM encounter_plots ep JOIN grid g USING (plot_id)"
+        " GROUP BY ep.encounter_id, ep.radar, ep.cell ORDER BY ALL"
+    )
+    field = est.bias_field_table(cells, source.frame, source.cell_size_m)
+    return est, field.filter(pl.col("n_samples") >= network["config"].nonparametric.min_tuples), source
+
+
+def field_truth(network, field, source):
+    """True shifts of the field's rows at the cells' centres and mean heights."""
+    heights = source.query("SELECT cell, avg(height_m) AS h FROM encounter_plots GROUP BY cell")
+    f = field.join(heights, on="cell", how="left")
+    groups = f["cell"].str.extract_groups(r"_E(-?\d+)_N(-?\d+)")
+    size = source.cell_size_m
+    east = (groups.struct.field("1").cast(pl.Int64).to_numpy() + 0.5) * size
+    north = (groups.struct.field("2").cast(pl.Int64).to_numpy() + 0.5) * size
+    radars = {r.site.id: r for r in SCENARIOS["tiny"].radars}
+    return true_shifts(radars, source.frame, f["radar"].to_list(), east, north, f["h"].to_numpy())
 
 
 @pytest.mark.parametrize("name", list(ESTIMATORS))
 def test_recovers_known_bias(name, tiny_network, dask_client):
-    est = _fit(name, tiny_network, dask_client)
-    table = est.radar_bias_table(_no_counts())
-    assert sorted(table["radar"]) == ["BERZ", "KOLT", "SYSE"]
-    for row in table.iter_rows(named=True):
-        truth = truth_of(tiny_network, row["radar"])
-        for col, sd_col in (("range_bias_m", "range_bias_sd_m"), ("azimuth_bias_deg", "azimuth_bias_sd_deg")):
-            assert 0 < row[sd_col] < SD_CAP[col], (row["radar"], col, row[sd_col])
-            assert abs(row[col] - truth[col]) < 4 * row[sd_col], (row["radar"], col, row[col], truth[col])
-    # the residuals are as noisy as the site sigmas say: normalised residual sd near 1
-    assert 0.9 < est.residual_sd_ < 1.15
+    est, field, source = fit(name, tiny_network, dask_client)
+    assert sorted(field["radar"].unique()) == ["BERZ", "KOLT", "SYSE"]
+    truth = field_truth(tiny_network, field, source)
+    result = relative_shift_error(field, truth[:, 0], truth[:, 1])
+    assert result["n_cells"] > 50
+    assert 250 < result["rms_true_m"] < 450  # the scenario's biases, seen relative to each other
+    assert result["ratio"] < 0.15, result
+    # errors consistent with the reported standard deviations
+    rel = field.with_columns(pl.Series("te", truth[:, 0]), pl.Series("tn", truth[:, 1]))
+    rel = rel.with_columns(pl.len().over("cell").alias("k")).filter(pl.col("k") >= 2)
+    k = rel["k"].to_numpy()
+    centred = {c: (rel[c] - rel.select(pl.col(c).mean().over("cell"))[c]).to_numpy() for c in ("shift_east_m", "shift_north_m", "te", "tn")}
+    z_e = (centred["shift_east_m"] - centred["te"]) / (rel["sd_east_m"].to_numpy() * np.sqrt((k - 1) / k))
+    z_n = (centred["shift_north_m"] - centred["tn"]) / (rel["sd_north_m"].to_numpy() * np.sqrt((k - 1) / k))
+    assert np.sqrt(np.mean(np.concatenate([z_e, z_n]) ** 2)) < 3.0
 
 
 @pytest.mark.parametrize("name", list(ESTIMATORS))
 def test_deterministic_and_independent_of_workers(name, tiny_network, dask_client):
-    serial_a = _fit(name, tiny_network)
-    serial_b = _fit(name, tiny_network)
-    on_dask = _fit(name, tiny_network, dask_client)
-    assert np.array_equal(serial_a.bias_, serial_b.bias_)
-    np.testing.assert_allclose(on_dask.bias_, serial_a.bias_, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(on_dask.sd_, serial_a.sd_, rtol=1e-12, atol=0)
+    _, serial_a, _ = fit(name, tiny_network)
+    _, serial_b, _ = fit(name, tiny_network)
+    _, on_dask, _ = fit(name, tiny_network, dask_client)
+    assert serial_a.equals(serial_b)
+    cols = ["shift_east_m", "shift_north_m", "sd_east_m", "sd_north_m"]
+    assert on_dask.select("radar", "cell").equals(serial_a.select("radar", "cell"))
+    np.testing.assert_allclose(on_dask.select(cols).to_numpy(), serial_a.select(cols).to_numpy(), rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("name", list(ESTIMATORS))
@@ -63,12 +89,5 @@ def test_too_little_data_fails_clearly(name, tiny_network, tmp_path):
     sites = load_sites(tiny_network["files"]["sites"])
     ingest([tiny_network["files"]["logs"] / "KOLT.csv.gz"], sites, warehouse, cfg)
     run_stages(warehouse, cfg)
-    est = ESTIMATORS[name](terms=("range", "azimuth"), config=cfg.parametric, gauge=cfg.gauge)
     with pytest.raises(EstimationError, match="at least two radars"):
-        est.fit(WarehouseParts(warehouse, cfg))
-
-
-def _no_counts():
-    import polars as pl
-
-    return pl.DataFrame({"radar": [], "n_tracks": [], "n_plots": []}, schema={"radar": pl.Utf8, "n_tracks": pl.Int64, "n_plots": pl.Int64})
+        make_estimator(name, cfg).fit(WarehouseParts(warehouse, cfg))

@@ -169,3 +169,15 @@ def test_several_starts_keep_the_best(tiny_network):
     assert three.start_ == 0  # the linearised seed has the lowest robust cost on clean data
     assert three.evaluations_ == one.evaluations_ + 2
     np.testing.assert_array_equal(one.bias_, three.bias_)
+
+
+def test_recovers_the_constants_within_their_sd(tiny_network, dask_client):
+    """~15k plots: the Cramer-Rao bound for 250k plots is ~0.3 m and 0.0003 deg (issue 3), so here
+    ~4x that (sqrt(250k / 15k)): each sd must stay below twice that, each error within 4 sd."""
+    est = _fit(tiny_network, client=dask_client)
+    for radar in est.geometry_.radars:
+        truth = truth_of(tiny_network, radar)
+        for term, key, cap in (("range", "range_bias_m", 2.6), ("azimuth", "azimuth_bias_deg", 0.0026)):
+            value, sd = _value(est, radar, term)
+            assert 0 < sd < cap and abs(value - truth[key]) < 4 * sd, (radar, term, value, truth[key], sd)
+    assert 0.9 < est.residual_sd_ < 1.15

@@ -46,6 +46,7 @@ class EncounterData:
     range_m: np.ndarray
     azimuth_deg: np.ndarray
     points: PlotPoints  # radar index, measured position, height surface
+    height_m: np.ndarray | None = None  # reported height of each plot
 
     @property
     def n_plots(self) -> int:

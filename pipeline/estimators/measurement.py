@@ -28,6 +28,7 @@ class NetworkGeometry:
     rotation: np.ndarray
     sigma_range_m: np.ndarray
     sigma_azimuth_deg: np.ndarray
+    rotation_s: np.ndarray
 
     @classmethod
     def from_sites(cls, sites: list[Site], frame: Frame) -> "NetworkGeometry":
@@ -39,6 +40,7 @@ class NetworkGeometry:
             rotations,
             np.array([s.sigma_range_m for s in sites]),
             np.array([s.sigma_azimuth_deg for s in sites]),
+            np.array([s.rotation_s for s in sites]),
         )
 
     def index(self, radar_ids) -> np.ndarray:

@@ -54,6 +54,7 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
     ids = df["encounter_id"].to_numpy()
     starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [ids.size]])
     t, r, a = df["time_s"].to_numpy(), df["range_m"].to_numpy(), df["azimuth_deg"].to_numpy()
+    h = df["height_m"].to_numpy()
     out = []
     for lo, hi in zip(starts[:-1], starts[1:]):
         sl = slice(lo, hi)
@@ -61,6 +62,7 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
             EncounterData(
                 str(ids[lo]), t[sl], r[sl], a[sl],
                 type(pts)(pts.radar[sl], pts.measured_xy[sl], pts.measured_up[sl], pts.slopes[sl]),
+                h[sl],
             )
         )
     return out
@@ -242,6 +244,7 @@ class ParametricEstimator:
             for r, w in zip(results, fusion.weights)
         ]
         self.encounter_weights_ = fusion.weights
+        self.used_encounters_ = [r.encounter_id for r, w in zip(results, fusion.weights) if w > 0]
         self.gauge_ = self._gauge_text(terms)
 
     def _gauge_text(self, terms) -> str:

@@ -1,0 +1,156 @@
+"""Nonparametric stage 2: one field out of the uncertainty sets, by one sparse solve.
+
+Unknowns: the shift (east, north) of every radar in every cell where it has tuples.
+Minimise ``sum_k q_k(s_k) + lambda * sum_{k~l} sum_i |s_ki - s_li|^2 + gauge`` where
+``k~l`` are cells sharing an edge and the gauge is a stiff penalty on what radar data
+cannot see: the shift averaged over the radars of a cell (default), or the reference
+radar's shift. The normal equations are one sparse symmetric positive definite system
+(scipy.sparse, factorised once per lambda by SuperLU).
+
+``lambda`` is chosen by the discrepancy principle: the data misfit ``sum_k q_k`` at the
+solution equals its expected value at the true shifts (the tuples' degrees of freedom),
+found by bisection on log(lambda); if the misfit cannot reach it, the configured
+fallback is used and the choice is recorded as such.
+Standard deviations are the square roots of the diagonal of the inverse (the posterior
+covariance when the weights are right), estimated with random +-1 probes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+
+@dataclass(frozen=True)
+class CellSet:
+    cell: str
+    col: int
+    row: int
+    radars: tuple[int, ...]  # global radar indices
+    A: np.ndarray
+    b: np.ndarray
+    c: float
+    n_by_radar: tuple[int, ...]
+    dof: float
+
+
+@dataclass(frozen=True)
+class FieldSolution:
+    shift: np.ndarray  # (n_unknown_pairs, 2)
+    sd: np.ndarray  # (n_unknown_pairs, 2)
+    keys: list[tuple[int, int]]  # (cell index, radar) per pair
+    lam: float
+    method: str
+    misfit: float
+    expected_misfit: float
+    solve_s: float
+
+
+def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
+    keys: list[tuple[int, int]] = []
+    index: dict[tuple[int, int], int] = {}
+    for k, cs in enumerate(sets):
+        for r in cs.radars:
+            index[(k, r)] = len(keys)
+            keys.append((k, r))
+    n = 2 * len(keys)
+    rows, cols, vals = [], [], []
+    rhs = np.zeros(n)
+    diag_scale = []
+    for k, cs in enumerate(sets):
+        idx = np.array([2 * index[(k, r)] + d for r in cs.radars for d in (0, 1)])
+        ii, jj = np.meshgrid(idx, idx, indexing="ij")
+        rows.append(ii.ravel())
+        cols.append(jj.ravel())
+        vals.append(cs.A.ravel())
+        rhs[idx] += cs.b
+        diag_scale.append(np.diag(cs.A))
+    data = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    scale = float(np.median(np.concatenate(diag_scale))) or 1.0
+    # neighbours: cells sharing an edge, radar by radar
+    where = {(cs.col, cs.row): k for k, cs in enumerate(sets)}
+    r_l, c_l = [], []
+    for k, cs in enumerate(sets):
+        for dc, dr in ((1, 0), (0, 1)):
+            l = where.get((cs.col + dc, cs.row + dr))
+            if l is None:
+                continue
+            for r in cs.radars:
+                if (l, r) in index:
+                    r_l.append(index[(k, r)])
+                    c_l.append(index[(l, r)])
+    ia, ib = np.array(r_l, dtype=np.int64), np.array(c_l, dtype=np.int64)
+    lap_rows, lap_cols, lap_vals = [], [], []
+    for d in (0, 1):
+        a, b = 2 * ia + d, 2 * ib + d
+        lap_rows += [a, b, a, b]
+        lap_cols += [a, b, b, a]
+        lap_vals += [np.ones(a.size), np.ones(a.size), -np.ones(a.size), -np.ones(a.size)]
+    lap = sp.csr_matrix(
+        (np.concatenate(lap_vals) if lap_vals else [], (np.concatenate(lap_rows) if lap_rows else [],
+                                                        np.concatenate(lap_cols) if lap_cols else [])),
+        shape=(n, n),
+    )
+    # gauge: stiff penalty mu |sum_i s_ki|^2 per cell and coordinate (or |s_k,ref|^2)
+    g_rows, g_cols = [], []
+    for k, cs in enumerate(sets):
+        members = [index[(k, r)] for r in cs.radars]
+        if gauge == "reference" and reference in cs.radars:
+            members = [index[(k, reference)]]
+        for d in (0, 1):
+            m = 2 * np.array(members) + d
+            ii, jj = np.meshgrid(m, m, indexing="ij")
+            g_rows.append(ii.ravel())
+            g_cols.append(jj.ravel())
+    g_r, g_c = np.concatenate(g_rows), np.concatenate(g_cols)
+    gauge_m = sp.csr_matrix((np.ones(g_r.size), (g_r, g_c)), shape=(n, n))
+    ridge = sp.identity(n, format="csr") * (1e-9 * scale)
+    return keys, data, lap, gauge_m * (1e4 * scale) + ridge, rhs, scale
+
+
+def solve_field(
+    sets: list[CellSet], *, gauge: str, reference: int | None, method: str, fallback: float, n_probes: int, seed: int = 0
+) -> FieldSolution:
+    import time
+
+    keys, data, lap, fixed, rhs, scale = _assemble(sets, gauge, reference)
+    c_total = sum(cs.c for cs in sets)
+    dof = sum(cs.dof for cs in sets)
+    rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
+
+    def solve(lam: float):
+        lu = splu(sp.csc_matrix(data + lap * lam + fixed))
+        s = lu.solve(rhs)
+        misfit = float(s @ (data @ s) - 2 * rhs @ s + c_total)
+        return lu, s, misfit
+
+    lam, used = fallback, "fixed"
+    expected = dof
+    if method == "discrepancy":
+        lo, hi = np.log10(scale) - 10.0, np.log10(scale) + 4.0
+        _, _, m_lo = solve(10**lo)
+        _, _, m_hi = solve(10**hi)
+        # the noise level is estimated from the unsmoothed fit (the weights may be off by a factor)
+        variance = m_lo / max(dof - rank, 1.0)
+        expected = variance * dof
+        if m_lo <= expected <= m_hi:
+            for _ in range(30):
+                mid = 0.5 * (lo + hi)
+                _, _, m_mid = solve(10**mid)
+                lo, hi = (mid, hi) if m_mid < expected else (lo, mid)
+                if hi - lo < 0.02:
+                    break
+            lam, used = 10 ** (0.5 * (lo + hi)), f"discrepancy principle (noise variance factor {variance:.3f})"
+        else:
+            used = "fallback (discrepancy principle unreachable: misfit %.4g..%.4g, expected %.4g)" % (m_lo, m_hi, expected)
+    t1 = time.perf_counter()
+    lu, s, misfit = solve(lam)
+    solve_s = time.perf_counter() - t1
+    rng = np.random.default_rng(seed)
+    probes = rng.choice([-1.0, 1.0], size=(s.size, n_probes))
+    diag = np.mean(probes * lu.solve(probes), axis=1)
+    sd = np.sqrt(np.maximum(diag, 0.0))
+    return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s)

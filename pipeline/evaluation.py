@@ -1,0 +1,32 @@
+"""Comparing a bias field with a simulation's truth, in the part that radar data can see.
+
+The shifts of the radars in a cell are known only up to a common shift (the gauge), so
+both the estimate and the truth are compared after removing, in every cell, the mean
+shift of the radars published there: the relative shifts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+
+def relative_shift_error(field: pl.DataFrame, truth_east: np.ndarray, truth_north: np.ndarray) -> dict:
+    """RMS of the relative-shift error over the published (cell, radar) rows, and of the true relative shifts.
+
+    ``field``: bias_field rows (cell, shift_east_m, shift_north_m, ...); ``truth_*``: the true shift
+    of each row. Cells with one radar carry no relative information and are left out.
+    """
+    f = field.select("cell", "shift_east_m", "shift_north_m", "n_samples").with_columns(
+        pl.Series("te", truth_east), pl.Series("tn", truth_north)
+    )
+    f = f.with_columns(pl.len().over("cell").alias("_k")).filter(pl.col("_k") >= 2)
+    rel = f.with_columns(
+        [(pl.col(c) - pl.col(c).mean().over("cell")).alias(f"r_{c}") for c in ("shift_east_m", "shift_north_m", "te", "tn")]
+    )
+    err2 = (rel["r_shift_east_m"] - rel["r_te"]) ** 2 + (rel["r_shift_north_m"] - rel["r_tn"]) ** 2
+    true2 = rel["r_te"] ** 2 + rel["r_tn"] ** 2
+    rms_err = float(np.sqrt(err2.mean()))
+    rms_true = float(np.sqrt(true2.mean()))
+    return {"rms_error_m": rms_err, "rms_true_m": rms_true, "ratio": rms_err / rms_true if rms_true else float("nan"),
+            "n_rows": rel.height, "n_cells": rel["cell"].n_unique()}

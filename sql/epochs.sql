@@ -1,0 +1,43 @@
+-- epochs: the common instants of an encounter, and the radars whose tracks cover each one.
+-- Grain: one row per encounter, epoch and radar (encounter_id, epoch_s, radar), only at
+-- epochs that two or more radars cover. The nonparametric estimator evaluates each
+-- radar's smoothed track there, making "artificial" simultaneous measurements.
+-- Inputs: encounters.
+-- Parameters:
+--   epoch_spacing_s  time between epochs, from the start of the encounter
+--   epoch_margin_s   an epoch must lie this far inside a track (smoothing is poor at its ends)
+--   partitions       as encounter_plots: part = md5 of the encounter id modulo this
+WITH spans AS (
+    SELECT encounter_id, min(epoch(time_start)) AS start_s, max(epoch(time_end)) AS end_s
+    FROM encounters
+    GROUP BY encounter_id
+),
+
+instants AS (
+    SELECT s.encounter_id, s.start_s + r.k * getvariable('epoch_spacing_s') AS epoch_s
+    FROM spans AS s,
+        unnest(range(0, CAST(floor((s.end_s - s.start_s) / getvariable('epoch_spacing_s')) AS BIGINT) + 1)) AS r(k)
+),
+
+covered AS (
+    SELECT DISTINCT i.encounter_id, i.epoch_s, e.radar
+    FROM instants AS i
+    JOIN encounters AS e
+        ON e.encounter_id = i.encounter_id
+        AND i.epoch_s BETWEEN epoch(e.time_start) + getvariable('epoch_margin_s')
+                          AND epoch(e.time_end) - getvariable('epoch_margin_s')
+),
+
+counted AS (
+    SELECT *, count(*) OVER (PARTITION BY encounter_id, epoch_s) AS n_radars
+    FROM covered
+)
+
+SELECT
+    encounter_id,
+    (md5_number(encounter_id) % getvariable('partitions'))::BIGINT AS part,
+    epoch_s,
+    radar
+FROM counted
+WHERE n_radars >= 2
+ORDER BY part, encounter_id, epoch_s, radar
