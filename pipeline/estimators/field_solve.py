@@ -12,7 +12,8 @@ solution equals its expected value at the true shifts (the tuples' degrees of fr
 found by bisection on log(lambda); if the misfit cannot reach it, the configured
 fallback is used and the choice is recorded as such.
 Standard deviations are the square roots of the diagonal of the inverse (the posterior
-covariance when the weights are right), estimated with random +-1 probes.
+covariance when the weights are right): exact up to 8000 unknowns, above that a
+stochastic estimate with random +-1 probes.
 """
 
 from __future__ import annotations
@@ -111,6 +112,26 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
     return keys, data, lap, gauge_m * (1e4 * scale) + ridge, rhs, scale
 
 
+EXACT_DIAGONAL_MAX = 8000  # unknowns up to which the diagonal of the inverse is computed exactly
+
+
+def _inverse_diagonal(lu, n: int, n_probes: int, seed: int) -> np.ndarray:
+    """diag(M^-1): exactly, by solves against blocks of unit vectors, up to EXACT_DIAGONAL_MAX
+    unknowns; above, the stochastic estimate mean(v * M^-1 v) over +-1 probes (relative error
+    about sqrt(2 / n_probes) where the inverse is nearly diagonal, worse where smoothing
+    correlates the cells)."""
+    if n <= EXACT_DIAGONAL_MAX:
+        diag = np.empty(n)
+        for start in range(0, n, 512):
+            stop = min(n, start + 512)
+            block = np.zeros((n, stop - start))
+            block[np.arange(start, stop), np.arange(stop - start)] = 1.0
+            diag[start:stop] = lu.solve(block)[np.arange(start, stop), np.arange(stop - start)]
+        return diag
+    probes = np.random.default_rng(seed).choice([-1.0, 1.0], size=(n, n_probes))
+    return np.mean(probes * lu.solve(probes), axis=1)
+
+
 def solve_field(
     sets: list[CellSet], *, gauge: str, reference: int | None, method: str, fallback: float, n_probes: int, seed: int = 0
 ) -> FieldSolution:
@@ -122,7 +143,11 @@ def solve_field(
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
 
     def solve(lam: float):
-        lu = splu(sp.csc_matrix(data + lap * lam + fixed))
+        # minimum-degree ordering on A + A' and no pivoting: the system is symmetric positive definite
+        lu = splu(
+            sp.csc_matrix(data + lap * lam + fixed), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
         s = lu.solve(rhs)
         misfit = float(s @ (data @ s) - 2 * rhs @ s + c_total)
         return lu, s, misfit
@@ -130,27 +155,36 @@ def solve_field(
     lam, used = fallback, "fixed"
     expected = dof
     if method == "discrepancy":
-        lo, hi = np.log10(scale) - 10.0, np.log10(scale) + 4.0
+        lo, hi = np.log10(scale) - 8.0, np.log10(scale) + 3.0
         _, _, m_lo = solve(10**lo)
         _, _, m_hi = solve(10**hi)
         # the noise level is estimated from the unsmoothed fit (the weights may be off by a factor)
         variance = m_lo / max(dof - rank, 1.0)
         expected = variance * dof
         if m_lo <= expected <= m_hi:
-            for _ in range(30):
-                mid = 0.5 * (lo + hi)
+            # Illinois (regula falsi) on log10(lambda): the misfit rises smoothly with lambda
+            f_lo, f_hi, side, mid = m_lo - expected, m_hi - expected, 0, lo
+            for _ in range(40):
+                mid = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
                 _, _, m_mid = solve(10**mid)
-                lo, hi = (mid, hi) if m_mid < expected else (lo, mid)
-                if hi - lo < 0.02:
+                f_mid = m_mid - expected
+                if abs(f_mid) < 1e-3 * expected or hi - lo < 0.02:
                     break
-            lam, used = 10 ** (0.5 * (lo + hi)), f"discrepancy principle (noise variance factor {variance:.3f})"
+                if f_mid < 0:
+                    lo, f_lo = mid, f_mid
+                    f_hi = f_hi / 2 if side == -1 else f_hi
+                    side = -1
+                else:
+                    hi, f_hi = mid, f_mid
+                    f_lo = f_lo / 2 if side == 1 else f_lo
+                    side = 1
+            lam, used = 10**mid, f"discrepancy principle (noise variance factor {variance:.3f})"
+        elif expected > m_hi:  # even the smoothest field fits within the noise: take the upper limit
+            lam, used = 10**hi, f"discrepancy principle at its upper limit (noise variance factor {variance:.3f})"
         else:
             used = "fallback (discrepancy principle unreachable: misfit %.4g..%.4g, expected %.4g)" % (m_lo, m_hi, expected)
     t1 = time.perf_counter()
     lu, s, misfit = solve(lam)
     solve_s = time.perf_counter() - t1
-    rng = np.random.default_rng(seed)
-    probes = rng.choice([-1.0, 1.0], size=(s.size, n_probes))
-    diag = np.mean(probes * lu.solve(probes), axis=1)
-    sd = np.sqrt(np.maximum(diag, 0.0))
+    sd = np.sqrt(np.maximum(_inverse_diagonal(lu, s.size, n_probes, seed), 0.0))
     return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s)

@@ -1,0 +1,107 @@
+"""Nonparametric maths against brute force: polyline covariance, eliminated tuples, the field solve."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.estimators.cell_sets import accumulate_cell, set_dimension, smooth_and_evaluate
+from pipeline.estimators.field_solve import CellSet, solve_field
+
+
+def test_polyline_recovers_a_line_and_its_covariance_matches_dense():
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.uniform(0, 300, 60))
+    truth = np.stack([100 + 200 * t, -50 + 150 * t], axis=1)
+    sd = 30.0
+    info = np.broadcast_to(np.eye(2) / sd**2, (t.size, 2, 2)).copy()
+    xy = truth + rng.normal(0, sd, truth.shape)
+    epochs = np.array([20.0, 150.0, 280.0])
+    z, W = smooth_and_evaluate(t, xy, info, epochs, knot_s=30.0, sigma_acc=3.0)
+    # dense reference: the same hat basis and penalty, normal matrix inverted in full
+    k = int(np.ceil((t.max() - t.min()) / 30.0))
+    h = (t.max() - t.min()) / k
+    def basis(tt):
+        u = (tt - t.min()) / h
+        i = np.clip(np.floor(u), 0, k - 1).astype(int)
+        f = np.clip(u - i, 0, 1)
+        B = np.zeros((tt.size, k + 1))
+        B[np.arange(tt.size), i] = 1 - f
+        B[np.arange(tt.size), i + 1] += f
+        return B
+    B = basis(t)
+    D = np.zeros((k - 1, k + 1))
+    for j in range(k - 1):
+        D[j, j : j + 3] = [1, -2, 1]
+    N = B.T @ B / sd**2 + D.T @ D / (h * h * 3.0) ** 2
+    N_inv = np.linalg.inv(N)
+    Be = basis(epochs)
+    cov_dense = Be @ N_inv @ Be.T  # per coordinate (east and north are independent here)
+    np.testing.assert_allclose(np.linalg.inv(W)[:, 0, 0], np.diag(cov_dense), rtol=1e-6)
+    np.testing.assert_allclose(np.linalg.inv(W)[:, 1, 1], np.diag(cov_dense), rtol=1e-6)
+    coef = N_inv @ (B.T @ xy / sd**2)
+    np.testing.assert_allclose(z, Be @ coef, atol=1e-6)
+    # and it is near the truth: within 4 of its own sd
+    true_e = np.stack([100 + 200 * epochs, -50 + 150 * epochs], axis=1)
+    assert np.all(np.abs(z - true_e) < 4 * np.sqrt(np.diag(cov_dense))[:, None])
+
+
+def test_tuple_elimination_matches_brute_force_minimisation():
+    rng = np.random.default_rng(1)
+    m = 3
+    z = rng.normal(0, 100, (6, 2))
+    L = rng.normal(0, 1, (6, 2, 2))
+    W = np.einsum("nij,nkj->nik", L, L) + 0.1 * np.eye(2)
+    radar = np.array([0, 1, 2, 0, 2, 1])
+    tuple_id = np.array([0, 0, 0, 1, 1, 1])
+    A, b, c, dof = accumulate_cell(z, W, radar, tuple_id, m)
+    assert dof == 8.0
+    s = rng.normal(0, 10, 2 * m)
+    q = s @ A @ s - 2 * b @ s + c
+    brute = 0.0
+    for t in (0, 1):
+        rows = np.nonzero(tuple_id == t)[0]
+        # min over x of sum (z - x - s)' W (z - x - s): x = (sum W)^-1 sum W (z - s)
+        u = [z[r] - s[2 * radar[r] : 2 * radar[r] + 2] for r in rows]
+        x = np.linalg.solve(W[rows].sum(0), sum(W[r] @ ui for r, ui in zip(rows, u)))
+        brute += sum((ui - x) @ W[r] @ (ui - x) for r, ui in zip(rows, u))
+    assert np.isclose(q, brute, rtol=1e-10)
+    # a common shift of all radars changes nothing: the uncertainty set has dimension 2
+    common = np.tile([5.0, -3.0], m)
+    assert np.isclose((s + common) @ A @ (s + common) - 2 * b @ (s + common), s @ A @ s - 2 * b @ s)
+    assert set_dimension(A) == 2
+
+
+def _grid_sets(true_shift, n=6, tuples=30, seed=2):
+    """Cells whose tuples are exact measurements (truth + shift + noise) of 3 radars."""
+    rng = np.random.default_rng(seed)
+    sets = []
+    for col in range(n):
+        for row in range(n):
+            radar = np.tile(np.arange(3), tuples)
+            tid = np.repeat(np.arange(tuples), 3)
+            x = rng.uniform(0, 1000, (tuples, 2))
+            W = np.broadcast_to(np.eye(2) / 20.0**2, (radar.size, 2, 2)).copy()
+            z = x[tid] + true_shift(col, row)[radar] + rng.normal(0, 20.0, (radar.size, 2))
+            A, b, c, dof = accumulate_cell(z, W, radar, tid, 3)
+            sets.append(CellSet(f"{col}_{row}", col, row, (0, 1, 2), A, b, c, (tuples,) * 3, dof))
+    return sets
+
+
+def test_field_solve_recovers_relative_shifts_and_keeps_the_gauge():
+    base = np.array([[100.0, -40.0], [-30.0, 80.0], [10.0, 10.0]])
+    sets = _grid_sets(lambda col, row: base + np.array([[2.0 * col, 0.0], [0.0, -1.0 * row], [0.0, 0.0]]))
+    sol = solve_field(sets, gauge="mean", reference=None, method="discrepancy", fallback=1e-3, n_probes=64)
+    assert sol.method.startswith("discrepancy principle")
+    shift = sol.shift.reshape(len(sets), 3, 2)
+    np.testing.assert_allclose(shift.sum(axis=1), 0.0, atol=1e-3)  # the mean gauge in every cell
+    for k, cs in enumerate(sets):
+        true = base + np.array([[2.0 * cs.col, 0.0], [0.0, -1.0 * cs.row], [0.0, 0.0]])
+        rel_true = true - true.mean(axis=0)
+        # noise per cell: 20 m over 30 tuples -> ~4 m; smoothing bias of a 2 m/cell gradient is small
+        assert np.max(np.abs(shift[k] - rel_true)) < 15.0
+    sd = sol.sd.reshape(len(sets), 3, 2)
+    assert np.all((sd > 0.5) & (sd < 10.0))
+    ref = solve_field(sets, gauge="reference", reference=2, method="fixed", fallback=sol.lam, n_probes=8)
+    np.testing.assert_allclose(ref.shift.reshape(len(sets), 3, 2)[:, 2], 0.0, atol=1e-3)
+    np.testing.assert_allclose(ref.shift.reshape(len(sets), 3, 2)[:, 0] - ref.shift.reshape(len(sets), 3, 2)[:, 1],
+                               shift[:, 0] - shift[:, 1], atol=0.05)
