@@ -99,6 +99,29 @@ class TreeMeter:
         return False
 
 
+def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12, seed: int = 0):
+    """The stage-2 system of a 600 km x 600 km grid at 10 km cells with 8 radars (57,600 unknowns)."""
+    import numpy as np
+
+    from pipeline.estimators.cell_sets import accumulate_cell
+    from pipeline.estimators.field_solve import CellSet, solve_field
+
+    rng = np.random.default_rng(seed)
+    radar = np.tile(np.arange(n_radars), tuples)
+    tid = np.repeat(np.arange(tuples), n_radars)
+    sets = []
+    for col in range(n_cells_side):
+        for row in range(n_cells_side):
+            z = rng.normal(0, 50, (radar.size, 2))
+            L = rng.normal(0, 1, (radar.size, 2, 2))
+            W = np.einsum("nij,nkj->nik", L, L) / 900 + np.eye(2) / 2500
+            A, b, c, dof = accumulate_cell(z, W, radar, tid, n_radars)
+            sets.append(CellSet(f"{col}_{row}", col, row, tuple(range(n_radars)), A, b, c, (tuples,) * n_radars, dof))
+    t0 = time.perf_counter()
+    sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48)
+    return 2 * n_radars * len(sets), sol, time.perf_counter() - t0
+
+
 def run_benchmark(config: Config, scenario_name: str, scale: float, hours, variant: str, workdir, out) -> list[Measure]:
     base = scenario_by_name(scenario_name, hours)
     scenario = dataclasses.replace(base, n_flights=max(2, int(round(base.n_flights * scale))))
@@ -159,6 +182,22 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
         rows.append(Measure("  fusion", est.timings_["fusion_s"], float("nan"), n_enc, float("nan")))
         rows.append(Measure("  publish", outcome.timings["publish_s"], float("nan"), n_enc, float("nan")))
         record(f"estimate parametric {variant}", m, n_enc, f"version {outcome.version}")
+
+        with TreeMeter() as m:
+            outcome = run_estimate(warehouse, config, "nonparametric", client=client)
+        est = outcome.estimator
+        rows.append(Measure("  stage 1: tuples (polylines, on Dask)", est.timings_["tuples_s"], float("nan"), n_enc, float("nan"),
+                            f"{est.n_tuples_:,} tuples"))
+        rows.append(Measure("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], float("nan"), n_enc, float("nan"),
+                            f"{len(est.cell_rows_):,} cells"))
+        rows.append(Measure("  stage 2: lambda search + solve", est.timings_["solve_s"], float("nan"), n_enc, float("nan"),
+                            f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s"))
+        record("estimate nonparametric", m, n_enc, f"version {outcome.version}")
+
+    with TreeMeter() as m:
+        unknowns, sol, solve_s = synthetic_solve()
+    record("stage 2 alone: 600x600 km, 10 km cells, 8 radars", m, 0,
+           f"{unknowns:,} unknowns: factorise + solve {sol.solve_s:.2f} s, with sd {solve_s:.2f} s (fixed lambda)")
 
     table = Table(
         "stage", "wall s", "CPU s", "plots", "plots/s", "peak RSS MiB", "note",

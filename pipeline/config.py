@@ -87,6 +87,7 @@ class ParametricConfig:
 
 @dataclass(frozen=True)
 class NonparametricConfig:
+    smoothing: str
     polyline_knot_s: float
     sigma_acceleration_mps2: float
     epoch_spacing_s: float
@@ -211,6 +212,8 @@ def _check(config: Config) -> None:
         raise ConfigError('gauge.kind = "reference" needs gauge.reference_radar')
     if config.encounters.partitions < 1 or config.dask.n_workers < 1:
         raise ConfigError("encounters.partitions and dask.n_workers must be at least 1")
+    if config.nonparametric.smoothing not in ("cubic", "polyline"):
+        raise ConfigError('nonparametric.smoothing must be "cubic" or "polyline"')
     if config.nonparametric.lambda_method not in ("discrepancy", "fixed"):
         raise ConfigError('nonparametric.lambda_method must be "discrepancy" or "fixed"')
     if math.isnan(config.grid.origin_lat_deg) != math.isnan(config.grid.origin_lon_deg):

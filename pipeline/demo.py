@@ -8,7 +8,11 @@ from pathlib import Path
 
 from rich.table import Table
 
+import polars as pl
+
+from pipeline.cluster import WarehouseParts
 from pipeline.config import Config
+from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
 from pipeline.run import run_estimate, run_ingest
 from pipeline.simulate import SCENARIOS, simulate
 from pipeline.simulation_files import write_simulation
@@ -37,27 +41,27 @@ def run_demo(config: Config, keep: str | None, variant: str, console, out) -> li
     scenario = SCENARIOS["demo"]
     config = config.override(warehouse__path=str(work / "warehouse"))
     t0 = time.perf_counter()
-    with console.status(f"1/3 simulating {scenario.description}"):
+    with console.status(f"1/4 simulating {scenario.description}"):
         sim = simulate(scenario, seed=1)
         files = write_simulation(sim, work / "simulation")
-    console.print(f"1/3 simulated {sim.plots.height:,} plots ({time.perf_counter() - t0:.1f} s)")
+    console.print(f"1/4 simulated {sim.plots.height:,} plots ({time.perf_counter() - t0:.1f} s)")
     t1 = time.perf_counter()
     warehouse = Warehouse.open(config.warehouse.path, create=True)
-    with console.status("2/3 ingesting the logs and building tracks and encounters"):
+    with console.status("2/4 ingesting the logs and building tracks and encounters"):
         result, stats = run_ingest([files["logs"]], files["sites"], warehouse, config)
     console.print(
-        f"2/3 ingested {result.n_accepted:,} of {result.n_read:,} plots ({result.n_rejected} rejected); "
+        f"2/4 ingested {result.n_accepted:,} of {result.n_read:,} plots ({result.n_rejected} rejected); "
         f"{stats['tracks']['rows']:,} tracks, {stats['encounters']['rows']:,} encounter tracks "
         f"({time.perf_counter() - t1:.1f} s)"
     )
     t2 = time.perf_counter()
-    with console.status("3/3 estimating (parametric, on a local Dask cluster)") as status:
+    with console.status("3/4 estimating (parametric, on a local Dask cluster)") as status:
 
         def on_round(i, n):
-            status.update(f"3/3 estimating (parametric, {variant}): round {i + 1}")
+            status.update(f"3/4 estimating (parametric, {variant}): round {i + 1}")
 
         outcome = run_estimate(warehouse, config, "parametric", ("range", "azimuth"), variant, progress=on_round)
-    console.print(f"3/3 published version {outcome.version} ({time.perf_counter() - t2:.1f} s)")
+    console.print(f"3/4 published version {outcome.version} ({time.perf_counter() - t2:.1f} s)")
     truth = {"radars": [{**r.__dict__, "radar": r.site.id} for r in scenario.radars]}
     rows = comparison_rows(outcome.radar_bias, truth)
     table = Table(
@@ -70,6 +74,25 @@ def run_demo(config: Config, keep: str | None, variant: str, console, out) -> li
     out.print(table)
     for w in outcome.warnings:
         out.print(f"warning: {w}")
+    t3 = time.perf_counter()
+    with console.status("4/4 estimating the bias field (nonparametric)"):
+        field_outcome = run_estimate(warehouse, config, "nonparametric")
+    console.print(f"4/4 published version {field_outcome.version} ({time.perf_counter() - t3:.1f} s)")
+    radars = {r.site.id: r for r in scenario.radars}
+    source = WarehouseParts(warehouse, config)
+    heights = source.query(CELL_HEIGHTS_SQL)
+    fields = Table(
+        "field", "cells", "RMS error of relative shifts", "RMS of true relative shifts", "error / truth",
+        title="bias field beside the truth (relative shifts: what radar data can see)", title_justify="left",
+    )
+    for label, field in (
+        ("nonparametric", field_outcome.bias_field),
+        ("parametric (piecewise constant)", outcome.bias_field.filter(pl.col("n_samples") >= config.nonparametric.min_tuples)),
+    ):
+        truth = field_truth(field, radars, source.frame, source.cell_size_m, heights)
+        err = relative_shift_error(field, truth[:, 0], truth[:, 1])
+        fields.add_row(label, f"{err['n_cells']:,}", f"{err['rms_error_m']:.1f} m", f"{err['rms_true_m']:.1f} m", f"{100 * err['ratio']:.1f}%")
+    out.print(fields)
     out.print(f"total {time.perf_counter() - t0:.1f} s; files and warehouse in {work}")
     out.print(f'try: radar-bias sql "SELECT * FROM radar_bias_latest" --warehouse {work / "warehouse"}')
     return rows

@@ -30,3 +30,18 @@ def relative_shift_error(field: pl.DataFrame, truth_east: np.ndarray, truth_nort
     rms_true = float(np.sqrt(true2.mean()))
     return {"rms_error_m": rms_err, "rms_true_m": rms_true, "ratio": rms_err / rms_true if rms_true else float("nan"),
             "n_rows": rel.height, "n_cells": rel["cell"].n_unique()}
+
+
+def field_truth(field: pl.DataFrame, radars: dict, frame, cell_size_m: float, cell_heights: pl.DataFrame) -> np.ndarray:
+    """True shifts (n, 2) of bias_field rows at their cells' centres, at the cells' mean aircraft
+    heights (``cell_heights``: cell, h). ``radars``: radar id -> simulate.RadarTruth."""
+    from pipeline.simulate import true_shifts
+
+    f = field.join(cell_heights, on="cell", how="left")
+    groups = f["cell"].str.extract_groups(r"_E(-?\d+)_N(-?\d+)")
+    east = (groups.struct.field("1").cast(pl.Int64).to_numpy() + 0.5) * cell_size_m
+    north = (groups.struct.field("2").cast(pl.Int64).to_numpy() + 0.5) * cell_size_m
+    return true_shifts(radars, frame, f["radar"].to_list(), east, north, f["h"].to_numpy())
+
+
+CELL_HEIGHTS_SQL = "SELECT cell, avg(height_m) AS h FROM encounter_plots GROUP BY cell"

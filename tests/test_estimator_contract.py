@@ -19,10 +19,10 @@ import pytest
 from pipeline.cluster import WarehouseParts
 from pipeline.estimators import ESTIMATORS, make_estimator
 from pipeline.estimators.base import EstimationError
-from pipeline.evaluation import relative_shift_error
+from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
 from pipeline.ingest import ingest
 from pipeline.run import run_stages
-from pipeline.simulate import SCENARIOS, true_shifts
+from pipeline.simulate import SCENARIOS
 from pipeline.sites import load_sites
 from pipeline.warehouse import Warehouse
 
@@ -40,23 +40,16 @@ def fit(name, network, client=None):
     return est, field.filter(pl.col("n_samples") >= network["config"].nonparametric.min_tuples), source
 
 
-def field_truth(network, field, source):
-    """True shifts of the field's rows at the cells' centres and mean heights."""
-    heights = source.query("SELECT cell, avg(height_m) AS h FROM encounter_plots GROUP BY cell")
-    f = field.join(heights, on="cell", how="left")
-    groups = f["cell"].str.extract_groups(r"_E(-?\d+)_N(-?\d+)")
-    size = source.cell_size_m
-    east = (groups.struct.field("1").cast(pl.Int64).to_numpy() + 0.5) * size
-    north = (groups.struct.field("2").cast(pl.Int64).to_numpy() + 0.5) * size
+def truth_for(field, source):
     radars = {r.site.id: r for r in SCENARIOS["tiny"].radars}
-    return true_shifts(radars, source.frame, f["radar"].to_list(), east, north, f["h"].to_numpy())
+    return field_truth(field, radars, source.frame, source.cell_size_m, source.query(CELL_HEIGHTS_SQL))
 
 
 @pytest.mark.parametrize("name", list(ESTIMATORS))
 def test_recovers_known_bias(name, tiny_network, dask_client):
     est, field, source = fit(name, tiny_network, dask_client)
     assert sorted(field["radar"].unique()) == ["BERZ", "KOLT", "SYSE"]
-    truth = field_truth(tiny_network, field, source)
+    truth = truth_for(field, source)
     result = relative_shift_error(field, truth[:, 0], truth[:, 1])
     assert result["n_cells"] > 50
     assert 250 < result["rms_true_m"] < 450  # the scenario's biases, seen relative to each other

@@ -105,3 +105,26 @@ def test_field_solve_recovers_relative_shifts_and_keeps_the_gauge():
     np.testing.assert_allclose(ref.shift.reshape(len(sets), 3, 2)[:, 2], 0.0, atol=1e-3)
     np.testing.assert_allclose(ref.shift.reshape(len(sets), 3, 2)[:, 0] - ref.shift.reshape(len(sets), 3, 2)[:, 1],
                                shift[:, 0] - shift[:, 1], atol=0.05)
+
+
+def test_cubic_smoother_matches_dense_and_follows_a_turn():
+    from pipeline.estimators.cell_sets import smooth_and_evaluate_cubic
+
+    rng = np.random.default_rng(4)
+    t = np.sort(rng.uniform(0, 240, 60))
+    omega, radius = np.radians(2.0), 6000.0  # a 2 deg/s turn at 209 m/s
+    truth = lambda tt: np.stack([radius * np.sin(omega * tt), radius * (1 - np.cos(omega * tt))], axis=1)  # noqa: E731
+    sd = 5.0
+    A = rng.normal(size=(t.size, 2, 2))
+    info = np.einsum("pij,pkj->pik", A, A) / sd**2 + np.eye(2) / sd**2
+    xy = truth(t)
+    epochs = np.array([30.0, 120.0, 210.0])
+    z_cubic, W_cubic = smooth_and_evaluate_cubic(t, xy, info, epochs, 24.0, 3.0)
+    z_poly, _ = smooth_and_evaluate(t, xy, info, epochs, 24.0, 3.0)
+    err_cubic = np.abs(z_cubic - truth(epochs)).max()
+    err_poly = np.abs(z_poly - truth(epochs)).max()
+    assert err_cubic < 3.0 and err_poly > 5 * err_cubic  # noise-free: only the approximation error
+    # covariance: positive definite, and no larger than one plot's alone
+    cov = np.linalg.inv(W_cubic)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    assert np.all(np.diagonal(cov, axis1=1, axis2=2) < np.diagonal(np.linalg.inv(info), axis1=1, axis2=2).max())

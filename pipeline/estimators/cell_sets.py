@@ -87,6 +87,40 @@ def smooth_and_evaluate(
     return z, np.linalg.inv(cov)
 
 
+def smooth_and_evaluate_cubic(
+    t: np.ndarray, xy: np.ndarray, info: np.ndarray, epochs: np.ndarray, knot_s: float, sigma_acc: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """As ``smooth_and_evaluate``, with a uniform cubic B-spline instead of a polyline: it follows
+    a turn to metres where a polyline with the same knots cuts the corner by tens of metres."""
+    from pipeline.estimators.encounter_fit import Spline, _band_accumulate, _scatter_rows
+
+    spline = Spline(float(t.min()), float(t.max()), knot_s, 0.0)
+    nc = 2 * spline.n_coef
+    idx, basis, _ = spline.basis(t)
+    L = np.linalg.cholesky(info)  # info = L L'; whitened residual L' (xy - x(t))
+    jac = np.einsum("pdr,pk->prkd", L, basis).reshape(t.size, 2, 8)  # column 2k + d
+    ab = _band_accumulate(nc, 2 * idx, jac, np.ones((t.size, 2))) + spline.penalty_band(
+        1.0 / (knot_s**2 * sigma_acc)
+    )
+    ab[-1] += 1e-12 * ab[-1].max()
+    white = np.einsum("pdr,pd->pr", L, xy)
+    rhs = _scatter_rows(nc, 2 * idx, np.einsum("pra,pr->pa", jac, white))
+    coef = solveh_banded(ab, rhs, lower=False).reshape(-1, 2)
+    e_idx, e_b, _ = spline.basis(epochs)
+    n_e = epochs.size
+    z = np.einsum("ek,ekd->ed", e_b, coef[e_idx[:, None] + np.arange(4)[None, :]])
+    cols = (2 * (e_idx[:, None] + np.arange(4)[None, :]))[:, :, None] + np.arange(2)[None, None, :]  # (n_e, 4, 2)
+    rhs_e = np.zeros((nc, 2 * n_e))
+    for d in (0, 1):
+        rhs_e[cols[:, :, d], (2 * np.arange(n_e) + d)[:, None]] = e_b
+    X = solveh_banded(ab, rhs_e, lower=False)
+    out = 2 * np.arange(n_e)[:, None, None] + np.arange(2)[None, None, :]  # (n_e, 1, 2)
+    cov = np.empty((n_e, 2, 2))
+    for d in (0, 1):
+        cov[:, d, :] = np.einsum("ek,eko->eo", e_b, X[cols[:, :, d][:, :, None], out])
+    return z, np.linalg.inv(0.5 * (cov + cov.transpose(0, 2, 1)))
+
+
 def accumulate_cell(z: np.ndarray, W: np.ndarray, radar_local: np.ndarray, tuple_id: np.ndarray, m: int):
     """A, b, c and dof of one cell from its tuples' rows (z (n, 2), W (n, 2, 2), local radar, tuple id).
 

@@ -22,7 +22,13 @@ import pyarrow as pa
 from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig
 from pipeline.estimators.base import EstimationError, PartSource
-from pipeline.estimators.cell_sets import accumulate_cell, position_information, set_dimension, smooth_and_evaluate
+from pipeline.estimators.cell_sets import (
+    accumulate_cell,
+    position_information,
+    set_dimension,
+    smooth_and_evaluate,
+    smooth_and_evaluate_cubic,
+)
 from pipeline.estimators.field_solve import CellSet, solve_field
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, predict
 from pipeline.estimators.parametric import encounters_from_table
@@ -51,7 +57,8 @@ def tuples_part(
             if sel.sum() < 4:
                 continue
             knot = max(cfg.polyline_knot_s, 2.0 * float(geom.rotation_s[radar_idx]))
-            z, W = smooth_and_evaluate(
+            smoother = smooth_and_evaluate_cubic if cfg.smoothing == "cubic" else smooth_and_evaluate
+            z, W = smoother(
                 enc.time_s[sel], enc.points.measured_xy[sel], info[sel], epochs_s, knot, cfg.sigma_acceleration_mps2
             )
             rows.append(
