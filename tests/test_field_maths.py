@@ -123,7 +123,9 @@ def test_cubic_smoother_matches_dense_and_follows_a_turn():
     z_poly, _ = smooth_and_evaluate(t, xy, info, epochs, 24.0, 3.0)
     err_cubic = np.abs(z_cubic - truth(epochs)).max()
     err_poly = np.abs(z_poly - truth(epochs)).max()
-    assert err_cubic < 3.0 and err_poly > 5 * err_cubic  # noise-free: only the approximation error
+    # noise-free, so only the approximation error: for a cubic spline about h^4 |x4| / 384 = h^4 v w^3 / 384
+    bound = 24.0**4 * radius * omega * omega**3 / 384
+    assert err_cubic < bound and err_poly > 5 * err_cubic, (err_cubic, err_poly, bound)
     # covariance: positive definite, and no larger than one plot's alone
     cov = np.linalg.inv(W_cubic)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
