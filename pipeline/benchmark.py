@@ -186,7 +186,7 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
         with TreeMeter() as m:
             outcome = run_estimate(warehouse, config, "nonparametric", client=client)
         est = outcome.estimator
-        rows.append(Measure("  stage 1: tuples (polylines, on Dask)", est.timings_["tuples_s"], float("nan"), n_enc, float("nan"),
+        rows.append(Measure("  stage 1: tuples (smoothing, on Dask)", est.timings_["tuples_s"], float("nan"), n_enc, float("nan"),
                             f"{est.n_tuples_:,} tuples"))
         rows.append(Measure("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], float("nan"), n_enc, float("nan"),
                             f"{len(est.cell_rows_):,} cells"))

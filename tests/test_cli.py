@@ -90,5 +90,9 @@ def test_console_script_and_demo():
     assert result.returncode == 0, result.stderr
     assert "estimate beside the truth" in result.stdout
     rows = [line.strip("│ ").split("│") for line in result.stdout.splitlines() if line.startswith("│")]
-    assert len(rows) == 8  # 4 radars, range and azimuth
-    assert all(abs(float(row[-1])) < 4 for row in rows)  # every error within 4 reported sd
+    constants = [row for row in rows if "_bias_" in row[1]]
+    assert len(constants) == 8  # 4 radars, range and azimuth
+    assert all(abs(float(row[-1])) < 4 for row in constants)  # every error within 4 reported sd
+    fields = {row[0].strip(): float(row[-1].strip(" %")) for row in rows if "_bias_" not in row[1]}
+    assert set(fields) == {"nonparametric", "parametric (piecewise constant)"}
+    assert fields["nonparametric"] < 15.0  # relative-shift error, % of the true relative shifts
