@@ -100,6 +100,16 @@ class NonparametricConfig:
 
 
 @dataclass(frozen=True)
+class TimeRobustConfig:
+    max_heading_deg: float
+    min_overlap_m: float
+    max_cross_m: float
+    piece_m: float
+    use_along_track: bool
+    min_pairs: int
+
+
+@dataclass(frozen=True)
 class GaugeConfig:
     kind: str
     reference_radar: str
@@ -122,6 +132,7 @@ class Config:
     segments: SegmentsConfig
     parametric: ParametricConfig
     nonparametric: NonparametricConfig
+    time_robust: TimeRobustConfig
     gauge: GaugeConfig
     dask: DaskConfig
 
@@ -214,8 +225,8 @@ def _check(config: Config) -> None:
         raise ConfigError("encounters.partitions and dask.n_workers must be at least 1")
     if config.nonparametric.smoothing not in ("cubic", "polyline"):
         raise ConfigError('nonparametric.smoothing must be "cubic" or "polyline"')
-    if config.nonparametric.lambda_method not in ("discrepancy", "fixed"):
-        raise ConfigError('nonparametric.lambda_method must be "discrepancy" or "fixed"')
+    if config.nonparametric.lambda_method not in ("gcv", "discrepancy", "fixed"):
+        raise ConfigError('nonparametric.lambda_method must be "gcv", "discrepancy" or "fixed"')
     if math.isnan(config.grid.origin_lat_deg) != math.isnan(config.grid.origin_lon_deg):
         raise ConfigError("set both grid.origin_lat_deg and grid.origin_lon_deg, or neither")
 

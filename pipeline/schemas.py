@@ -218,6 +218,53 @@ SEGMENTS = _t(
     ("length_m", pa.float64(), "distance from first to last plot"),
 )
 
+SEGMENT_PLOTS = _t(
+    "segment_plots",
+    "one row per plot of a straight segment of an encounter's track; partitioned by part",
+    "The input of the time-robust estimator, from sql/segment_plots.sql.",
+    ("encounter_id", pa.string(), "encounter"),
+    ("part", pa.int64(), "partition, as in encounter_plots"),
+    ("segment_id", pa.string(), "segment"),
+    ("radar", pa.string(), "radar id"),
+    ("plot_id", pa.int64(), "plot"),
+    ("time_s", pa.float64(), "plot time, seconds since the Unix epoch"),
+    ("east_m", pa.float64(), "network frame"),
+    ("north_m", pa.float64(), "network frame"),
+    ("height_m", pa.float64(), "height from the reported altitude"),
+)
+
+SEGMENT_PAIRS = _t(
+    "segment_pairs",
+    "one row per pair of segments of one aircraft seen by two radars over the same stretch; partitioned by cell_group",
+    "Cross-track offsets between two radars' lines of one straight flight (time-robust stage 1).",
+    ("encounter_id", pa.string(), "encounter"),
+    ("segment_a", pa.string(), "segment of radar_a"),
+    ("segment_b", pa.string(), "segment of radar_b"),
+    ("radar_a", pa.string(), "radar"),
+    ("radar_b", pa.string(), "radar"),
+    ("normal_east", pa.float64(), "unit normal to the direction of flight, east"),
+    ("normal_north", pa.float64(), "north"),
+    ("cross_m", pa.float64(), "normal . (line b - line a) at the middle of the common stretch: measures normal . (s_b - s_a)"),
+    ("cross_var_m2", pa.float64(), "its variance"),
+    ("along_m", pa.float64(), "direction . (b - a) at a common instant (NULL if the segments do not overlap in time)"),
+    ("along_var_m2", pa.float64(), "its variance"),
+    ("direction_east", pa.float64(), "unit direction of flight, east"),
+    ("direction_north", pa.float64(), "north"),
+    ("speed_mps", pa.float64(), "ground speed"),
+    ("height_m", pa.float64(), "mean height"),
+    ("cell", pa.string(), "grid cell of the middle of the common stretch"),
+    ("cell_col", pa.int64(), "its column"),
+    ("cell_row", pa.int64(), "its row"),
+    ("cell_group", pa.int64(), "partition of cells"),
+)
+
+CROSS_TRACK_SETS = Table(
+    "cross_track_sets",
+    "one row per grid cell",
+    "As cell_sets, from the cross-track offsets of segment pairs only (time-robust estimator).",
+    CELL_SETS.columns,
+)
+
 RADAR_BIAS = _t(
     "radar_bias",
     "one row per radar per version",
@@ -284,6 +331,7 @@ TABLES: dict[str, Table] = {
     t.name: t
     for t in (
         PLOTS, REJECTS, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
+        SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
         RADAR_BIAS, BIAS_FIELD, VERSIONS,
     )
 }

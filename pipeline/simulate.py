@@ -115,6 +115,13 @@ SCENARIOS: dict[str, Scenario] = {
             outlier_fraction=0.01,
         ),
         Scenario(
+            "time-oneway",
+            "as 'time', with one-way traffic: eastbound and northbound corridors, no turns",
+            _with(_CONSTANT, time_bias_s=[1.5, -2.0, 0.0]),
+            speed_mps=(170.0, 250.0),
+            one_way_headings_deg=(90.0, 0.0),
+        ),
+        Scenario(
             "position",
             "3 radars, 4 hours: azimuth sinusoids of 0.15-0.25 deg and range errors growing with range",
             _with(

@@ -59,4 +59,5 @@ STAGES: tuple[Stage, ...] = (
             "min_plots": c.segments.min_plots,
         },
     ),
+    Stage("segment_plots", lambda c: {"partitions": c.encounters.partitions}, partition_by="part"),
 )

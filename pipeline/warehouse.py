@@ -430,7 +430,10 @@ class Warehouse:
         return out
 
 
-STAGE_TABLES = ("tracks", "grid", "encounters", "encounter_plots", "epochs", "segments", "tuples", "cell_sets")
+STAGE_TABLES = (
+    "tracks", "grid", "encounters", "encounter_plots", "epochs", "segments", "segment_plots", "tuples", "cell_sets",
+    "segment_pairs", "cross_track_sets",
+)
 
 
 def _empty_select(spec: schemas.Table) -> str:

@@ -154,6 +154,33 @@ def solve_field(
 
     lam, used = fallback, "fixed"
     expected = dof
+    if method == "gcv":
+        # generalised cross-validation: N misfit / (N - tr(M^-1 A))^2, the trace by fixed random probes
+        probes = np.random.default_rng(seed + 1).choice([-1.0, 1.0], size=(rhs.size, 24))
+        data_probes = data @ probes
+
+        def gcv(log_lam: float) -> float:
+            lu, _, misfit = solve(10**log_lam)
+            trace = float(np.mean(np.sum(probes * lu.solve(data_probes), axis=0)))
+            return dof * misfit / max(dof - trace, 1.0) ** 2
+
+        grid = np.arange(np.log10(scale) - 8.0, np.log10(scale) + 3.01, 1.0)
+        scores = [gcv(x) for x in grid]
+        best = int(np.argmin(scores))
+        lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, grid.size - 1)]
+        golden = (np.sqrt(5) - 1) / 2
+        x1, x2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
+        f1, f2 = gcv(x1), gcv(x2)
+        while hi - lo > 0.05:
+            if f1 < f2:
+                hi, x2, f2 = x2, x1, f1
+                x1 = hi - golden * (hi - lo)
+                f1 = gcv(x1)
+            else:
+                lo, x1, f1 = x1, x2, f2
+                x2 = lo + golden * (hi - lo)
+                f2 = gcv(x2)
+        lam, used = 10 ** (0.5 * (lo + hi)), "generalised cross-validation"
     if method == "discrepancy":
         lo, hi = np.log10(scale) - 8.0, np.log10(scale) + 3.0
         _, _, m_lo = solve(10**lo)

@@ -124,11 +124,7 @@ class NonparametricEstimator:
         geom, frame, cfg = source.geometry, source.frame, self.config
         self.timings_ = {}
         self.warnings_: list[str] = []
-        reference = None
-        if self.gauge.kind == "reference":
-            if self.gauge.reference_radar not in geom.radars:
-                raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
-            reference = geom.radars.index(self.gauge.reference_radar)
+        reference = self._reference(geom)
         t0 = time.perf_counter()
         if self.progress:
             self.progress(0, 3)
@@ -144,7 +140,7 @@ class NonparametricEstimator:
         tuples = tuples.with_columns(
             ((pl.col("cell_col") * 7919 + pl.col("cell_row") * 104729) % cfg.cell_groups).abs().alias("cell_group")
         )
-        source.write_stage("tuples", tuples.to_arrow())
+        source.write_stage("tuples", tuples.to_arrow(), partition_by="cell_group")
         self.timings_["tuples_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         if self.progress:
@@ -153,52 +149,70 @@ class NonparametricEstimator:
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         cell_rows = sorted(sets, key=lambda r: r["cell"])
         source.write_stage("cell_sets", _cell_sets_table(cell_rows, geom))
-        t2 = time.perf_counter()
+        solution = self._solve(cell_rows, reference)
+        self._store(source, solution, cell_rows, cfg.min_tuples)
+        self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
+        self.n_encounters_ = int(tuples["encounter_id"].n_unique())
+        self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
+        self.bias_field_ = self._field_table()
+        return self
+
+    def _reference(self, geom: NetworkGeometry) -> int | None:
+        if self.gauge.kind != "reference":
+            return None
+        if self.gauge.reference_radar not in geom.radars:
+            raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
+        return geom.radars.index(self.gauge.reference_radar)
+
+    def _solve(self, cell_rows: list[dict], reference: int | None):
+        """Stage 2 over the cells' quadratics (cell_sets or cross_track_sets rows)."""
+        t0 = time.perf_counter()
         if self.progress:
             self.progress(2, 3)
-        cell_sets = [
+        sets = [
             CellSet(r["cell"], r["cell_col"], r["cell_row"], tuple(r["radar_idx"]),
                     np.array(r["a"]).reshape(2 * len(r["radar_idx"]), -1), np.array(r["b"]), r["c"],
                     tuple(r["n_by_radar"]), r["dof"])
             for r in cell_rows
         ]
-        solution = solve_field(
-            cell_sets, gauge=self.gauge.kind, reference=reference, method=cfg.lambda_method,
-            fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes,
-        )
-        self.timings_["solve_s"] = time.perf_counter() - t2
+        cfg = self.config
+        solution = solve_field(sets, gauge=self.gauge.kind, reference=reference, method=cfg.lambda_method,
+                               fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes)
+        self.timings_["solve_s"] = time.perf_counter() - t0
         self.timings_["final_solve_s"] = solution.solve_s
+        return solution
+
+    def _store(self, source: PartSource, solution, cell_rows: list[dict], min_count: int) -> None:
+        """Keep what the field tables are made of (shared with the time-robust estimator)."""
         if solution.method.startswith("fallback"):
             self.warnings_.append(f"smoothing weight: {solution.method}; used lambda = {solution.lam:g}")
         self.lambda_, self.lambda_method_ = solution.lam, solution.method
         self.solution_ = solution
         self.cell_rows_ = cell_rows
-        self.geometry_ = geom
-        self.frame_ = frame
+        self.min_count_ = min_count
+        self.geometry_ = source.geometry
+        self.frame_ = source.frame
         self.cell_size_m_ = source.cell_size_m
-        self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
-        self.n_encounters_ = int(tuples["encounter_id"].n_unique())
-        self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
-        self.residual_sd_ = float(np.sqrt(solution.misfit / solution.expected_misfit)) if solution.expected_misfit else float("nan")
+        self.residual_sd_ = (
+            float(np.sqrt(solution.misfit / solution.expected_misfit)) if solution.expected_misfit else float("nan")
+        )
         self.gauge_ = (
             f"shift of radar {self.gauge.reference_radar} is zero in every cell (where it has data; elsewhere the mean)"
             if self.gauge.kind == "reference"
             else "the shift averaged over the radars of each cell is zero"
         )
-        self.bias_field_ = self._field_table()
-        return self
 
     def _field_table(self) -> pl.DataFrame:
-        geom, sol, cfg = self.geometry_, self.solution_, self.config
+        geom, sol = self.geometry_, self.solution_
         rows = []
         for (k, radar), shift, sd in zip(sol.keys, sol.shift, sol.sd):
             cs = self.cell_rows_[k]
             n = cs["n_by_radar"][cs["radar_idx"].index(radar)]
-            if n < cfg.min_tuples:
+            if n < self.min_count_:
                 continue
             rows.append((radar, cs["cell"], cs["cell_col"], cs["cell_row"], cs["mean_height_m"], shift, sd, n))
         if not rows:
-            raise EstimationError("no grid cell has enough support (nonparametric.min_tuples) for a field")
+            raise EstimationError("no grid cell has enough support (nonparametric.min_tuples, time_robust.min_pairs) for a field")
         radar_idx = np.array([r[0] for r in rows])
         east = (np.array([r[2] for r in rows]) + 0.5) * self.cell_size_m_
         north = (np.array([r[3] for r in rows]) + 0.5) * self.cell_size_m_

@@ -1,0 +1,202 @@
+"""Time-robust stage 1: straight segments as lines, paired across radars by geometry alone.
+
+A time-stamp error moves a plot along the aircraft's direction of motion and nothing
+else. So each radar's straight segment is reduced to a line (principal component
+analysis of its points: centre ``c`` and direction ``d``), and two radars' lines of
+one aircraft over the same stretch are compared only across ``d``: at the middle
+``m`` of their common stretch, ``cross = n . (p_b(m) - p_a(m))`` measures
+``n . (s_b - s_a)`` whatever the time biases. Segments of different headings in one
+cell make the whole shift difference visible.
+
+Along ``d``, at a common instant, ``along = d . (s_b - s_a) - v (tau_b - tau_a)``: once
+the field is known, the radars' relative time biases follow (``time_biases``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import null_space
+
+
+@dataclass(frozen=True)
+class Line:
+    segment_id: str
+    radar: int
+    center: np.ndarray  # (2,)
+    direction: np.ndarray  # (2,) unit, along the motion
+    along_min: float
+    along_max: float
+    sum_along2: float
+    cross_sd: float
+    n: int
+    t_mean: float
+    t_min: float
+    t_max: float
+    sum_t2: float
+    along_at_t_mean: float  # the along-track coordinate at t_mean (the line fit in time)
+    speed: float
+    along_sd: float
+    height: float
+    t: np.ndarray  # the segment's plots, kept to refit on a common stretch
+    xy: np.ndarray
+    h: np.ndarray
+
+
+def segment_line(segment_id: str, radar: int, t: np.ndarray, xy: np.ndarray, height: np.ndarray) -> Line | None:
+    """PCA line of one segment's points, and its along-track position as a linear function of time."""
+    n = t.size
+    if n < 4:
+        return None
+    c = xy.mean(axis=0)
+    _, _, vt = np.linalg.svd(xy - c, full_matrices=False)
+    d = vt[0]
+    if d @ (xy[-1] - xy[0]) < 0:
+        d = -d
+    normal = np.array([-d[1], d[0]])
+    a = (xy - c) @ d
+    r = (xy - c) @ normal
+    tm = t.mean()
+    dt = t - tm
+    sum_t2 = float(dt @ dt)
+    if sum_t2 <= 0:
+        return None
+    v = float(dt @ a / sum_t2)
+    alpha = float(a.mean())
+    resid = a - alpha - v * dt
+    return Line(
+        segment_id, radar, c, d, float(a.min()), float(a.max()), float(a @ a), float(np.sqrt(r @ r / max(n - 2, 1))), n,
+        float(tm), float(t.min()), float(t.max()), sum_t2, alpha, v, float(np.sqrt(resid @ resid / max(n - 2, 1))),
+        float(height.mean()), t, xy, height,
+    )
+
+
+def _line_var(sd: float, n: int, offset: float, spread2: float) -> float:
+    """Variance of a fitted line's position at ``offset`` from its centre."""
+    return sd * sd * (1.0 / n + offset * offset / spread2)
+
+
+def _restrict(line: Line, axis_center: np.ndarray, axis: np.ndarray, lo: float, hi: float) -> Line | None:
+    """The line refitted to its plots whose position along ``axis`` lies in [lo, hi]."""
+    along = (line.xy - axis_center) @ axis
+    keep = (along >= lo) & (along <= hi)
+    if keep.sum() < 4:
+        return None
+    return segment_line(line.segment_id, line.radar, line.t[keep], line.xy[keep], line.h[keep])
+
+
+def pair_lines(
+    a: Line, b: Line, max_heading_deg: float, min_overlap_m: float, max_cross_m: float, piece_m: float
+) -> list[dict]:
+    """The cross- and along-track offsets of line b from line a, if they are one stretch of flight.
+
+    The common stretch is cut into pieces of at most ``piece_m`` (and at least
+    ``min_overlap_m``), and both lines are refitted on each piece alone, so that each
+    offset is measured locally, where both radars saw the aircraft: the bias field
+    varies along a long segment, and each piece falls into its own grid cell.
+    """
+    if a.radar == b.radar:
+        return []
+    if float(a.direction @ b.direction) < np.cos(np.radians(max_heading_deg)):
+        return []
+    ends_b = [b.center + b.direction * b.along_min, b.center + b.direction * b.along_max]
+    lo_b, hi_b = sorted(float((e - a.center) @ a.direction) for e in ends_b)
+    lo, hi = max(a.along_min, lo_b), min(a.along_max, hi_b)
+    if hi - lo < min_overlap_m:
+        return []
+    k = max(1, min(int((hi - lo) // min_overlap_m), int(np.ceil((hi - lo) / piece_m))))
+    edges = np.linspace(lo, hi, k + 1)
+    out = []
+    for p_lo, p_hi in zip(edges[:-1], edges[1:]):
+        pa = _restrict(a, a.center, a.direction, p_lo, p_hi)
+        pb = _restrict(b, a.center, a.direction, p_lo, p_hi)
+        if pa is not None and pb is not None:
+            piece = _offsets(pa, pb, max_cross_m)
+            if piece is not None:
+                out.append(piece)
+    return out
+
+
+def _offsets(a: Line, b: Line, max_cross_m: float) -> dict | None:
+    """Offsets of line b from line a at the middle of their common stretch."""
+    d = a.direction + b.direction
+    d /= np.linalg.norm(d)
+    normal = np.array([-d[1], d[0]])
+    ends_b = [b.center + b.direction * b.along_min, b.center + b.direction * b.along_max]
+    lo_b, hi_b = sorted(float((e - a.center) @ a.direction) for e in ends_b)
+    lo, hi = max(a.along_min, lo_b), min(a.along_max, hi_b)
+    if hi <= lo:
+        return None
+    a_mid = 0.5 * (lo + hi)
+    m = a.center + a.direction * a_mid
+    b_mid = float((m - b.center) @ b.direction)
+    p_a = m
+    p_b = b.center + b.direction * b_mid
+    cross = float(normal @ (p_b - p_a))
+    if abs(cross) > max_cross_m:
+        return None
+    cross_var = _line_var(a.cross_sd, a.n, a_mid, a.sum_along2) + _line_var(b.cross_sd, b.n, b_mid, b.sum_along2)
+    out = {
+        "normal": normal, "cross_m": cross, "cross_var_m2": cross_var, "direction": d, "middle": m,
+        "speed_mps": 0.5 * (a.speed + b.speed), "height_m": 0.5 * (a.height + b.height),
+        "along_m": None, "along_var_m2": None,
+    }
+    t0, t1 = max(a.t_min, b.t_min), min(a.t_max, b.t_max)
+    if t1 > t0:
+        t_star = 0.5 * (t0 + t1)
+        pos_a = a.center + a.direction * (a.along_at_t_mean + a.speed * (t_star - a.t_mean))
+        pos_b = b.center + b.direction * (b.along_at_t_mean + b.speed * (t_star - b.t_mean))
+        out["along_m"] = float(d @ (pos_b - pos_a))
+        out["along_var_m2"] = _line_var(a.along_sd, a.n, t_star - a.t_mean, a.sum_t2) + _line_var(
+            b.along_sd, b.n, t_star - b.t_mean, b.sum_t2
+        )
+    return out
+
+
+def accumulate_pairs(radar_a, radar_b, normal, cross, var, m: int):
+    """A, b, c, dof of one cell from its pairs: each adds (cross - g's)^2 / var, g = n at b, -n at a."""
+    g = np.zeros((radar_a.size, 2 * m))
+    rows = np.arange(radar_a.size)
+    for dcoord in (0, 1):
+        g[rows, 2 * radar_a + dcoord] -= normal[:, dcoord]
+        g[rows, 2 * radar_b + dcoord] += normal[:, dcoord]
+    w = 1.0 / var
+    A = (g * w[:, None]).T @ g
+    b = (g * (w * cross)[:, None]).sum(axis=0)
+    c = float(np.sum(w * cross * cross))
+    return A, b, c, float(radar_a.size)
+
+
+def time_biases(radar_a, radar_b, difference, var, n_radars: int, gauge: str, reference: int | None):
+    """Weighted least squares for tau from pairs measuring tau_b - tau_a, under the gauge.
+
+    Returns tau (NaN for radars without pairs), its sd (scaled by the residual variance), and
+    the residual variance factor.
+    """
+    k = radar_a.size
+    D = np.zeros((k, n_radars))
+    D[np.arange(k), radar_b] += 1.0
+    D[np.arange(k), radar_a] -= 1.0
+    w = 1.0 / var
+    seen = np.zeros(n_radars, bool)
+    seen[radar_a] = seen[radar_b] = True
+    idx = np.nonzero(seen)[0]
+    D = D[:, idx]
+    if gauge == "reference" and reference is not None and seen[reference]:
+        G = (idx == reference).astype(float)[None, :]
+    else:
+        G = np.ones((1, idx.size))
+    Z = null_space(G)
+    N = Z.T @ (D.T * w) @ D @ Z
+    beta = np.linalg.solve(N, Z.T @ (D.T * w) @ difference)
+    tau_a = Z @ beta
+    resid = difference - D @ tau_a
+    dof = max(k - (idx.size - 1), 1)
+    factor = float(resid @ (w * resid) / dof)
+    cov = Z @ np.linalg.inv(N) @ Z.T * factor
+    tau = np.full(n_radars, np.nan)
+    sd = np.full(n_radars, np.nan)
+    tau[idx] = tau_a
+    sd[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return tau, sd, factor

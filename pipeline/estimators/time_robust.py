@@ -1,0 +1,186 @@
+"""Estimator 3, time-robust: the bias field from cross-track geometry of straight segments.
+
+As the nonparametric estimator, but the per-cell quadratics come only from the
+cross-track offsets between two radars' lines of one straight flight (cross_track.py),
+which no time-stamp error can move. The same stage-2 solver gives the field; the
+along-track offsets, corrected by it, give the radars' relative time biases.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
+from pipeline.estimators.base import EstimationError, PartSource
+from pipeline.estimators.cell_sets import set_dimension
+from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, segment_line, time_biases
+from pipeline.estimators.nonparametric import NonparametricEstimator, _cell_sets_table
+
+
+def pairs_part(plots: pa.Table, radars: tuple[str, ...], cfg: TimeRobustConfig, cell_size_m: float) -> list[pl.DataFrame]:
+    """One partition: the lines of its segments, paired within each encounter."""
+    df = pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
+    index = {r: i for i, r in enumerate(radars)}
+    rows = []
+    for (encounter_id,), enc in df.group_by(["encounter_id"], maintain_order=True):
+        lines = []
+        for (segment_id,), seg in enc.group_by(["segment_id"], maintain_order=True):
+            line = segment_line(
+                segment_id, index[seg["radar"][0]], seg["time_s"].to_numpy(),
+                np.stack([seg["east_m"].to_numpy(), seg["north_m"].to_numpy()], axis=1), seg["height_m"].to_numpy(),
+            )
+            if line is not None:
+                lines.append(line)
+        for i, a in enumerate(lines):
+            for b in lines[i + 1 :]:
+                first, second = (a, b) if a.radar < b.radar else (b, a)
+                for pair in pair_lines(first, second, cfg.max_heading_deg, cfg.min_overlap_m, cfg.max_cross_m, cfg.piece_m):
+                    rows.append({
+                        "encounter_id": encounter_id, "segment_a": first.segment_id, "segment_b": second.segment_id,
+                        "radar_a": radars[first.radar], "radar_b": radars[second.radar],
+                        "normal_east": pair["normal"][0], "normal_north": pair["normal"][1],
+                        "cross_m": pair["cross_m"], "cross_var_m2": pair["cross_var_m2"],
+                        "along_m": pair["along_m"], "along_var_m2": pair["along_var_m2"],
+                        "direction_east": pair["direction"][0], "direction_north": pair["direction"][1],
+                        "speed_mps": pair["speed_mps"], "height_m": pair["height_m"],
+                        "cell_col": int(np.floor(pair["middle"][0] / cell_size_m)),
+                        "cell_row": int(np.floor(pair["middle"][1] / cell_size_m)),
+                    })
+    if not rows:
+        return []
+    return [pl.DataFrame(rows, schema_overrides={"along_m": pl.Float64, "along_var_m2": pl.Float64})]
+
+
+def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | None = None,
+                    tau_sd: np.ndarray | None = None) -> list[dict]:
+    """One group of cells: the quadratic of each cell from its pairs' cross-track offsets.
+
+    With time biases ``tau`` (from a first, cross-track-only field), the along-track offsets
+    corrected for them, ``along + v (tau_b - tau_a)``, measure ``d . (s_b - s_a)`` too: a cell
+    crossed in one direction only then sees the whole shift difference.
+    """
+    index = {r: i for i, r in enumerate(radars)}
+    df = pl.from_arrow(pairs).sort(["cell", "encounter_id", "segment_a", "segment_b", "cross_m"])
+    out = []
+    for (cell,), g in df.group_by(["cell"], maintain_order=True):
+        ra = np.array([index[r] for r in g["radar_a"]])
+        rb = np.array([index[r] for r in g["radar_b"]])
+        present = np.unique(np.concatenate([ra, rb]))
+        la, lb = np.searchsorted(present, ra), np.searchsorted(present, rb)
+        vectors = [np.stack([g["normal_east"].to_numpy(), g["normal_north"].to_numpy()], axis=1)]
+        values, variances, rows_a, rows_b = [g["cross_m"].to_numpy()], [g["cross_var_m2"].to_numpy()], [la], [lb]
+        if tau is not None:
+            timed = g["along_m"].is_not_null().to_numpy() & (g["speed_mps"].to_numpy() > 50.0)
+            v = g["speed_mps"].to_numpy()[timed]
+            vectors.append(np.stack([g["direction_east"].to_numpy(), g["direction_north"].to_numpy()], axis=1)[timed])
+            values.append(g["along_m"].to_numpy()[timed] + v * (tau[rb[timed]] - tau[ra[timed]]))
+            variances.append(g["along_var_m2"].to_numpy()[timed] + v**2 * (tau_sd[ra[timed]] ** 2 + tau_sd[rb[timed]] ** 2))
+            rows_a.append(la[timed])
+            rows_b.append(lb[timed])
+        A, b, c, dof = accumulate_pairs(np.concatenate(rows_a), np.concatenate(rows_b), np.concatenate(vectors),
+                                        np.concatenate(values), np.concatenate(variances), present.size)
+        out.append({
+            "cell": cell, "cell_col": int(g["cell_col"][0]), "cell_row": int(g["cell_row"][0]),
+            "radar_idx": present.tolist(), "a": A.ravel().tolist(), "b": b.tolist(), "c": c, "n_tuples": g.height,
+            "n_by_radar": (np.bincount(la, minlength=present.size) + np.bincount(lb, minlength=present.size)).tolist(),
+            "dof": dof, "set_dim": set_dimension(A), "mean_height_m": float(g["height_m"].mean()),
+        })
+    return out
+
+
+class TimeRobustEstimator(NonparametricEstimator):
+    name = "time-robust"
+
+    def __init__(self, *, config: NonparametricConfig, time_robust: TimeRobustConfig, gauge: GaugeConfig, progress=None):
+        super().__init__(config=config, gauge=gauge, progress=progress)
+        self.time_robust = time_robust
+
+    def fit(self, source: PartSource) -> "TimeRobustEstimator":
+        geom, cfg = source.geometry, self.config
+        self.timings_, self.warnings_ = {}, []
+        reference = self._reference(geom)
+        t0 = time.perf_counter()
+        if self.progress:
+            self.progress(0, 3)
+        parts = source.map_parts("segment_plots", pairs_part, geom.radars, self.time_robust, source.cell_size_m)
+        if not parts:
+            raise EstimationError(
+                "no segment pairs: the time-robust estimator needs straight flight seen by at least two radars over "
+                "the same stretch (ingest plots of two or more radars and run the stages)"
+            )
+        size = int(source.cell_size_m)
+        pairs = pl.concat(parts).with_columns(
+            pl.format(f"{size}_E{{}}_N{{}}", "cell_col", "cell_row").alias("cell"),
+            ((pl.col("cell_col") * 7919 + pl.col("cell_row") * 104729) % cfg.cell_groups).abs().alias("cell_group"),
+        )
+        source.write_stage("segment_pairs", pairs.to_arrow(), partition_by="cell_group")
+        self.timings_["pairs_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        if self.progress:
+            self.progress(1, 3)
+        cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars), key=lambda r: r["cell"])
+        source.write_stage("cross_track_sets", _cell_sets_table(cell_rows, geom))
+        self.timings_["cell_sets_s"] = time.perf_counter() - t1
+        solution = self._solve(cell_rows, reference)
+        self._time_biases(pairs, solution, cell_rows, geom, reference)
+        if self.time_robust.use_along_track and np.isfinite(self.time_bias_).any():
+            # second pass: the along-track offsets, corrected for the time biases, as more information
+            t3 = time.perf_counter()
+            tau = np.nan_to_num(self.time_bias_)
+            tau_sd = np.nan_to_num(self.time_bias_sd_, nan=1e3)
+            cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd),
+                               key=lambda r: r["cell"])
+            source.write_stage("cross_track_sets", _cell_sets_table(cell_rows, geom))
+            self.timings_["along_track_pass_s"] = time.perf_counter() - t3
+            solution = self._solve(cell_rows, reference)
+        self._store(source, solution, cell_rows, self.time_robust.min_pairs)
+        self.gauge_ += self._time_gauge
+        self.n_pairs_ = pairs.height
+        self.n_encounters_ = int(pairs["encounter_id"].n_unique())
+        self.used_encounters_ = pairs["encounter_id"].unique().sort().to_list()
+        self.bias_field_ = self._field_table()
+        return self
+
+    def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference) -> None:
+        shift = {(cell_rows[k]["cell"], r): s for (k, r), s in zip(solution.keys, solution.shift)}
+        index = {r: i for i, r in enumerate(geom.radars)}
+        timed = pairs.filter(pl.col("along_m").is_not_null() & (pl.col("speed_mps") > 50.0))
+        ra, rb, diff, var = [], [], [], []
+        for row in timed.iter_rows(named=True):
+            a, b = index[row["radar_a"]], index[row["radar_b"]]
+            s_a, s_b = shift.get((row["cell"], a)), shift.get((row["cell"], b))
+            if s_a is None or s_b is None:
+                continue
+            d = np.array([row["direction_east"], row["direction_north"]])
+            v = row["speed_mps"]
+            ra.append(a)
+            rb.append(b)
+            diff.append((d @ (s_b - s_a) - row["along_m"]) / v)  # tau_b - tau_a
+            var.append(row["along_var_m2"] / v**2)
+        if not diff:
+            self.warnings_.append("no segment pairs overlap in time: time biases not estimated")
+            self.time_residual_factor_ = float("nan")
+            self.time_bias_, self.time_bias_sd_ = np.full(len(geom.radars), np.nan), np.full(len(geom.radars), np.nan)
+            return
+        tau, sd, factor = time_biases(np.array(ra), np.array(rb), np.array(diff), np.array(var), len(geom.radars),
+                                      self.gauge.kind, reference)
+        self.time_bias_, self.time_bias_sd_, self.time_residual_factor_ = tau, sd, factor
+
+    @property
+    def _time_gauge(self) -> str:
+        if self.gauge.kind == "reference":
+            return f"; time: radar {self.gauge.reference_radar} taken as unbiased in time"
+        return "; time: time biases sum to zero over the radars"
+
+    def radar_bias_table(self, counts: pl.DataFrame) -> pl.DataFrame:
+        table = super().radar_bias_table(counts)
+        index = {r: i for i, r in enumerate(self.geometry_.radars)}
+        tau = [float(self.time_bias_[index[r]]) for r in table["radar"]]
+        sd = [float(self.time_bias_sd_[index[r]]) for r in table["radar"]]
+        return table.with_columns(
+            pl.Series("time_bias_s", tau).fill_nan(None), pl.Series("time_bias_sd_s", sd).fill_nan(None)
+        )

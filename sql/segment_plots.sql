@@ -1,0 +1,24 @@
+-- segment_plots: the plots of the straight segments of tracks that take part in encounters,
+-- the input of the time-robust estimator.
+-- Grain: one row per plot of a segment (segment_id, plot_id); written partitioned by part.
+-- Inputs: segments, encounters, plots.
+-- Parameters:
+--   partitions  as encounter_plots: part = md5 of the encounter id modulo this
+SELECT
+    e.encounter_id,
+    (md5_number(e.encounter_id) % getvariable('partitions'))::BIGINT AS part,
+    s.segment_id,
+    s.radar,
+    p.plot_id,
+    epoch_us(p.time) / 1e6 AS time_s,
+    p.east_m,
+    p.north_m,
+    p.height_m
+FROM segments AS s
+JOIN encounters AS e USING (track_id)
+JOIN plots AS p
+    ON p.radar = s.radar
+    AND p.aircraft_key = s.aircraft_key
+    AND p.time BETWEEN s.time_start AND s.time_end
+WHERE p.east_m IS NOT NULL
+ORDER BY part, e.encounter_id, s.segment_id, time_s, p.plot_id
