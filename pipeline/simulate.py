@@ -138,7 +138,7 @@ SCENARIOS: dict[str, Scenario] = {
             hours=2.0,
             n_flights=130,
         ),
-        Scenario("tiny", "3 radars, 40 minutes, constant biases: for tests", _CONSTANT, hours=0.67, n_flights=40),
+        Scenario("tiny", "3 radars, 1 hour, constant biases: for tests (~35k plots)", _CONSTANT, hours=1.0, n_flights=90),
     )
 }
 

@@ -46,7 +46,7 @@ def build_network(tmp_path_factory, name: str, scenario, seed: int, config):
 
 @pytest.fixture(scope="session")
 def tiny_network(tmp_path_factory, config):
-    """3 radars, 40 minutes, constant biases (~15k plots)."""
+    """3 radars, 1 hour, constant biases (~35k plots)."""
     return build_network(tmp_path_factory, "tiny", SCENARIOS["tiny"], 3, config)
 
 

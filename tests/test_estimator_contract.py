@@ -5,7 +5,7 @@ clearly on too little data.
 What every estimator publishes is a bias field; radar data sees only the shifts of the
 radars relative to each other, so the field is compared with the truth after removing
 the mean shift of each cell (pipeline/evaluation.py). Tolerances: the tiny network
-(~15k plots, 40 minutes, true relative shifts of ~340 m RMS) must be recovered within
+(~35k plots, one hour, true relative shifts of ~340 m RMS) must be recovered within
 15% RMS, and the errors must be consistent with the reported standard deviations
 (RMS of error / sd below 3), so that neither a loose fit nor an inflated sd passes.
 """
@@ -37,7 +37,9 @@ def fit(name, network, client=None):
         " GROUP BY ep.encounter_id, ep.radar, ep.cell ORDER BY ALL"
     )
     field = est.bias_field_table(cells, source.frame, source.cell_size_m)
-    return est, field.filter(pl.col("n_samples") >= network["config"].nonparametric.min_tuples), source
+    # the field estimators leave out thin cells themselves; the parametric field is thinned like them
+    min_support = getattr(est, "min_count_", cfg.nonparametric.min_tuples)
+    return est, field.filter(pl.col("n_samples") >= min_support), source
 
 
 def truth_for(field, source):

@@ -100,7 +100,7 @@ def test_gross_outliers_are_rejected(outlier_network):
 
 
 def test_weak_directions_and_correlations_are_reported(tiny_network):
-    # range gain and range bias of one radar are strongly correlated over a 40-minute network
+    # range gain and range bias of one radar are strongly correlated over a one-hour network
     est = _fit(tiny_network, ("range", "gain", "azimuth"), parametric__warn_correlation=0.5)
     assert any("range_gain_ppm" in w and "range_bias_m" in w and "correlated" in w for w in est.warnings_)
     est = _fit(tiny_network, parametric__weak_direction_ratio=0.5)
@@ -172,12 +172,12 @@ def test_several_starts_keep_the_best(tiny_network):
 
 
 def test_recovers_the_constants_within_their_sd(tiny_network, dask_client):
-    """~15k plots: the Cramer-Rao bound for 250k plots is ~0.3 m and 0.0003 deg (issue 3), so here
-    ~4x that (sqrt(250k / 15k)): each sd must stay below twice that, each error within 4 sd."""
+    """~35k plots: the Cramer-Rao bound for 250k plots is ~0.3 m and 0.0003 deg (issue 3), so here
+    ~2.7x that (sqrt(250k / 35k)): each sd must stay below twice that, each error within 4 sd."""
     est = _fit(tiny_network, client=dask_client)
     for radar in est.geometry_.radars:
         truth = truth_of(tiny_network, radar)
-        for term, key, cap in (("range", "range_bias_m", 2.6), ("azimuth", "azimuth_bias_deg", 0.0026)):
+        for term, key, cap in (("range", "range_bias_m", 1.6), ("azimuth", "azimuth_bias_deg", 0.0016)):
             value, sd = _value(est, radar, term)
             assert 0 < sd < cap and abs(value - truth[key]) < 4 * sd, (radar, term, value, truth[key], sd)
     assert 0.9 < est.residual_sd_ < 1.15

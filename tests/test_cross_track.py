@@ -1,0 +1,61 @@
+"""Time-robust maths on synthetic straight flights with known shifts and time biases."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, segment_line, time_biases
+
+
+def _flight(radar, shift, tau, heading_deg=30.0, speed=220.0, dt=5.0, n=80, noise=15.0, seed=0, t0=0.0):
+    """Plots of one radar: true position at true time t - tau, plus the radar's shift and noise."""
+    rng = np.random.default_rng(seed)
+    t = t0 + dt * np.arange(n)
+    h = np.radians(heading_deg)
+    d = np.array([np.sin(h), np.cos(h)])
+    true = np.array([1000.0, -2000.0]) + np.outer(speed * (t - tau), d)
+    xy = true + shift + rng.normal(0, noise, true.shape)
+    return segment_line(f"seg{radar}", radar, t, xy, np.full(n, 9000.0)), d
+
+
+def test_cross_track_offsets_ignore_time_biases_and_along_track_offsets_see_them():
+    s_a, s_b = np.array([120.0, -40.0]), np.array([-60.0, 90.0])
+    tau_a, tau_b = 1.5, -2.0
+    a, d = _flight(0, s_a, tau_a, seed=1)
+    b, _ = _flight(1, s_b, tau_b, seed=2, t0=2.5)
+    pieces = pair_lines(a, b, max_heading_deg=3.0, min_overlap_m=5000.0, max_cross_m=3000.0, piece_m=10000.0)
+    assert len(pieces) == 9  # ~86 km of common track (80 plots 5 s apart at 220 m/s), pieces of at most 10 km
+    normal = np.array([-d[1], d[0]])
+    for p in pieces:
+        # cross: n . (s_b - s_a) whatever the time biases, within 4 sd of the line fits
+        assert abs(p["cross_m"] - normal @ (s_b - s_a)) < 4 * np.sqrt(p["cross_var_m2"])
+        # along: d . (s_b - s_a) - v (tau_b - tau_a)
+        expected = d @ (s_b - s_a) - 220.0 * (tau_b - tau_a)
+        assert abs(p["along_m"] - expected) < 4 * np.sqrt(p["along_var_m2"])
+
+
+def test_lines_of_different_headings_or_radars_do_not_pair():
+    a, _ = _flight(0, np.zeros(2), 0.0, heading_deg=30.0)
+    b, _ = _flight(1, np.zeros(2), 0.0, heading_deg=40.0)
+    same, _ = _flight(0, np.zeros(2), 0.0, seed=5)
+    assert pair_lines(a, b, 3.0, 5000.0, 3000.0, 10000.0) == []
+    assert pair_lines(a, same, 3.0, 5000.0, 3000.0, 10000.0) == []
+
+
+def test_pair_quadratic_and_time_bias_solve():
+    normal = np.array([[0.6, 0.8], [1.0, 0.0]])
+    A, b, c, dof = accumulate_pairs(np.array([0, 0]), np.array([1, 2]), normal, np.array([10.0, -5.0]), np.array([4.0, 1.0]), 3)
+    s = np.array([1.0, 2.0, -3.0, 4.0, 0.5, -1.0])
+    g1 = np.concatenate([-normal[0], normal[0], [0, 0]])
+    g2 = np.concatenate([-normal[1], [0, 0], normal[1]])
+    brute = (10.0 - g1 @ s) ** 2 / 4.0 + (-5.0 - g2 @ s) ** 2 / 1.0
+    assert np.isclose(s @ A @ s - 2 * b @ s + c, brute) and dof == 2.0
+    # three radars, differences tau_b - tau_a measured exactly: recovered in the zero-mean gauge
+    tau_true = np.array([1.5, -2.0, 0.0])
+    ra, rb = np.array([0, 0, 1, 1]), np.array([1, 2, 2, 2])
+    diff = tau_true[rb] - tau_true[ra]
+    tau, sd, _ = time_biases(ra, rb, diff + np.array([1e-3, -1e-3, 0.0, 1e-3]), np.full(4, 1e-4), 3, "mean", None)
+    np.testing.assert_allclose(tau, tau_true - tau_true.mean(), atol=3e-3)
+    assert abs(tau.sum()) < 1e-12
+    tau_ref, _, _ = time_biases(ra, rb, diff, np.full(4, 1e-4), 3, "reference", 2)
+    np.testing.assert_allclose(tau_ref, tau_true, atol=1e-9)
