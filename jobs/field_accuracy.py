@@ -1,13 +1,14 @@
-"""Bias-field accuracy on simulated scenarios of issue 4, against the truth.
+"""Bias-field accuracy on the simulated scenarios of issues 4 and 5, against the truth.
 
     python jobs/field_accuracy.py [--workdir DIR] [--seed N]
 
-1. Scenario `position` (azimuth sinusoids of 0.15-0.25 deg, range errors growing with
-   range to 200-300 m): RMS error of the relative shifts (the part radar data can see)
-   over the supported cells, nonparametric field against the parametric constant
-   model's piecewise-constant field, both against the truth.
-2. Scenario `constant`: agreement of the nonparametric field with the parametric
-   estimate (the fused constants as a shift field at each cell centre), per cell.
+For the scenarios `position` (azimuth sinusoids of 0.15-0.25 deg, range errors growing
+with range to 200-300 m), `constant`, `time` (time-stamp biases of +1.5 s and -2 s) and
+`time-oneway` (the same with eastbound and northbound corridors only): the RMS error of
+the relative shifts (the part radar data can see) over the supported cells, for the
+nonparametric and time-robust fields and the parametric constant model's
+piecewise-constant field, against the truth; the time-robust relative time biases;
+and on `constant`, how closely the fields agree with each other, per cell.
 """
 
 from __future__ import annotations
@@ -41,6 +42,17 @@ def build(work: Path, name: str, seed: int, config):
     return sim, cfg, warehouse
 
 
+def agreement(field: pl.DataFrame, other_east: np.ndarray, other_north: np.ndarray) -> str:
+    """Per (cell, radar): the distance between two fields' relative shifts."""
+    f = field.with_columns(pl.Series("pe", other_east), pl.Series("pn", other_north))
+    f = f.with_columns(pl.len().over("cell").alias("k")).filter(pl.col("k") >= 2)
+    cols = ("shift_east_m", "shift_north_m", "pe", "pn")
+    rel = f.with_columns([(pl.col(c) - pl.col(c).mean().over("cell")).alias(f"r_{c}") for c in cols])
+    diff = np.hypot(rel["r_shift_east_m"] - rel["r_pe"], rel["r_shift_north_m"] - rel["r_pn"]).to_numpy()
+    return (f"{diff.size} rows: median {np.median(diff):.1f} m, RMS {np.sqrt(np.mean(diff ** 2)):.1f} m, "
+            f"95th percentile {np.percentile(diff, 95):.1f} m, within 10 m: {100 * np.mean(diff <= 10):.0f}%")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", default=None)
@@ -51,42 +63,51 @@ def main() -> int:
     config = load_config()
     table = Table("scenario", "field", "cells", "RMS error of relative shifts", "RMS true", "error / truth", "lambda")
     with dask_client(config) as client:
-        for name in ("position", "constant"):
+        for name in ("position", "constant", "time", "time-oneway"):
             sim, cfg, warehouse = build(work, name, args.seed, config)
             radars = {r.site.id: r for r in sim.scenario.radars}
             source = WarehouseParts(warehouse, cfg)
             heights = source.query(CELL_HEIGHTS_SQL)
-            nonpar = run_estimate(warehouse, cfg, "nonparametric", client=client)
-            par = run_estimate(warehouse, cfg, "parametric", client=client)
-            par_field = par.bias_field.filter(pl.col("n_samples") >= cfg.nonparametric.min_tuples)
-            for label, field, lam in (("nonparametric", nonpar.bias_field, f"{nonpar.estimator.lambda_:.3g}"),
-                                      ("parametric, piecewise constant", par_field, "")):
+            outcomes = {a: run_estimate(warehouse, cfg, a, client=client) for a in ("nonparametric", "time-robust", "parametric")}
+            fields = {
+                "nonparametric": outcomes["nonparametric"].bias_field,
+                "time-robust": outcomes["time-robust"].bias_field,
+                "parametric, piecewise constant": outcomes["parametric"].bias_field.filter(
+                    pl.col("n_samples") >= cfg.nonparametric.min_tuples),
+            }
+            for label, field in fields.items():
                 truth = field_truth(field, radars, source.frame, source.cell_size_m, heights)
                 err = relative_shift_error(field, truth[:, 0], truth[:, 1])
+                est = outcomes.get(label)
+                lam = f"{est.estimator.lambda_:.3g}" if est is not None else ""
                 table.add_row(name, label, f"{err['n_cells']:,}", f"{err['rms_error_m']:.1f} m", f"{err['rms_true_m']:.1f} m",
                               f"{100 * err['ratio']:.1f}%", lam)
+            tr = outcomes["time-robust"]
+            true_tau = np.array([radars[r].time_bias_s for r in tr.radar_bias["radar"]])
+            est_tau = tr.radar_bias["time_bias_s"].to_numpy()
+            console.print(f"{name}: time-robust time biases {np.round(est_tau, 4).tolist()} "
+                          f"(sd {np.round(tr.radar_bias['time_bias_sd_s'].to_numpy(), 4).tolist()}), truth in the gauge "
+                          f"{np.round(true_tau - true_tau.mean(), 4).tolist()}: largest error "
+                          f"{np.max(np.abs(est_tau - (true_tau - true_tau.mean()))):.4f} s")
             if name == "constant":
-                # the parametric estimate as a field: its fused constants, as shifts at the cell centres
+                par = outcomes["parametric"]
                 fitted = {
                     row["radar"]: dataclasses.replace(radars[row["radar"]], range_bias_m=row["range_bias_m"],
                                                       azimuth_bias_deg=row["azimuth_bias_deg"])
                     for row in par.radar_bias.iter_rows(named=True)
                 }
-                field = nonpar.bias_field
-                model = field_truth(field, fitted, source.frame, source.cell_size_m, heights)
-                f = field.with_columns(pl.Series("pe", model[:, 0]), pl.Series("pn", model[:, 1]))
-                f = f.with_columns(pl.len().over("cell").alias("k")).filter(pl.col("k") >= 2)
-                cols = ("shift_east_m", "shift_north_m", "pe", "pn")
-                rel = f.with_columns([(pl.col(c) - pl.col(c).mean().over("cell")).alias(f"r_{c}") for c in cols])
-                diff = np.hypot(rel["r_shift_east_m"] - rel["r_pe"], rel["r_shift_north_m"] - rel["r_pn"]).to_numpy()
-                console.print(
-                    f"constant: nonparametric vs parametric relative shift per (cell, radar), {diff.size} rows: "
-                    f"median {np.median(diff):.1f} m, RMS {np.sqrt(np.mean(diff ** 2)):.1f} m, "
-                    f"95th percentile {np.percentile(diff, 95):.1f} m, within 10 m: {100 * np.mean(diff <= 10):.0f}%; "
-                    f"cells with >= 50 tuples per radar: RMS "
-                    f"{np.sqrt(np.mean(diff[(f['n_samples'] >= 50).to_numpy()] ** 2)):.1f} m"
-                )
-            console.print(f"{name}: nonparametric timings {nonpar.estimator.timings_}; lambda: {nonpar.estimator.lambda_method_}")
+                nonpar_field = fields["nonparametric"]
+                model = field_truth(nonpar_field, fitted, source.frame, source.cell_size_m, heights)
+                console.print("constant: nonparametric vs parametric constants, per (cell, radar): "
+                              + agreement(nonpar_field, model[:, 0], model[:, 1]))
+                joined = fields["time-robust"].join(nonpar_field.select("cell", "radar", pl.col("shift_east_m").alias("np_e"),
+                                                                        pl.col("shift_north_m").alias("np_n")),
+                                                    on=["cell", "radar"], how="inner")
+                console.print("constant: time-robust vs nonparametric field, per (cell, radar) published by both: "
+                              + agreement(joined, joined["np_e"].to_numpy(), joined["np_n"].to_numpy()))
+            for a, o in outcomes.items():
+                if a != "parametric":
+                    console.print(f"{name}: {a} timings {o.estimator.timings_}; lambda: {o.estimator.lambda_method_}")
     console.print(table)
     console.print(f"files in {work}")
     return 0

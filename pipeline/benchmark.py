@@ -194,6 +194,17 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
                             f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s"))
         record("estimate nonparametric", m, n_enc, f"version {outcome.version}")
 
+        with TreeMeter() as m:
+            outcome = run_estimate(warehouse, config, "time-robust", client=client)
+        est = outcome.estimator
+        rows.append(Measure("  segment pairs (on Dask)", est.timings_["pairs_s"], float("nan"), n_enc, float("nan"),
+                            f"{est.n_pairs_:,} pairs"))
+        rows.append(Measure("  cross-track sets + along-track pass (on Dask)",
+                            est.timings_["cell_sets_s"] + est.timings_.get("along_track_pass_s", 0.0), float("nan"), n_enc,
+                            float("nan"), f"{len(est.cell_rows_):,} cells"))
+        rows.append(Measure("  stage 2 (two solves)", est.timings_["solve_s"], float("nan"), n_enc, float("nan")))
+        record("estimate time-robust", m, n_enc, f"version {outcome.version}")
+
     with TreeMeter() as m:
         unknowns, sol, solve_s = synthetic_solve()
     record("stage 2 alone: 600x600 km, 10 km cells, 8 radars", m, 0,

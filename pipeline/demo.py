@@ -75,9 +75,12 @@ def run_demo(config: Config, keep: str | None, variant: str, console, out) -> li
     for w in outcome.warnings:
         out.print(f"warning: {w}")
     t3 = time.perf_counter()
-    with console.status("4/4 estimating the bias field (nonparametric)"):
+    with console.status("4/4 estimating the bias field (nonparametric and time-robust)"):
         field_outcome = run_estimate(warehouse, config, "nonparametric")
-    console.print(f"4/4 published version {field_outcome.version} ({time.perf_counter() - t3:.1f} s)")
+        robust_outcome = run_estimate(warehouse, config, "time-robust")
+    console.print(
+        f"4/4 published versions {field_outcome.version} and {robust_outcome.version} ({time.perf_counter() - t3:.1f} s)"
+    )
     radars = {r.site.id: r for r in scenario.radars}
     source = WarehouseParts(warehouse, config)
     heights = source.query(CELL_HEIGHTS_SQL)
@@ -87,6 +90,7 @@ def run_demo(config: Config, keep: str | None, variant: str, console, out) -> li
     )
     for label, field in (
         ("nonparametric", field_outcome.bias_field),
+        ("time-robust", robust_outcome.bias_field),
         ("parametric (piecewise constant)", outcome.bias_field.filter(pl.col("n_samples") >= config.nonparametric.min_tuples)),
     ):
         truth = field_truth(field, radars, source.frame, source.cell_size_m, heights)

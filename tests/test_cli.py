@@ -94,5 +94,5 @@ def test_console_script_and_demo():
     assert len(constants) == 8  # 4 radars, range and azimuth
     assert all(abs(float(row[-1])) < 4 for row in constants)  # every error within 4 reported sd
     fields = {row[0].strip(): float(row[-1].strip(" %")) for row in rows if "_bias_" not in row[1]}
-    assert set(fields) == {"nonparametric", "parametric (piecewise constant)"}
-    assert fields["nonparametric"] < 15.0  # relative-shift error, % of the true relative shifts
+    assert set(fields) == {"nonparametric", "time-robust", "parametric (piecewise constant)"}
+    assert fields["nonparametric"] < 15.0 and fields["time-robust"] < 15.0  # relative-shift error, % of the truth
