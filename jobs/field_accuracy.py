@@ -27,19 +27,8 @@ from rich.table import Table
 from pipeline.cluster import WarehouseParts, dask_client
 from pipeline.config import load_config
 from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
-from pipeline.run import run_estimate, run_ingest
-from pipeline.simulate import SCENARIOS, simulate
-from pipeline.simulation_files import write_simulation
-from pipeline.warehouse import Warehouse
-
-
-def build(work: Path, name: str, seed: int, config):
-    sim = simulate(SCENARIOS[name], seed)
-    files = write_simulation(sim, work / name / "sim")
-    cfg = config.override(warehouse__path=str(work / name / "warehouse"))
-    warehouse = Warehouse.open(cfg.warehouse.path, create=True)
-    run_ingest([files["logs"]], files["sites"], warehouse, cfg)
-    return sim, cfg, warehouse
+from pipeline.run import run_estimate, simulate_and_ingest
+from pipeline.simulate import SCENARIOS
 
 
 def agreement(field: pl.DataFrame, other_east: np.ndarray, other_north: np.ndarray) -> str:
@@ -64,7 +53,8 @@ def main() -> int:
     table = Table("scenario", "field", "cells", "RMS error of relative shifts", "RMS true", "error / truth", "lambda")
     with dask_client(config) as client:
         for name in ("position", "constant", "time", "time-oneway"):
-            sim, cfg, warehouse = build(work, name, args.seed, config)
+            net = simulate_and_ingest(SCENARIOS[name], args.seed, work / name, config)
+            sim, cfg, warehouse = net.sim, net.config, net.warehouse
             radars = {r.site.id: r for r in sim.scenario.radars}
             source = WarehouseParts(warehouse, cfg)
             heights = source.query(CELL_HEIGHTS_SQL)

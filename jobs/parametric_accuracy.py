@@ -23,10 +23,8 @@ from rich.table import Table
 from pipeline.cluster import dask_client
 from pipeline.config import load_config
 from pipeline.estimators.base import TERM_COLUMNS
-from pipeline.run import run_estimate, run_ingest
-from pipeline.simulate import SCENARIOS, simulate
-from pipeline.simulation_files import write_simulation
-from pipeline.warehouse import Warehouse
+from pipeline.run import run_estimate, simulate_and_ingest
+from pipeline.simulate import SCENARIOS
 
 BOUNDS = {  # issue 3: (nonlinear, linearized)
     "range_bias_m": (3.0, 6.0),
@@ -59,12 +57,8 @@ def main() -> int:
         built: dict[str, tuple] = {}
         for scenario, terms, variant in RUNS:
             if scenario not in built:
-                sim = simulate(SCENARIOS[scenario], args.seed)
-                files = write_simulation(sim, work / scenario / "sim")
-                cfg = config.override(warehouse__path=str(work / scenario / "warehouse"))
-                warehouse = Warehouse.open(cfg.warehouse.path, create=True)
-                run_ingest([files["logs"]], files["sites"], warehouse, cfg)
-                built[scenario] = (sim, cfg, warehouse)
+                net = simulate_and_ingest(SCENARIOS[scenario], args.seed, work / scenario, config)
+                built[scenario] = (net.sim, net.config, net.warehouse)
             sim, cfg, warehouse = built[scenario]
             t0 = time.perf_counter()
             outcome = run_estimate(warehouse, cfg, "parametric", terms, variant, client=client)

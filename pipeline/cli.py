@@ -217,8 +217,8 @@ def sql(config: Config, query, fmt, max_rows):
     """Run read-only DuckDB SQL over the warehouse views.
 
     Views: plots, rejects, manifest, sites, tracks, grid, encounters, encounter_plots,
-    epochs, segments, tuples, cell_sets, radar_bias, bias_field, versions,
-    radar_bias_latest, bias_field_latest.
+    epochs, segments, segment_plots, tuples, cell_sets, segment_pairs, cross_track_sets,
+    radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
     """
     statements = duckdb.extract_statements(query)
     if not statements:

@@ -13,10 +13,8 @@ import polars as pl
 from pipeline.cluster import WarehouseParts
 from pipeline.config import Config
 from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
-from pipeline.run import run_estimate, run_ingest
-from pipeline.simulate import SCENARIOS, simulate
-from pipeline.simulation_files import write_simulation
-from pipeline.warehouse import Warehouse
+from pipeline.run import run_estimate, simulate_and_ingest
+from pipeline.simulate import SCENARIOS
 
 TRUTH_KEYS = {
     "range_bias_m": ("range_bias_m", "range_bias_sd_m", ".2f", "m"),
@@ -39,20 +37,16 @@ def comparison_rows(radar_bias, truth: dict):
 def run_demo(config: Config, keep: str | None, variant: str, console, out) -> list[tuple]:
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="radar-bias-demo-"))
     scenario = SCENARIOS["demo"]
-    config = config.override(warehouse__path=str(work / "warehouse"))
     t0 = time.perf_counter()
-    with console.status(f"1/4 simulating {scenario.description}"):
-        sim = simulate(scenario, seed=1)
-        files = write_simulation(sim, work / "simulation")
-    console.print(f"1/4 simulated {sim.plots.height:,} plots ({time.perf_counter() - t0:.1f} s)")
-    t1 = time.perf_counter()
-    warehouse = Warehouse.open(config.warehouse.path, create=True)
-    with console.status("2/4 ingesting the logs and building tracks and encounters"):
-        result, stats = run_ingest([files["logs"]], files["sites"], warehouse, config)
+    with console.status(f"1/4 simulating {scenario.description}, 2/4 ingesting it and building the SQL stages"):
+        net = simulate_and_ingest(scenario, 1, work, config)
+    sim, warehouse, result, stats = net.sim, net.warehouse, net.ingest, net.stages
+    config = net.config
+    console.print(f"1/4 simulated {sim.plots.height:,} plots")
     console.print(
         f"2/4 ingested {result.n_accepted:,} of {result.n_read:,} plots ({result.n_rejected} rejected); "
         f"{stats['tracks']['rows']:,} tracks, {stats['encounters']['rows']:,} encounter tracks "
-        f"({time.perf_counter() - t1:.1f} s)"
+        f"({time.perf_counter() - t0:.1f} s)"
     )
     t2 = time.perf_counter()
     with console.status("3/4 estimating (parametric, on a local Dask cluster)") as status:

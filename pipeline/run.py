@@ -61,6 +61,29 @@ def run_ingest(paths, sites_file, warehouse: Warehouse, config: Config, progress
 
 
 @dataclass
+class SimulatedNetwork:
+    sim: object  # simulate.Simulation
+    files: dict
+    config: Config
+    warehouse: Warehouse
+    ingest: IngestResult
+    stages: dict | None
+
+
+def simulate_and_ingest(scenario, seed: int, out_dir: Path, config: Config) -> SimulatedNetwork:
+    """Simulate a scenario into ``out_dir/sim``, ingest it into ``out_dir/warehouse`` (stages included)."""
+    from pipeline.simulate import simulate
+    from pipeline.simulation_files import write_simulation
+
+    sim = simulate(scenario, seed)
+    files = write_simulation(sim, Path(out_dir) / "sim")
+    cfg = config.override(warehouse__path=str(Path(out_dir) / "warehouse"))
+    warehouse = Warehouse.open(cfg.warehouse.path, create=True)
+    result, stats = run_ingest([files["logs"]], files["sites"], warehouse, cfg)
+    return SimulatedNetwork(sim, files, cfg, warehouse, result, stats)
+
+
+@dataclass
 class EstimateOutcome:
     version: int
     radar_bias: pl.DataFrame

@@ -8,10 +8,8 @@ import json
 import pytest
 
 from pipeline.config import load_config
-from pipeline.run import run_ingest
-from pipeline.simulate import SCENARIOS, simulate
-from pipeline.simulation_files import write_simulation
-from pipeline.warehouse import Warehouse
+from pipeline.run import simulate_and_ingest
+from pipeline.simulate import SCENARIOS
 
 
 @pytest.fixture(scope="session")
@@ -34,14 +32,10 @@ def dask_client(config):
 def build_network(tmp_path_factory, name: str, scenario, seed: int, config):
     """Simulate, write the files, ingest them into a fresh warehouse (stages included)."""
     root = tmp_path_factory.mktemp(name)
-    sim = simulate(scenario, seed)
-    files = write_simulation(sim, root / "sim")
-    cfg = config.override(warehouse__path=str(root / "warehouse"))
-    warehouse = Warehouse.open(cfg.warehouse.path, create=True)
-    result, stats = run_ingest([files["logs"]], files["sites"], warehouse, cfg)
-    truth = json.loads(files["truth"].read_text())
-    return {"root": root, "files": files, "warehouse": warehouse, "config": cfg, "truth": truth,
-            "ingest": result, "stages": stats, "sim": sim}
+    net = simulate_and_ingest(scenario, seed, root, config)
+    truth = json.loads(net.files["truth"].read_text())
+    return {"root": root, "files": net.files, "warehouse": net.warehouse, "config": net.config, "truth": truth,
+            "ingest": net.ingest, "stages": net.stages, "sim": net.sim}
 
 
 @pytest.fixture(scope="session")
