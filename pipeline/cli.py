@@ -250,22 +250,45 @@ def _not_yet(name: str, issue: int):
 
 
 @main.command()
-@click.option("--version", "version", type=int, required=True)
+@click.option("--version", "version", type=int, required=True, help="The published version to apply.")
 @warehouse_option
 @command
 def correct(config: Config, version):
-    """Apply a published version to the plots (not yet available)."""
-    _not_yet("correct", 6)
+    """Apply a published version to the plots: a new corrected-plots dataset (view corrected_plots).
+
+    Parametric: the exact inverse of the constants. Field versions: the shift interpolated
+    bilinearly between cell centres is removed; plots in cells without support are kept as
+    they were with corrected = false. The original plots are never changed.
+    """
+    from pipeline.run import run_correct
+
+    warehouse = Warehouse.open(config.warehouse.path)
+    with console.status(f"correcting the plots with version {version}"):
+        path, stats = run_correct(warehouse, config, version)
+    out.print(f"corrected {stats['n_corrected']:,} of {stats['n_plots']:,} placed plots with version {version} "
+              f"({stats['n_plots'] - stats['n_corrected']:,} left as they were: no support); "
+              f"{stats['n_without_altitude_left_out']:,} plots without altitude left out")
+    out.print(f"written: {path}; query it as the view corrected_plots")
 
 
 @main.command()
-@click.option("--version", "version", type=int, required=True)
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None)
+@click.option("--version", "version", type=int, required=True, help="The published version to report on.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Folder for report.html and report.json (default: the version's folder in the warehouse).")
+@click.option("--truth", "truth_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="A simulation's truth.json: compare the estimate with it.")
 @warehouse_option
 @command
-def report(config: Config, version, out_dir):
-    """Write report.html and report.json for a version (not yet available)."""
-    _not_yet("report", 6)
+def report(config: Config, version, out_dir, truth_path):
+    """Write report.html (self-contained, with pictures) and report.json (its figures) for a version."""
+    from pipeline.run import run_report
+
+    warehouse = Warehouse.open(config.warehouse.path)
+    with console.status(f"reporting on version {version}"):
+        html_path, json_path, figures = run_report(warehouse, config, version, out_dir, truth_path)
+    out.print(f"consistency between radars: {figures['consistency_rms_before_m']:.1f} m before, "
+              f"{figures['consistency_rms_after_m']:.1f} m after ({figures['consistency_improvement']:.1f}x)")
+    out.print(f"report: {html_path}\nfigures: {json_path}")
 
 
 @main.command()

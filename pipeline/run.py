@@ -23,7 +23,7 @@ from pipeline.estimators import make_estimator
 from pipeline.ingest import IngestResult, ingest
 from pipeline.sites import load_sites
 from pipeline.stages import STAGES
-from pipeline.warehouse import Warehouse
+from pipeline.warehouse import Warehouse, WarehouseError
 
 log = logging.getLogger(__name__)
 
@@ -193,3 +193,141 @@ def _field_or_empty(frame: pl.DataFrame) -> pl.DataFrame:
 
 def read_truth(path: str | Path) -> dict:
     return json.loads(Path(path).read_text())
+
+
+def _version(warehouse: Warehouse, version: int) -> dict:
+    rows = [r for r in warehouse.read_catalog().to_pylist() if r["version"] == version]
+    if not rows:
+        raise WarehouseError(f"version {version} is not published in {warehouse.root} (see `radar-bias sql \"SELECT * FROM versions\"`)")
+    return rows[0]
+
+
+def _version_tables(warehouse: Warehouse, version: int):
+    con = warehouse.connect()
+    try:
+        radar_bias = con.sql(f"SELECT * FROM radar_bias WHERE version = {int(version)}").pl()
+        field = con.sql(f"SELECT * FROM bias_field WHERE version = {int(version)}").pl()
+    finally:
+        con.close()
+    return radar_bias, field
+
+
+def corrected_frame(plots: pl.DataFrame, warehouse: Warehouse, config: Config, version: int) -> pl.DataFrame:
+    """``plots`` (radar, time_s, range_m, azimuth_deg, height_m, east_m, north_m, ...) corrected by a version."""
+    from pipeline.correction import correct_constants, correct_field
+
+    row = _version(warehouse, version)
+    radar_bias, field = _version_tables(warehouse, version)
+    sites, frame = warehouse.read_sites(), warehouse.network_frame()
+    if row["algorithm"] == "parametric":
+        return correct_constants(plots, radar_bias, sites, frame)
+    return correct_field(plots, field, radar_bias, sites, frame, config.grid.cell_size_m)
+
+
+def run_correct(warehouse: Warehouse, config: Config, version: int) -> tuple[Path, dict]:
+    """Write the corrected plots of a version; the original plots are never changed."""
+    _version(warehouse, version)
+    con = warehouse.connect()
+    try:
+        plots = con.sql(
+            "SELECT plot_id, radar, epoch_us(time) / 1e6 AS time_s, range_m, azimuth_deg, altitude_ft, height_m, "
+            "east_m, north_m, up_m, lat_deg, lon_deg FROM plots WHERE height_m IS NOT NULL ORDER BY plot_id"
+        ).pl()
+        unplaced = con.execute("SELECT count(*) FROM plots WHERE height_m IS NULL").fetchone()[0]
+    finally:
+        con.close()
+    corrected = corrected_frame(plots, warehouse, config, version)
+    table = corrected.select(
+        pl.lit(version, pl.Int64).alias("version"), "plot_id", "radar",
+        pl.from_epoch((pl.col("time_s") * 1e6).round().cast(pl.Int64), time_unit="us").dt.replace_time_zone("UTC").alias("time"),
+        "range_m", "azimuth_deg", "altitude_ft", "lat_deg", "lon_deg", "east_m", "north_m", "up_m", "corrected",
+    ).to_arrow()
+    path = warehouse.write_corrected(version, table)
+    stats = {"version": version, "n_plots": table.num_rows, "n_corrected": int(corrected["corrected"].sum()),
+             "n_without_altitude_left_out": int(unplaced)}
+    warehouse.record_run("correct", config.to_json(), stats)
+    return path, stats
+
+
+def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str | Path | None = None,
+               truth_path: str | Path | None = None) -> tuple[Path, Path, dict]:
+    """report.html and report.json of a version: consistency before and after, biases, field maps, truth."""
+    from pipeline.consistency import summary, synchronised_distances
+    from pipeline.estimators.measurement import NetworkGeometry
+    from pipeline.report import distance_histogram, field_maps, pair_bars, render
+
+    row = _version(warehouse, version)
+    radar_bias, field = _version_tables(warehouse, version)
+    sites, frame = warehouse.read_sites(), warehouse.network_frame()
+    geom = NetworkGeometry.from_sites(sites, frame)
+    con = warehouse.connect()
+    try:
+        plots = con.sql("SELECT * FROM encounter_plots ORDER BY encounter_id, time_s, plot_id").pl()
+        epochs = con.sql("SELECT * FROM epochs ORDER BY encounter_id, epoch_s, radar").pl()
+    finally:
+        con.close()
+    cell_size = config.grid.cell_size_m
+    before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, cell_size)
+    after = synchronised_distances(corrected_frame(plots, warehouse, config, version), epochs, geom, frame,
+                                   config.nonparametric, cell_size)
+    s_before, s_after = summary(before), summary(after)
+    figures = {
+        "version": {k: (v.isoformat() if hasattr(v, "isoformat") else v) for k, v in row.items() if k != "config_json"},
+        "consistency_rms_before_m": s_before["rms_m"],
+        "consistency_rms_after_m": s_after["rms_m"],
+        "consistency_improvement": s_before["rms_m"] / s_after["rms_m"] if s_after["rms_m"] else float("nan"),
+        "consistency_epochs": s_before["n"],
+        "consistency_per_pair_before": s_before["per_pair"],
+        "consistency_per_pair_after": s_after["per_pair"],
+        "radar_bias": radar_bias.drop("version").to_dicts(),
+        "warnings": [w for w in (row.get("warnings") or "").splitlines() if w],
+        "smoothing_lambda": row.get("smoothing_lambda"),
+        "lambda_method": row.get("lambda_method"),
+    }
+    if truth_path is not None:
+        figures["truth"] = _truth_comparison(json.loads(Path(truth_path).read_text()), radar_bias, field, sites, frame,
+                                             cell_size, warehouse)
+    sites_enu = {s.id: tuple(frame.to_enu(s.frame.origin_ecef)[:2]) for s in sites}
+    html_text = render(figures, field_maps(field, sites_enu, cell_size), distance_histogram(
+        before["distance_m"].to_numpy(), after["distance_m"].to_numpy()),
+        pair_bars(s_before["per_pair"], s_after["per_pair"]))
+    out = Path(out_dir) if out_dir else warehouse.version_dir("radar_bias", version)
+    out.mkdir(parents=True, exist_ok=True)
+    html_path, json_path = out / "report.html", out / "report.json"
+    html_path.write_text(html_text)
+    json_path.write_text(json.dumps(figures, indent=1, default=str))
+    return html_path, json_path, figures
+
+
+def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame, sites, frame, cell_size, warehouse) -> dict:
+    from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
+    from pipeline.simulate import RadarTruth
+
+    by_site = {s.id: s for s in sites}
+    radars = {}
+    for r in truth["radars"]:
+        values = {k: v for k, v in r.items() if k != "radar" and k in RadarTruth.__dataclass_fields__}
+        radars[r["radar"]] = RadarTruth(site=by_site[r["radar"]], **values)
+    tau_mean = sum(r.time_bias_s for r in radars.values()) / len(radars)
+    constants = []
+    for row in radar_bias.iter_rows(named=True):
+        t = radars[row["radar"]]
+        for col, sd_col, value in (("range_bias_m", "range_bias_sd_m", t.range_bias_m),
+                                   ("range_gain_ppm", "range_gain_sd_ppm", t.range_gain_ppm),
+                                   ("azimuth_bias_deg", "azimuth_bias_sd_deg", t.azimuth_bias_deg),
+                                   ("time_bias_s", "time_bias_sd_s", t.time_bias_s - tau_mean)):
+            if row[col] is None:
+                continue
+            err = row[col] - value
+            constants.append({"radar": row["radar"], "quantity": col, "estimate": row[col], "sd": row[sd_col],
+                              "truth": value, "error": err, "error_sd": err / row[sd_col] if row[sd_col] else None})
+    con = warehouse.connect()
+    try:
+        heights = con.sql(CELL_HEIGHTS_SQL).pl()
+    finally:
+        con.close()
+    result = {"constants": constants}
+    if field.height:
+        shifts = field_truth(field, radars, frame, cell_size, heights)
+        result["field"] = relative_shift_error(field, shifts[:, 0], shifts[:, 1])
+    return result

@@ -316,6 +316,16 @@ class Warehouse:
                 con.close()
         return stats
 
+    # ---- corrected plots ---------------------------------------------------
+    def corrected_path(self, version: int) -> Path:
+        return self.root / "corrected" / f"version={version}" / "part-0.parquet"
+
+    def write_corrected(self, version: int, table: pa.Table) -> Path:
+        """The corrected plots of a version: written whole, then swapped in (never changes the plots)."""
+        path = self.corrected_path(version)
+        write_table_atomic(table, path)
+        return path
+
     # ---- versions ----------------------------------------------------------
     def read_catalog(self) -> pa.Table:
         if not self.catalog_path.exists():
@@ -408,6 +418,12 @@ class Warehouse:
         )
         for name in STAGE_TABLES:
             out.append(self.stage_view(name))
+        corrected = sorted(self.root.glob("corrected/version=*/part-0.parquet"))
+        if corrected:
+            files = ", ".join(f"'{_sql_str(str(p))}'" for p in corrected)
+            out.append(f"CREATE VIEW corrected_plots AS SELECT * FROM read_parquet([{files}], hive_partitioning = false)")
+        else:
+            out.append("CREATE VIEW corrected_plots AS SELECT NULL::BIGINT AS version, NULL::BIGINT AS plot_id WHERE false")
         catalog = self.read_catalog()
         listed = catalog.column("version").to_pylist()
         if listed:

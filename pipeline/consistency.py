@@ -1,0 +1,43 @@
+"""A truth-free quality figure: how far apart different radars put the same aircraft.
+
+Each radar's track of an encounter is smoothed and evaluated at the encounter's common
+epochs (the nonparametric stage-1 machinery); at each epoch the distance between every
+two radars' synchronised positions is taken. Its RMS, overall, per radar pair and per
+cell, before and after a correction, says whether the radars now agree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+from pipeline.config import NonparametricConfig
+from pipeline.estimators.nonparametric import tuples_part
+
+
+def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, geom, frame,
+                           cfg: NonparametricConfig, cell_size_m: float) -> pl.DataFrame:
+    """One row per epoch and pair of radars: the distance between their synchronised positions."""
+    parts = tuples_part(encounter_plots.to_arrow(), epochs.to_arrow(), geom, frame, cfg, cell_size_m)
+    if not parts:
+        return pl.DataFrame(schema={"radar_a": pl.Utf8, "radar_b": pl.Utf8, "distance_m": pl.Float64, "cell_col": pl.Int64,
+                                    "cell_row": pl.Int64})
+    t = parts[0].select("encounter_id", "epoch_s", "radar", "east_m", "north_m", "cell_col", "cell_row")
+    pairs = t.join(t, on=["encounter_id", "epoch_s"], suffix="_b").filter(pl.col("radar") < pl.col("radar_b"))
+    return pairs.select(
+        pl.col("radar").alias("radar_a"), "radar_b",
+        ((pl.col("east_m") - pl.col("east_m_b")) ** 2 + (pl.col("north_m") - pl.col("north_m_b")) ** 2).sqrt().alias("distance_m"),
+        "cell_col", "cell_row",
+    )
+
+
+def summary(distances: pl.DataFrame) -> dict:
+    rms = lambda col: (col**2).mean().sqrt()  # noqa: E731
+    per_pair = distances.group_by(["radar_a", "radar_b"]).agg(rms(pl.col("distance_m")).alias("rms_m"), pl.len().alias("n")).sort(["radar_a", "radar_b"])
+    return {
+        "rms_m": float(np.sqrt(np.mean(distances["distance_m"].to_numpy() ** 2))) if distances.height else float("nan"),
+        "n": distances.height,
+        "per_pair": per_pair.to_dicts(),
+    }
+
+
