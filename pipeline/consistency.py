@@ -34,10 +34,12 @@ def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, 
 def summary(distances: pl.DataFrame) -> dict:
     rms = lambda col: (col**2).mean().sqrt()  # noqa: E731
     per_pair = distances.group_by(["radar_a", "radar_b"]).agg(rms(pl.col("distance_m")).alias("rms_m"), pl.len().alias("n")).sort(["radar_a", "radar_b"])
+    per_cell = distances.group_by(["cell_col", "cell_row"]).agg(rms(pl.col("distance_m")).alias("rms_m"), pl.len().alias("n")).sort(["cell_col", "cell_row"])
     return {
         "rms_m": float(np.sqrt(np.mean(distances["distance_m"].to_numpy() ** 2))) if distances.height else float("nan"),
         "n": distances.height,
         "per_pair": per_pair.to_dicts(),
+        "per_cell": per_cell.to_dicts(),
     }
 
 

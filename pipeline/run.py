@@ -279,6 +279,8 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
         "consistency_epochs": s_before["n"],
         "consistency_per_pair_before": s_before["per_pair"],
         "consistency_per_pair_after": s_after["per_pair"],
+        "consistency_per_cell_before": s_before["per_cell"],
+        "consistency_per_cell_after": s_after["per_cell"],
         "radar_bias": radar_bias.drop("version").to_dicts(),
         "warnings": [w for w in (row.get("warnings") or "").splitlines() if w],
         "smoothing_lambda": row.get("smoothing_lambda"),
@@ -286,7 +288,7 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
     }
     if truth_path is not None:
         figures["truth"] = _truth_comparison(json.loads(Path(truth_path).read_text()), radar_bias, field, sites, frame,
-                                             cell_size, warehouse)
+                                             cell_size, warehouse, row["algorithm"])
     sites_enu = {s.id: tuple(frame.to_enu(s.frame.origin_ecef)[:2]) for s in sites}
     html_text = render(figures, field_maps(field, sites_enu, cell_size), distance_histogram(
         before["distance_m"].to_numpy(), after["distance_m"].to_numpy()),
@@ -299,7 +301,10 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
     return html_path, json_path, figures
 
 
-def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame, sites, frame, cell_size, warehouse) -> dict:
+def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame, sites, frame, cell_size, warehouse,
+                      algorithm: str) -> dict:
+    """The estimate against a simulation's truth. A field version's range and azimuth summaries are
+    in the field's gauge (relative), so only its time biases and its field are compared."""
     from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
     from pipeline.simulate import RadarTruth
 
@@ -316,7 +321,7 @@ def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame
                                    ("range_gain_ppm", "range_gain_sd_ppm", t.range_gain_ppm),
                                    ("azimuth_bias_deg", "azimuth_bias_sd_deg", t.azimuth_bias_deg),
                                    ("time_bias_s", "time_bias_sd_s", t.time_bias_s - tau_mean)):
-            if row[col] is None:
+            if row[col] is None or (algorithm != "parametric" and col != "time_bias_s"):
                 continue
             err = row[col] - value
             constants.append({"radar": row["radar"], "quantity": col, "estimate": row[col], "sd": row[sd_col],
