@@ -94,8 +94,10 @@ def _progress() -> Progress:
 @click.option("--seed", type=int, default=1, show_default=True, help="Random seed; the same seed gives the same files.")
 @click.option("--hours", type=float, default=None, help="Override the scenario's duration.")
 @click.option("--flights", type=int, default=None, help="Override the scenario's number of flights.")
+@click.option("--start", type=click.DateTime(formats=["%Y-%m-%d", "%Y-%m-%dT%H:%M:%S"]), default=None,
+              help="UTC start of the simulated traffic (default 2026-03-01).")
 @command
-def simulate(config: Config, scenario, out_dir, seed, hours, flights):
+def simulate(config: Config, scenario, out_dir, seed, hours, flights, start):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
     SCENARIO is one of: constant, gain, time, outliers, position, demo, tiny.
@@ -106,6 +108,11 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights):
     if scenario not in SCENARIOS:
         raise KeyError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
     spec = scenario_by_name(scenario, hours, flights)
+    if start is not None:
+        import dataclasses
+        from datetime import timezone
+
+        spec = dataclasses.replace(spec, start=start.replace(tzinfo=timezone.utc))
     with console.status(f"simulating {spec.name}: {spec.description}"):
         sim = run_simulation(spec, seed)
         files = write_simulation(sim, out_dir)
@@ -244,11 +251,6 @@ def sql(config: Config, query, fmt, max_rows):
             print(frame)
 
 
-# ---- commands of later issues --------------------------------------------------------
-def _not_yet(name: str, issue: int):
-    raise WarehouseError(f"`radar-bias {name}` is not available in this version yet (planned in issue #{issue})")
-
-
 @main.command()
 @click.option("--version", "version", type=int, required=True, help="The published version to apply.")
 @warehouse_option
@@ -292,13 +294,33 @@ def report(config: Config, version, out_dir, truth_path):
 
 
 @main.command()
-@click.option("--archive", type=click.Path(), required=True)
-@click.option("--radars", "sites_file", type=click.Path(), required=True)
+@click.option("--archive", type=click.Path(exists=True, file_okay=False), required=True, help="Folder of raw logs (searched recursively).")
+@click.option("--radars", "sites_file", type=click.Path(), required=True, help="Sites TOML.")
+@click.option("--window-days", type=int, default=3, show_default=True, help="Estimate over the last N days of plots.")
+@click.option("--algorithms", default="parametric,nonparametric", show_default=True,
+              help="Estimators to run, comma-separated; the report is of the first.")
+@click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
+@click.option("--dry-run", is_flag=True, help="Print the plan (files, days, estimators) and change nothing.")
 @warehouse_option
 @command
-def nightly(config: Config, archive, sites_file):
-    """Incremental nightly run over an archive (not yet available)."""
-    _not_yet("nightly", 8)
+def nightly(config: Config, archive, sites_file, window_days, algorithms, scheduler, dry_run):
+    """Incremental run over an archive: ingest what is new, estimate over a rolling window, report.
+
+    Exit status: 0 done, 2 nothing new (nothing published), 3 another run holds the lock,
+    1 failed. A run record is appended to <warehouse>/nightly.jsonl.
+    """
+    from pipeline.nightly import run_nightly
+
+    names = tuple(a.strip() for a in algorithms.split(",") if a.strip())
+    unknown = [a for a in names if a not in ("parametric", "nonparametric", "time-robust")]
+    if not names or unknown:
+        raise EstimationError(f"--algorithms: unknown {', '.join(unknown) or '(none given)'}; "
+                              "choose from parametric, nonparametric, time-robust")
+    warehouse = Warehouse.open(config.warehouse.path, create=True)
+    result = run_nightly(archive, sites_file, warehouse, config, window_days=window_days, algorithms=names,
+                         scheduler=scheduler, dry_run=dry_run, say=out.print)
+    (out.print if result.exit_code in (0, 2) else console.print)(f"radar-bias nightly: {result.message}")
+    sys.exit(result.exit_code)
 
 
 # ---- demo and benchmark ----------------------------------------------------------------

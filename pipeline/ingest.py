@@ -19,6 +19,7 @@ import pyarrow as pa
 
 from pipeline import geometry, rawlogs, schemas
 from pipeline.config import Config
+from pipeline.faults import checkpoint
 from pipeline.sites import Site
 from pipeline.warehouse import Warehouse, utcnow
 
@@ -249,6 +250,7 @@ def ingest(
                 if progress:
                     progress(str(raw_file.path), bytes_done, total_bytes)
                 file_result = future.result()
+                checkpoint("ingest-before-commit")
                 warehouse.commit_files(
                     [_manifest_row(raw_file, number, file_result.n_read, file_result.n_accepted, file_result.n_rejected)]
                 )

@@ -28,20 +28,21 @@ from pipeline.warehouse import Warehouse, WarehouseError
 log = logging.getLogger(__name__)
 
 
-def stage_state(warehouse: Warehouse, config: Config) -> str:
-    """What the stages were built from: the ingested files and the stage parameters."""
+def stage_state(warehouse: Warehouse, config: Config, window=None) -> str:
+    """What the stages were built from: the ingested files, the stage parameters and the time window."""
     params = {s.name: s.parameters(config) for s in STAGES}
-    text = json.dumps({"input": warehouse.input_fingerprint(), "params": params}, sort_keys=True)
+    span = None if window is None else [window[0].isoformat(), window[1].isoformat()]
+    text = json.dumps({"input": warehouse.input_fingerprint(), "params": params, "window": span}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool = False) -> dict | None:
-    """Rebuild the SQL stages if the plots or the stage parameters changed since they were built."""
+def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool = False, window=None) -> dict | None:
+    """Rebuild the SQL stages if the plots, the stage parameters or the window changed since they were built."""
     state_file = warehouse.root / "stages" / "_state.json"
-    state = stage_state(warehouse, config)
+    state = stage_state(warehouse, config, window)
     if not force and state_file.exists() and json.loads(state_file.read_text()).get("state") == state:
         return None
-    stats = warehouse.run_stages(STAGES, config, progress)
+    stats = warehouse.run_stages(STAGES, config, progress, window)
     state_file.parent.mkdir(parents=True, exist_ok=True)
     state_file.write_text(json.dumps({"state": state, "stats": stats}, indent=1))
     return stats
@@ -103,9 +104,10 @@ def run_estimate(
     scheduler: str | None = None,
     client=None,
     progress=None,
+    window=None,
 ) -> EstimateOutcome:
     estimator = make_estimator(algorithm, config, terms=terms, variant=variant, progress=progress)
-    run_stages(warehouse, config)
+    run_stages(warehouse, config, window=window)
     if client is not None:
         estimator.fit(WarehouseParts(warehouse, config, client))
     else:

@@ -37,6 +37,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import schemas
+from pipeline.faults import checkpoint
 from pipeline.geometry import Frame
 from pipeline.sites import Site
 
@@ -284,12 +285,21 @@ class Warehouse:
         cols = ", ".join(schemas.TABLES[name].names)
         return f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM read_parquet('{glob}', hive_partitioning = false)"
 
-    def run_stages(self, stages, config, progress=None) -> dict[str, dict]:
-        """Run the SQL stages in order; each output replaces its table whole. Returns rows and seconds."""
+    def run_stages(self, stages, config, progress=None, window=None) -> dict[str, dict]:
+        """Run the SQL stages in order; each output replaces its table whole. Returns rows and seconds.
+
+        ``window`` (start, end) restricts the stages to the plots of that time span.
+        """
         stats = {}
         with self.lock("stages"):
             con = self.connect()
             try:
+                if window is not None:
+                    con.execute("ALTER VIEW plots RENAME TO all_plots")
+                    con.execute(
+                        f"CREATE VIEW plots AS SELECT * FROM all_plots WHERE time >= '{window[0].isoformat()}' "
+                        f"AND time < '{window[1].isoformat()}'"
+                    )
                 for stage in stages:
                     if progress:
                         progress(stage.name)
@@ -307,6 +317,7 @@ class Warehouse:
                         target = _sql_str(str(built / "part-0.parquet"))
                     query = stage.sql().strip().rstrip(";")
                     con.execute(f"COPY ({query}) TO '{target}' ({options})")
+                    checkpoint(f"stage-{stage.name}-before-swap")
                     self.replace_stage(stage.name, built)
                     shutil.rmtree(built.parent, ignore_errors=True)
                     con.execute(self.stage_view(stage.name))
@@ -359,6 +370,7 @@ class Warehouse:
                     target = self.version_dir(name, version)
                     target.parent.mkdir(parents=True, exist_ok=True)
                     os.replace(staging / name, target)
+                    checkpoint("publish-before-catalog")
                 row = {**version_row, "version": version, "created_at": utcnow()}
                 new_catalog = pa.concat_tables([catalog, pa.Table.from_pylist([row], schema=schemas.VERSIONS.schema)])
                 write_table_atomic(new_catalog, self.catalog_path)

@@ -1,0 +1,190 @@
+"""The nightly batch: new files of an archive in, versions and a report out, resumable.
+
+One run: take the nightly lock (a second run exits at once, saying who holds it); find
+the archive's files not yet ingested (by content hash); ingest them; rebuild the SQL
+stages over the rolling window of days ending with the newest plot; run the configured
+estimators; write the report; append a run record to ``nightly.jsonl``.
+
+Resume: every step is all-or-nothing (files by the manifest, stages by a folder swap,
+versions by the catalog), and ``nightly_state.json`` remembers the input fingerprint
+the last complete run estimated, so a run killed after ingest is finished by the next
+one even though it finds no new file. A night with nothing new publishes nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+from pipeline import rawlogs
+from pipeline.config import Config
+from pipeline.faults import checkpoint
+from pipeline.run import run_estimate, run_report, run_stages
+from pipeline.sites import load_sites
+from pipeline.ingest import ingest
+from pipeline.warehouse import Warehouse, utcnow
+
+EXIT_OK, EXIT_FAILED, EXIT_NOTHING_NEW, EXIT_LOCKED = 0, 1, 2, 3
+
+
+@dataclass
+class NightlyResult:
+    exit_code: int
+    message: str
+    record: dict = field(default_factory=dict)
+
+
+@contextlib.contextmanager
+def nightly_lock(warehouse: Warehouse):
+    """Non-blocking: yields False when another nightly run holds it."""
+    path = warehouse.root / ".nightly.lock"
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            yield fh.read().strip() or "another nightly run"
+            return
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"nightly run (pid {os.getpid()}, since {utcnow().isoformat()})\n")
+        fh.flush()
+        try:
+            yield None
+        finally:
+            fh.seek(0)
+            fh.truncate()
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _state(warehouse: Warehouse) -> dict:
+    path = warehouse.root / "nightly_state.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def _save_state(warehouse: Warehouse, state: dict) -> None:
+    path = warehouse.root / "nightly_state.json"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(state, indent=1))
+    tmp.replace(path)
+
+
+def _append_record(warehouse: Warehouse, record: dict) -> None:
+    with open(warehouse.root / "nightly.jsonl", "a") as fh:
+        fh.write(json.dumps(record, default=str) + "\n")
+
+
+def _window(warehouse: Warehouse, days: int):
+    con = warehouse.connect()
+    try:
+        newest = con.execute("SELECT max(time) FROM plots").fetchone()[0]
+    finally:
+        con.close()
+    if newest is None:
+        return None
+    end_day = datetime(newest.year, newest.month, newest.day, tzinfo=timezone.utc) + timedelta(days=1)
+    return end_day - timedelta(days=days), end_day
+
+
+def plan(archive: str | Path, warehouse: Warehouse) -> tuple[list[rawlogs.RawFile], list[Path]]:
+    """The archive's files whose content is not in the manifest yet, and the files skipped for their format."""
+    files, skipped = rawlogs.discover([archive], exclude=warehouse.root)
+    known = set(warehouse.read_manifest().column("source_sha256").to_pylist())
+    seen: set[str] = set()
+    new = []
+    for path in files:
+        raw = rawlogs.describe(path)
+        if raw.sha256 not in known and raw.sha256 not in seen:
+            seen.add(raw.sha256)
+            new.append(raw)
+    return new, skipped
+
+
+def run_nightly(
+    archive: str | Path, sites_file: str | Path, warehouse: Warehouse, config: Config, *, window_days: int,
+    algorithms: tuple[str, ...], scheduler: str | None = None, dry_run: bool = False, client=None, say=print,
+) -> NightlyResult:
+    started = utcnow()
+    t0 = time.perf_counter()
+    record: dict = {"started_at": started.isoformat(), "archive": str(archive), "algorithms": list(algorithms),
+                    "window_days": window_days, "dry_run": dry_run}
+    with nightly_lock(warehouse) as held_by:
+        if held_by:
+            return NightlyResult(EXIT_LOCKED, f"another nightly run is in progress: {held_by}")
+        sites = load_sites(sites_file)
+        new, skipped = plan(archive, warehouse)
+        state = _state(warehouse)
+        pending = state.get("estimated_fingerprint") != warehouse.input_fingerprint() and warehouse.manifest_path.exists()
+        record.update(found=[str(r.path) for r in new], skipped=[str(p) for p in skipped])
+        if dry_run:
+            days = sorted({d for r in new for d in _days(r)})
+            message = (f"plan: ingest {len(new)} new file(s) ({sum(r.size_bytes for r in new):,} bytes), days "
+                       f"{', '.join(days) or '-'}; then rebuild the stages over the last {window_days} day(s) and run "
+                       f"{', '.join(algorithms)}" if new or pending else "plan: nothing new, nothing to do")
+            for r in new:
+                say(f"  new: {r.path}")
+            return NightlyResult(EXIT_OK, message, record)
+        if not new and not pending:
+            record.update(status="nothing new", seconds=time.perf_counter() - t0)
+            _append_record(warehouse, record)
+            return NightlyResult(EXIT_NOTHING_NEW, "nothing new in the archive: nothing ingested, nothing published", record)
+        timings = {}
+        try:
+            t = time.perf_counter()
+            result = ingest([r.path for r in new], sites, warehouse, config) if new else None
+            timings["ingest_s"] = time.perf_counter() - t
+            record["ingested"] = [] if result is None else [
+                {"file": f.source, "status": f.status, "read": f.n_read, "accepted": f.n_accepted, "rejected": f.n_rejected}
+                for f in result.files
+            ]
+            checkpoint("nightly-after-ingest")
+            window = _window(warehouse, window_days)
+            record["window"] = None if window is None else [w.isoformat() for w in window]
+            t = time.perf_counter()
+            run_stages(warehouse, config, window=window)
+            timings["stages_s"] = time.perf_counter() - t
+            checkpoint("nightly-after-stages")
+            versions = {}
+            for algorithm in algorithms:
+                t = time.perf_counter()
+                outcome = run_estimate(warehouse, config, algorithm, scheduler=scheduler, client=client, window=window)
+                timings[f"{algorithm}_s"] = time.perf_counter() - t
+                versions[algorithm] = outcome.version
+                say(f"published version {outcome.version} ({algorithm})")
+            t = time.perf_counter()
+            report_path, _, _ = run_report(warehouse, config, versions[algorithms[0]])
+            timings["report_s"] = time.perf_counter() - t
+            record.update(versions=versions, report=str(report_path))
+        except Exception as exc:  # recorded for the scheduler, then reported as a failure
+            record.update(status="failed", error=f"{type(exc).__name__}: {exc}", timings=timings,
+                          seconds=time.perf_counter() - t0)
+            _append_record(warehouse, record)
+            return NightlyResult(EXIT_FAILED, f"nightly run failed: {type(exc).__name__}: {exc}", record)
+        _save_state(warehouse, {"estimated_fingerprint": warehouse.input_fingerprint(), "versions": versions,
+                                "at": utcnow().isoformat()})
+        record.update(status="done", timings=timings, seconds=time.perf_counter() - t0)
+        _append_record(warehouse, record)
+        return NightlyResult(EXIT_OK, f"ingested {len(new)} new file(s); published versions "
+                             f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; report {report_path}", record)
+
+
+def _days(raw: rawlogs.RawFile) -> list[str]:
+    """The UTC days a file's plots cover (for the plan; an unreadable file has none)."""
+    import polars as pl
+
+    from pipeline.ingest import _parse_time
+
+    try:
+        text = rawlogs.read_text_columns(raw)
+    except rawlogs.RawLogError:
+        return []
+    if "time" not in text.columns:
+        return []
+    days = text.select(_parse_time(pl.col("time")).dt.date().alias("d")).drop_nulls().unique()["d"]
+    return sorted(d.isoformat() for d in days)

@@ -1,0 +1,139 @@
+"""The nightly batch: one new day a night, nothing new, kill -9 anywhere, the lock, a separate cluster."""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import json
+import os
+import shutil
+import subprocess
+import sys
+from datetime import datetime, timezone
+
+import numpy as np
+import pytest
+
+from pipeline.simulate import SCENARIOS, simulate
+from pipeline.simulation_files import write_simulation
+from pipeline.warehouse import Warehouse
+
+
+@pytest.fixture(scope="module")
+def days(tmp_path_factory):
+    """Three simulated days of the same network, half an hour of traffic each."""
+    root = tmp_path_factory.mktemp("days")
+    out = []
+    for d in (1, 2, 3):
+        scenario = dataclasses.replace(SCENARIOS["tiny"], hours=0.75, n_flights=60,
+                                       start=datetime(2026, 3, d, 8, 0, tzinfo=timezone.utc))
+        files = write_simulation(simulate(scenario, seed=d), root / f"day{d}")
+        out.append(files)
+    return out
+
+
+def nightly(archive, sites, warehouse, *extra, kill_at=None, timeout=240):
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    if kill_at:
+        env["RADAR_BIAS_KILL_AT"] = kill_at
+    cmd = [sys.executable, "-m", "pipeline.cli", "nightly", "--archive", str(archive), "--radars", str(sites),
+           "--warehouse", str(warehouse), "--algorithms", "parametric", *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def counts(warehouse_path):
+    wh = Warehouse.open(warehouse_path)
+    con = wh.connect()
+    try:
+        n, distinct = con.execute("SELECT count(*), count(DISTINCT plot_id) FROM plots").fetchone()
+        accepted = con.execute("SELECT coalesce(sum(n_accepted), 0) FROM manifest").fetchone()[0]
+        versions = [r[0] for r in con.execute("SELECT version FROM versions ORDER BY version").fetchall()]
+        rows = con.execute("SELECT count(DISTINCT version) FROM radar_bias").fetchone()[0]
+    finally:
+        con.close()
+    assert n == distinct == accepted  # no plot duplicated or lost
+    assert rows == len(versions)  # every listed version readable, nothing half-published visible
+    return n, versions
+
+
+def test_three_nights_then_nothing_new(days, tmp_path):
+    archive, wh = tmp_path / "archive", tmp_path / "wh"
+    archive.mkdir()
+    seen = 0
+    for k, files in enumerate(days, start=1):
+        shutil.copytree(files["logs"], archive / f"day{k}")
+        result = nightly(archive, files["sites"], wh)
+        assert result.returncode == 0, result.stdout + result.stderr
+        n, versions = counts(wh)
+        day_plots = sum(json.loads(f["truth"].read_text())["n_plots"] for f in days[k - 1 : k])
+        assert n - seen == day_plots  # exactly the new day's plots
+        seen = n
+        assert versions == list(range(1, k + 1))
+    again = nightly(archive, days[0]["sites"], wh)
+    assert again.returncode == 2 and "nothing new" in again.stdout
+    assert counts(wh) == (seen, [1, 2, 3])
+    records = [json.loads(line) for line in (wh / "nightly.jsonl").read_text().splitlines()]
+    assert [r["status"] for r in records] == ["done", "done", "done", "nothing new"]
+    assert len(records[1]["found"]) == 3 and records[1]["versions"] == {"parametric": 2}
+    dry = nightly(archive, days[0]["sites"], wh, "--dry-run")
+    assert dry.returncode == 0 and "nothing to do" in dry.stdout
+
+
+@pytest.mark.parametrize(
+    "point", ["ingest-before-commit", "nightly-after-ingest", "stage-encounters-before-swap", "publish-before-catalog"]
+)
+def test_kill_minus_9_leaves_nothing_partial_and_the_next_run_completes(days, tmp_path, point):
+    archive, wh = tmp_path / "archive", tmp_path / "wh"
+    shutil.copytree(days[0]["logs"], archive / "day1")
+    killed = nightly(archive, days[0]["sites"], wh, kill_at=point)
+    assert killed.returncode == -9, killed.stdout + killed.stderr
+    if (wh / "manifest.parquet").exists():
+        counts(wh)
+    resumed = nightly(archive, days[0]["sites"], wh)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    n, versions = counts(wh)
+    assert n == json.loads(days[0]["truth"].read_text())["n_plots"]
+    assert versions == [1] or (point == "publish-before-catalog" and versions == [2])
+
+
+def test_a_second_run_exits_at_once_while_the_first_holds_the_lock(days, tmp_path):
+    archive, wh = tmp_path / "archive", tmp_path / "wh"
+    shutil.copytree(days[0]["logs"], archive / "day1")
+    wh.mkdir()
+    with open(wh / ".nightly.lock", "a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fh.write("nightly run (pid 1, since earlier)\n")
+        fh.flush()
+        result = nightly(archive, days[0]["sites"], wh, timeout=60)
+    assert result.returncode == 3 and "another nightly run is in progress" in result.stdout + result.stderr
+    assert not (wh / "manifest.parquet").exists()
+
+
+def test_separate_scheduler_gives_the_same_tables(days, tmp_path):
+    from test_parametric import _free_port  # the same loopback helper
+
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                  "--port", str(port), "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                                 "--no-dashboard", "--local-directory", str(tmp_path)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(2)]
+    try:
+        tables = {}
+        for name, extra in (("local", ()), ("remote", ("--scheduler", address))):
+            archive, wh = tmp_path / name / "archive", tmp_path / name / "wh"
+            shutil.copytree(days[0]["logs"], archive / "day1")
+            result = nightly(archive, days[0]["sites"], wh, *extra)
+            assert result.returncode == 0, result.stdout + result.stderr
+            con = Warehouse.open(wh).connect()
+            tables[name] = con.execute(
+                "SELECT range_bias_m, azimuth_bias_deg, range_bias_sd_m, azimuth_bias_sd_deg FROM radar_bias ORDER BY radar"
+            ).fetchall()
+            con.close()
+        np.testing.assert_allclose(np.array(tables["remote"]), np.array(tables["local"]), rtol=0, atol=1e-9)
+    finally:
+        for p in [*workers, scheduler]:
+            p.terminate()
+        for p in [*workers, scheduler]:
+            p.wait(timeout=30)
