@@ -80,8 +80,8 @@ def test_errors_are_one_line(tmp_path):
     ]
     result = runner.invoke(main, ["simulate", "nowhere", str(tmp_path / "x")])
     assert result.exit_code == 1 and "unknown scenario 'nowhere'" in result.output
-    result = runner.invoke(main, ["nightly", "--archive", str(tmp_path), "--radars", "x.toml", "--warehouse", str(tmp_path)])
-    assert result.exit_code == 1 and "not available in this version yet" in result.output
+    result = runner.invoke(main, ["nightly", "--archive", str(tmp_path), "--radars", "x.toml", "--warehouse", str(tmp_path / "w")])
+    assert result.exit_code == 1 and result.output.strip() == "radar-bias: error: sites file x.toml does not exist"
 
 
 def test_console_script_and_demo():
