@@ -49,7 +49,8 @@ def command(fn):
                 config = config.override(warehouse__path=warehouse)
             return fn(config, *args, **kwargs)
         except USER_ERRORS as exc:
-            _fail(str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)  # KeyError quotes its text
+            _fail(text.strip().splitlines()[0] if text.strip() else type(exc).__name__)
         except Exception as exc:  # an unexpected failure: one line, and the traceback with --debug
             if obj.get("debug"):
                 raise
@@ -100,7 +101,7 @@ def _progress() -> Progress:
 def simulate(config: Config, scenario, out_dir, seed, hours, flights, start):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
-    SCENARIO is one of: constant, gain, time, outliers, position, demo, tiny.
+    SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny.
     """
     from pipeline.simulate import SCENARIOS, scenario_by_name, simulate as run_simulation
     from pipeline.simulation_files import write_simulation
@@ -196,15 +197,14 @@ def estimate(config: Config, algorithm, terms, variant, scheduler):
 
 def print_radar_bias(frame: pl.DataFrame, truth: dict | None = None) -> None:
     table = Table("radar", "range bias m", "gain ppm", "azimuth bias deg", "time bias s", "tracks", "plots")
-    for row in frame.iter_rows(named=True):
-        def cell(col, sd_col, fmt):
-            if row[col] is None:
-                return "-"
-            return f"{row[col]:{fmt}} ± {row[sd_col]:{fmt}}"
+    def cell(row, col, sd_col, fmt):
+        return "-" if row[col] is None else f"{row[col]:{fmt}} ± {row[sd_col]:{fmt}}"
 
+    for row in frame.iter_rows(named=True):
         table.add_row(
-            row["radar"], cell("range_bias_m", "range_bias_sd_m", ".2f"), cell("range_gain_ppm", "range_gain_sd_ppm", ".1f"),
-            cell("azimuth_bias_deg", "azimuth_bias_sd_deg", ".4f"), cell("time_bias_s", "time_bias_sd_s", ".3f"),
+            row["radar"], cell(row, "range_bias_m", "range_bias_sd_m", ".2f"),
+            cell(row, "range_gain_ppm", "range_gain_sd_ppm", ".1f"),
+            cell(row, "azimuth_bias_deg", "azimuth_bias_sd_deg", ".4f"), cell(row, "time_bias_s", "time_bias_sd_s", ".3f"),
             f"{row['n_tracks']:,}", f"{row['n_plots']:,}",
         )
     out.print(table)

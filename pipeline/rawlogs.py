@@ -13,7 +13,6 @@ from pathlib import Path
 
 import polars as pl
 
-SUFFIXES = (".csv", ".csv.gz", ".parquet")
 
 
 class RawLogError(ValueError):
