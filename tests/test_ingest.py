@@ -181,3 +181,23 @@ def test_simulated_network_counts_balance(tiny_network):
     assert describe(tiny_network["files"]["logs"] / "KOLT.csv.gz").sha256 in set(
         tiny_network["warehouse"].read_manifest().column("source_sha256").to_pylist()
     )
+
+
+def test_empty_header_only_and_corrupt_files_end_in_a_reason(tmp_path, warehouse):
+    wh, cfg = warehouse
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+    (inbox / "empty.csv").write_text("")
+    (inbox / "header.csv").write_text(HEADER + "\n")
+    (inbox / "semicolons.csv").write_text(HEADER.replace(",", ";") + "\n" + GOOD[0].replace(",", ";") + "\n")
+    (inbox / "corrupt.parquet").write_bytes(b"PAR1" + b"\x00garbage" * 10)
+    result = ingest([inbox], SITES, wh, cfg)
+    status = {f.source.split("/")[-1]: (f.status, f.n_read, f.n_accepted, f.n_rejected) for f in result.files}
+    assert status["empty.csv"] == ("ingested", 0, 0, 0)
+    assert status["header.csv"] == ("ingested", 0, 0, 0)
+    assert status["semicolons.csv"] == ("ingested", 1, 0, 1)  # one column: the required ones are missing
+    assert status["corrupt.parquet"][0] == "unreadable"
+    reasons = _sql(wh, "SELECT source, reason FROM rejects ORDER BY source")
+    by_file = {s.split("/")[-1]: r for s, r in reasons.rows()}
+    assert by_file["semicolons.csv"].startswith("file lacks required column(s) radar, time, range_m, azimuth_deg")
+    assert by_file["corrupt.parquet"].startswith("cannot parse") or by_file["corrupt.parquet"].startswith("cannot read")
