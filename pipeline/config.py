@@ -32,6 +32,8 @@ class WarehouseConfig:
 class IngestConfig:
     threads: int
     chunk_rows: int
+    min_time: str
+    max_future_s: float
     max_range_m: float
     min_altitude_ft: float
     max_altitude_ft: float

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime, timedelta, timezone
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -88,6 +89,8 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
             raw = raw.with_columns(pl.lit(None, pl.Utf8).alias(c))
     ing = config.ingest
     known = [s.id for s in sites]
+    earliest = pl.lit(datetime.fromisoformat(ing.min_time).replace(tzinfo=timezone.utc)).dt.cast_time_unit("us")
+    latest = pl.lit(datetime.now(timezone.utc) + timedelta(seconds=ing.max_future_s)).dt.cast_time_unit("us")
     flags = [(pl.col(c).str.strip_chars().fill_null("") != "").alias(f"_given_{c}") for c in (*REQUIRED, *OPTIONAL)]
     typed = raw.with_columns(*flags, pl.col("time").str.slice(0, 40).alias("_time_text")).with_columns(
         pl.col("radar").str.strip_chars().alias("radar"),
@@ -106,6 +109,10 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
         (given["radar"] & ~pl.col("radar").is_in(known), pl.format("unknown radar '{}'", pl.col("radar"))),
         (~given["time"], "time is empty"),
         (given["time"] & pl.col("time").is_null(), pl.format("unparseable time '{}'", pl.col("_time_text"))),
+        (
+            pl.col("time").is_not_null() & ((pl.col("time") < earliest) | (pl.col("time") > latest)),
+            f"time outside [{ing.min_time}, ingest time + {ing.max_future_s:g} s]",
+        ),
         (~given["range_m"], "range_m is empty"),
         (given["range_m"] & r.is_null(), "range_m is not a number"),
         (r.is_not_null() & ~r.is_finite(), "range_m is not finite"),

@@ -56,6 +56,11 @@ def write_parquet(table: pa.Table, path) -> None:
     pq.write_table(table, path, use_dictionary=text, compression="zstd", compression_level=1)
 
 
+def read_snapshot(path: Path) -> pa.Table:
+    """A Parquet file read through one open: a consistent snapshot even while a writer replaces it."""
+    return pq.read_table(pa.BufferReader(path.read_bytes()))
+
+
 def write_table_atomic(table: pa.Table, path: Path) -> None:
     """Write a Parquet file so that readers see the old file or the new one, never half."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -165,7 +170,7 @@ class Warehouse:
         """The site record in force (the newest) for every radar."""
         if not self.sites_path.exists():
             return []
-        rows = pq.read_table(self.sites_path).to_pylist()
+        rows = read_snapshot(self.sites_path).to_pylist()
         newest: dict[str, dict] = {}
         for row in rows:
             if row["radar"] not in newest or row["recorded_at"] >= newest[row["radar"]]["recorded_at"]:
@@ -183,7 +188,7 @@ class Warehouse:
 
     def record_sites(self, sites: list[Site]) -> list[str]:
         """Append a record for each new or changed site; returns the ids that changed."""
-        existing = pq.read_table(self.sites_path).to_pylist() if self.sites_path.exists() else []
+        existing = read_snapshot(self.sites_path).to_pylist() if self.sites_path.exists() else []
         in_force = {s.id: s for s in self.read_sites()}
         now = utcnow()
         changed, rows = [], list(existing)
@@ -211,7 +216,7 @@ class Warehouse:
     def read_manifest(self) -> pa.Table:
         if not self.manifest_path.exists():
             return schemas.MANIFEST.schema.empty_table()
-        return pq.read_table(self.manifest_path)
+        return read_snapshot(self.manifest_path)
 
     def commit_files(self, entries: list[dict]) -> None:
         """Append ingested files to the manifest: from now on their plots are visible."""
@@ -341,7 +346,7 @@ class Warehouse:
     def read_catalog(self) -> pa.Table:
         if not self.catalog_path.exists():
             return schemas.VERSIONS.schema.empty_table()
-        return pq.read_table(self.catalog_path)
+        return read_snapshot(self.catalog_path)
 
     def publish(self, radar_bias: pa.Table, bias_field: pa.Table, version_row: dict) -> int:
         """Publish a new immutable version; returns its number. All or nothing."""
@@ -386,7 +391,12 @@ class Warehouse:
         # the time alignment's ASOF joins: always the ASOF operator; the nested-loop rewrite that
         # DuckDB picks when it expects a small left side costs O(n m) when the estimate is wrong
         con.execute("SET asof_loop_join_threshold = 0")
-        for statement in self.view_statements():
+        # the manifest and the catalog are read once, as snapshots: every view of this connection
+        # sees the same files and versions, whatever an ingest or a publish does meanwhile
+        manifest, catalog = self.read_manifest(), self.read_catalog()
+        con.register("_manifest_snapshot", manifest)
+        con.register("_catalog_snapshot", catalog)
+        for statement in self.view_statements(catalog.column("version").to_pylist()):
             con.execute(statement)
         if read_only_sql:
             con.execute(f"SET allowed_directories = ['{_sql_str(str(self.root))}/']")
@@ -394,9 +404,9 @@ class Warehouse:
             con.execute("SET lock_configuration = true")
         return con
 
-    def view_statements(self) -> list[str]:
+    def view_statements(self, listed_versions: list[int]) -> list[str]:
+        """The views, over the snapshots _manifest_snapshot and _catalog_snapshot registered by connect()."""
         out = []
-        manifest = _sql_str(str(self.manifest_path))
 
         empty = _empty_select
         plots_files = list(self.plots_dir.glob("day=*/radar=*/*.parquet")) if self.plots_dir.exists() else []
@@ -405,7 +415,7 @@ class Warehouse:
             cols = ", ".join(f"p.{n}" for n in schemas.PLOTS.names)
             out.append(
                 f"CREATE VIEW plots AS SELECT {cols} FROM read_parquet('{glob}', hive_partitioning = false) p "
-                f"WHERE p.source_sha256 IN (SELECT source_sha256 FROM read_parquet('{manifest}'))"
+                "WHERE p.source_sha256 IN (SELECT source_sha256 FROM _manifest_snapshot)"
             )
         else:
             out.append(f"CREATE VIEW plots AS {empty(schemas.PLOTS)}")
@@ -414,15 +424,11 @@ class Warehouse:
             glob = _sql_str(str(self.rejects_dir / "*.parquet"))
             out.append(
                 f"CREATE VIEW rejects AS SELECT * FROM read_parquet('{glob}') r "
-                f"WHERE r.source_sha256 IN (SELECT source_sha256 FROM read_parquet('{manifest}'))"
+                "WHERE r.source_sha256 IN (SELECT source_sha256 FROM _manifest_snapshot)"
             )
         else:
             out.append(f"CREATE VIEW rejects AS {empty(schemas.REJECTS)}")
-        out.append(
-            f"CREATE VIEW manifest AS SELECT * FROM read_parquet('{manifest}')"
-            if self.manifest_path.exists()
-            else f"CREATE VIEW manifest AS {empty(schemas.MANIFEST)}"
-        )
+        out.append("CREATE VIEW manifest AS SELECT * FROM _manifest_snapshot")
         out.append(
             f"CREATE VIEW sites AS SELECT * FROM read_parquet('{_sql_str(str(self.sites_path))}')"
             if self.sites_path.exists()
@@ -436,10 +442,9 @@ class Warehouse:
             out.append(f"CREATE VIEW corrected_plots AS SELECT * FROM read_parquet([{files}], hive_partitioning = false)")
         else:
             out.append("CREATE VIEW corrected_plots AS SELECT NULL::BIGINT AS version, NULL::BIGINT AS plot_id WHERE false")
-        catalog = self.read_catalog()
-        listed = catalog.column("version").to_pylist()
+        listed = listed_versions
+        out.append("CREATE VIEW versions AS SELECT * FROM _catalog_snapshot")
         if listed:
-            out.append(f"CREATE VIEW versions AS SELECT * FROM read_parquet('{_sql_str(str(self.catalog_path))}')")
             for name in ("radar_bias", "bias_field"):
                 files = ", ".join(
                     f"'{_sql_str(str(self.version_dir(name, v) / 'part-0.parquet'))}'" for v in sorted(listed)
@@ -447,7 +452,6 @@ class Warehouse:
                 cols = ", ".join(n for n in schemas.TABLES[name].names)
                 out.append(f"CREATE VIEW {name} AS SELECT {cols} FROM read_parquet([{files}], hive_partitioning = false)")
         else:
-            out.append(f"CREATE VIEW versions AS {empty(schemas.VERSIONS)}")
             for name in ("radar_bias", "bias_field"):
                 out.append(f"CREATE VIEW {name} AS {empty(schemas.TABLES[name])}")
         for name in ("radar_bias", "bias_field"):

@@ -39,6 +39,8 @@ BAD = {
     "KOLT,2026-03-01T00:00:18Z,120000,45,32000,,,1.5": "track_number is not an integer",
     "KOLT,2026-03-01T00:00:18Z,5000,45,32000,,,": "range shorter than the height difference between site and reported altitude",
     ",2026-03-01T00:00:18Z,120000,45,32000,,,": "radar is empty",
+    "KOLT,1970-01-01T00:00:01Z,120000,45,32000,,,": "time outside [1990-01-01, ingest time + 86400 s]",
+    "KOLT,2126-03-01T00:00:00Z,120000,45,32000,,,": "time outside [1990-01-01, ingest time + 86400 s]",
     "KOLT,,,45,32000,,,": "time is empty; range_m is empty",
 }
 
