@@ -38,6 +38,8 @@ class FileResult:
     n_accepted: int = 0
     n_rejected: int = 0
     message: str = ""
+    plots: object = None  # the file's plot table, until it is committed
+    rejects: object = None
 
 
 @dataclass
@@ -257,6 +259,9 @@ def ingest(
                 if progress:
                     progress(str(raw_file.path), bytes_done, total_bytes)
                 file_result = future.result()
+                if file_result.plots is not None and file_result.plots.num_rows:
+                    _drop_cross_file_duplicates(warehouse, raw_file, file_result)
+                file_result.plots = file_result.rejects = None
                 checkpoint("ingest-before-commit")
                 warehouse.commit_files(
                     [_manifest_row(raw_file, number, file_result.n_read, file_result.n_accepted, file_result.n_rejected)]
@@ -285,13 +290,62 @@ def _convert(
     done = list(chunks.map(lambda piece: _validate_and_place(piece, sites, frame, config), pieces))
     placed = pl.concat([p for p, _ in done if p.height]) if any(p.height for p, _ in done) else done[0][0]
     rejected = [r for _, r in done if r.height]
+    placed, repeated = _split_repeats(placed)
+    if repeated.height:
+        rejected.append(repeated)
     rejects = pl.concat(rejected) if rejected else done[0][1]
     plots = _plots_table(placed, number, raw_file)
     n_read, n_rej = text.height, rejects.height
     if plots.num_rows + n_rej != n_read:
         raise RuntimeError(f"{path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_rej})")
     warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None)
-    return FileResult(path, "ingested", n_read, plots.num_rows, n_rej)
+    result = FileResult(path, "ingested", n_read, plots.num_rows, n_rej)
+    result.plots, result.rejects = plots, (_rejects_table(rejects, raw_file) if n_rej else None)
+    return result
+
+
+PLOT_KEY = ["radar", "time", "range_m", "azimuth_deg"]
+
+
+def _split_repeats(placed: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Rows repeating an earlier row of the same file (same radar, time, range and azimuth) become rejects."""
+    if placed.height == 0 or "radar" not in placed.columns or not placed.select(PLOT_KEY).is_duplicated().any():
+        return placed, pl.DataFrame()
+    marked = placed.with_columns(pl.int_range(pl.len()).over(PLOT_KEY).alias("_seen"))
+    first = marked.filter(pl.col("_seen") == 0).drop("_seen")
+    again = marked.filter(pl.col("_seen") > 0)
+    if again.height == 0:
+        return first, pl.DataFrame()
+    rejects = again.select(
+        "location", pl.lit("duplicate of an earlier row of this file (same radar, time, range and azimuth)").alias("reason"),
+        pl.struct(["radar", "range_m", "azimuth_deg"]).struct.json_encode().alias("raw"),
+    )
+    return first, rejects
+
+
+def _drop_cross_file_duplicates(warehouse: Warehouse, raw_file: rawlogs.RawFile, result: FileResult) -> None:
+    """Plots already in the warehouse from another file (an overlapping export) become rejects of this one.
+
+    Files are committed one at a time, in order, so the check sees every file committed before."""
+    plots = result.plots
+    found = warehouse.committed_duplicates(plots, PLOT_KEY)
+    dups = pl.DataFrame(found, schema={"plot_id": pl.Int64, "earlier": pl.Int64, "source": pl.Utf8}, orient="row")
+    if dups.height == 0:
+        return
+    dups = dups.unique("plot_id", keep="first")
+    location = "line" if raw_file.kind == "csv" else "row"
+    reject_rows = pl.DataFrame({
+        "source": str(raw_file.path),
+        "location": [f"{location} {pid & 0xFFFFFFFF}" for pid in dups["plot_id"].to_list()],
+        "reason": [f"duplicate of plot {e} from {src}" for e, src in zip(dups["earlier"].to_list(), dups["source"].to_list())],
+        "raw": None, "source_sha256": raw_file.sha256,
+    }, schema_overrides={"raw": pl.Utf8})
+    kept = pl.from_arrow(plots).filter(~pl.col("plot_id").is_in(dups["plot_id"].to_list()))
+    old_rejects = [pl.from_arrow(result.rejects)] if result.rejects is not None else []
+    rejects = pl.concat([*old_rejects, reject_rows.select(schemas.REJECTS.names)], how="vertical_relaxed")
+    warehouse.remove_ingested(raw_file)
+    warehouse.write_ingested(raw_file, schemas.check(kept.to_arrow(), schemas.PLOTS), schemas.check(rejects.to_arrow(), schemas.REJECTS))
+    result.n_accepted, result.n_rejected = kept.height, rejects.height
 
 
 def _validate_and_place(text: pl.DataFrame, sites, frame, config) -> tuple[pl.DataFrame, pl.DataFrame]:

@@ -34,6 +34,7 @@ from pathlib import Path
 import duckdb
 import polars as pl
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute)
 import pyarrow.parquet as pq
 
 from pipeline import schemas
@@ -238,6 +239,43 @@ class Warehouse:
                 write_table_atomic(part.drop("_day").to_arrow().cast(schemas.PLOTS.schema), path)
         if rejects is not None and rejects.num_rows:
             write_table_atomic(schemas.check(rejects, schemas.REJECTS), self.rejects_dir / name)
+
+    def committed_duplicates(self, new_plots: pa.Table, key: list[str]) -> list[tuple[int, int, str]]:
+        """(new plot_id, earlier plot_id, earlier source) for new plots equal on ``key`` to committed ones.
+
+        Reads only the day and radar partitions the new plots fall in."""
+        radars = set(pa.compute.unique(new_plots.column("radar")).to_pylist())
+        if not any(any(self.plots_dir.glob(f"day=*/radar={r}/*.parquet")) for r in radars):
+            return []  # nothing of these radars committed yet
+        frame = pl.from_arrow(new_plots.select(["plot_id", *key]))
+        pairs = frame.select(pl.col("time").dt.date().alias("day"), "radar").unique()
+        files = [
+            p for day, radar in pairs.iter_rows()
+            for p in (self.plots_dir / f"day={day.isoformat()}" / f"radar={radar}").glob("*.parquet")
+        ]
+        manifest = self.read_manifest()
+        if not files or manifest.num_rows == 0:
+            return []
+        con = duckdb.connect(":memory:")
+        try:
+            con.execute("SET TimeZone = 'UTC'")
+            con.register("_new", frame.to_arrow())
+            con.register("_manifest", manifest.select(["source_sha256", "source"]))
+            listed = ", ".join(f"'{_sql_str(str(p))}'" for p in files)
+            on = " AND ".join(f"p.{k} = n.{k}" for k in key)
+            return con.execute(
+                f"SELECT n.plot_id, p.plot_id, m.source FROM _new n "
+                f"JOIN read_parquet([{listed}], hive_partitioning = false) p ON {on} "
+                f"JOIN _manifest m ON m.source_sha256 = p.source_sha256 ORDER BY n.plot_id, p.plot_id"
+            ).fetchall()
+        finally:
+            con.close()
+
+    def remove_ingested(self, raw_file) -> None:
+        """Remove a not yet committed file's plot and reject parts (to rewrite them)."""
+        name = f"part-{raw_file.sha256[:16]}.parquet"
+        for path in [*self.plots_dir.glob(f"day=*/radar=*/{name}"), self.rejects_dir / name]:
+            path.unlink(missing_ok=True)
 
     def input_fingerprint(self) -> str:
         hashes = sorted(self.read_manifest().column("source_sha256").to_pylist())

@@ -203,3 +203,22 @@ def test_empty_header_only_and_corrupt_files_end_in_a_reason(tmp_path, warehouse
     by_file = {s.split("/")[-1]: r for s, r in reasons.rows()}
     assert by_file["semicolons.csv"].startswith("file lacks required column(s) radar, time, range_m, azimuth_deg")
     assert by_file["corrupt.parquet"].startswith("cannot parse") or by_file["corrupt.parquet"].startswith("cannot read")
+
+
+def test_duplicate_rows_within_and_across_files_are_rejected_with_the_original(tmp_path, warehouse):
+    wh, cfg = warehouse
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+    _write(inbox / "a.csv", GOOD + [GOOD[0]])  # the first row twice
+    first = ingest([inbox / "a.csv"], SITES, wh, cfg)
+    assert (first.n_read, first.n_accepted, first.n_rejected) == (5, 4, 1)
+    _write(inbox / "b.csv", [GOOD[1], "KOLT,2026-03-01T00:05:00Z,100000,10,20000,,,"])  # overlaps a.csv
+    second = ingest([inbox / "b.csv"], SITES, wh, cfg)
+    assert (second.n_read, second.n_accepted, second.n_rejected) == (2, 1, 1)
+    rejects = _sql(wh, "SELECT source, location, reason FROM rejects ORDER BY source, location").rows()
+    assert rejects[0][1:] == ("line 6", "duplicate of an earlier row of this file (same radar, time, range and azimuth)")
+    assert rejects[1][0].endswith("b.csv") and rejects[1][1] == "line 2"
+    assert rejects[1][2].startswith(f"duplicate of plot {(1 << 32) + 3} from ") and rejects[1][2].endswith("a.csv")
+    n, distinct = _sql(wh, "SELECT count(*) AS n, count(DISTINCT (radar, time, range_m, azimuth_deg)) AS d FROM plots").row(0)
+    assert n == distinct == 5
+    assert _sql(wh, "SELECT sum(n_read) AS r, sum(n_accepted) AS a, sum(n_rejected) AS j FROM manifest").row(0) == (7, 5, 2)
