@@ -115,6 +115,16 @@ def wrap_difference_deg(delta_deg) -> np.ndarray:
     return np.where(d == -180.0, 180.0, d)
 
 
+_WGS84_A = 6_378_137.0
+_WGS84_E2 = 6.69437999014e-3
+
+
+def _gaussian_radius(lat_deg):
+    """sqrt(M N) of WGS-84 at a latitude: the sphere that best fits the ellipsoid there."""
+    s2 = np.sin(np.radians(lat_deg)) ** 2
+    return _WGS84_A * np.sqrt(1.0 - _WGS84_E2) / (1.0 - _WGS84_E2 * s2)
+
+
 def plot_to_ecef(
     site_ecef, site_rotation, range_m, azimuth_deg, height_m, iterations: int = 8
 ) -> np.ndarray:
@@ -129,9 +139,11 @@ def plot_to_ecef(
     range_m = np.asarray(range_m, float)
     height_m = np.asarray(height_m, float)
     site_ecef = np.asarray(site_ecef, float)
-    _, _, site_h = ecef_to_geodetic(site_ecef)
-    r_site = _MEAN_EARTH_RADIUS_M + site_h
-    r_target = _MEAN_EARTH_RADIUS_M + height_m
+    site_lat, _, site_h = ecef_to_geodetic(site_ecef)
+    # start from a sphere with the ellipsoid's Gaussian radius of curvature at the site
+    radius = _gaussian_radius(site_lat)
+    r_site = radius + site_h
+    r_target = radius + height_m
     sin_e = (r_target**2 - r_site**2 - range_m**2) / (2.0 * range_m * r_site)
     if np.any(np.abs(sin_e) > 1.0 + 1e-9):
         raise ValueError("a plot's range is shorter than its height difference from the site")

@@ -61,6 +61,13 @@ class IngestResult:
         return sum(f.n_rejected for f in self.files)
 
 
+def _naive_time(col: pl.Expr) -> pl.Expr:
+    """ISO 8601 with 'Z' or no zone (UTC): the common case, one parse."""
+    return col.str.strip_chars().str.strip_suffix("Z").str.replace(" ", "T").str.to_datetime(
+        "%Y-%m-%dT%H:%M:%S%.f", strict=False, time_unit="us", time_zone="UTC"
+    )
+
+
 def _parse_time(col: pl.Expr) -> pl.Expr:
     """ISO 8601 (Z, +hh:mm or no zone = UTC) or seconds since the epoch -> UTC timestamp."""
     text = col.str.strip_chars()
@@ -68,13 +75,19 @@ def _parse_time(col: pl.Expr) -> pl.Expr:
     from_epoch = pl.when(epoch.is_finite()).then(
         pl.from_epoch((epoch * 1e6).round().cast(pl.Int64, strict=False), time_unit="us").dt.replace_time_zone("UTC")
     )
-    naive = text.str.strip_suffix("Z").str.replace(" ", "T").str.to_datetime(
-        "%Y-%m-%dT%H:%M:%S%.f", strict=False, time_unit="us", time_zone="UTC"
-    )
     zoned = text.str.replace(" ", "T").str.to_datetime(
         "%Y-%m-%dT%H:%M:%S%.f%:z", strict=False, time_unit="us", time_zone="UTC"
     )
-    return pl.coalesce(from_epoch, naive, zoned)
+    return pl.coalesce(_naive_time(col), from_epoch, zoned)
+
+
+def _times(raw: pl.DataFrame) -> pl.Series:
+    """The time column parsed: the ISO parse alone when it reads every given value, else all three forms."""
+    naive = raw.select(_naive_time(pl.col("time")).alias("time"))["time"]
+    given = raw.select((pl.col("time").str.strip_chars().fill_null("") != "").sum()).item()
+    if naive.count() == given:
+        return naive
+    return raw.select(_parse_time(pl.col("time")).alias("time"))["time"]
 
 
 def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.DataFrame, pl.DataFrame]:
@@ -96,7 +109,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
     flags = [(pl.col(c).str.strip_chars().fill_null("") != "").alias(f"_given_{c}") for c in (*REQUIRED, *OPTIONAL)]
     typed = raw.with_columns(*flags, pl.col("time").str.slice(0, 40).alias("_time_text")).with_columns(
         pl.col("radar").str.strip_chars().alias("radar"),
-        _parse_time(pl.col("time")).alias("time"),
+        _times(raw).alias("time"),
         pl.col("range_m").str.strip_chars().cast(pl.Float64, strict=False).alias("range_m"),
         pl.col("azimuth_deg").str.strip_chars().cast(pl.Float64, strict=False).alias("azimuth_deg"),
         pl.col("altitude_ft").str.strip_chars().cast(pl.Float64, strict=False).alias("altitude_ft"),
