@@ -115,7 +115,7 @@ def cells_part(tuples: pa.Table, n_radars: int) -> list[dict]:
 class NonparametricEstimator:
     name = "nonparametric"
 
-    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, progress=None, **_ignored):
+    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, progress=None):
         self.config = config
         self.gauge = gauge
         self.progress = progress
@@ -260,6 +260,7 @@ class NonparametricEstimator:
         )
 
     def bias_field_table(self, cell_counts=None, frame=None, cell_size_m=None) -> pl.DataFrame:
+        """The published field (the arguments are the parametric estimator's, unused here)."""
         return self.bias_field_.drop("_d_rho_e", "_d_rho_n", "_d_az_e", "_d_az_n")
 
 
