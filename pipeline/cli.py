@@ -125,15 +125,32 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start):
 @main.command()
 @click.argument("paths", nargs=-1, required=True, type=click.Path())
 @click.option("--radars", "sites_file", required=True, type=click.Path(), help="Sites TOML (contract section 3).")
+@click.option(
+    "--date", "asterix_date", default=None, metavar="YYYY-MM-DD",
+    help="UTC date of the first record of raw ASTERIX files without one in their name (captures carry their own).",
+)
 @warehouse_option
 @command
-def ingest(config: Config, paths, sites_file):
-    """Ingest raw plot logs (CSV, CSV.gz, Parquet; folders recursively) into the warehouse.
+def ingest(config: Config, paths, sites_file, asterix_date):
+    """Ingest raw plot logs into the warehouse: CSV, CSV.gz, Parquet, and ASTERIX CAT048/CAT034
+    as raw data blocks (.ast, .raw) or pcap/pcapng captures of ASTERIX over UDP. Folders are
+    searched recursively; the format is recognised from the content.
 
-    Safe to re-run: a file already ingested (same content) is skipped. Every row is
-    accepted or kept in `rejects` with its reason. The SQL stages are rebuilt after.
+    Safe to re-run: a file already ingested (same content) is skipped. Every row (ASTERIX:
+    every record, every bad piece with its byte offset) is accepted or kept in `rejects`
+    with its reason; identical copies from the second LAN of a dual-LAN feed are rejected
+    as copies. The SQL stages are rebuilt after.
     """
+    from datetime import date
+
     from pipeline.run import run_ingest
+
+    if asterix_date:
+        try:
+            date.fromisoformat(asterix_date)
+        except ValueError:
+            raise click.BadParameter(f"{asterix_date!r} is not a date YYYY-MM-DD", param_hint="--date") from None
+        config = config.override(ingest__asterix_date=asterix_date)
 
     warehouse = Warehouse.open(config.warehouse.path, create=True)
     with _progress() as bar:
@@ -156,8 +173,13 @@ def ingest(config: Config, paths, sites_file):
         table.add_row(f.source, f.status + (f": {f.message}" if f.message else ""), f"{f.n_read:,}", f"{f.n_accepted:,}", f"{f.n_rejected:,}")
     table.add_row("[bold]total", "", f"{result.n_read:,}", f"{result.n_accepted:,}", f"{result.n_rejected:,}")
     out.print(table)
+    for f in result.files:
+        if f.n_service:
+            out.print(f"{Path(f.source).name}: {f.n_service:,} CAT034 service messages (table service_messages)")
+        for note in f.notes:
+            out.print(f"[yellow]warning[/]: {Path(f.source).name}: {note}")
     for s in result.skipped:
-        out.print(f"skipped (not .csv, .csv.gz or .parquet, or inside the warehouse): {s}")
+        out.print(f"skipped (not .csv, .csv.gz, .parquet, .ast, .raw, .pcap or .pcapng, or inside the warehouse): {s}")
     if result.changed_sites:
         out.print(f"site records added or changed: {', '.join(result.changed_sites)}")
     if stats:

@@ -37,6 +37,10 @@ class IngestConfig:
     max_range_m: float
     min_altitude_ft: float
     max_altitude_ft: float
+    asterix_date: str
+    copy_window_s: float
+    site_tolerance_m: float
+    rotation_tolerance: float
 
 
 @dataclass(frozen=True)

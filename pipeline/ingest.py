@@ -27,7 +27,7 @@ from pipeline.warehouse import Warehouse, utcnow
 log = logging.getLogger(__name__)
 
 REQUIRED = ("radar", "time", "range_m", "azimuth_deg")
-OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number")
+OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type")
 
 
 @dataclass
@@ -38,8 +38,11 @@ class FileResult:
     n_accepted: int = 0
     n_rejected: int = 0
     message: str = ""
-    plots: object = None  # the file's plot table, until it is committed
+    n_service: int = 0  # of n_accepted: ASTERIX CAT034 service messages
+    notes: list = field(default_factory=list)  # advisories (CAT034 site facts against the sites file)
+    plots: object = None  # the file's plot, reject and service tables, until it is committed
     rejects: object = None
+    service: object = None
 
 
 @dataclass
@@ -116,6 +119,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
         pl.col("address").str.strip_chars().str.to_uppercase().alias("address"),
         pl.col("mode3a").str.strip_chars().alias("mode3a"),
         pl.col("track_number").str.strip_chars().cast(pl.Int64, strict=False).alias("track_number"),
+        pl.col("report_type").str.strip_chars().alias("report_type"),
     )
     given = {c: pl.col(f"_given_{c}") for c in (*REQUIRED, *OPTIONAL)}
     r, a, alt = pl.col("range_m"), pl.col("azimuth_deg"), pl.col("altitude_ft")
@@ -159,6 +163,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
         pl.when(given["address"]).then(pl.col("address")).alias("address"),
         pl.when(given["mode3a"]).then(pl.col("mode3a")).alias("mode3a"),
         "track_number",
+        pl.when(given["report_type"]).then(pl.col("report_type")).alias("report_type"),
     )
     return accepted, rejects
 
@@ -274,7 +279,7 @@ def ingest(
                 file_result = future.result()
                 if file_result.plots is not None and file_result.plots.num_rows:
                     _drop_cross_file_duplicates(warehouse, raw_file, file_result)
-                file_result.plots = file_result.rejects = None
+                file_result.plots = file_result.rejects = file_result.service = None
                 checkpoint("ingest-before-commit")
                 warehouse.commit_files(
                     [_manifest_row(raw_file, number, file_result.n_read, file_result.n_accepted, file_result.n_rejected)]
@@ -292,8 +297,17 @@ def _convert(
     """Read, validate and place one file (in chunks, on the ``chunks`` pool), and write its
     (not yet visible) plots and rejects."""
     path = str(raw_file.path)
+    early, service, notes = [], None, []
     try:
-        text = rawlogs.read_text_columns(raw_file)
+        if raw_file.kind == "asterix":
+            decoded = rawlogs.read_asterix(raw_file, sites, config.ingest)
+            text, notes = decoded.text, decoded.notes
+            if decoded.rejects.height:
+                early.append(decoded.rejects)
+            if decoded.service.height:
+                service = _service_table(decoded.service, raw_file)
+        else:
+            text = rawlogs.read_text_columns(raw_file)
     except rawlogs.RawLogError as exc:
         rejects = pl.DataFrame({"location": ["file"], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
         warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file))
@@ -302,18 +316,21 @@ def _convert(
     pieces = [text.slice(i, size) for i in range(0, text.height, size)] or [text]
     done = list(chunks.map(lambda piece: _validate_and_place(piece, sites, frame, config), pieces))
     placed = pl.concat([p for p, _ in done if p.height]) if any(p.height for p, _ in done) else done[0][0]
-    rejected = [r for _, r in done if r.height]
+    rejected = early + [r for _, r in done if r.height]
     placed, repeated = _split_repeats(placed)
     if repeated.height:
         rejected.append(repeated)
-    rejects = pl.concat(rejected) if rejected else done[0][1]
+    rejects = pl.concat(rejected, how="vertical_relaxed") if rejected else done[0][1]
     plots = _plots_table(placed, number, raw_file)
-    n_read, n_rej = text.height, rejects.height
-    if plots.num_rows + n_rej != n_read:
-        raise RuntimeError(f"{path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_rej})")
-    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None)
-    result = FileResult(path, "ingested", n_read, plots.num_rows, n_rej)
-    result.plots, result.rejects = plots, (_rejects_table(rejects, raw_file) if n_rej else None)
+    n_service = service.num_rows if service is not None else 0
+    n_read, n_rej = text.height + n_service + sum(r.height for r in early), rejects.height
+    if plots.num_rows + n_service + n_rej != n_read:
+        raise RuntimeError(f"{path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_rej})")
+    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None, service)
+    for note in notes:
+        log.warning("%s: %s", raw_file.path.name, note)
+    result = FileResult(path, "ingested", n_read, plots.num_rows + n_service, n_rej, n_service=n_service, notes=notes)
+    result.plots, result.rejects, result.service = plots, (_rejects_table(rejects, raw_file) if n_rej else None), service
     return result
 
 
@@ -346,7 +363,7 @@ def _drop_cross_file_duplicates(warehouse: Warehouse, raw_file: rawlogs.RawFile,
     if dups.height == 0:
         return
     dups = dups.unique("plot_id", keep="first")
-    location = "line" if raw_file.kind == "csv" else "row"
+    location = raw_file.location_unit
     reject_rows = pl.DataFrame({
         "source": str(raw_file.path),
         "location": [f"{location} {pid & 0xFFFFFFFF}" for pid in dups["plot_id"].to_list()],
@@ -357,8 +374,10 @@ def _drop_cross_file_duplicates(warehouse: Warehouse, raw_file: rawlogs.RawFile,
     old_rejects = [pl.from_arrow(result.rejects)] if result.rejects is not None else []
     rejects = pl.concat([*old_rejects, reject_rows.select(schemas.REJECTS.names)], how="vertical_relaxed")
     warehouse.remove_ingested(raw_file)
-    warehouse.write_ingested(raw_file, schemas.check(kept.to_arrow(), schemas.PLOTS), schemas.check(rejects.to_arrow(), schemas.REJECTS))
-    result.n_accepted, result.n_rejected = kept.height, rejects.height
+    warehouse.write_ingested(
+        raw_file, schemas.check(kept.to_arrow(), schemas.PLOTS), schemas.check(rejects.to_arrow(), schemas.REJECTS), result.service
+    )
+    result.n_accepted, result.n_rejected = kept.height + result.n_service, rejects.height
 
 
 def _validate_and_place(text: pl.DataFrame, sites, frame, config) -> tuple[pl.DataFrame, pl.DataFrame]:
@@ -386,6 +405,13 @@ def _rejects_table(rejects: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table
         pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
     )
     return schemas.check(frame.to_arrow(), schemas.REJECTS)
+
+
+def _service_table(service: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table:
+    frame = service.with_columns(
+        pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
+    ).select(schemas.SERVICE_MESSAGES.names)
+    return schemas.check(frame.to_arrow(), schemas.SERVICE_MESSAGES)
 
 
 def _manifest_row(raw_file: rawlogs.RawFile, number: int, n_read: int, n_acc: int, n_rej: int) -> dict:

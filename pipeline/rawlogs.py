@@ -1,7 +1,9 @@
-"""Reading raw plot logs (contract section 2) as text columns, ready for validation.
+"""Reading raw plot logs as text columns, ready for validation: CSV and Parquet (contract
+section 2) and ASTERIX (raw data blocks, pcap, pcapng; see ``pipeline.asterix_input``).
 
 Every column is read as text so that a bad value becomes a reject with its reason,
-not a parse error for the whole file. Mode 3/A codes keep their leading zeros.
+not a parse error for the whole file. Mode 3/A codes keep their leading zeros. The
+format is recognised from the content; the extension only selects files in folders.
 """
 
 from __future__ import annotations
@@ -13,6 +15,9 @@ from pathlib import Path
 
 import polars as pl
 
+from pipeline import asterix_input
+from pipeline.config import IngestConfig
+from pipeline.sites import Site
 
 
 class RawLogError(ValueError):
@@ -24,16 +29,43 @@ class RawFile:
     path: Path
     sha256: str
     size_bytes: int
-    kind: str  # "csv" or "parquet"
+    kind: str  # "csv", "parquet" or "asterix"
+
+    @property
+    def location_unit(self) -> str:
+        """How a row's location is given: 'line N', 'row N' or 'byte N'."""
+        return {"csv": "line", "parquet": "row", "asterix": "byte"}[self.kind]
+
+
+ASTERIX_SUFFIXES = (".ast", ".asterix", ".raw", ".pcap", ".pcapng", ".cap")
+MAX_ASTERIX_BYTES = 1 << 32  # plot ids keep the byte offset in 32 bits
 
 
 def kind_of(path: Path) -> str | None:
+    """The format a file's name suggests (used to pick files in folders)."""
     name = path.name.lower()
     if name.endswith(".csv") or name.endswith(".csv.gz"):
         return "csv"
     if name.endswith(".parquet"):
         return "parquet"
+    if name.endswith(ASTERIX_SUFFIXES):
+        return "asterix"
     return None
+
+
+def sniff(head: bytes, path: Path) -> str:
+    """The format from the first bytes: Parquet or gzip magic, a capture, binary that starts
+    with a CAT034/CAT048 block header (text has no control bytes); else the extension's
+    format, text being CSV."""
+    if head[:4] == b"PAR1":
+        return "parquet"
+    if head[:2] == b"\x1f\x8b":
+        return "csv"
+    binary = any(b < 9 or 13 < b < 32 or b >= 127 for b in head)
+    by_name = kind_of(path)
+    if asterix_input.looks_like_asterix(head) and binary or by_name == "asterix" and (binary or not head):
+        return "asterix"
+    return by_name if by_name == "parquet" else "csv"
 
 
 def discover(paths: list[str | Path], exclude: Path | None = None) -> tuple[list[Path], list[Path]]:
@@ -51,7 +83,7 @@ def discover(paths: list[str | Path], exclude: Path | None = None) -> tuple[list
             if exclude is not None and q.resolve().is_relative_to(exclude):
                 skipped.append(q)
                 continue
-            (found if kind_of(q) else skipped).append(q)
+            (found if kind_of(q) or not p.is_dir() else skipped).append(q)
     unique = list(dict.fromkeys(q.resolve() for q in found))
     return unique, skipped
 
@@ -59,9 +91,22 @@ def discover(paths: list[str | Path], exclude: Path | None = None) -> tuple[list
 def describe(path: Path) -> RawFile:
     digest = hashlib.sha256()
     with open(path, "rb") as fh:
+        head = fh.read(16)
+        digest.update(head)
         for block in iter(lambda: fh.read(1 << 20), b""):
             digest.update(block)
-    return RawFile(path, digest.hexdigest(), path.stat().st_size, kind_of(path) or "unknown")
+    return RawFile(path, digest.hexdigest(), path.stat().st_size, sniff(head, path))
+
+
+def read_asterix(raw: RawFile, sites: list[Site], config: IngestConfig) -> asterix_input.AsterixRead:
+    """An ASTERIX file (raw data blocks or a capture) decoded; see ``pipeline.asterix_input``."""
+    if raw.size_bytes >= MAX_ASTERIX_BYTES:
+        raise RawLogError(f"{raw.path} is {raw.size_bytes / 2**30:.1f} GiB: split ASTERIX files below 4 GiB")
+    try:
+        data = raw.path.read_bytes()
+    except OSError as exc:
+        raise RawLogError(f"cannot read {raw.path}: {exc}") from None
+    return asterix_input.read_asterix(data, raw.path.name, sites, config)
 
 
 def read_text_columns(raw: RawFile) -> pl.DataFrame:

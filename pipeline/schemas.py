@@ -46,6 +46,7 @@ PLOTS = _t(
     ("address", pa.string(), "Mode S address, 6 upper-case hex digits"),
     ("mode3a", pa.string(), "Mode 3/A code, 4 octal digits"),
     ("track_number", pa.int64(), "the radar's own track number"),
+    ("report_type", pa.string(), "ASTERIX I048/020 TYP (PSR, SSR, SSR+PSR, Mode S all-call, Mode S roll-call, ...+PSR); NULL from CSV"),
     ("aircraft_key", pa.string(), "S:<address>, else A:<mode3a>:<radar>:<track>, else T:<radar>:<track>"),
     ("lat_deg", pa.float64(), "WGS-84 latitude of the measured position; NULL without altitude"),
     ("lon_deg", pa.float64(), "WGS-84 longitude"),
@@ -61,7 +62,7 @@ REJECTS = _t(
     "one row per rejected input row (or per unreadable file)",
     "Input that was not accepted, with where it was and why.",
     ("source", pa.string(), "input file path"),
-    ("location", pa.string(), "'line N' (CSV, header is line 1), 'row N' (Parquet, from 0) or 'file'"),
+    ("location", pa.string(), "'line N' (CSV, header is line 1), 'row N' (Parquet, from 0), 'byte N' (ASTERIX, from 0) or 'file'"),
     ("reason", pa.string(), "why it was rejected; several reasons are joined by '; '"),
     ("raw", pa.string(), "the row's values as JSON"),
     ("source_sha256", pa.string(), "content hash of the input file"),
@@ -76,9 +77,28 @@ MANIFEST = _t(
     ("source", pa.string(), "path as given at ingest"),
     ("size_bytes", pa.int64(), "file size"),
     ("ingested_at", TS, "when"),
-    ("n_read", pa.int64(), "rows read"),
-    ("n_accepted", pa.int64(), "rows accepted"),
+    ("n_read", pa.int64(), "rows read (ASTERIX: records, and bad pieces between them)"),
+    ("n_accepted", pa.int64(), "rows accepted (ASTERIX: plots and CAT034 service messages)"),
     ("n_rejected", pa.int64(), "rows rejected (n_read = n_accepted + n_rejected)"),
+)
+
+SERVICE_MESSAGES = _t(
+    "service_messages",
+    "one row per ASTERIX CAT034 record",
+    "Monoradar service messages (north markers, sector crossings, ...), with the advisory site facts they carry.",
+    ("location", pa.string(), "'byte N' in the input file"),
+    ("sac", pa.int64(), "I034/010 system area code"),
+    ("sic", pa.int64(), "I034/010 system identification code"),
+    ("radar", pa.string(), "the site with this SAC/SIC; NULL when the sites file has none"),
+    ("time", TS, "I034/030 time of day, dated as the plots are"),
+    ("message_type", pa.string(), "I034/000: north marker, sector crossing, geographical filtering, jamming strobe"),
+    ("sector_deg", pa.float64(), "I034/020 sector azimuth, degrees"),
+    ("rotation_s", pa.float64(), "I034/041 antenna rotation period, seconds"),
+    ("site_lat_deg", pa.float64(), "I034/120 site latitude (WGS-84)"),
+    ("site_lon_deg", pa.float64(), "I034/120 site longitude"),
+    ("site_height_m", pa.float64(), "I034/120 site height, metres"),
+    ("source", pa.string(), "input file path"),
+    ("source_sha256", pa.string(), "content hash of the input file"),
 )
 
 SITES = _t(
@@ -330,7 +350,7 @@ VERSIONS = _t(
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
-        PLOTS, REJECTS, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
+        PLOTS, REJECTS, SERVICE_MESSAGES, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
         RADAR_BIAS, BIAS_FIELD, VERSIONS,
     )

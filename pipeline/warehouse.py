@@ -7,6 +7,7 @@ Only this module (and ``jobs/``) reads or writes warehouse files. Layout:
     manifest.parquet                      ingested files by content hash (the ingest commit record)
     plots/day=D/radar=R/part-<sha>.parquet
     rejects/part-<sha>.parquet
+    service/part-<sha>.parquet            ASTERIX CAT034 service messages
     stages/<stage>/...                    SQL stage outputs, each replaced whole by a rename
     bias/radar_bias/version=N/part-0.parquet
     bias/bias_field/version=N/part-0.parquet
@@ -226,8 +227,14 @@ class Warehouse:
         )
         write_table_atomic(table, self.manifest_path)
 
-    def write_ingested(self, raw_file, plots: pa.Table | None, rejects: pa.Table | None) -> None:
-        """Write one input file's plots (by day and radar) and rejects; invisible until committed.
+    @property
+    def service_dir(self) -> Path:
+        return self.root / "service"
+
+    def write_ingested(
+        self, raw_file, plots: pa.Table | None, rejects: pa.Table | None, service: pa.Table | None = None
+    ) -> None:
+        """Write one input file's plots (by day and radar), rejects and service messages; invisible until committed.
 
         File names carry the source hash, so a re-run after a crash overwrites, never duplicates.
         """
@@ -239,6 +246,8 @@ class Warehouse:
                 write_table_atomic(part.drop("_day").to_arrow().cast(schemas.PLOTS.schema), path)
         if rejects is not None and rejects.num_rows:
             write_table_atomic(schemas.check(rejects, schemas.REJECTS), self.rejects_dir / name)
+        if service is not None and service.num_rows:
+            write_table_atomic(schemas.check(service, schemas.SERVICE_MESSAGES), self.service_dir / name)
 
     def committed_duplicates(self, new_plots: pa.Table, key: list[str]) -> list[tuple[int, int, str]]:
         """(new plot_id, earlier plot_id, earlier source) for new plots equal on ``key`` to committed ones.
@@ -274,7 +283,7 @@ class Warehouse:
     def remove_ingested(self, raw_file) -> None:
         """Remove a not yet committed file's plot and reject parts (to rewrite them)."""
         name = f"part-{raw_file.sha256[:16]}.parquet"
-        for path in [*self.plots_dir.glob(f"day=*/radar=*/{name}"), self.rejects_dir / name]:
+        for path in [*self.plots_dir.glob(f"day=*/radar=*/{name}"), self.rejects_dir / name, self.service_dir / name]:
             path.unlink(missing_ok=True)
 
     def input_fingerprint(self) -> str:
@@ -457,15 +466,15 @@ class Warehouse:
             )
         else:
             out.append(f"CREATE VIEW plots AS {empty(schemas.PLOTS)}")
-        rejects_files = list(self.rejects_dir.glob("*.parquet")) if self.rejects_dir.exists() else []
-        if rejects_files and self.manifest_path.exists():
-            glob = _sql_str(str(self.rejects_dir / "*.parquet"))
-            out.append(
-                f"CREATE VIEW rejects AS SELECT * FROM read_parquet('{glob}') r "
-                "WHERE r.source_sha256 IN (SELECT source_sha256 FROM _manifest_snapshot)"
-            )
-        else:
-            out.append(f"CREATE VIEW rejects AS {empty(schemas.REJECTS)}")
+        for spec, folder in ((schemas.REJECTS, self.rejects_dir), (schemas.SERVICE_MESSAGES, self.service_dir)):
+            if any(folder.glob("*.parquet")) and self.manifest_path.exists():
+                glob = _sql_str(str(folder / "*.parquet"))
+                out.append(
+                    f"CREATE VIEW {spec.name} AS SELECT * FROM read_parquet('{glob}') r "
+                    "WHERE r.source_sha256 IN (SELECT source_sha256 FROM _manifest_snapshot)"
+                )
+            else:
+                out.append(f"CREATE VIEW {spec.name} AS {empty(spec)}")
         out.append("CREATE VIEW manifest AS SELECT * FROM _manifest_snapshot")
         out.append(
             f"CREATE VIEW sites AS SELECT * FROM read_parquet('{_sql_str(str(self.sites_path))}')"

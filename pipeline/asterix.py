@@ -1,0 +1,372 @@
+"""EUROCONTROL ASTERIX: CAT048 (monoradar target reports) and CAT034 (monoradar service
+messages), decoded from bytes into columns; and a CAT048 encoder for simulated data.
+
+Written by hand, not taken from a library: the maintained decoders on PyPI either
+decode every item of every category into a dict per record (asterix_decoder, the
+C++ decoder, about 9k records/s through its Python binding here; asterix4py, pure
+Python, slower) or do not report where a bad block sits. We need a dozen fields at
+100k+ records/s, every bad piece with its byte offset, and resynchronisation after
+garbage. So the per-record work is the least it can be: one pass over the FSPEC and
+item lengths in Python (with a plan cached per FSPEC), recording the byte offset of
+each wanted item; every field is then read for all records at once with numpy.
+
+Items follow the standard UAPs: CAT048 edition 1.21+ (I048/020, /040, /070, /090,
+/140, /161, /220 mapped; the rest skipped by their length rules) and CAT034
+edition 1.27 (I034/000, /020, /030, /041, /120 mapped). The unit of ``decode`` is
+a *payload*: a UDP datagram of a capture, or a whole raw file. Within a payload
+data blocks follow each other; within a block, records. A record that cannot be
+parsed ends its block (its length is unknown); a block that cannot be parsed is
+skipped to the next plausible block start. Each such piece is a reject with its
+byte offset and reason; nothing raises.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+NM_M = 1852.0
+CATEGORIES = (34, 48)
+
+# item kinds: ("fixed", n) | ("fx",) extensible | ("rep", n) repetitive | ("explicit",) | ("compound", sub-lengths)
+# a compound's sub-lengths: int fixed, ("rep", n) repetitive
+_UAP048 = {
+    1: ("010", ("fixed", 2)), 2: ("140", ("fixed", 3)), 3: ("020", ("fx",)), 4: ("040", ("fixed", 4)),
+    5: ("070", ("fixed", 2)), 6: ("090", ("fixed", 2)), 7: ("130", ("compound", (1, 1, 1, 1, 1, 1, 1))),
+    8: ("220", ("fixed", 3)), 9: ("240", ("fixed", 6)), 10: ("250", ("rep", 8)), 11: ("161", ("fixed", 2)),
+    12: ("042", ("fixed", 4)), 13: ("200", ("fixed", 4)), 14: ("170", ("fx",)),
+    15: ("210", ("fixed", 4)), 16: ("030", ("fx",)), 17: ("080", ("fixed", 2)), 18: ("100", ("fixed", 4)),
+    19: ("110", ("fixed", 2)), 20: ("120", ("compound", (2, ("rep", 6)))), 21: ("230", ("fixed", 2)),
+    22: ("260", ("fixed", 7)), 23: ("055", ("fixed", 1)), 24: ("050", ("fixed", 2)), 25: ("065", ("fixed", 1)),
+    26: ("060", ("fixed", 2)), 27: ("SP", ("explicit",)), 28: ("RE", ("explicit",)),
+}
+_UAP034 = {
+    1: ("010", ("fixed", 2)), 2: ("000", ("fixed", 1)), 3: ("030", ("fixed", 3)), 4: ("020", ("fixed", 1)),
+    5: ("041", ("fixed", 2)), 6: ("050", ("compound", (1, None, None, 1, 1, 2))),
+    7: ("060", ("compound", (1, None, None, 1, 1, 1))),
+    8: ("070", ("rep", 2)), 9: ("100", ("fixed", 8)), 10: ("110", ("fixed", 1)), 11: ("120", ("fixed", 8)),
+    12: ("090", ("fixed", 2)), 13: ("RE", ("explicit",)), 14: ("SP", ("explicit",)),
+}
+WANTED = {48: ("010", "140", "020", "040", "070", "090", "220", "161"), 34: ("010", "000", "030", "020", "041", "120")}
+_UAPS = {48: _UAP048, 34: _UAP034}
+
+REPORT_TYPES = {
+    0: "no detection", 1: "PSR", 2: "SSR", 3: "SSR+PSR", 4: "Mode S all-call", 5: "Mode S roll-call",
+    6: "Mode S all-call+PSR", 7: "Mode S roll-call+PSR",
+}
+SERVICE_MESSAGES = {1: "north marker", 2: "sector crossing", 3: "geographical filtering", 4: "jamming strobe"}
+
+
+class _Bad(Exception):
+    """A record that cannot be parsed: (offset, reason)."""
+
+
+@dataclass
+class Decoded:
+    """Per category: the record offsets and each wanted item's byte offset (-1 when absent);
+    per record also the payload it came from. ``rejects``: (byte offset, reason)."""
+
+    records: dict[int, dict[str, list[int]]] = field(default_factory=dict)
+    rejects: list[tuple[int, str]] = field(default_factory=list)
+    n_blocks: int = 0
+
+    def columns(self, cat: int) -> dict[str, np.ndarray]:
+        got = self.records.get(cat) or _empty_records(cat)
+        items = np.asarray(got["items"], dtype=np.int64).reshape(-1, len(WANTED[cat]))
+        out = {"offset": np.asarray(got["offset"], np.int64), "payload": np.asarray(got["payload"], np.int64)}
+        return out | {name: items[:, i] for i, name in enumerate(WANTED[cat])}
+
+
+def _empty_records(cat: int) -> dict[str, list[int]]:
+    return {"offset": [], "payload": [], "items": []}
+
+
+def _plan(cat: int, fspec: bytes) -> tuple:
+    """The items an FSPEC announces, in order: (slot or None, kind), slot = wanted item index."""
+    uap, wanted = _UAPS[cat], WANTED[cat]
+    steps = []
+    for k, octet in enumerate(fspec):
+        for j in range(7):
+            if octet & (0x80 >> j):
+                frn = 7 * k + j + 1
+                if frn not in uap:
+                    return (f"FSPEC announces item FRN {frn}, which the CAT{cat:03d} UAP does not have",)
+                name, kind = uap[frn]
+                steps.append((wanted.index(name) if name in wanted else -1, kind, name))
+    # merge consecutive fixed items into one skip, keeping each wanted item's relative offset
+    merged = []
+    for slot, kind, name in steps:
+        if kind[0] == "fixed" and merged and merged[-1][0] == "fixed":
+            _, length, slots = merged[-1]
+            merged[-1] = ("fixed", length + kind[1], slots + ((slot, length),) if slot >= 0 else slots)
+        elif kind[0] == "fixed":
+            merged.append(("fixed", kind[1], ((slot, 0),) if slot >= 0 else ()))
+        else:
+            merged.append((kind[0], kind, slot, name))
+    return tuple(merged)
+
+
+def _variable(buf, p: int, end: int, kind: tuple, name: str, cat: int) -> int:
+    """The end of a variable-length item starting at p."""
+    what = kind[0]
+    if what == "fx":
+        while p < end and buf[p] & 1:
+            p += 1
+        return p + 1
+    if what == "rep":
+        if p >= end:
+            return end + 1
+        return p + 1 + buf[p] * kind[1]
+    if what == "explicit":
+        if p >= end:
+            return end + 1
+        if buf[p] == 0:
+            raise _Bad(f"I{cat:03d}/{name} has length 0")
+        return p + buf[p]
+    # compound: primary subfield octets (FX-extended), then each announced subfield
+    subs = kind[1]
+    bits = []
+    k = 0
+    while True:
+        if p >= end:
+            return end + 1
+        octet = buf[p]
+        p += 1
+        for j in range(7):
+            if octet & (0x80 >> j):
+                bits.append(7 * k + j)
+        k += 1
+        if not octet & 1:
+            break
+    for i in bits:
+        sub = subs[i] if i < len(subs) else None
+        if sub is None:
+            raise _Bad(f"I{cat:03d}/{name} announces subfield {i + 1}, which is not defined")
+        if isinstance(sub, int):
+            p += sub
+        else:
+            if p >= end:
+                return end + 1
+            p += 1 + buf[p] * sub[1]
+    return p
+
+
+def _records(buf, start: int, end: int, cat: int, payload: int, out: dict, rejects: list, plans: dict) -> None:
+    """Decode the records of one data block (records end at ``end``)."""
+    items, rec_offsets, rec_payloads = out["items"], out["offset"], out["payload"]
+    p = start
+    n_slots = len(WANTED[cat])
+    while p < end:
+        rec = p
+        q = p
+        while q < end and buf[q] & 1:
+            q += 1
+        if q >= end:
+            rejects.append((rec, f"CAT{cat:03d} record: FSPEC runs past the end of its data block"))
+            return
+        fspec = bytes(buf[p:q + 1])
+        p = q + 1
+        plan = plans.get(fspec)
+        if plan is None:
+            plan = plans[fspec] = _plan(cat, fspec)
+        if not plan or isinstance(plan[0], str):
+            reason = plan[0] if plan else "FSPEC announces no item"
+            rejects.append((rec, f"CAT{cat:03d} record: {reason}; rest of the data block skipped"))
+            return
+        found = [-1] * n_slots
+        try:
+            for step in plan:
+                if step[0] == "fixed":
+                    for slot, rel in step[2]:
+                        found[slot] = p + rel
+                    p += step[1]
+                else:
+                    if step[2] >= 0:
+                        found[step[2]] = p
+                    p = _variable(buf, p, end, step[1], step[3], cat)
+        except _Bad as exc:
+            rejects.append((rec, f"CAT{cat:03d} record: {exc}; rest of the data block skipped"))
+            return
+        if p > end:
+            rejects.append((rec, f"CAT{cat:03d} record runs {p - end} byte(s) past the end of its data block (truncated or a wrong length)"))
+            return
+        rec_offsets.append(rec)
+        rec_payloads.append(payload)
+        items.extend(found)
+
+
+def _plausible_block(buf, p: int, end: int) -> bool:
+    """A block of a category we decode, whose length fits, and whose records parse to its end."""
+    if end - p < 4 or buf[p] not in CATEGORIES:
+        return False
+    length = (buf[p + 1] << 8) | buf[p + 2]
+    if length < 4 or p + length > end:
+        return False
+    out = _empty_records(buf[p])
+    bad: list = []
+    _records(buf, p + 3, p + length, buf[p], 0, out, bad, {})
+    return not bad and (p + length == end or end - (p + length) >= 3 and buf[p + length] in CATEGORIES)
+
+
+def _fits(buf, q: int, end: int) -> bool:
+    """``q`` is the end of the payload or the start of a block whose length fits in it."""
+    if q == end:
+        return True
+    if end - q < 3:
+        return False
+    length = (buf[q + 1] << 8) | buf[q + 2]
+    return length >= 3 and q + length <= end
+
+
+def decode(data, payloads: list[tuple[int, int]] | None = None) -> Decoded:
+    """Decode ``data`` (bytes), given as payloads (offset, length); by default one payload, the whole of it.
+
+    Offsets in the result are offsets into ``data``."""
+    buf = memoryview(data) if not isinstance(data, (bytes, bytearray)) else data
+    if payloads is None:
+        payloads = [(0, len(buf))]
+    result = Decoded(records={c: _empty_records(c) for c in CATEGORIES})
+    plans = {c: {} for c in CATEGORIES}
+    rejects = result.rejects
+    for index, (start, length) in enumerate(payloads):
+        p, end = start, start + length
+        while p < end:
+            if end - p < 3:
+                rejects.append((p, f"{end - p} byte(s) left over after the last data block"))
+                break
+            cat = buf[p]
+            blen = (buf[p + 1] << 8) | buf[p + 2]
+            problem = None
+            if blen < 3:
+                problem = f"data block length field says {blen} (at least 3)"
+            elif p + blen > end:
+                problem = f"data block length field says {blen} but only {end - p} byte(s) remain (truncated, or a length that lies)"
+            elif cat not in CATEGORIES and not _fits(buf, p + blen, end):
+                problem = f"not a data block (category {cat}, length {blen}, not followed by one)"
+            if problem is None:
+                result.n_blocks += 1
+                if cat not in CATEGORIES:
+                    rejects.append((p, f"data block of category {cat} ({blen} bytes) not decoded: only CAT034 and CAT048 are"))
+                else:
+                    _records(buf, p + 3, p + blen, cat, index, result.records[cat], rejects, plans[cat])
+                p += blen
+                continue
+            q = p + 1  # resynchronise: the next offset where a decodable block starts
+            while q < end and not _plausible_block(buf, q, end):
+                q += 1
+            rejects.append((p, f"{problem}; {q - p} byte(s) skipped to the next data block"))
+            p = q
+    return result
+
+
+# --- field extraction (vectorised) -----------------------------------------------------------------
+
+def _u(buf: np.ndarray, at: np.ndarray, n: int) -> np.ndarray:
+    """Big-endian unsigned n-byte integers at offsets ``at`` (where at >= 0), else 0."""
+    ok = at >= 0
+    idx = np.where(ok, at, 0)
+    value = np.zeros(at.size, np.int64)
+    for k in range(n):
+        value = (value << 8) | buf[idx + k].astype(np.int64)
+    return np.where(ok, value, 0)
+
+
+def cat048_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
+    """CAT048 fields in SI-ish units, NaN / -1 where absent or invalid.
+
+    ``fl_valid``: I048/090 present with V=0 and G=0; ``mode3a_valid``: I048/070 with V, G, L all 0."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    c = decoded.columns(48)
+    has = {k: c[k] >= 0 for k in WANTED[48]}
+    out = {"offset": c["offset"], "payload": c["payload"]}
+    v = _u(buf, c["010"], 2)
+    out["sac"], out["sic"] = np.where(has["010"], v >> 8, -1), np.where(has["010"], v & 0xFF, -1)
+    out["tod_s"] = np.where(has["140"], _u(buf, c["140"], 3) / 128.0, np.nan)
+    out["typ"] = np.where(has["020"], _u(buf, c["020"], 1) >> 5, -1)
+    v = _u(buf, c["040"], 4)
+    out["range_m"] = np.where(has["040"], (v >> 16) / 256.0 * NM_M, np.nan)
+    out["azimuth_deg"] = np.where(has["040"], (v & 0xFFFF) * (360.0 / 65536.0), np.nan)
+    v = _u(buf, c["070"], 2)
+    out["mode3a_code"] = np.where(has["070"], v & 0x0FFF, -1)
+    out["mode3a_valid"] = has["070"] & ((v & 0xE000) == 0)
+    v = _u(buf, c["090"], 2)
+    raw_fl = v & 0x3FFF
+    raw_fl = np.where(raw_fl >= 0x2000, raw_fl - 0x4000, raw_fl)
+    out["fl_valid"] = has["090"] & ((v & 0xC000) == 0)
+    out["fl"] = np.where(has["090"], raw_fl / 4.0, np.nan)
+    out["address"] = np.where(has["220"], _u(buf, c["220"], 3), -1)
+    out["track_number"] = np.where(has["161"], _u(buf, c["161"], 2) & 0x0FFF, -1)
+    return out
+
+
+def cat034_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
+    buf = np.frombuffer(data, dtype=np.uint8)
+    c = decoded.columns(34)
+    has = {k: c[k] >= 0 for k in WANTED[34]}
+    out = {"offset": c["offset"], "payload": c["payload"]}
+    v = _u(buf, c["010"], 2)
+    out["sac"], out["sic"] = np.where(has["010"], v >> 8, -1), np.where(has["010"], v & 0xFF, -1)
+    out["message_type"] = np.where(has["000"], _u(buf, c["000"], 1), -1)
+    out["tod_s"] = np.where(has["030"], _u(buf, c["030"], 3) / 128.0, np.nan)
+    out["sector_deg"] = np.where(has["020"], _u(buf, c["020"], 1) * (360.0 / 256.0), np.nan)
+    out["rotation_s"] = np.where(has["041"], _u(buf, c["041"], 2) / 128.0, np.nan)
+    at = c["120"]
+    height = _u(buf, at, 2)
+    height = np.where(height >= 0x8000, height - 0x10000, height)
+    lat = _u(buf, np.where(at >= 0, at + 2, -1), 3)
+    lon = _u(buf, np.where(at >= 0, at + 5, -1), 3)
+    lat = np.where(lat >= 0x800000, lat - 0x1000000, lat)
+    lon = np.where(lon >= 0x800000, lon - 0x1000000, lon)
+    out["site_height_m"] = np.where(has["120"], height.astype(float), np.nan)
+    out["site_lat_deg"] = np.where(has["120"], lat * (180.0 / 2**23), np.nan)
+    out["site_lon_deg"] = np.where(has["120"], lon * (180.0 / 2**23), np.nan)
+    return out
+
+
+# --- encoder (for simulated data and tests) -----------------------------------------------------------
+
+def encode_cat048(
+    sac: int, sic: int, tod_s, range_m, azimuth_deg, fl=None, address=None, mode3a=None, track_number=None,
+    typ=None, records_per_block: int = 40,
+) -> bytes:
+    """CAT048 data blocks of records with I048/010, /140, /020, /040 and, per record where given
+    (not NaN / negative), /070, /090, /220, /161. Quantised as the standard says."""
+    n = len(tod_s)
+    tod = np.round(np.asarray(tod_s, float) * 128).astype(np.int64) % (86400 * 128)
+    rho = np.clip(np.round(np.asarray(range_m, float) / NM_M * 256), 0, 0xFFFF).astype(np.int64)
+    theta = np.round(np.asarray(azimuth_deg, float) / 360.0 * 65536).astype(np.int64) % 65536
+
+    def opt(values, default):
+        return np.full(n, default) if values is None else np.asarray(values)
+
+    fl = opt(fl, np.nan).astype(float)
+    address = opt(address, -1).astype(np.int64)
+    mode3a = opt(mode3a, -1).astype(np.int64)
+    track = opt(track_number, -1).astype(np.int64)
+    typ = opt(typ, 5).astype(np.int64)
+    records = []
+    for i in range(n):
+        fs1 = 0xF0  # 010, 140, 020, 040
+        body = bytearray((sac, sic)) + int(tod[i]).to_bytes(3, "big") + bytes(((int(typ[i]) & 7) << 5,))
+        body += int(rho[i]).to_bytes(2, "big") + int(theta[i]).to_bytes(2, "big")
+        if mode3a[i] >= 0:
+            fs1 |= 0x08
+            body += int(mode3a[i] & 0x0FFF).to_bytes(2, "big")
+        if np.isfinite(fl[i]):
+            fs1 |= 0x04
+            body += (int(round(fl[i] * 4)) & 0x3FFF).to_bytes(2, "big")
+        fs2 = 0
+        if address[i] >= 0:
+            fs2 |= 0x80
+            body += int(address[i]).to_bytes(3, "big")
+        if track[i] >= 0:
+            fs2 |= 0x10
+            body += int(track[i] & 0x0FFF).to_bytes(2, "big")
+        fspec = bytes((fs1 | 1, fs2)) if fs2 else bytes((fs1,))
+        records.append(fspec + body)
+    out = bytearray()
+    for i in range(0, n, records_per_block):
+        chunk = b"".join(records[i:i + records_per_block])
+        out += bytes((48,)) + (len(chunk) + 3).to_bytes(2, "big") + chunk
+    return bytes(out)
