@@ -197,16 +197,22 @@ def _records(buf, start: int, end: int, cat: int, payload: int, out: dict, rejec
 
 
 def _plausible_block(buf, p: int, end: int) -> bool:
-    """A block of a category we decode, whose length fits, and whose records parse to its end."""
+    """Where to resume after garbage: a block of a category we decode whose length fits, whose
+    first FSPEC announces items of its UAP, and which ends the payload or is followed by a
+    block header whose length fits. Constant work per offset, so resynchronising is linear."""
     if end - p < 4 or buf[p] not in CATEGORIES:
         return False
     length = (buf[p + 1] << 8) | buf[p + 2]
     if length < 4 or p + length > end:
         return False
-    out = _empty_records(buf[p])
-    bad: list = []
-    _records(buf, p + 3, p + length, buf[p], 0, out, bad, {})
-    return not bad and (p + length == end or end - (p + length) >= 3 and buf[p + length] in CATEGORIES)
+    q = p + 3
+    while q < p + length and buf[q] & 1 and q < p + 7:
+        q += 1
+    plan = _plan(buf[p], bytes(buf[p + 3:q + 1]))
+    if not plan or isinstance(plan[0], str):
+        return False
+    nxt = p + length
+    return nxt == end or (end - nxt >= 3 and buf[nxt] in CATEGORIES and _fits(buf, nxt, end))
 
 
 def _fits(buf, q: int, end: int) -> bool:
@@ -273,9 +279,10 @@ def _u(buf: np.ndarray, at: np.ndarray, n: int) -> np.ndarray:
 
 
 def cat048_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
-    """CAT048 fields in SI-ish units, NaN / -1 where absent or invalid.
+    """CAT048 fields, NaN / -1 where absent.
 
-    ``fl_valid``: I048/090 present with V=0 and G=0; ``mode3a_valid``: I048/070 with V, G, L all 0."""
+    ``fl_valid``: I048/090 present with V=0 and G=0 (a code not validated or garbled is no
+    altitude); ``mode3a_valid``: I048/070 with V, G and L all 0 (L: not extracted in this scan)."""
     buf = np.frombuffer(data, dtype=np.uint8)
     c = decoded.columns(48)
     has = {k: c[k] >= 0 for k in WANTED[48]}
@@ -289,10 +296,12 @@ def cat048_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
     out["azimuth_deg"] = np.where(has["040"], (v & 0xFFFF) * (360.0 / 65536.0), np.nan)
     v = _u(buf, c["070"], 2)
     out["mode3a_code"] = np.where(has["070"], v & 0x0FFF, -1)
+    out["mode3a_vgl"] = np.where(has["070"], v >> 13, -1)  # V, G, L bits: 4, 2, 1
     out["mode3a_valid"] = has["070"] & ((v & 0xE000) == 0)
     v = _u(buf, c["090"], 2)
     raw_fl = v & 0x3FFF
     raw_fl = np.where(raw_fl >= 0x2000, raw_fl - 0x4000, raw_fl)
+    out["fl_vg"] = np.where(has["090"], v >> 14, -1)  # V, G bits: 2, 1
     out["fl_valid"] = has["090"] & ((v & 0xC000) == 0)
     out["fl"] = np.where(has["090"], raw_fl / 4.0, np.nan)
     out["address"] = np.where(has["220"], _u(buf, c["220"], 3), -1)
@@ -369,4 +378,18 @@ def encode_cat048(
     for i in range(0, n, records_per_block):
         chunk = b"".join(records[i:i + records_per_block])
         out += bytes((48,)) + (len(chunk) + 3).to_bytes(2, "big") + chunk
+    return bytes(out)
+
+
+def encode_cat034_north_markers(sac: int, sic: int, tod_s, rotation_s: float, lat_deg: float, lon_deg: float, height_m: float) -> bytes:
+    """One CAT034 data block per north marker, each with I034/010, /000, /030, /041 and /120."""
+    out = bytearray()
+    position = (int(round(height_m)) & 0xFFFF).to_bytes(2, "big")
+    position += (int(round(lat_deg / 180.0 * 2**23)) & 0xFFFFFF).to_bytes(3, "big")
+    position += (int(round(lon_deg / 180.0 * 2**23)) & 0xFFFFFF).to_bytes(3, "big")
+    for t in np.asarray(tod_s, float):
+        body = bytes((sac, sic, 1)) + (int(round(t * 128)) % (86400 * 128)).to_bytes(3, "big")
+        body += int(round(rotation_s * 128)).to_bytes(2, "big") + position
+        record = bytes((0xE9, 0x10)) + body  # FRN 1, 2, 3, 5 and FX; FRN 11 (I034/120)
+        out += bytes((34,)) + (len(record) + 3).to_bytes(2, "big") + record
     return bytes(out)

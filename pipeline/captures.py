@@ -190,3 +190,18 @@ def _mark_copies(data: bytes, cap: Capture, window_s: float) -> None:
             seen[key] = (ts, off)
         if len(seen) > 200_000:  # bound the memory: forget what is older than the window
             seen = {k: v for k, v in seen.items() if ts - v[0] <= window_s}
+
+
+def write_pcap(payloads: list[bytes], times: list[float], lans: int = 1, lan_delay_s: float = 0.0005) -> bytes:
+    """A classic pcap of the payloads as UDP/IPv4 over Ethernet; with ``lans=2`` each payload is
+    sent twice, from two source addresses (a dual-LAN feed), the second copy ``lan_delay_s`` later."""
+    out = bytearray(struct.pack("<IHHiIII", 0xA1B2C3D4, 2, 4, 0, 0, 65535, 1))
+    for payload, ts in zip(payloads, times):
+        for lan in range(lans):
+            udp = struct.pack(">HHHH", 20100 + lan, 21100 + lan, 8 + len(payload), 0) + payload
+            ip = struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + len(udp), 0, 0, 64, 17, 0,
+                             bytes((10, 0, lan, 1)), bytes((232, 1 + lan, 1, 1))) + udp
+            frame = bytes(6) + bytes((2, 0, 0, 0, 0, lan)) + b"\x08\x00" + ip
+            sec, usec = divmod(int(round((ts + lan * lan_delay_s) * 1e6)), 1_000_000)
+            out += struct.pack("<IIII", sec, usec, len(frame), len(frame)) + frame
+    return bytes(out)

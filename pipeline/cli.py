@@ -97,8 +97,10 @@ def _progress() -> Progress:
 @click.option("--flights", type=int, default=None, help="Override the scenario's number of flights.")
 @click.option("--start", type=click.DateTime(formats=["%Y-%m-%d", "%Y-%m-%dT%H:%M:%S"]), default=None,
               help="UTC start of the simulated traffic (default 2026-03-01).")
+@click.option("--format", "fmt", type=click.Choice(["csv", "asterix", "pcap"]), default="csv", show_default=True,
+              help="Raw logs as CSV.gz per radar, ASTERIX CAT048+CAT034 per radar (.ast), or one dual-LAN pcap.")
 @command
-def simulate(config: Config, scenario, out_dir, seed, hours, flights, start):
+def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
     SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny.
@@ -116,7 +118,7 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start):
         spec = dataclasses.replace(spec, start=start.replace(tzinfo=timezone.utc))
     with console.status(f"simulating {spec.name}: {spec.description}"):
         sim = run_simulation(spec, seed)
-        files = write_simulation(sim, out_dir)
+        files = write_simulation(sim, out_dir, fmt)
     out.print(f"simulated {sim.plots.height:,} plots of {len(spec.radars)} radars over {spec.hours:g} h (seed {seed})")
     out.print(f"logs:  {files['logs']}\nsites: {files['sites']}\ntruth: {files['truth']}")
 
@@ -126,7 +128,7 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start):
 @click.argument("paths", nargs=-1, required=True, type=click.Path())
 @click.option("--radars", "sites_file", required=True, type=click.Path(), help="Sites TOML (contract section 3).")
 @click.option(
-    "--date", "asterix_date", default=None, metavar="YYYY-MM-DD",
+    "--date", "asterix_date", default=None, type=click.DateTime(formats=["%Y-%m-%d"]),
     help="UTC date of the first record of raw ASTERIX files without one in their name (captures carry their own).",
 )
 @warehouse_option
@@ -141,16 +143,10 @@ def ingest(config: Config, paths, sites_file, asterix_date):
     with its reason; identical copies from the second LAN of a dual-LAN feed are rejected
     as copies. The SQL stages are rebuilt after.
     """
-    from datetime import date
-
     from pipeline.run import run_ingest
 
     if asterix_date:
-        try:
-            date.fromisoformat(asterix_date)
-        except ValueError:
-            raise click.BadParameter(f"{asterix_date!r} is not a date YYYY-MM-DD", param_hint="--date") from None
-        config = config.override(ingest__asterix_date=asterix_date)
+        config = config.override(ingest__asterix_date=asterix_date.date().isoformat())
 
     warehouse = Warehouse.open(config.warehouse.path, create=True)
     with _progress() as bar:

@@ -71,13 +71,14 @@ class SimulatedNetwork:
     stages: dict | None
 
 
-def simulate_and_ingest(scenario, seed: int, out_dir: Path, config: Config) -> SimulatedNetwork:
-    """Simulate a scenario into ``out_dir/sim``, ingest it into ``out_dir/warehouse`` (stages included)."""
+def simulate_and_ingest(scenario, seed: int, out_dir: Path, config: Config, fmt: str = "csv") -> SimulatedNetwork:
+    """Simulate a scenario into ``out_dir/sim`` (raw logs in format ``fmt``), ingest it into
+    ``out_dir/warehouse`` (stages included)."""
     from pipeline.simulate import simulate
     from pipeline.simulation_files import write_simulation
 
     sim = simulate(scenario, seed)
-    files = write_simulation(sim, Path(out_dir) / "sim")
+    files = write_simulation(sim, Path(out_dir) / "sim", fmt)
     cfg = config.override(warehouse__path=str(Path(out_dir) / "warehouse"))
     warehouse = Warehouse.open(cfg.warehouse.path, create=True)
     result, stats = run_ingest([files["logs"]], files["sites"], warehouse, cfg)

@@ -6,8 +6,10 @@ import gzip
 import json
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
+from pipeline import asterix, captures
 from pipeline.simulate import Simulation
 from pipeline.sites import sites_to_toml
 
@@ -23,14 +25,68 @@ def raw_log(plots: pl.DataFrame) -> pl.DataFrame:
     ).select(RAW_COLUMNS)
 
 
-def write_simulation(sim: Simulation, out_dir: str | Path) -> dict[str, Path]:
-    """Files: logs/<radar>.csv.gz, sites.toml, truth.json, truth_plots.parquet, trajectories.parquet."""
-    out = Path(out_dir)
-    (out / "logs").mkdir(parents=True, exist_ok=True)
+FORMATS = ("csv", "asterix", "pcap")
+
+
+def asterix_blocks(part: pl.DataFrame, site) -> list[tuple[float, bytes]]:
+    """One radar's plots as CAT048 data blocks, one block per 1/32 of a scan, each after a
+    CAT034 north marker at the start of its scan: (time of the block's first record, bytes)."""
+    period = site.rotation_s
+    t = part["time_s"].to_numpy()
+    scan = np.floor(t / period).astype(np.int64)
+    sector = np.floor((t / period - scan) * 32).astype(np.int64)
+    key = scan * 32 + sector
+    cuts = np.flatnonzero(np.diff(key)) + 1
+    address = part["address"].to_numpy()
+    address = np.array([int(a, 16) if a is not None else -1 for a in address], np.int64)
+    mode3a = np.array([int(m, 8) if m is not None else -1 for m in part["mode3a"].to_list()], np.int64)
+    fl = part["altitude_ft"].to_numpy().astype(float) / 100.0
+    typ = np.where(address >= 0, 5, 2)
+    blocks, last_scan = [], None
+    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, t.size]):
+        if scan[lo] != last_scan:
+            last_scan = scan[lo]
+            marker = asterix.encode_cat034_north_markers(
+                site.sac, site.sic, [scan[lo] * period % 86400], period, site.lat_deg, site.lon_deg, site.alt_m
+            )
+            blocks.append((scan[lo] * period, marker))
+        data = asterix.encode_cat048(
+            site.sac, site.sic, t[lo:hi] % 86400, part["range_m"].to_numpy()[lo:hi], part["azimuth_deg"].to_numpy()[lo:hi],
+            fl[lo:hi], address[lo:hi], mode3a[lo:hi], part["track_number"].to_numpy()[lo:hi], typ[lo:hi],
+            records_per_block=min(hi - lo, 500),
+        )
+        blocks.append((t[lo], data))
+    return blocks
+
+
+def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
+    """The raw logs: per radar logs/<radar>.csv.gz or logs/<radar>_<date>.ast (CAT048 and
+    CAT034), or one dual-LAN capture of the whole network logs/network_<date>.pcap."""
+    logs.mkdir(parents=True, exist_ok=True)
+    sites = {r.site.id: r.site for r in sim.scenario.radars}
+    day = sim.scenario.start.date().isoformat()
+    captured = []
     for (radar,), part in sim.plots.partition_by("radar", as_dict=True, maintain_order=True).items():
-        path = out / "logs" / f"{radar}.csv.gz"
-        with gzip.open(path, "wb", compresslevel=3) as fh:
-            raw_log(part).write_csv(fh)
+        if fmt == "csv":
+            with gzip.open(logs / f"{radar}.csv.gz", "wb", compresslevel=3) as fh:
+                raw_log(part).write_csv(fh)
+            continue
+        blocks = asterix_blocks(part.sort("time_s"), sites[radar])
+        if fmt == "asterix":
+            (logs / f"{radar}_{day}.ast").write_bytes(b"".join(b for _, b in blocks))
+        else:
+            captured += blocks
+    if fmt == "pcap":
+        captured.sort(key=lambda tb: tb[0])
+        latency = 0.05  # sent a little after the block's first plot
+        pcap = captures.write_pcap([b for _, b in captured], [t + latency for t, _ in captured], lans=2)
+        (logs / f"network_{day}.pcap").write_bytes(pcap)
+
+
+def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv") -> dict[str, Path]:
+    """Files: logs/ (see ``write_logs``), sites.toml, truth.json, truth_plots.parquet, trajectories.parquet."""
+    out = Path(out_dir)
+    write_logs(sim, out / "logs", fmt)
     (out / "sites.toml").write_text(sites_to_toml([r.site for r in sim.scenario.radars]))
     truth = {
         "scenario": sim.scenario.name,

@@ -29,10 +29,10 @@ def dask_client(config):
     cluster.close()
 
 
-def build_network(tmp_path_factory, name: str, scenario, seed: int, config):
-    """Simulate, write the files, ingest them into a fresh warehouse (stages included)."""
+def build_network(tmp_path_factory, name: str, scenario, seed: int, config, fmt: str = "csv"):
+    """Simulate, write the files (CSV, ASTERIX or pcap), ingest them into a fresh warehouse (stages included)."""
     root = tmp_path_factory.mktemp(name)
-    net = simulate_and_ingest(scenario, seed, root, config)
+    net = simulate_and_ingest(scenario, seed, root, config, fmt)
     truth = json.loads(net.files["truth"].read_text())
     return {"root": root, "files": net.files, "warehouse": net.warehouse, "config": net.config, "truth": truth,
             "ingest": net.ingest, "stages": net.stages, "sim": net.sim}
