@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 
 from pipeline.config import Config
 from pipeline.estimators.measurement import NetworkGeometry
+from pipeline.faults import checkpoint
 from pipeline.warehouse import Warehouse, WarehouseError
 
 
@@ -55,6 +56,7 @@ def dask_client(config: Config, scheduler: str | None = None):
 
 
 def _run_part(paths: tuple[str | None, ...], fn: Callable[..., list], args: tuple) -> list:
+    checkpoint("dask-task")
     return fn(*[pq.read_table(p) if p else None for p in paths], *args)
 
 

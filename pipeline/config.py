@@ -32,6 +32,7 @@ class WarehouseConfig:
 class IngestConfig:
     threads: int
     chunk_rows: int
+    batch_bytes: int
     min_time: str
     max_future_s: float
     max_range_m: float

@@ -1,7 +1,10 @@
 """Named points where a test harness can kill the process (``RADAR_BIAS_KILL_AT=name``).
 
 Used by the tests that prove a run killed at any of these points leaves nothing
-partial visible and that the next run completes. Unset, a checkpoint does nothing.
+partial visible and that the next run completes. With ``RADAR_BIAS_KILL_ONCE=path``
+only the first process to reach the point dies (it creates ``path`` first): how a
+test kills one Dask worker in the middle of an estimate and lets the retry live.
+Unset, a checkpoint does nothing.
 """
 
 from __future__ import annotations
@@ -11,5 +14,12 @@ import signal
 
 
 def checkpoint(name: str) -> None:
-    if os.environ.get("RADAR_BIAS_KILL_AT") == name:
-        os.kill(os.getpid(), signal.SIGKILL)
+    if os.environ.get("RADAR_BIAS_KILL_AT") != name:
+        return
+    once = os.environ.get("RADAR_BIAS_KILL_ONCE")
+    if once:
+        try:
+            os.close(os.open(once, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            return
+    os.kill(os.getpid(), signal.SIGKILL)

@@ -40,9 +40,7 @@ class FileResult:
     message: str = ""
     n_service: int = 0  # of n_accepted: ASTERIX CAT034 service messages
     notes: list = field(default_factory=list)  # advisories (CAT034 site facts against the sites file)
-    plots: object = None  # the file's plot, reject and service tables, until it is committed
-    rejects: object = None
-    service: object = None
+    n_batches: int = 0
 
 
 @dataclass
@@ -277,9 +275,8 @@ def ingest(
                 if progress:
                     progress(str(raw_file.path), bytes_done, total_bytes)
                 file_result = future.result()
-                if file_result.plots is not None and file_result.plots.num_rows:
-                    _drop_cross_file_duplicates(warehouse, raw_file, file_result)
-                file_result.plots = file_result.rejects = file_result.service = None
+                if file_result.status == "ingested" and file_result.n_accepted > file_result.n_service:
+                    _drop_duplicates(warehouse, raw_file, file_result)
                 checkpoint("ingest-before-commit")
                 warehouse.commit_files(
                     [_manifest_row(raw_file, number, file_result.n_read, file_result.n_accepted, file_result.n_rejected)]
@@ -294,51 +291,65 @@ def ingest(
 def _convert(
     raw_file: rawlogs.RawFile, number: int, sites: list[Site], frame, config: Config, warehouse: Warehouse, chunks
 ) -> FileResult:
-    """Read, validate and place one file (in chunks, on the ``chunks`` pool), and write its
-    (not yet visible) plots and rejects."""
+    """Read, validate and place one file batch by batch (each in chunks on the ``chunks``
+    pool), writing its not yet visible plots, rejects and service messages as it goes."""
     path = str(raw_file.path)
-    early, service, notes = [], None, []
+    warehouse.remove_ingested(raw_file)  # leftovers of a run killed before this file's commit
+    result = FileResult(path, "ingested")
+    k = -1
     try:
-        if raw_file.kind == "asterix":
-            decoded = rawlogs.read_asterix(raw_file, sites, config.ingest)
-            text, notes = decoded.text, decoded.notes
-            if decoded.rejects.height:
-                early.append(decoded.rejects)
-            if decoded.service.height:
-                service = _service_table(decoded.service, raw_file)
-        else:
-            text = rawlogs.read_text_columns(raw_file)
+        for k, batch in enumerate(rawlogs.iter_batches(raw_file, sites, config.ingest, config.ingest.batch_bytes)):
+            _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, chunks, result)
+    except rawlogs.CutShort as exc:  # what was read stands; the unread rest is one reject
+        rejects = pl.DataFrame({"location": [exc.location], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
+        warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file), part=k + 1)
+        result.n_read += 1
+        result.n_rejected += 1
+        result.message = "cut short"
     except rawlogs.RawLogError as exc:
+        warehouse.remove_ingested(raw_file)
         rejects = pl.DataFrame({"location": ["file"], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
         warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file))
         return FileResult(path, "unreadable", message=str(exc))
+    result.n_batches = k + 1
+    for note in result.notes:
+        log.warning("%s: %s", raw_file.path.name, note)
+    return result
+
+
+def _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, chunks, result: FileResult) -> None:
+    text = batch.text
     size = config.ingest.chunk_rows
     pieces = [text.slice(i, size) for i in range(0, text.height, size)] or [text]
     done = list(chunks.map(lambda piece: _validate_and_place(piece, sites, frame, config), pieces))
     placed = pl.concat([p for p, _ in done if p.height]) if any(p.height for p, _ in done) else done[0][0]
+    early = [batch.rejects] if batch.rejects is not None and batch.rejects.height else []
     rejected = early + [r for _, r in done if r.height]
     placed, repeated = _split_repeats(placed)
     if repeated.height:
         rejected.append(repeated)
     rejects = pl.concat(rejected, how="vertical_relaxed") if rejected else done[0][1]
     plots = _plots_table(placed, number, raw_file)
+    service = _service_table(batch.service, raw_file) if batch.service is not None and batch.service.height else None
     n_service = service.num_rows if service is not None else 0
     n_read, n_rej = text.height + n_service + sum(r.height for r in early), rejects.height
     if plots.num_rows + n_service + n_rej != n_read:
-        raise RuntimeError(f"{path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_rej})")
-    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None, service)
-    for note in notes:
-        log.warning("%s: %s", raw_file.path.name, note)
-    result = FileResult(path, "ingested", n_read, plots.num_rows + n_service, n_rej, n_service=n_service, notes=notes)
-    result.plots, result.rejects, result.service = plots, (_rejects_table(rejects, raw_file) if n_rej else None), service
-    return result
+        raise RuntimeError(f"{raw_file.path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_rej})")
+    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None, service, part=k)
+    checkpoint("ingest-after-batch")
+    result.n_read += n_read
+    result.n_accepted += plots.num_rows + n_service
+    result.n_rejected += n_rej
+    result.n_service += n_service
+    result.notes.extend(batch.notes)
 
 
 PLOT_KEY = ["radar", "time", "range_m", "azimuth_deg"]
+REPEAT_REASON = "duplicate of an earlier row of this file (same radar, time, range and azimuth)"
 
 
 def _split_repeats(placed: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """Rows repeating an earlier row of the same file (same radar, time, range and azimuth) become rejects."""
+    """Rows repeating an earlier row of the same batch (same radar, time, range and azimuth) become rejects."""
     if placed.height == 0 or "radar" not in placed.columns or not placed.select(PLOT_KEY).is_duplicated().any():
         return placed, pl.DataFrame()
     marked = placed.with_columns(pl.int_range(pl.len()).over(PLOT_KEY).alias("_seen"))
@@ -347,37 +358,36 @@ def _split_repeats(placed: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
     if again.height == 0:
         return first, pl.DataFrame()
     rejects = again.select(
-        "location", pl.lit("duplicate of an earlier row of this file (same radar, time, range and azimuth)").alias("reason"),
+        "location", pl.lit(REPEAT_REASON).alias("reason"),
         pl.struct(["radar", "range_m", "azimuth_deg"]).struct.json_encode().alias("raw"),
     )
     return first, rejects
 
 
-def _drop_cross_file_duplicates(warehouse: Warehouse, raw_file: rawlogs.RawFile, result: FileResult) -> None:
-    """Plots already in the warehouse from another file (an overlapping export) become rejects of this one.
+def _drop_duplicates(warehouse: Warehouse, raw_file: rawlogs.RawFile, result: FileResult) -> None:
+    """Plots already in the warehouse from another file (an overlapping export), or repeating
+    a plot of an earlier batch of this file, become rejects of this one.
 
     Files are committed one at a time, in order, so the check sees every file committed before."""
-    plots = result.plots
-    found = warehouse.committed_duplicates(plots, PLOT_KEY)
-    dups = pl.DataFrame(found, schema={"plot_id": pl.Int64, "earlier": pl.Int64, "source": pl.Utf8}, orient="row")
-    if dups.height == 0:
+    found = warehouse.duplicates_of_ingested(raw_file, PLOT_KEY, within_file=result.n_batches > 1)
+    if not found:
         return
-    dups = dups.unique("plot_id", keep="first")
-    location = raw_file.location_unit
-    reject_rows = pl.DataFrame({
-        "source": str(raw_file.path),
-        "location": [f"{location} {pid & 0xFFFFFFFF}" for pid in dups["plot_id"].to_list()],
-        "reason": [f"duplicate of plot {e} from {src}" for e, src in zip(dups["earlier"].to_list(), dups["source"].to_list())],
-        "raw": None, "source_sha256": raw_file.sha256,
-    }, schema_overrides={"raw": pl.Utf8})
-    kept = pl.from_arrow(plots).filter(~pl.col("plot_id").is_in(dups["plot_id"].to_list()))
-    old_rejects = [pl.from_arrow(result.rejects)] if result.rejects is not None else []
-    rejects = pl.concat([*old_rejects, reject_rows.select(schemas.REJECTS.names)], how="vertical_relaxed")
-    warehouse.remove_ingested(raw_file)
-    warehouse.write_ingested(
-        raw_file, schemas.check(kept.to_arrow(), schemas.PLOTS), schemas.check(rejects.to_arrow(), schemas.REJECTS), result.service
+    seen, by_part, rows = set(), {}, []
+    unit = raw_file.location_unit
+    for plot_id, earlier, source, part in found:
+        if plot_id in seen:
+            continue
+        seen.add(plot_id)
+        by_part.setdefault(part, set()).add(plot_id)
+        reason = REPEAT_REASON if source is None else f"duplicate of plot {earlier} from {source}"
+        rows.append((f"{unit} {plot_id & 0xFFFFFFFF}", reason))
+    warehouse.drop_ingested_plots(by_part)
+    rejects = pl.DataFrame(rows, schema={"location": pl.Utf8, "reason": pl.Utf8}, orient="row").with_columns(
+        pl.lit(None, pl.Utf8).alias("raw")
     )
-    result.n_accepted, result.n_rejected = kept.height + result.n_service, rejects.height
+    warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file), part=result.n_batches + 1)
+    result.n_accepted -= len(rows)
+    result.n_rejected += len(rows)
 
 
 def _validate_and_place(text: pl.DataFrame, sites, frame, config) -> tuple[pl.DataFrame, pl.DataFrame]:

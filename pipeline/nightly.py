@@ -123,7 +123,7 @@ def run_nightly(
         pending = state.get("estimated_fingerprint") != warehouse.input_fingerprint() and warehouse.manifest_path.exists()
         record.update(found=[str(r.path) for r in new], skipped=[str(p) for p in skipped])
         if dry_run:
-            days = sorted({d for r in new for d in _days(r)})
+            days = sorted({d for r in new for d in _days(r, sites, config)})
             message = (f"plan: ingest {len(new)} new file(s) ({sum(r.size_bytes for r in new):,} bytes), days "
                        f"{', '.join(days) or '-'}; then rebuild the stages over the last {window_days} day(s) and run "
                        f"{', '.join(algorithms)}" if new or pending else "plan: nothing new, nothing to do")
@@ -174,17 +174,18 @@ def run_nightly(
                              f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; report {report_path}", record)
 
 
-def _days(raw: rawlogs.RawFile) -> list[str]:
+def _days(raw: rawlogs.RawFile, sites, config: Config) -> list[str]:
     """The UTC days a file's plots cover (for the plan; an unreadable file has none)."""
     import polars as pl
 
     from pipeline.ingest import _parse_time
 
+    days: set[str] = set()
     try:
-        text = rawlogs.read_text_columns(raw)
+        for batch in rawlogs.iter_batches(raw, sites, config.ingest, config.ingest.batch_bytes):
+            if "time" in batch.text.columns:
+                found = batch.text.select(_parse_time(pl.col("time")).dt.date().alias("d")).drop_nulls().unique()["d"]
+                days.update(d.isoformat() for d in found)
     except rawlogs.RawLogError:
-        return []
-    if "time" not in text.columns:
-        return []
-    days = text.select(_parse_time(pl.col("time")).dt.date().alias("d")).drop_nulls().unique()["d"]
-    return sorted(d.isoformat() for d in days)
+        pass
+    return sorted(days)

@@ -8,12 +8,17 @@ format is recognised from the content; the extension only selects files in folde
 
 from __future__ import annotations
 
+import csv
 import gzip
 import hashlib
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from pipeline import asterix_input
 from pipeline.config import IngestConfig
@@ -109,21 +114,136 @@ def read_asterix(raw: RawFile, sites: list[Site], config: IngestConfig) -> aster
     return asterix_input.read_asterix(data, raw.path.name, sites, config)
 
 
-def read_text_columns(raw: RawFile) -> pl.DataFrame:
-    """All columns as text, with the row's location ('line N' or 'row N')."""
+@dataclass
+class Batch:
+    """A run of consecutive rows of one file, as text columns with ``location``; for ASTERIX
+    also the rejects found while decoding, the CAT034 service messages and advisory notes."""
+
+    text: pl.DataFrame
+    rejects: pl.DataFrame | None = None
+    service: pl.DataFrame | None = None
+    notes: tuple[str, ...] = ()
+
+
+def iter_batches(raw: RawFile, sites: list[Site], config: IngestConfig, batch_bytes: int = 64 << 20) -> Iterator[Batch]:
+    """The file's rows, about ``batch_bytes`` of input at a time, so that a file of any size
+    is read in bounded memory (ASTERIX files are decoded whole, below 4 GiB).
+
+    Raises RawLogError when the file cannot be read; if that happens after some batches,
+    the error says from which row on (``CutShort``)."""
+    if raw.kind == "asterix":
+        decoded = read_asterix(raw, sites, config)
+        yield Batch(decoded.text, decoded.rejects, decoded.service, tuple(decoded.notes))
+    elif raw.kind == "parquet":
+        yield from _parquet_batches(raw)
+    else:
+        yield from _csv_batches(raw, batch_bytes)
+
+
+class CutShort(RawLogError):
+    """A file that could be read up to ``location`` only."""
+
+    def __init__(self, message: str, location: str):
+        super().__init__(message)
+        self.location = location
+
+
+def _csv_batches(raw: RawFile, batch_bytes: int) -> Iterator[Batch]:
+    """CSV read by blocks cut at line ends outside quotes; each block parsed with the header."""
+    next_line = 2  # the header is line 1
     try:
-        if raw.kind == "csv":
-            if raw.path.name.lower().endswith(".gz"):
-                with gzip.open(raw.path, "rb") as fh:
-                    data = fh.read()
-            else:
-                data = raw.path.read_bytes()
-            if not data.strip():
-                return pl.DataFrame({"location": pl.Series([], dtype=pl.Utf8)})
-            frame = pl.read_csv(data, infer_schema=False, truncate_ragged_lines=False)
-            location = pl.format("line {}", pl.int_range(2, pl.len() + 2))
-        else:
-            frame = pl.read_parquet(raw.path)
+        fh = gzip.open(raw.path, "rb") if raw.path.name.lower().endswith(".gz") else open(raw.path, "rb")
+    except OSError as exc:
+        raise RawLogError(f"cannot read {raw.path}: {exc}") from None
+    with fh:
+        try:
+            header = fh.readline()
+            if not header.strip():
+                yield Batch(pl.DataFrame({"location": pl.Series([], dtype=pl.Utf8)}))
+                return
+            if not header.endswith(b"\n"):
+                header += b"\n"
+            carry = b""
+            while True:
+                block = fh.read(batch_bytes)
+                data = carry + block
+                if not block:
+                    carry = b""
+                elif (cut := _last_line_end(data)) < 0:
+                    carry = data
+                    continue
+                else:
+                    data, carry = data[:cut + 1], data[cut + 1:]
+                if data.strip():
+                    batch = _parse_csv(header + data, raw, next_line)
+                    next_line += batch.text.height + (batch.rejects.height if batch.rejects is not None else 0)
+                    yield batch
+                if not block:
+                    return
+        except (OSError, EOFError, gzip.BadGzipFile, zlib.error) as exc:
+            if next_line == 2:
+                raise RawLogError(f"cannot read {raw.path}: {exc}") from None
+            raise CutShort(f"cannot read {raw.path} after line {next_line - 1}: {exc}", f"line {next_line}+") from None
+
+
+def _last_line_end(data: bytes) -> int:
+    """The last newline of ``data`` outside a quoted field (quotes balanced before it), or -1."""
+    cut = data.rfind(b"\n")
+    while cut >= 0 and data.count(b'"', 0, cut) % 2:
+        cut = data.rfind(b"\n", 0, cut)
+    return cut
+
+
+def _parse_csv(data: bytes, raw: RawFile, first_line: int) -> Batch:
+    """One block (header first) as text columns. A block polars cannot parse (a row with
+    too many or too few fields, bytes that are not UTF-8) is read again row by row with
+    the csv module, and each such row becomes a reject."""
+    try:
+        frame = pl.read_csv(data, infer_schema=False, truncate_ragged_lines=False)
+        return Batch(frame.with_columns(pl.format("line {}", pl.int_range(first_line, first_line + pl.len())).alias("location")))
+    except (pl.exceptions.PolarsError, UnicodeDecodeError):
+        return _parse_csv_rows(data, first_line)
+
+
+def _parse_csv_rows(data: bytes, first_line: int) -> Batch:
+    lines = data.split(b"\n")
+    header = next(csv.reader([lines[0].decode("utf-8", "replace")]))
+    good, bad = [], []
+    row_number = first_line
+    pending = b""
+    for line in lines[1:]:
+        pending += line
+        if pending.count(b'"') % 2:  # a quoted field goes on over the newline
+            pending += b"\n"
+            continue
+        text, pending = pending, b""
+        if not text.strip():
+            continue
+        location = f"line {row_number}"
+        row_number += 1
+        try:
+            fields = next(csv.reader([text.decode("utf-8")]))
+        except UnicodeDecodeError:
+            bad.append((location, "not UTF-8 text", text[:200].decode("utf-8", "replace")))
+            continue
+        if len(fields) != len(header):
+            bad.append((location, f"{len(fields)} fields where the header has {len(header)}", text[:200].decode()))
+            continue
+        good.append([location, *fields])
+    frame = pl.DataFrame(good, schema=["location", *header], orient="row") if good else pl.DataFrame(
+        schema={"location": pl.Utf8, **{h: pl.Utf8 for h in header}}
+    )
+    rejects = pl.DataFrame(bad, schema={"location": pl.Utf8, "reason": pl.Utf8, "raw": pl.Utf8}, orient="row")
+    rejects = rejects.with_columns(pl.struct(line=pl.col("raw")).struct.json_encode().alias("raw"))
+    return Batch(frame.select([*header, "location"]), rejects if rejects.height else None)
+
+
+def _parquet_batches(raw: RawFile, batch_rows: int = 500_000) -> Iterator[Batch]:
+    start = 0
+    try:
+        file = pq.ParquetFile(raw.path)
+        for record_batch in file.iter_batches(batch_size=batch_rows):
+            frame = pl.from_arrow(record_batch)
             frame = frame.with_columns(
                 [
                     (pl.col(c).dt.epoch("us") / 1e6).cast(pl.Utf8)
@@ -132,10 +252,12 @@ def read_text_columns(raw: RawFile) -> pl.DataFrame:
                     for c, dtype in frame.schema.items()
                 ]
             )
-            location = pl.format("row {}", pl.int_range(0, pl.len()))
-    except (OSError, EOFError, gzip.BadGzipFile) as exc:
-        raise RawLogError(f"cannot read {raw.path}: {exc}") from None
-    except (pl.exceptions.PolarsError, UnicodeDecodeError) as exc:
+            yield Batch(frame.with_columns(pl.format("row {}", pl.int_range(start, start + pl.len())).alias("location")))
+            start += frame.height
+    except (OSError, pa.ArrowException, pl.exceptions.PolarsError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if start:
+            raise CutShort(f"cannot read {raw.path} after row {start - 1}: {first}", f"row {start}+") from None
         raise RawLogError(f"cannot parse {raw.path}: {first}") from None
-    return frame.with_columns(location.alias("location"))
+    if start == 0:
+        yield Batch(pl.DataFrame({"location": pl.Series([], dtype=pl.Utf8)}))

@@ -20,6 +20,7 @@ from pipeline import __version__
 from pipeline.cluster import WarehouseParts, dask_client
 from pipeline.config import Config
 from pipeline.estimators import make_estimator
+from pipeline.faults import checkpoint
 from pipeline.ingest import IngestResult, ingest
 from pipeline.sites import load_sites
 from pipeline.stages import STAGES
@@ -114,6 +115,7 @@ def run_estimate(
     else:
         with dask_client(config, scheduler) as own_client:
             estimator.fit(WarehouseParts(warehouse, config, own_client))
+    checkpoint("estimate-before-publish")
     source = WarehouseParts(warehouse, config)
     used = pl.DataFrame({"encounter_id": estimator.used_encounters_}, schema={"encounter_id": pl.Utf8})
     con = warehouse.connect()

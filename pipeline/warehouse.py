@@ -53,9 +53,16 @@ def utcnow() -> datetime:
 
 
 def write_parquet(table: pa.Table, path) -> None:
-    """Parquet as the warehouse writes it: dictionaries for text columns only, zstd level 1."""
+    """Parquet as the warehouse writes it: dictionaries for text columns only, zstd level 1.
+
+    A failed write (a full disk, a file size limit) is a WarehouseError naming the file."""
     text = [f.name for f in table.schema if pa.types.is_string(f.type)]
-    pq.write_table(table, path, use_dictionary=text, compression="zstd", compression_level=1)
+    try:
+        pq.write_table(table, path, use_dictionary=text, compression="zstd", compression_level=1)
+    except OSError as exc:
+        raise WarehouseError(
+            f"cannot write {path}: {exc.strerror or exc} (disk full?); this step made nothing visible, re-run it when there is room"
+        ) from None
 
 
 def read_snapshot(path: Path) -> pa.Table:
@@ -72,6 +79,8 @@ def write_table_atomic(table: pa.Table, path: Path) -> None:
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        raise WarehouseError(f"cannot write {path}: {exc.strerror or exc}; this step made nothing visible") from None
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -232,58 +241,91 @@ class Warehouse:
         return self.root / "service"
 
     def write_ingested(
-        self, raw_file, plots: pa.Table | None, rejects: pa.Table | None, service: pa.Table | None = None
+        self, raw_file, plots: pa.Table | None, rejects: pa.Table | None, service: pa.Table | None = None, part: int = 0
     ) -> None:
-        """Write one input file's plots (by day and radar), rejects and service messages; invisible until committed.
-
-        File names carry the source hash, so a re-run after a crash overwrites, never duplicates.
-        """
-        name = f"part-{raw_file.sha256[:16]}.parquet"
+        """Write one batch of an input file: its plots (by day and radar), rejects and service
+        messages, invisible until the file is committed. File names carry the source hash and
+        the batch number; ``remove_ingested`` clears a killed run's leftovers before a re-run."""
+        name = f"part-{raw_file.sha256[:16]}-{part:05d}.parquet"
         if plots is not None and plots.num_rows:
             frame = pl.from_arrow(plots).with_columns(pl.col("time").dt.date().alias("_day"))
-            for (day, radar), part in frame.partition_by(["_day", "radar"], as_dict=True).items():
+            for (day, radar), piece in frame.partition_by(["_day", "radar"], as_dict=True).items():
                 path = self.plots_dir / f"day={day.isoformat()}" / f"radar={radar}" / name
-                write_table_atomic(part.drop("_day").to_arrow().cast(schemas.PLOTS.schema), path)
+                write_table_atomic(piece.drop("_day").to_arrow().cast(schemas.PLOTS.schema), path)
         if rejects is not None and rejects.num_rows:
             write_table_atomic(schemas.check(rejects, schemas.REJECTS), self.rejects_dir / name)
         if service is not None and service.num_rows:
             write_table_atomic(schemas.check(service, schemas.SERVICE_MESSAGES), self.service_dir / name)
 
-    def committed_duplicates(self, new_plots: pa.Table, key: list[str]) -> list[tuple[int, int, str]]:
-        """(new plot_id, earlier plot_id, earlier source) for new plots equal on ``key`` to committed ones.
+    def _ingested_parts(self, raw_file) -> list[Path]:
+        pattern = f"part-{raw_file.sha256[:16]}-*.parquet"
+        return sorted(self.plots_dir.glob(f"day=*/radar=*/{pattern}"))
 
-        Reads only the day and radar partitions the new plots fall in."""
-        radars = set(pa.compute.unique(new_plots.column("radar")).to_pylist())
-        if not any(any(self.plots_dir.glob(f"day=*/radar={r}/*.parquet")) for r in radars):
-            return []  # nothing of these radars committed yet
-        frame = pl.from_arrow(new_plots.select(["plot_id", *key]))
-        pairs = frame.select(pl.col("time").dt.date().alias("day"), "radar").unique()
-        files = [
-            p for day, radar in pairs.iter_rows()
-            for p in (self.plots_dir / f"day={day.isoformat()}" / f"radar={radar}").glob("*.parquet")
-        ]
-        manifest = self.read_manifest()
-        if not files or manifest.num_rows == 0:
-            return []
+    def _query(self, sql: str, **tables):
+        """A short-lived DuckDB for a warehouse-internal query, memory bounded, spilling to _tmp."""
         con = duckdb.connect(":memory:")
         try:
             con.execute("SET TimeZone = 'UTC'")
-            con.register("_new", frame.to_arrow())
-            con.register("_manifest", manifest.select(["source_sha256", "source"]))
-            listed = ", ".join(f"'{_sql_str(str(p))}'" for p in files)
-            on = " AND ".join(f"p.{k} = n.{k}" for k in key)
-            return con.execute(
-                f"SELECT n.plot_id, p.plot_id, m.source FROM _new n "
-                f"JOIN read_parquet([{listed}], hive_partitioning = false) p ON {on} "
-                f"JOIN _manifest m ON m.source_sha256 = p.source_sha256 ORDER BY n.plot_id, p.plot_id"
-            ).fetchall()
+            spill = self.root / "_tmp" / "duckdb"
+            spill.mkdir(parents=True, exist_ok=True)
+            con.execute("SET memory_limit = '512MB'")
+            con.execute("SET enable_progress_bar = false")
+            con.execute(f"SET temp_directory = '{_sql_str(str(spill))}'")
+            for name, table in tables.items():
+                con.register(name, table)
+            return con.execute(sql).fetchall()
         finally:
             con.close()
 
+    def duplicates_of_ingested(self, raw_file, key: list[str], within_file: bool) -> list[tuple[int, int, str | None, str]]:
+        """Plots of a not yet committed file equal on ``key`` to a committed plot, or (with
+        ``within_file``) to an earlier plot of the same file: (plot_id, earlier plot_id, earlier
+        source or None for this file, the part file holding it), cross-file ones first. Read
+        from disk by DuckDB: bounded memory."""
+        parts = self._ingested_parts(raw_file)
+        if not parts:
+            return []
+        listed = ", ".join(f"'{_sql_str(str(p))}'" for p in parts)
+        keys = ", ".join(key)
+        found = []
+        if within_file:  # keys seen more than once (rare, so cheap to look up again), then their plots
+            new = f"read_parquet([{listed}], filename = true, hive_partitioning = false)"
+            found = self._query(
+                f"WITH again AS (SELECT {keys} FROM {new} GROUP BY ALL HAVING count(*) > 1) "
+                f"SELECT plot_id, first_id, NULL, filename FROM (SELECT plot_id, filename, "
+                f"min(plot_id) OVER (PARTITION BY {keys}) AS first_id FROM {new} SEMI JOIN again USING ({keys})) "
+                f"WHERE plot_id <> first_id"
+            )
+        dirs = sorted({p.parent for p in parts})
+        committed = [q for d in dirs for q in d.glob("*.parquet") if not q.name.startswith(f"part-{raw_file.sha256[:16]}-")]
+        manifest = self.read_manifest()
+        if committed and manifest.num_rows:
+            old = ", ".join(f"'{_sql_str(str(q))}'" for q in committed)
+            on = " AND ".join(f"p.{k} = n.{k}" for k in key)
+            found += self._query(
+                f"SELECT n.plot_id, min(p.plot_id), first(m.source ORDER BY p.plot_id), first(n.filename) "
+                f"FROM read_parquet([{listed}], filename = true, hive_partitioning = false) n "
+                f"JOIN read_parquet([{old}], hive_partitioning = false) p ON {on} "
+                f"JOIN _manifest m ON m.source_sha256 = p.source_sha256 GROUP BY n.plot_id",
+                _manifest=manifest.select(["source_sha256", "source"]),
+            )
+        return sorted(found, key=lambda row: (row[0], row[2] is None))
+
+    def drop_ingested_plots(self, part_files: dict[str, set[int]]) -> None:
+        """Remove plots (by id) from parts of a not yet committed file: {part file: plot ids}."""
+        for name, ids in part_files.items():
+            table = pq.read_table(name)
+            kept = table.filter(pa.compute.invert(pa.compute.is_in(table.column("plot_id"), pa.array(sorted(ids), pa.int64()))))
+            if kept.num_rows:
+                write_table_atomic(kept, Path(name))
+            else:
+                Path(name).unlink()
+
     def remove_ingested(self, raw_file) -> None:
-        """Remove a not yet committed file's plot and reject parts (to rewrite them)."""
-        name = f"part-{raw_file.sha256[:16]}.parquet"
-        for path in [*self.plots_dir.glob(f"day=*/radar=*/{name}"), self.rejects_dir / name, self.service_dir / name]:
+        """Remove every part of a not yet committed file (a killed run's leftovers, or to rewrite it)."""
+        pattern = f"part-{raw_file.sha256[:16]}*.parquet"
+        for path in [*self.plots_dir.glob(f"day=*/radar=*/{pattern}"), *self.rejects_dir.glob(pattern),
+                     *self.service_dir.glob(pattern)]:
             path.unlink(missing_ok=True)
 
     def input_fingerprint(self) -> str:

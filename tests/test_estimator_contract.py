@@ -74,7 +74,7 @@ def test_deterministic_and_independent_of_workers(name, tiny_network, dask_clien
     assert serial_a.equals(serial_b)
     cols = ["shift_east_m", "shift_north_m", "sd_east_m", "sd_north_m"]
     assert on_dask.select("radar", "cell").equals(serial_a.select("radar", "cell"))
-    np.testing.assert_allclose(on_dask.select(cols).to_numpy(), serial_a.select(cols).to_numpy(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(on_dask.select(cols).to_numpy(), serial_a.select(cols).to_numpy(), rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", list(ESTIMATORS))

@@ -16,6 +16,7 @@ import pytest
 
 from pipeline.simulate import SCENARIOS, simulate
 from pipeline.simulation_files import write_simulation
+from pipeline.stages import STAGES
 from pipeline.warehouse import Warehouse
 
 
@@ -79,8 +80,13 @@ def test_three_nights_then_nothing_new(days, tmp_path):
     assert dry.returncode == 0 and "nothing to do" in dry.stdout
 
 
+STAGE_NAMES = [stage.name for stage in STAGES]
+
+
 @pytest.mark.parametrize(
-    "point", ["ingest-before-commit", "nightly-after-ingest", "stage-encounters-before-swap", "publish-before-catalog"]
+    "point",
+    ["ingest-after-batch", "ingest-before-commit", "nightly-after-ingest", *(f"stage-{s}-before-swap" for s in STAGE_NAMES),
+     "estimate-before-publish", "publish-before-catalog"],
 )
 def test_kill_minus_9_leaves_nothing_partial_and_the_next_run_completes(days, tmp_path, point):
     archive, wh = tmp_path / "archive", tmp_path / "wh"
