@@ -56,7 +56,10 @@ def test_ingest_estimate_sql_end_to_end(tmp_path):
 
 @pytest.mark.parametrize(
     "query",
-    ["COPY plots TO 'x.csv'", "DROP VIEW plots", "CREATE TABLE t AS SELECT 1", "ATTACH 'x.db'", "SELECT 1; DELETE FROM t"],
+    ["COPY plots TO 'x.csv'", "DROP VIEW plots", "CREATE TABLE t AS SELECT 1", "ATTACH 'x.db'", "SELECT 1; DELETE FROM t",
+     "COPY (SELECT 1 AS version) TO 'bias/radar_bias/version=1/part-0.parquet' (FORMAT parquet)",
+     "SET enable_external_access = true", "SELECT 1; DROP VIEW radar_bias", "INSTALL spatial", "PRAGMA version",
+     "CREATE OR REPLACE VIEW versions AS SELECT 1"],
 )
 def test_sql_is_read_only(tmp_path, query):
     (tmp_path / "wh").mkdir()
