@@ -9,6 +9,7 @@ copy (for ingest) and a DuckDB scan of the plot Parquet (for any stage reading a
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import platform
 import tempfile
@@ -23,7 +24,7 @@ from rich.table import Table
 from pipeline.cluster import dask_client
 from pipeline.config import Config
 from pipeline.ingest import ingest
-from pipeline.run import run_estimate, run_stages
+from pipeline.run import run_correct, run_estimate, run_stages
 from pipeline.simulate import scenario_by_name, simulate
 from pipeline.simulation_files import write_simulation
 from pipeline.sites import load_sites
@@ -137,6 +138,8 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
         files = write_simulation(sim, work / "sim")
     n = sim.plots.height
     record("simulate (not part of the pipeline)", m, n)
+    del sim  # what follows is measured without the simulation in memory
+    gc.collect()
     logs = sorted(Path(files["logs"]).glob("*.csv.gz"))
 
     import duckdb
@@ -182,6 +185,7 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
         rows.append(Measure("  fusion", est.timings_["fusion_s"], float("nan"), n_enc, float("nan")))
         rows.append(Measure("  publish", outcome.timings["publish_s"], float("nan"), n_enc, float("nan")))
         record(f"estimate parametric {variant}", m, n_enc, f"version {outcome.version}")
+        parametric_version = outcome.version
 
         with TreeMeter() as m:
             outcome = run_estimate(warehouse, config, "nonparametric", client=client)
@@ -204,6 +208,10 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
                             float("nan"), f"{len(est.cell_rows_):,} cells"))
         rows.append(Measure("  stage 2 (two solves)", est.timings_["solve_s"], float("nan"), n_enc, float("nan")))
         record("estimate time-robust", m, n_enc, f"version {outcome.version}")
+
+    with TreeMeter() as m:
+        _, stats = run_correct(warehouse, config, parametric_version)
+    record("correct (parametric version)", m, stats["n_plots"], f"{stats['n_corrected']:,} corrected")
 
     with TreeMeter() as m:
         unknowns, sol, solve_s = synthetic_solve()

@@ -66,6 +66,7 @@ class Scenario:
     mode_s_fraction: float = 0.85
     outlier_fraction: float = 0.0
     one_way_headings_deg: tuple[float, ...] = field(default=())  # corridors; empty = any heading
+    flight_s: tuple[int, int] = (1800, 5400)  # time each flight spends in the area, uniform
 
 
 def _site(i, rid, lat, lon, alt, rot, sr, sa):
@@ -83,6 +84,29 @@ _CONSTANT = (
     RadarTruth(_SITES[0], range_bias_m=120.0, azimuth_bias_deg=0.15),
     RadarTruth(_SITES[1], range_bias_m=-60.0, azimuth_bias_deg=-0.08),
     RadarTruth(_SITES[2], range_bias_m=40.0, azimuth_bias_deg=0.2),
+)
+
+
+def _network_sites() -> tuple[Site, ...]:
+    """Eight radars 200 km apart on a 3 x 3 grid (the centre left out) around 57 N, 60.5 E."""
+    names = ("NEVA", "URAL", "TURA", "ISET", "PYSH", "SOSV", "TAVD", "CHUS")
+    out, k = [], 0
+    for dn in (-200e3, 0.0, 200e3):
+        for de in (-200e3, 0.0, 200e3):
+            if dn == 0.0 and de == 0.0:
+                continue
+            lat = 57.0 + dn / 111_200.0
+            lon = 60.5 + de / (111_200.0 * np.cos(np.radians(lat)))
+            out.append(_site(10 + k, names[k], round(lat, 6), round(lon, 6), 200.0 + 20 * k, (4.0, 6.0, 8.0, 10.0)[k % 4],
+                             (35.0, 45.0, 55.0, 60.0)[k % 4], (0.04, 0.05, 0.06, 0.07)[k % 4]))
+            k += 1
+    return tuple(out)
+
+
+_NETWORK = tuple(
+    RadarTruth(site, range_bias_m=rb, azimuth_bias_deg=ab)
+    for site, rb, ab in zip(_network_sites(), (120.0, -60.0, 40.0, -90.0, 75.0, 0.0, -30.0, 55.0),
+                            (0.15, -0.08, 0.2, 0.1, -0.12, 0.05, 0.0, -0.18))
 )
 
 
@@ -139,6 +163,11 @@ SCENARIOS: dict[str, Scenario] = {
             n_flights=130,
         ),
         Scenario("tiny", "3 radars, 1 hour, constant biases: for tests (~35k plots)", _CONSTANT, hours=1.0, n_flights=90),
+        Scenario(
+            "network",
+            "a network-day: 8 radars over 600 km x 600 km, 24 hours, 2,500 flights of 1-3 h, constant biases (~4.5M plots)",
+            _NETWORK, hours=24.0, n_flights=2500, area_half_size_m=300_000.0, flight_s=(3600, 10800),
+        ),
     )
 }
 
@@ -208,7 +237,7 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
     flights = []
     for k in range(scenario.n_flights):
         start = rng.uniform(-1800.0, horizon_s - 600.0)
-        duration = int(rng.uniform(1800, 5400))
+        duration = int(rng.uniform(*scenario.flight_s))
         t = start + np.arange(duration, dtype=float)
         keep = (t >= 0) & (t <= horizon_s)
         if keep.sum() < 60:
