@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -229,27 +230,47 @@ def corrected_frame(plots: pl.DataFrame, warehouse: Warehouse, config: Config, v
     return correct_field(plots, field, radar_bias, sites, frame, config.grid.cell_size_m)
 
 
-def run_correct(warehouse: Warehouse, config: Config, version: int) -> tuple[Path, dict]:
-    """Write the corrected plots of a version; the original plots are never changed."""
+def run_correct(warehouse: Warehouse, config: Config, version: int, progress=None) -> tuple[Path, dict]:
+    """Write the corrected plots of a version; the original plots are never changed.
+
+    One day and radar at a time (bounded memory), into a staging folder swapped in whole."""
     _version(warehouse, version)
     con = warehouse.connect()
     try:
-        plots = con.sql(
-            "SELECT plot_id, radar, epoch_us(time) / 1e6 AS time_s, range_m, azimuth_deg, altitude_ft, height_m, "
-            "east_m, north_m, up_m, lat_deg, lon_deg FROM plots WHERE height_m IS NOT NULL ORDER BY plot_id"
-        ).pl()
+        pieces = con.execute("SELECT DISTINCT time::DATE AS day, radar FROM plots ORDER BY ALL").fetchall()
         unplaced = con.execute("SELECT count(*) FROM plots WHERE height_m IS NULL").fetchone()[0]
     finally:
         con.close()
-    corrected = corrected_frame(plots, warehouse, config, version)
-    table = corrected.select(
-        pl.lit(version, pl.Int64).alias("version"), "plot_id", "radar",
-        pl.from_epoch((pl.col("time_s") * 1e6).round().cast(pl.Int64), time_unit="us").dt.replace_time_zone("UTC").alias("time"),
-        "range_m", "azimuth_deg", "altitude_ft", "lat_deg", "lon_deg", "east_m", "north_m", "up_m", "corrected",
-    ).to_arrow()
-    path = warehouse.write_corrected(version, table)
-    stats = {"version": version, "n_plots": table.num_rows, "n_corrected": int(corrected["corrected"].sum()),
-             "n_without_altitude_left_out": int(unplaced)}
+    staging = warehouse.tmp_dir()
+    n_plots = n_corrected = 0
+    try:
+        for k, (day, radar) in enumerate(pieces):
+            if progress:
+                progress(k, len(pieces))
+            con = warehouse.connect()
+            try:
+                plots = con.sql(
+                    "SELECT plot_id, radar, epoch_us(time) / 1e6 AS time_s, range_m, azimuth_deg, altitude_ft, height_m, "
+                    "east_m, north_m, up_m, lat_deg, lon_deg FROM plots WHERE radar = ? AND time::DATE = ? "
+                    "AND height_m IS NOT NULL ORDER BY plot_id", params=[radar, day],
+                ).pl()
+            finally:
+                con.close()
+            if plots.height == 0:
+                continue
+            corrected = corrected_frame(plots, warehouse, config, version)
+            table = corrected.select(
+                pl.lit(version, pl.Int64).alias("version"), "plot_id", "radar",
+                pl.from_epoch((pl.col("time_s") * 1e6).round().cast(pl.Int64), time_unit="us").dt.replace_time_zone("UTC").alias("time"),
+                "range_m", "azimuth_deg", "altitude_ft", "lat_deg", "lon_deg", "east_m", "north_m", "up_m", "corrected",
+            ).to_arrow()
+            warehouse.write_corrected_part(staging, f"{day.isoformat()}-{radar}", table)
+            n_plots += table.num_rows
+            n_corrected += int(corrected["corrected"].sum())
+        path = warehouse.swap_corrected(version, staging)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    stats = {"version": version, "n_plots": n_plots, "n_corrected": n_corrected, "n_without_altitude_left_out": int(unplaced)}
     warehouse.record_run("correct", config.to_json(), stats)
     return path, stats
 

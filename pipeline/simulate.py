@@ -97,7 +97,7 @@ def _network_sites() -> tuple[Site, ...]:
                 continue
             lat = 57.0 + dn / 111_200.0
             lon = 60.5 + de / (111_200.0 * np.cos(np.radians(lat)))
-            out.append(_site(10 + k, names[k], round(lat, 6), round(lon, 6), 200.0 + 20 * k, (4.0, 6.0, 8.0, 10.0)[k % 4],
+            out.append(_site(10 + k, names[k], round(float(lat), 6), round(float(lon), 6), 200.0 + 20 * k, (4.0, 6.0, 8.0, 10.0)[k % 4],
                              (35.0, 45.0, 55.0, 60.0)[k % 4], (0.04, 0.05, 0.06, 0.07)[k % 4]))
             k += 1
     return tuple(out)

@@ -423,13 +423,23 @@ class Warehouse:
 
     # ---- corrected plots ---------------------------------------------------
     def corrected_path(self, version: int) -> Path:
-        return self.root / "corrected" / f"version={version}" / "part-0.parquet"
+        return self.root / "corrected" / f"version={version}"
 
-    def write_corrected(self, version: int, table: pa.Table) -> Path:
-        """The corrected plots of a version: written whole, then swapped in (never changes the plots)."""
-        path = self.corrected_path(version)
-        write_table_atomic(table, path)
-        return path
+    def write_corrected_part(self, staging: Path, name: str, table: pa.Table) -> None:
+        write_table_atomic(table, staging / "corrected" / f"part-{name}.parquet")
+
+    def swap_corrected(self, version: int, staging: Path) -> Path:
+        """Make a version's corrected plots (written part by part under ``staging``) visible whole:
+        a rename of the folder; an earlier correction of the version is replaced (it is the same)."""
+        target = self.corrected_path(version)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        built = staging / "corrected"
+        built.mkdir(parents=True, exist_ok=True)
+        if target.exists():
+            old = staging / "replaced"
+            os.replace(target, old)
+        os.replace(built, target)
+        return target
 
     # ---- versions ----------------------------------------------------------
     def read_catalog(self) -> pa.Table:
@@ -525,7 +535,7 @@ class Warehouse:
         )
         for name in STAGE_TABLES:
             out.append(self.stage_view(name))
-        corrected = sorted(self.root.glob("corrected/version=*/part-0.parquet"))
+        corrected = sorted(self.root.glob("corrected/version=*/part-*.parquet"))
         if corrected:
             files = ", ".join(f"'{_sql_str(str(p))}'" for p in corrected)
             out.append(f"CREATE VIEW corrected_plots AS SELECT * FROM read_parquet([{files}], hive_partitioning = false)")
