@@ -16,6 +16,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 
 import psutil
@@ -133,14 +134,20 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
     def record(stage, meter, plots, note=""):
         rows.append(Measure(stage, meter.wall, meter.cpu, plots, meter.peak / 2**20, note))
 
+    # a scale above 1 is more days (each a day of scale / days times the flights): an
+    # archive grows by days, and each day's simulation fits in memory
+    n_days = max(1, int(scale)) if scenario.hours >= 24 else 1
+    per_day = dataclasses.replace(scenario, n_flights=max(2, int(round(base.n_flights * scale / n_days))))
+    n, logs = 0, []
     with TreeMeter() as m:
-        sim = simulate(scenario, seed=1)
-        files = write_simulation(sim, work / "sim")
-    n = sim.plots.height
-    record("simulate (not part of the pipeline)", m, n)
-    del sim  # what follows is measured without the simulation in memory
-    gc.collect()
-    logs = sorted(Path(files["logs"]).glob("*.csv.gz"))
+        for day in range(n_days):
+            sim = simulate(dataclasses.replace(per_day, start=per_day.start + timedelta(days=day)), seed=1 + day)
+            files = write_simulation(sim, work / "sim" / f"day{day + 1}", truth_tables=False)
+            n += sim.plots.height
+            logs += sorted(Path(files["logs"]).glob("*.csv.gz"))
+            del sim  # what follows is measured without the simulation in memory
+            gc.collect()
+    record(f"simulate {n_days} day(s) (not part of the pipeline)", m, n)
 
     import duckdb
 
@@ -220,7 +227,7 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
 
     table = Table(
         "stage", "wall s", "CPU s", "plots", "plots/s", "peak RSS MiB", "note",
-        title=f"benchmark: scenario {scenario.name}, {scenario.n_flights} flights, {scenario.hours:g} h, {n:,} plots",
+        title=f"benchmark: scenario {scenario.name}, {n_days} x {per_day.n_flights} flights, {n_days} x {scenario.hours:g} h, {n:,} plots",
         title_justify="left",
     )
     for r in rows:

@@ -258,9 +258,9 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
         site = radar.site
         enu = geometry.Frame(site.lat_deg, site.lon_deg, site.alt_m).to_enu(sample_ecef)
         az = np.degrees(np.arctan2(enu[:, 0], enu[:, 1]))
-        az_unwrapped = np.concatenate(
-            [np.degrees(np.unwrap(np.radians(az[traj["flight"] == f]))) for f in np.unique(traj["flight"])]
-        )
+        # unwrapped over the whole array: within a flight the same as per flight, up to a
+        # multiple of 360 deg that shifts no beam crossing (crossings never span two flights)
+        az_unwrapped = np.degrees(np.unwrap(np.radians(az)))
         phase0 = rng.uniform(0, 360)
         beam = phase0 + 360.0 * traj["t_s"] / site.rotation_s
         k = (beam - az_unwrapped) / 360.0

@@ -83,8 +83,9 @@ def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
         (logs / f"network_{day}.pcap").write_bytes(pcap)
 
 
-def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv") -> dict[str, Path]:
-    """Files: logs/ (see ``write_logs``), sites.toml, truth.json, truth_plots.parquet, trajectories.parquet."""
+def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", truth_tables: bool = True) -> dict[str, Path]:
+    """Files: logs/ (see ``write_logs``), sites.toml, truth.json, and (``truth_tables``)
+    truth_plots.parquet and trajectories.parquet."""
     out = Path(out_dir)
     write_logs(sim, out / "logs", fmt)
     (out / "sites.toml").write_text(sites_to_toml([r.site for r in sim.scenario.radars]))
@@ -100,6 +101,7 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv") -> 
         "n_plots": sim.plots.height,
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=2))
-    sim.plots.write_parquet(out / "truth_plots.parquet")
-    sim.trajectories.write_parquet(out / "trajectories.parquet")
+    if truth_tables:
+        sim.plots.write_parquet(out / "truth_plots.parquet")
+        sim.trajectories.write_parquet(out / "trajectories.parquet")
     return {"logs": out / "logs", "sites": out / "sites.toml", "truth": out / "truth.json"}

@@ -44,6 +44,9 @@ from pipeline.geometry import Frame
 from pipeline.sites import Site
 
 
+DUCKDB_MEMORY_LIMIT = "2GB"  # per connection; queries beyond it spill to disk
+
+
 class WarehouseError(RuntimeError):
     """A warehouse that cannot be used as asked; the message says what to do."""
 
@@ -261,16 +264,21 @@ class Warehouse:
         pattern = f"part-{raw_file.sha256[:16]}-*.parquet"
         return sorted(self.plots_dir.glob(f"day=*/radar=*/{pattern}"))
 
+    def _duckdb(self, memory_limit: str) -> duckdb.DuckDBPyConnection:
+        """An in-memory DuckDB in UTC whose memory is bounded: beyond the limit it spills to _tmp/duckdb."""
+        con = duckdb.connect(":memory:")
+        spill = self.root / "_tmp" / "duckdb"
+        spill.mkdir(parents=True, exist_ok=True)
+        con.execute("SET TimeZone = 'UTC'")
+        con.execute(f"SET memory_limit = '{memory_limit}'")
+        con.execute(f"SET temp_directory = '{_sql_str(str(spill))}'")
+        con.execute("SET enable_progress_bar = false")
+        return con
+
     def _query(self, sql: str, **tables):
         """A short-lived DuckDB for a warehouse-internal query, memory bounded, spilling to _tmp."""
-        con = duckdb.connect(":memory:")
+        con = self._duckdb("512MB")
         try:
-            con.execute("SET TimeZone = 'UTC'")
-            spill = self.root / "_tmp" / "duckdb"
-            spill.mkdir(parents=True, exist_ok=True)
-            con.execute("SET memory_limit = '512MB'")
-            con.execute("SET enable_progress_bar = false")
-            con.execute(f"SET temp_directory = '{_sql_str(str(spill))}'")
             for name, table in tables.items():
                 con.register(name, table)
             return con.execute(sql).fetchall()
@@ -485,8 +493,7 @@ class Warehouse:
     # ---- DuckDB ------------------------------------------------------------
     def connect(self, read_only_sql: bool = False) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB with the contract's views over the warehouse files."""
-        con = duckdb.connect(":memory:")
-        con.execute("SET TimeZone = 'UTC'")
+        con = self._duckdb(DUCKDB_MEMORY_LIMIT)
         # the time alignment's ASOF joins: always the ASOF operator; the nested-loop rewrite that
         # DuckDB picks when it expects a small left side costs O(n m) when the estimate is wrong
         con.execute("SET asof_loop_join_threshold = 0")
