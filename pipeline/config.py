@@ -87,6 +87,7 @@ class ParametricConfig:
     prior_range_gain_ppm: float
     prior_time_bias_s: float
     starts: int
+    start_accept_cost: float
     encounter_outlier_sd: float
     weak_direction_ratio: float
     warn_correlation: float

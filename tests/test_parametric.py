@@ -165,10 +165,13 @@ def test_separate_scheduler_gives_the_same_numbers(tiny_network, tmp_path, dask_
 
 def test_several_starts_keep_the_best(tiny_network):
     one = _fit(tiny_network, parametric__starts=1)
-    three = _fit(tiny_network, parametric__starts=3)
+    three = _fit(tiny_network, parametric__starts=3, parametric__start_accept_cost=0.0)  # every start tried
     assert three.start_ == 0  # the linearised seed has the lowest robust cost on clean data
     assert three.evaluations_ == one.evaluations_ + 2
     np.testing.assert_array_equal(one.bias_, three.bias_)
+    # by default the seed, fitting to the noise, is taken without trying the others
+    default = _fit(tiny_network, parametric__starts=3)
+    assert default.evaluations_ == one.evaluations_ and default.start_ == 0
 
 
 def test_recovers_the_constants_within_their_sd(tiny_network, dask_client):

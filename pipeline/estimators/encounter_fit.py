@@ -114,10 +114,13 @@ class Spline:
 
 def _sum_by_base(base: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sum ``values`` (n_plots, ...) over plots sharing a base index: (unique bases, sums)."""
-    order = np.argsort(base, kind="stable")
-    sorted_base = base[order]
+    if base.size > 1 and np.all(base[1:] >= base[:-1]):  # plots in time order: no sort needed
+        sorted_base, sorted_values = base, values
+    else:
+        order = np.argsort(base, kind="stable")
+        sorted_base, sorted_values = base[order], values[order]
     starts = np.flatnonzero(np.concatenate([[True], sorted_base[1:] != sorted_base[:-1]]))
-    return sorted_base[starts], np.add.reduceat(values[order], starts, axis=0)
+    return sorted_base[starts], np.add.reduceat(sorted_values, starts, axis=0)
 
 
 def _band_accumulate(n: int, base: np.ndarray, jac: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -196,16 +196,21 @@ class ParametricEstimator:
         """Several starts for the bias block: the linearised seed, no bias, the seed mirrored.
 
         Each start gets one robust round (trajectories fitted at it); the one with the
-        lowest robust cost goes on. Its round is the first nonlinear round.
+        lowest robust cost goes on. Its round is the first nonlinear round. When the seed
+        already fits to the noise (robust cost per residual at most ``start_accept_cost``)
+        the other starts are not tried.
         """
         candidates = [seed, np.zeros_like(seed), -seed][: self.config.starts]
         best = None
         for k, start in enumerate(candidates):
             results = fits(start, first=False)
             cost = sum(r.cost for r in results)
-            log.info("start %d: robust cost %.6g", k, cost)
+            per_residual = cost / max(1, sum(r.n_residuals for r in results))
+            log.info("start %d: robust cost %.6g (%.3g per residual)", k, cost, per_residual)
             if best is None or cost < best[0]:
                 best = (cost, k, start, results)
+            if k == 0 and per_residual <= self.config.start_accept_cost:
+                break  # the seed fits to the noise: no other start can do much better
         self.start_ = best[1]
         return best[2], best[3]
 
