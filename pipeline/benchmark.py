@@ -188,7 +188,7 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
         est = outcome.estimator
         n_enc = sum(r.n_plots_by_radar and sum(r.n_plots_by_radar.values()) for r in est.encounter_results_)
         rows.append(Measure(f"  fits ({est.evaluations_} passes, on Dask)", est.timings_["fits_s"], float("nan"),
-                            n_enc * est.evaluations_, float("nan"), f"plots x passes ({est.rounds_} rounds, {config.parametric.starts} starts)"))
+                            n_enc * est.evaluations_, float("nan"), f"plots x passes ({est.rounds_} rounds; starts tried: {est.evaluations_ - est.rounds_ + 1} of {config.parametric.starts})"))
         rows.append(Measure("  fusion", est.timings_["fusion_s"], float("nan"), n_enc, float("nan")))
         rows.append(Measure("  publish", outcome.timings["publish_s"], float("nan"), n_enc, float("nan")))
         record(f"estimate parametric {variant}", m, n_enc, f"version {outcome.version}")

@@ -46,7 +46,7 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
     df = pl.from_arrow(table).sort(["encounter_id", "time_s", "plot_id"])
     if df.height == 0:
         return []
-    radar = geom.index(df["radar"].to_list())
+    radar = df["radar"].replace_strict(list(geom.radars), list(range(len(geom.radars))), return_dtype=pl.Int64).to_numpy()
     pts = plot_points(
         frame, radar, df["east_m"].to_numpy(), df["north_m"].to_numpy(), df["up_m"].to_numpy(),
         df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy(),
