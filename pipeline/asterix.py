@@ -278,17 +278,23 @@ def _u(buf: np.ndarray, at: np.ndarray, n: int) -> np.ndarray:
     return np.where(ok, value, 0)
 
 
+def _common(data, decoded: Decoded, cat: int):
+    """The bytes, item offsets, presence masks, and the columns every category has (offsets, SAC/SIC)."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    c = decoded.columns(cat)
+    has = {k: c[k] >= 0 for k in WANTED[cat]}
+    out = {"offset": c["offset"], "payload": c["payload"]}
+    v = _u(buf, c["010"], 2)
+    out["sac"], out["sic"] = np.where(has["010"], v >> 8, -1), np.where(has["010"], v & 0xFF, -1)
+    return buf, c, has, out
+
+
 def cat048_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
     """CAT048 fields, NaN / -1 where absent.
 
     ``fl_valid``: I048/090 present with V=0 and G=0 (a code not validated or garbled is no
     altitude); ``mode3a_valid``: I048/070 with V, G and L all 0 (L: not extracted in this scan)."""
-    buf = np.frombuffer(data, dtype=np.uint8)
-    c = decoded.columns(48)
-    has = {k: c[k] >= 0 for k in WANTED[48]}
-    out = {"offset": c["offset"], "payload": c["payload"]}
-    v = _u(buf, c["010"], 2)
-    out["sac"], out["sic"] = np.where(has["010"], v >> 8, -1), np.where(has["010"], v & 0xFF, -1)
+    buf, c, has, out = _common(data, decoded, 48)
     out["tod_s"] = np.where(has["140"], _u(buf, c["140"], 3) / 128.0, np.nan)
     out["typ"] = np.where(has["020"], _u(buf, c["020"], 1) >> 5, -1)
     v = _u(buf, c["040"], 4)
@@ -310,12 +316,7 @@ def cat048_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
 
 
 def cat034_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
-    buf = np.frombuffer(data, dtype=np.uint8)
-    c = decoded.columns(34)
-    has = {k: c[k] >= 0 for k in WANTED[34]}
-    out = {"offset": c["offset"], "payload": c["payload"]}
-    v = _u(buf, c["010"], 2)
-    out["sac"], out["sic"] = np.where(has["010"], v >> 8, -1), np.where(has["010"], v & 0xFF, -1)
+    buf, c, has, out = _common(data, decoded, 34)
     out["message_type"] = np.where(has["000"], _u(buf, c["000"], 1), -1)
     out["tod_s"] = np.where(has["030"], _u(buf, c["030"], 3) / 128.0, np.nan)
     out["sector_deg"] = np.where(has["020"], _u(buf, c["020"], 1) * (360.0 / 256.0), np.nan)

@@ -225,6 +225,11 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
     record("stage 2 alone: 600x600 km, 10 km cells, 8 radars", m, 0,
            f"{unknowns:,} unknowns: factorise + solve {sol.solve_s:.2f} s, with sd {solve_s:.2f} s (fixed lambda)")
 
+    pipeline = [r for r in rows if r.stage in ("ingest", "sql stages (all)") or r.stage.startswith("estimate ")]
+    rows.append(Measure(
+        "end to end: ingest, SQL stages, three estimators, publish", sum(r.wall_s for r in pipeline),
+        sum(r.cpu_s for r in pipeline), n, max(r.peak_rss_mib for r in pipeline), "peak RSS: the largest of these steps",
+    ))
     table = Table(
         "stage", "wall s", "CPU s", "plots", "plots/s", "peak RSS MiB", "note",
         title=f"benchmark: scenario {scenario.name}, {n_days} x {per_day.n_flights} flights, {n_days} x {scenario.hours:g} h, {n:,} plots",

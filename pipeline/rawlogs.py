@@ -66,7 +66,7 @@ def sniff(head: bytes, path: Path) -> str:
         return "parquet"
     if head[:2] == b"\x1f\x8b":
         return "csv"
-    binary = any(b < 9 or 13 < b < 32 or b >= 127 for b in head)
+    binary = any(b < 9 or 13 < b < 32 or b == 127 for b in head)  # control bytes: an ASTERIX length's high byte, a capture's
     by_name = kind_of(path)
     if asterix_input.looks_like_asterix(head) and binary or by_name == "asterix" and (binary or not head):
         return "asterix"

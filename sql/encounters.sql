@@ -23,10 +23,9 @@ candidate_pairs AS (
     FROM eligible AS a
     JOIN eligible AS b
         ON a.radar < b.radar
-        AND (
-            a.address = b.address
-            OR (a.address IS NULL AND b.address IS NULL AND a.mode3a = b.mode3a)
-        )
+        -- one equality (a hash join): the address, else 'A:' and the Mode 3/A code (an
+        -- address is 6 hex digits, so the two never meet); an OR here made the join O(n^2)
+        AND coalesce(a.address, 'A:' || a.mode3a) = coalesce(b.address, 'A:' || b.mode3a)
         AND epoch(least(a.time_end, b.time_end)) - epoch(greatest(a.time_start, b.time_start))
             >= getvariable('min_overlap_s')
 ),

@@ -3,7 +3,6 @@ a fuzz run, and ingest of simulated ASTERIX and dual-LAN captures end to end."""
 
 from __future__ import annotations
 
-import hashlib
 import subprocess
 import sys
 import tarfile
@@ -17,7 +16,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from pipeline import asterix, captures
 from pipeline.asterix_input import absolute_times
 from pipeline.ingest import ingest
-from pipeline.sites import Site, sites_to_toml
+from pipeline.sites import Site
 from pipeline.warehouse import Warehouse
 
 FIXTURES = Path(__file__).parent / "fixtures" / "asterix"

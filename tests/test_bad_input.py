@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import gzip
 import json
-import math
-import resource
 import subprocess
 import sys
 import textwrap

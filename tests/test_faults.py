@@ -10,7 +10,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from pipeline.cluster import WarehouseParts
 from pipeline.estimators import make_estimator
