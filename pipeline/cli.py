@@ -103,7 +103,7 @@ def _progress() -> Progress:
 def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
-    SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny.
+    SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network.
     """
     from pipeline.simulate import SCENARIOS, scenario_by_name, simulate as run_simulation
     from pipeline.simulation_files import write_simulation
