@@ -168,8 +168,9 @@ class EncounterModel:
         nt = len(self.settings.terms)
         return b_local.reshape(-1, nt)[self.local_radar, self.settings.terms.index(term)]
 
-    def evaluate(self, coef: np.ndarray, b_local: np.ndarray):
-        """Normalised residuals (n, 2), Jacobians wrt the trajectory (n, 2, 8) and the biases (n, 2, nb)."""
+    def evaluate(self, coef: np.ndarray, b_local: np.ndarray, with_bias: bool = True):
+        """Normalised residuals (n, 2), Jacobians wrt the trajectory (n, 2, 8) and (``with_bias``)
+        the biases (n, 2, nb), else None."""
         d = self.data
         s = d.time_s - self.term_values(b_local, "time")
         base_idx, basis, dbasis = self.spline.basis(s)
@@ -186,6 +187,8 @@ class EncounterModel:
         )
         jx = np.stack([d_rho * (gain / self.sigma_r)[:, None], d_az / self.sigma_a[:, None]], axis=1)  # (n, 2, 2)
         jc = (jx[:, :, None, :] * basis[:, None, :, None]).reshape(-1, 2, 8)  # column 2k + d
+        if not with_bias:
+            return e, jc, None, 2 * base_idx, velocity
         jb = np.zeros((d.n_plots, 2, self.nb))
         nt = len(self.settings.terms)
         rows = np.arange(d.n_plots)
@@ -223,7 +226,7 @@ class EncounterModel:
         return solveh_banded(ab, rhs, lower=False)
 
     def normal_equations(self, coef: np.ndarray, b_local: np.ndarray, robust: bool = True, with_bias: bool = True):
-        e, jc, jb, base, velocity = self.evaluate(coef, b_local)
+        e, jc, jb, base, velocity = self.evaluate(coef, b_local, with_bias)
         w = self.weights(e) if robust else np.ones_like(e)
         ab = _band_accumulate(self.nc, base, jc, w) + self.penalty
         ab[BAND] += 1e-12 * (ab[BAND].max() or 1.0)
