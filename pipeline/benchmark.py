@@ -160,7 +160,7 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
         con.close()
     record("floor: DuckDB read_csv -> Parquet", m, n)
 
-    warehouse = Warehouse.open(config.warehouse.path, create=True)
+    warehouse = Warehouse.from_config(config, create=True)
     with TreeMeter() as m:
         result = ingest(logs, load_sites(files["sites"]), warehouse, config)
     record("ingest", m, result.n_read, f"{result.n_accepted:,} accepted, {result.n_rejected:,} rejected")

@@ -148,7 +148,7 @@ def ingest(config: Config, paths, sites_file, asterix_date):
     if asterix_date:
         config = config.override(ingest__asterix_date=asterix_date.date().isoformat())
 
-    warehouse = Warehouse.open(config.warehouse.path, create=True)
+    warehouse = Warehouse.from_config(config, create=True)
     with _progress() as bar:
         task = bar.add_task("ingest", total=1)
 
@@ -196,7 +196,7 @@ def estimate(config: Config, algorithm, terms, variant, scheduler):
     from pipeline.estimators.parametric import parse_terms
     from pipeline.run import run_estimate
 
-    warehouse = Warehouse.open(config.warehouse.path)
+    warehouse = Warehouse.from_config(config)
     with _progress() as bar:
         task = bar.add_task(f"{algorithm} estimate", total=None)
 
@@ -251,7 +251,7 @@ def sql(config: Config, query, fmt, max_rows):
     refused = [s.type.name for s in statements if s.type not in READ_ONLY_STATEMENTS]
     if refused:
         raise WarehouseError(f"radar-bias sql is read-only: {', '.join(refused)} statements are not allowed")
-    warehouse = Warehouse.open(config.warehouse.path)
+    warehouse = Warehouse.from_config(config)
     con = warehouse.connect(read_only_sql=True)
     try:
         result = None
@@ -282,7 +282,7 @@ def correct(config: Config, version):
     """
     from pipeline.run import run_correct
 
-    warehouse = Warehouse.open(config.warehouse.path)
+    warehouse = Warehouse.from_config(config)
     with console.status(f"correcting the plots with version {version}"):
         path, stats = run_correct(warehouse, config, version)
     out.print(f"corrected {stats['n_corrected']:,} of {stats['n_plots']:,} placed plots with version {version} "
@@ -303,7 +303,7 @@ def report(config: Config, version, out_dir, truth_path):
     """Write report.html (self-contained, with pictures) and report.json (its figures) for a version."""
     from pipeline.run import run_report
 
-    warehouse = Warehouse.open(config.warehouse.path)
+    warehouse = Warehouse.from_config(config)
     with console.status(f"reporting on version {version}"):
         html_path, json_path, figures = run_report(warehouse, config, version, out_dir, truth_path)
     out.print(f"consistency between radars: {figures['consistency_rms_before_m']:.1f} m before, "
@@ -334,7 +334,7 @@ def nightly(config: Config, archive, sites_file, window_days, algorithms, schedu
     if not names or unknown:
         raise EstimationError(f"--algorithms: unknown {', '.join(unknown) or '(none given)'}; "
                               "choose from parametric, nonparametric, time-robust")
-    warehouse = Warehouse.open(config.warehouse.path, create=True)
+    warehouse = Warehouse.from_config(config, create=True)
     result = run_nightly(archive, sites_file, warehouse, config, window_days=window_days, algorithms=names,
                          scheduler=scheduler, dry_run=dry_run, say=out.print)
     (out.print if result.exit_code in (0, 2) else console.print)(f"radar-bias nightly: {result.message}")

@@ -26,6 +26,7 @@ class ConfigError(ValueError):
 @dataclass(frozen=True)
 class WarehouseConfig:
     path: str
+    duckdb_memory_limit: str
 
 
 @dataclass(frozen=True)

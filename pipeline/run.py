@@ -82,7 +82,7 @@ def simulate_and_ingest(scenario, seed: int, out_dir: Path, config: Config, fmt:
     sim = simulate(scenario, seed)
     files = write_simulation(sim, Path(out_dir) / "sim", fmt)
     cfg = config.override(warehouse__path=str(Path(out_dir) / "warehouse"))
-    warehouse = Warehouse.open(cfg.warehouse.path, create=True)
+    warehouse = Warehouse.from_config(cfg, create=True)
     result, stats = run_ingest([files["logs"]], files["sites"], warehouse, cfg)
     return SimulatedNetwork(sim, files, cfg, warehouse, result, stats)
 

@@ -44,7 +44,7 @@ from pipeline.geometry import Frame
 from pipeline.sites import Site
 
 
-DUCKDB_MEMORY_LIMIT = "2GB"  # per connection; queries beyond it spill to disk
+DUCKDB_MEMORY_LIMIT = "2GB"  # default per connection (warehouse.duckdb_memory_limit); beyond it queries spill to disk
 
 
 class WarehouseError(RuntimeError):
@@ -91,9 +91,15 @@ def write_table_atomic(table: pa.Table, path: Path) -> None:
 @dataclass(frozen=True)
 class Warehouse:
     root: Path
+    memory_limit: str = DUCKDB_MEMORY_LIMIT  # per DuckDB connection over the warehouse
 
     @classmethod
-    def open(cls, path: str | Path, create: bool = False) -> "Warehouse":
+    def from_config(cls, config, create: bool = False) -> "Warehouse":
+        """The warehouse at ``warehouse.path``, its DuckDB connections bounded by ``warehouse.duckdb_memory_limit``."""
+        return cls.open(config.warehouse.path, create, config.warehouse.duckdb_memory_limit)
+
+    @classmethod
+    def open(cls, path: str | Path, create: bool = False, memory_limit: str = DUCKDB_MEMORY_LIMIT) -> "Warehouse":
         root = Path(path).resolve()
         if not root.exists():
             if not create:
@@ -101,7 +107,7 @@ class Warehouse:
             root.mkdir(parents=True)
         elif not root.is_dir():
             raise WarehouseError(f"{root} is not a directory")
-        return cls(root)
+        return cls(root, memory_limit)
 
     # ---- paths -------------------------------------------------------------
     @property
@@ -493,7 +499,7 @@ class Warehouse:
     # ---- DuckDB ------------------------------------------------------------
     def connect(self, read_only_sql: bool = False) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB with the contract's views over the warehouse files."""
-        con = self._duckdb(DUCKDB_MEMORY_LIMIT)
+        con = self._duckdb(self.memory_limit)
         # the time alignment's ASOF joins: always the ASOF operator; the nested-loop rewrite that
         # DuckDB picks when it expects a small left side costs O(n m) when the estimate is wrong
         con.execute("SET asof_loop_join_threshold = 0")
