@@ -1,6 +1,6 @@
 """ASTERIX input (raw data-block files and captures) as the contract's plot columns.
 
-``read_asterix`` turns the bytes of one file into: the CAT048 plots as text columns
+``iter_asterix`` turns the bytes of one file, a window at a time, into: the CAT048 plots as text columns
 (the same form as a CSV, so they pass the same validation), the rejects (each bad
 piece and each unusable record, with its byte offset and reason), the CAT034 service
 messages, and advisory notes comparing CAT034 site facts with the sites file.
@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from datetime import date, datetime, timezone
+from typing import Iterator
 
 import numpy as np
 import polars as pl
@@ -54,10 +55,12 @@ def file_date(name: str, option: str) -> date | None:
     return None
 
 
-def absolute_times(tod_s: np.ndarray, reference_s: np.ndarray, start_day: date | None) -> np.ndarray:
+def absolute_times(tod_s: np.ndarray, reference_s: np.ndarray, start_day: date | None,
+                   previous_s: float | None = None) -> np.ndarray:
     """Unix seconds from time of day. With a reference time (a capture's time stamp) the day
     is the one that puts the time nearest it; without, times in file order are unwrapped
-    over midnight from ``start_day``. NaN where neither is known."""
+    over midnight from ``previous_s`` (the time of the record before, when the file is read
+    in windows), else from ``start_day``. NaN where neither is known."""
     out = np.full(tod_s.size, np.nan)
     ref_ok = np.isfinite(reference_s) & np.isfinite(tod_s)
     if ref_ok.any():
@@ -66,25 +69,67 @@ def absolute_times(tod_s: np.ndarray, reference_s: np.ndarray, start_day: date |
         t = np.where(t - reference_s[ref_ok] > DAY_S / 2, t - DAY_S, t)
         out[ref_ok] = np.where(reference_s[ref_ok] - t > DAY_S / 2, t + DAY_S, t)
     rest = ~ref_ok & np.isfinite(tod_s)
-    if rest.any() and start_day is not None:
+    if rest.any() and previous_s is not None:
+        unwrapped = np.unwrap(np.concatenate([[previous_s % DAY_S], tod_s[rest]]), period=DAY_S)
+        out[rest] = previous_s - previous_s % DAY_S + unwrapped[1:]
+    elif rest.any() and start_day is not None:
         day0 = datetime(start_day.year, start_day.month, start_day.day, tzinfo=timezone.utc).timestamp()
         out[rest] = day0 + np.unwrap(tod_s[rest], period=DAY_S)
     return out
 
 
-def read_asterix(data: bytes, name: str, sites: list[Site], config: IngestConfig) -> AsterixRead:
-    is_capture = captures.is_capture(data[:4])
-    if is_capture:
-        cap = captures.read_capture(data, config.copy_window_s)
-        decoded = asterix.decode(data, cap.payloads())
-        payload_time = np.asarray(cap.times, float)
-        copy_of = np.asarray(cap.copy_of, np.int64)
-        piece_rejects = cap.rejects + decoded.rejects
-    else:
-        decoded = asterix.decode(data)
-        payload_time, copy_of = np.full(1, np.nan), np.full(1, -1)
-        piece_rejects = decoded.rejects
+def iter_asterix(data, name: str, sites: list[Site], config: IngestConfig, window_bytes: int) -> Iterator[AsterixRead]:
+    """The file decoded about ``window_bytes`` at a time (whole data blocks or whole UDP
+    payloads), so that memory is bounded by the window, not the file."""
     start_day = file_date(name, config.asterix_date)
+    if captures.is_capture(data[:4]):
+        cap = captures.read_capture(data, config.copy_window_s)
+        payloads = cap.payloads()
+        times, copy_of = np.asarray(cap.times, float), np.asarray(cap.copy_of, np.int64)
+        windows = _windows(np.asarray(cap.lengths, np.int64), window_bytes) or [(0, 0)]
+        for k, (lo, hi) in enumerate(windows):
+            read, _ = _read_window(data, payloads[lo:hi], times[lo:hi], copy_of[lo:hi], cap.rejects if k == 0 else [],
+                                   sites, config, start_day, None)
+            yield read
+        return
+    previous = None
+    for lo, hi in _block_windows(data, window_bytes):
+        read, previous = _read_window(data, [(lo, hi - lo)], np.full(1, np.nan), np.full(1, -1), [], sites, config,
+                                      start_day, previous)
+        yield read
+
+
+def _windows(lengths: np.ndarray, window_bytes: int) -> list[tuple[int, int]]:
+    """Runs of consecutive payloads of about ``window_bytes`` together."""
+    if lengths.size == 0:
+        return []
+    group = np.cumsum(lengths) // max(1, window_bytes)
+    cuts = np.flatnonzero(np.diff(group)) + 1
+    edges = [0, *cuts.tolist(), int(lengths.size)]
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def _block_windows(data, window_bytes: int) -> list[tuple[int, int]]:
+    """Cuts at data-block starts about every ``window_bytes``, found by walking the block
+    lengths; where a length is implausible the cut falls ``window_bytes`` later (the
+    decoder resynchronises after a cut inside garbage)."""
+    n, p, start, out = len(data), 0, 0, []
+    while p < n:
+        length = (data[p + 1] << 8) | data[p + 2] if n - p >= 3 else 0
+        if length < 3 or p + length > n:
+            p = min(n, max(p + 1, start + window_bytes))
+        else:
+            p += length
+        if p - start >= window_bytes or p >= n:
+            out.append((start, p))
+            start = p
+    return out or [(0, 0)]
+
+
+def _read_window(data, payloads, payload_time, copy_of, capture_rejects, sites, config, start_day, previous):
+    """One window: (what it holds, the time of its last record for the next window)."""
+    decoded = asterix.decode(data, payloads)
+    piece_rejects = capture_rejects + decoded.rejects
     f48 = asterix.cat048_fields(data, decoded)
     f34 = asterix.cat034_fields(data, decoded)
     # one time base for both categories, in file order (so a roll-over is followed across them)
@@ -92,8 +137,11 @@ def read_asterix(data: bytes, name: str, sites: list[Site], config: IngestConfig
     order = np.argsort(offsets, kind="stable")
     tod = np.concatenate([f48["tod_s"], f34["tod_s"]])[order]
     ref = np.concatenate([payload_time[f48["payload"]], payload_time[f34["payload"]]])[order]
+    in_order = absolute_times(tod, ref, start_day, previous)
     times = np.empty(offsets.size)
-    times[order] = absolute_times(tod, ref, start_day)
+    times[order] = in_order
+    known = in_order[np.isfinite(in_order)]
+    last = float(known[-1]) if known.size else previous
     t48, t34 = times[: f48["offset"].size], times[f48["offset"].size:]
     by_code = {(s.sac, s.sic): s.id for s in sites if s.sac is not None and s.sic is not None}
     no_date = "time of day cannot be dated: give --date YYYY-MM-DD (ingest.asterix_date) or put the date in the file name"
@@ -105,9 +153,9 @@ def read_asterix(data: bytes, name: str, sites: list[Site], config: IngestConfig
         schema={"location": pl.Utf8, "reason": pl.Utf8},
     ).with_columns(pl.lit(None, pl.Utf8).alias("raw"))
     rejects = pl.concat([pieces, rejected48, rejected34], how="vertical_relaxed")
-    n_copies = int((copy_of[f48["payload"]] >= 0).sum() + (copy_of[f34["payload"]] >= 0).sum()) if is_capture else 0
+    n_copies = int((copy_of[f48["payload"]] >= 0).sum() + (copy_of[f34["payload"]] >= 0).sum())
     notes = compare_with_sites(service, sites, config)
-    return AsterixRead(plots, rejects, service, notes, int(offsets.size), n_copies)
+    return AsterixRead(plots, rejects, service, notes, int(offsets.size), n_copies), last
 
 
 def _reasons(checks: list[tuple[np.ndarray, object]], bad: np.ndarray) -> list[str]:

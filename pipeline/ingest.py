@@ -312,6 +312,7 @@ def _convert(
         warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file))
         return FileResult(path, "unreadable", message=str(exc))
     result.n_batches = k + 1
+    result.notes = list(dict.fromkeys(result.notes))  # windows of one file may repeat a note
     for note in result.notes:
         log.warning("%s: %s", raw_file.path.name, note)
     return result

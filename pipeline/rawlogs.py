@@ -8,8 +8,10 @@ format is recognised from the content; the extension only selects files in folde
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import gzip
+import mmap
 import hashlib
 import zlib
 from dataclasses import dataclass
@@ -103,15 +105,18 @@ def describe(path: Path) -> RawFile:
     return RawFile(path, digest.hexdigest(), path.stat().st_size, sniff(head, path))
 
 
-def read_asterix(raw: RawFile, sites: list[Site], config: IngestConfig) -> asterix_input.AsterixRead:
-    """An ASTERIX file (raw data blocks or a capture) decoded; see ``pipeline.asterix_input``."""
+def _asterix_batches(raw: RawFile, sites: list[Site], config: IngestConfig, batch_bytes: int) -> Iterator[Batch]:
+    """An ASTERIX file (raw data blocks or a capture), mapped into memory and decoded a
+    window at a time; see ``pipeline.asterix_input``."""
     if raw.size_bytes >= MAX_ASTERIX_BYTES:
         raise RawLogError(f"{raw.path} is {raw.size_bytes / 2**30:.1f} GiB: split ASTERIX files below 4 GiB")
     try:
-        data = raw.path.read_bytes()
+        fh = open(raw.path, "rb")
     except OSError as exc:
         raise RawLogError(f"cannot read {raw.path}: {exc}") from None
-    return asterix_input.read_asterix(data, raw.path.name, sites, config)
+    with fh, (mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if raw.size_bytes else contextlib.nullcontext(b"")) as data:
+        for read in asterix_input.iter_asterix(data, raw.path.name, sites, config, batch_bytes):
+            yield Batch(read.text, read.rejects, read.service, tuple(read.notes))
 
 
 @dataclass
@@ -127,13 +132,12 @@ class Batch:
 
 def iter_batches(raw: RawFile, sites: list[Site], config: IngestConfig, batch_bytes: int = 64 << 20) -> Iterator[Batch]:
     """The file's rows, about ``batch_bytes`` of input at a time, so that a file of any size
-    is read in bounded memory (ASTERIX files are decoded whole, below 4 GiB).
+    is read in bounded memory (ASTERIX: a quarter of that, as a decoded record takes more).
 
     Raises RawLogError when the file cannot be read; if that happens after some batches,
     the error says from which row on (``CutShort``)."""
     if raw.kind == "asterix":
-        decoded = read_asterix(raw, sites, config)
-        yield Batch(decoded.text, decoded.rejects, decoded.service, tuple(decoded.notes))
+        yield from _asterix_batches(raw, sites, config, batch_bytes // 4)  # a record takes ~1.5 KB to map
     elif raw.kind == "parquet":
         yield from _parquet_batches(raw)
     else:

@@ -393,3 +393,39 @@ def test_raw_file_dates_from_option_or_name(tmp_path):
     expected = sim.plots.filter(pl.col("radar") == radar).height
     assert con.execute("SELECT count(*), min(time)::DATE FROM plots").fetchone() == (expected, __import__("datetime").date(2026, 3, 1))
     assert con.execute("SELECT count(*) FROM rejects").fetchone() == (0,)
+
+
+def test_windows_give_the_same_result_as_one_read(tmp_path, config):
+    """Decoded in small windows (bounded memory) or whole: the same plots and rejects, also
+    across midnight in a raw file (the roll-over carried from window to window)."""
+    import dataclasses
+    from datetime import datetime, timezone
+
+    from pipeline.simulate import SCENARIOS, simulate
+    from pipeline.simulation_files import write_simulation
+
+    scenario = dataclasses.replace(SCENARIOS["tiny"], hours=0.5, n_flights=40,
+                                   start=datetime(2026, 3, 1, 23, 45, tzinfo=timezone.utc))
+    sim = simulate(scenario, 6)
+    for fmt in ("asterix", "pcap"):
+        files = write_simulation(sim, tmp_path / fmt, fmt)
+        tables = {}
+        for label, size in (("whole", 64 << 20), ("windows", 20_000)):
+            wh = Warehouse.open(tmp_path / f"{fmt}-{label}", create=True)
+            result = ingest([files["logs"]], _sites_of(files), wh, config.override(ingest__batch_bytes=size))
+            con = wh.connect()
+            tables[label] = (
+                con.sql("SELECT * EXCLUDE (source_sha256) FROM plots ORDER BY plot_id").fetchall(),
+                con.sql("SELECT location, reason FROM rejects ORDER BY source, location").fetchall(),
+                sum(f.n_batches for f in result.files),
+            )
+        assert tables["windows"][2] > 3 * tables["whole"][2]
+        assert tables["windows"][:2] == tables["whole"][:2]
+        days = {row[2].date().isoformat() for row in tables["whole"][0]}
+        assert days == {"2026-03-01", "2026-03-02"} and len(tables["whole"][0]) == sim.plots.height
+
+
+def _sites_of(files):
+    from pipeline.sites import load_sites
+
+    return load_sites(files["sites"])
