@@ -3,8 +3,9 @@ messages), decoded from bytes into columns; and a CAT048 encoder for simulated d
 
 Written by hand, not taken from a library: the maintained decoders on PyPI either
 decode every item of every category into a dict per record (asterix_decoder, the
-C++ decoder, 37k-56k records/s through its Python binding here, 10k-17k on inputs of
-10k-40k records; asterix4py, pure Python, slower) and do not report where a bad block sits. We need a dozen fields at
+C++ decoder, 37k-56k records/s through its Python binding here, 10k-17k on inputs
+of 10k-40k records; asterix4py is pure Python, not measured) and do not report
+where a bad block sits. We need a dozen fields at
 100k+ records/s, every bad piece with its byte offset, and resynchronisation after
 garbage. So the per-record work is the least it can be: one pass over the FSPEC and
 item lengths in Python (with a plan cached per FSPEC), recording the byte offset of
