@@ -1,7 +1,7 @@
 """EUROCONTROL ASTERIX: CAT048 (monoradar target reports) and CAT034 (monoradar service
 messages), decoded from bytes into columns; and a CAT048 encoder for simulated data.
 
-Written by hand, not taken from a library: the maintained decoders on PyPI either
+Written by hand, not taken from a library: the maintained decoders on PyPI
 decode every item of every category into a dict per record (asterix_decoder, the
 C++ decoder, 37k-56k records/s through its Python binding here, 10k-17k on inputs
 of 10k-40k records; asterix4py is pure Python, not measured) and do not report
