@@ -57,3 +57,10 @@ def time_gain_network(tmp_path_factory, config):
 
 def truth_of(network, radar: str) -> dict:
     return next(r for r in network["truth"]["radars"] if r["radar"] == radar)
+
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--regenerate-golden", action="store_true", default=False,
+        help="Rewrite tests/fixtures/golden/expected/ from the pinned input (tests/test_golden.py).",
+    )
