@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import asterix, captures
+from pipeline.formats import asterix, captures
 from pipeline.config import load_config
 from pipeline.ingest import ingest
 from pipeline.sites import Site

@@ -24,11 +24,11 @@ import polars as pl
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.cluster import WarehouseParts, dask_client
+from pipeline.warehouse.cluster import WarehouseParts, dask_client
 from pipeline.config import load_config
-from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
+from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
 from pipeline.run import run_estimate, simulate_and_ingest
-from pipeline.simulate import SCENARIOS
+from pipeline.simulation.simulate import SCENARIOS
 
 
 def agreement(field: pl.DataFrame, other_east: np.ndarray, other_north: np.ndarray) -> str:

@@ -20,11 +20,11 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.cluster import dask_client
+from pipeline.warehouse.cluster import dask_client
 from pipeline.config import load_config
 from pipeline.estimators.base import TERM_COLUMNS
 from pipeline.run import run_estimate, simulate_and_ingest
-from pipeline.simulate import SCENARIOS
+from pipeline.simulation.simulate import SCENARIOS
 
 BOUNDS = {  # issue 3: (nonlinear, linearized)
     "range_bias_m": (3.0, 6.0),

@@ -23,7 +23,7 @@ log = logging.getLogger("radar-bias")
 
 # errors whose message is the whole story: printed as one line, no traceback
 from pipeline.estimators.base import EstimationError  # noqa: E402
-from pipeline.rawlogs import RawLogError  # noqa: E402
+from pipeline.formats.rawlogs import RawLogError  # noqa: E402
 from pipeline.sites import SitesError  # noqa: E402
 from pipeline.warehouse import Warehouse, WarehouseError  # noqa: E402
 
@@ -105,8 +105,8 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
 
     SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network.
     """
-    from pipeline.simulate import SCENARIOS, scenario_by_name, simulate as run_simulation
-    from pipeline.simulation_files import write_simulation
+    from pipeline.simulation.simulate import SCENARIOS, scenario_by_name, simulate as run_simulation
+    from pipeline.simulation.files import write_simulation
 
     if scenario not in SCENARIOS:
         raise KeyError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
@@ -327,7 +327,7 @@ def nightly(config: Config, archive, sites_file, window_days, algorithms, schedu
     Exit status: 0 done, 2 nothing new (nothing published), 3 another run holds the lock,
     1 failed. A run record is appended to <warehouse>/nightly.jsonl.
     """
-    from pipeline.nightly import run_nightly
+    from pipeline.jobs.nightly import run_nightly
 
     names = tuple(a.strip() for a in algorithms.split(",") if a.strip())
     unknown = [a for a in names if a not in ("parametric", "nonparametric", "time-robust")]
@@ -348,7 +348,7 @@ def nightly(config: Config, archive, sites_file, window_days, algorithms, schedu
 @command
 def demo(config: Config, keep, variant):
     """Simulate a network with known biases, run the whole pipeline, show the estimates beside the truth."""
-    from pipeline.demo import run_demo
+    from pipeline.jobs.demo import run_demo
 
     run_demo(config, keep, variant, console, out)
 
@@ -362,7 +362,7 @@ def demo(config: Config, keep, variant):
 @command
 def benchmark(config: Config, scenario, scale, hours, variant, workdir):
     """Time every stage on a simulated network: wall and CPU time, plots/s, peak memory of all processes."""
-    from pipeline.benchmark import run_benchmark
+    from pipeline.jobs.benchmark import run_benchmark
 
     run_benchmark(config, scenario, scale, hours, variant, workdir, out)
 

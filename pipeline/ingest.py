@@ -18,7 +18,8 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from pipeline import geometry, rawlogs, schemas
+from pipeline import geometry, schemas
+from pipeline.formats import rawlogs
 from pipeline.config import Config
 from pipeline.faults import checkpoint
 from pipeline.sites import Site

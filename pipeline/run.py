@@ -18,7 +18,7 @@ from pathlib import Path
 import polars as pl
 
 from pipeline import __version__
-from pipeline.cluster import WarehouseParts, dask_client
+from pipeline.warehouse.cluster import WarehouseParts, dask_client
 from pipeline.config import Config
 from pipeline.estimators import make_estimator
 from pipeline.faults import checkpoint
@@ -76,8 +76,8 @@ class SimulatedNetwork:
 def simulate_and_ingest(scenario, seed: int, out_dir: Path, config: Config, fmt: str = "csv") -> SimulatedNetwork:
     """Simulate a scenario into ``out_dir/sim`` (raw logs in format ``fmt``), ingest it into
     ``out_dir/warehouse`` (stages included)."""
-    from pipeline.simulate import simulate
-    from pipeline.simulation_files import write_simulation
+    from pipeline.simulation.simulate import simulate
+    from pipeline.simulation.files import write_simulation
 
     sim = simulate(scenario, seed)
     files = write_simulation(sim, Path(out_dir) / "sim", fmt)
@@ -197,10 +197,6 @@ def _field_or_empty(frame: pl.DataFrame) -> pl.DataFrame:
     return pl.from_arrow(schemas.BIAS_FIELD.schema.empty_table())
 
 
-def read_truth(path: str | Path) -> dict:
-    return json.loads(Path(path).read_text())
-
-
 def _version(warehouse: Warehouse, version: int) -> dict:
     rows = [r for r in warehouse.read_catalog().to_pylist() if r["version"] == version]
     if not rows:
@@ -220,7 +216,7 @@ def _version_tables(warehouse: Warehouse, version: int):
 
 def corrected_frame(plots: pl.DataFrame, warehouse: Warehouse, config: Config, version: int) -> pl.DataFrame:
     """``plots`` (radar, time_s, range_m, azimuth_deg, height_m, east_m, north_m, ...) corrected by a version."""
-    from pipeline.correction import correct_constants, correct_field
+    from pipeline.products.correction import correct_constants, correct_field
 
     row = _version(warehouse, version)
     radar_bias, field = _version_tables(warehouse, version)
@@ -278,9 +274,9 @@ def run_correct(warehouse: Warehouse, config: Config, version: int, progress=Non
 def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str | Path | None = None,
                truth_path: str | Path | None = None) -> tuple[Path, Path, dict]:
     """report.html and report.json of a version: consistency before and after, biases, field maps, truth."""
-    from pipeline.consistency import summary, synchronised_distances
+    from pipeline.products.consistency import summary, synchronised_distances
     from pipeline.estimators.measurement import NetworkGeometry
-    from pipeline.report import distance_histogram, field_maps, pair_bars, render
+    from pipeline.products.report import distance_histogram, field_maps, pair_bars, render
 
     row = _version(warehouse, version)
     radar_bias, field = _version_tables(warehouse, version)
@@ -331,8 +327,8 @@ def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame
                       algorithm: str) -> dict:
     """The estimate against a simulation's truth. A field version's range and azimuth summaries are
     in the field's gauge (relative), so only its time biases and its field are compared."""
-    from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
-    from pipeline.simulate import RadarTruth
+    from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
+    from pipeline.simulation.simulate import RadarTruth
 
     by_site = {s.id: s for s in sites}
     radars = {}

@@ -122,10 +122,3 @@ def sites_to_toml(sites: list[Site]) -> str:
             lines.append(f"{key} = {value!r}" if not isinstance(value, str) else f'{key} = "{value}"')
         lines.append("")
     return "\n".join(lines)
-
-
-def site_arrays(sites: list[Site], radar_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-plot site ECEF (n, 3) and ENU rotation (n, 3, 3) from an index into ``sites``."""
-    origins = np.stack([s.frame.origin_ecef for s in sites])
-    rotations = np.stack([s.frame.rotation for s in sites])
-    return origins[radar_index], rotations[radar_index]

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.config import load_config
 from pipeline.run import simulate_and_ingest
-from pipeline.simulate import SCENARIOS
+from pipeline.simulation.simulate import SCENARIOS
 
 
 @pytest.fixture(scope="session")

@@ -57,8 +57,8 @@ TABLES["versions"] = (
 
 def simulate_input() -> None:
     """The pinned input: the 'time' scenario (time biases +1.5 / -2 s) with range gains, 30 minutes."""
-    from pipeline.simulate import SCENARIOS, simulate
-    from pipeline.simulation_files import raw_log
+    from pipeline.simulation.simulate import SCENARIOS, simulate
+    from pipeline.simulation.files import raw_log
     from pipeline.sites import sites_to_toml
 
     base = SCENARIOS["time"]

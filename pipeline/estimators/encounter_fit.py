@@ -60,7 +60,6 @@ class EncounterResult:
     params: np.ndarray  # global parameter indices of S and g
     S: np.ndarray
     g: np.ndarray
-    own_step: np.ndarray  # (S + prior)^-1 g: this encounter's own estimate minus the current biases
     own_cov: np.ndarray  # (S + prior)^-1
     rss: float  # weighted sum of squared normalised residuals, trajectory re-optimised (quadratic model)
     n_residuals: int  # residuals with non-zero weight
@@ -278,7 +277,6 @@ def fit_encounter(
         params=model.params,
         S=S,
         g=g,
-        own_step=own_cov @ g,
         own_cov=own_cov,
         rss=float(np.sum(w * e * e) - g_c @ solved[:, 0]),
         n_residuals=int(used.sum()),

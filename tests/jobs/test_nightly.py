@@ -14,8 +14,8 @@ from datetime import datetime, timezone
 import numpy as np
 import pytest
 
-from pipeline.simulate import SCENARIOS, simulate
-from pipeline.simulation_files import write_simulation
+from pipeline.simulation.simulate import SCENARIOS, simulate
+from pipeline.simulation.files import write_simulation
 from pipeline.stages import STAGES
 from pipeline.warehouse import Warehouse
 

@@ -1,5 +1,5 @@
 """Reading raw plot logs as text columns, ready for validation: CSV and Parquet (contract
-section 2) and ASTERIX (raw data blocks, pcap, pcapng; see ``pipeline.asterix_input``).
+section 2) and ASTERIX (raw data blocks, pcap, pcapng; see ``pipeline.formats.asterix_input``).
 
 Every column is read as text so that a bad value becomes a reject with its reason,
 not a parse error for the whole file. Mode 3/A codes keep their leading zeros. The
@@ -22,7 +22,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import asterix_input
+from pipeline.formats import asterix_input
 from pipeline.config import IngestConfig
 from pipeline.sites import Site
 
@@ -107,7 +107,7 @@ def describe(path: Path) -> RawFile:
 
 def _asterix_batches(raw: RawFile, sites: list[Site], config: IngestConfig, batch_bytes: int) -> Iterator[Batch]:
     """An ASTERIX file (raw data blocks or a capture), mapped into memory and decoded a
-    window at a time; see ``pipeline.asterix_input``."""
+    window at a time; see ``pipeline.formats.asterix_input``."""
     if raw.size_bytes >= MAX_ASTERIX_BYTES:
         raise RawLogError(f"{raw.path} is {raw.size_bytes / 2**30:.1f} GiB: split ASTERIX files below 4 GiB")
     try:

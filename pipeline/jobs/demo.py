@@ -10,11 +10,11 @@ from rich.table import Table
 
 import polars as pl
 
-from pipeline.cluster import WarehouseParts
+from pipeline.warehouse.cluster import WarehouseParts
 from pipeline.config import Config
-from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
+from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
 from pipeline.run import run_estimate, run_report, simulate_and_ingest
-from pipeline.simulate import SCENARIOS
+from pipeline.simulation.simulate import SCENARIOS
 
 TRUTH_KEYS = {
     "range_bias_m": ("range_bias_m", "range_bias_sd_m", ".2f", "m"),

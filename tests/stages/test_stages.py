@@ -9,7 +9,7 @@ import pyarrow as pa
 import pytest
 
 from pipeline import schemas
-from pipeline.rawlogs import RawFile
+from pipeline.formats.rawlogs import RawFile
 from pipeline.run import run_stages
 from pipeline.sites import Site
 from pipeline.warehouse import Warehouse

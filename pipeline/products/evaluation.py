@@ -35,7 +35,7 @@ def relative_shift_error(field: pl.DataFrame, truth_east: np.ndarray, truth_nort
 def field_truth(field: pl.DataFrame, radars: dict, frame, cell_size_m: float, cell_heights: pl.DataFrame) -> np.ndarray:
     """True shifts (n, 2) of bias_field rows at their cells' centres, at the cells' mean aircraft
     heights (``cell_heights``: cell, h). ``radars``: radar id -> simulate.RadarTruth."""
-    from pipeline.simulate import true_shifts
+    from pipeline.simulation.simulate import true_shifts
 
     f = field.join(cell_heights, on="cell", how="left")
     groups = f["cell"].str.extract_groups(r"_E(-?\d+)_N(-?\d+)")

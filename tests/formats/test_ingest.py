@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.ingest import ingest
-from pipeline.rawlogs import describe
+from pipeline.formats.rawlogs import describe
 from pipeline.sites import Site
 from pipeline.warehouse import Warehouse
 

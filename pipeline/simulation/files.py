@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from pipeline import asterix, captures
-from pipeline.simulate import Simulation
+from pipeline.formats import asterix, captures
+from pipeline.simulation.simulate import Simulation
 from pipeline.sites import sites_to_toml
 
 RAW_COLUMNS = ["radar", "time", "range_m", "azimuth_deg", "altitude_ft", "address", "mode3a", "track_number"]

@@ -22,12 +22,12 @@ from pathlib import Path
 import psutil
 from rich.table import Table
 
-from pipeline.cluster import dask_client
+from pipeline.warehouse.cluster import dask_client
 from pipeline.config import Config
 from pipeline.ingest import ingest
 from pipeline.run import run_correct, run_estimate, run_stages
-from pipeline.simulate import scenario_by_name, simulate
-from pipeline.simulation_files import write_simulation
+from pipeline.simulation.simulate import scenario_by_name, simulate
+from pipeline.simulation.files import write_simulation
 from pipeline.sites import load_sites
 from pipeline.warehouse import Warehouse
 

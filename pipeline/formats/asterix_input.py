@@ -18,7 +18,7 @@ import numpy as np
 import polars as pl
 from pyproj import Geod
 
-from pipeline import asterix, captures
+from pipeline.formats import asterix, captures
 from pipeline.config import IngestConfig
 from pipeline.sites import Site
 

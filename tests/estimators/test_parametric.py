@@ -16,11 +16,11 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.cluster import WarehouseParts
+from pipeline.warehouse.cluster import WarehouseParts
 from pipeline.estimators.base import EstimationError
 from pipeline.estimators.parametric import ParametricEstimator, parse_terms
 from pipeline.run import run_estimate
-from pipeline.simulate import SCENARIOS
+from pipeline.simulation.simulate import SCENARIOS
 
 from conftest import build_network, truth_of
 

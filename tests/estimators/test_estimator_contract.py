@@ -16,13 +16,13 @@ import numpy as np
 import polars as pl
 import pytest
 
-from pipeline.cluster import WarehouseParts
+from pipeline.warehouse.cluster import WarehouseParts
 from pipeline.estimators import ESTIMATORS, make_estimator
 from pipeline.estimators.base import EstimationError
-from pipeline.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
+from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
 from pipeline.ingest import ingest
 from pipeline.run import run_stages
-from pipeline.simulate import SCENARIOS
+from pipeline.simulation.simulate import SCENARIOS
 from pipeline.sites import load_sites
 from pipeline.warehouse import Warehouse
 

@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 
-from pipeline.cluster import WarehouseParts
+from pipeline.warehouse.cluster import WarehouseParts
 from pipeline.estimators import make_estimator
 from pipeline.warehouse import Warehouse
 

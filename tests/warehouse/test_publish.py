@@ -50,5 +50,5 @@ def test_failed_publish_leaves_nothing(tiny_network):
 
 
 def test_readme_table_reference_is_generated_from_the_schemas():
-    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     assert schemas.markdown() in readme

@@ -14,7 +14,7 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline.cli import main
-from pipeline.correction import correct_constants, interpolate_shift
+from pipeline.products.correction import correct_constants, interpolate_shift
 from pipeline.run import run_correct, run_estimate, run_report
 
 

@@ -13,13 +13,13 @@ import polars as pl
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from pipeline import asterix, captures
-from pipeline.asterix_input import absolute_times
+from pipeline.formats import asterix, captures
+from pipeline.formats.asterix_input import absolute_times
 from pipeline.ingest import ingest
 from pipeline.sites import Site
 from pipeline.warehouse import Warehouse
 
-FIXTURES = Path(__file__).parent / "fixtures" / "asterix"
+FIXTURES = Path(__file__).parents[1] / "fixtures" / "asterix"
 SDIST = "asterix_decoder==0.7.11"
 SAMPLES = {
     "pcap": "asterix_decoder-0.7.11/install/sample_data/cat_034_048.pcap",
@@ -343,7 +343,7 @@ def test_simulated_asterix_matches_the_csv_ingest(tiny_network, tmp_path_factory
     """The same simulation as CSV, as per-radar .ast files, and as a dual-LAN pcap: the same plots,
     within ASTERIX's quantisation (range 1/256 NM, azimuth 360/2^16 deg, time 1/128 s)."""
     from conftest import build_network
-    from pipeline.simulate import SCENARIOS
+    from pipeline.simulation.simulate import SCENARIOS
 
     csv = tiny_network["warehouse"].connect().sql("SELECT * FROM plots").pl()
     for fmt in ("asterix", "pcap"):
@@ -369,8 +369,8 @@ def test_simulated_asterix_matches_the_csv_ingest(tiny_network, tmp_path_factory
 
 def test_raw_file_dates_from_option_or_name(tmp_path):
     """A raw .ast without a date in its name needs --date; with one, every record lands."""
-    from pipeline.simulate import SCENARIOS, simulate
-    from pipeline.simulation_files import write_simulation
+    from pipeline.simulation.simulate import SCENARIOS, simulate
+    from pipeline.simulation.files import write_simulation
 
     sim = simulate(SCENARIOS["tiny"], 4)
     files = write_simulation(sim, tmp_path / "sim", "asterix")
@@ -401,8 +401,8 @@ def test_windows_give_the_same_result_as_one_read(tmp_path, config):
     import dataclasses
     from datetime import datetime, timezone
 
-    from pipeline.simulate import SCENARIOS, simulate
-    from pipeline.simulation_files import write_simulation
+    from pipeline.simulation.simulate import SCENARIOS, simulate
+    from pipeline.simulation.files import write_simulation
 
     scenario = dataclasses.replace(SCENARIOS["tiny"], hours=0.5, n_flights=40,
                                    start=datetime(2026, 3, 1, 23, 45, tzinfo=timezone.utc))

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
-from pipeline import rawlogs
+from pipeline.formats import rawlogs
 from pipeline.config import Config
 from pipeline.faults import checkpoint
 from pipeline.run import run_estimate, run_report, run_stages
