@@ -22,7 +22,7 @@ out = Console(width=None if sys.stdout.isatty() else 120)
 log = logging.getLogger("radar-bias")
 
 # errors whose message is the whole story: printed as one line, no traceback
-from pipeline.estimators.base import EstimationError  # noqa: E402
+from pipeline.estimators import ESTIMATORS, EstimationError  # noqa: E402
 from pipeline.formats.rawlogs import RawLogError  # noqa: E402
 from pipeline.sites import SitesError  # noqa: E402
 from pipeline.warehouse import Warehouse, WarehouseError  # noqa: E402
@@ -185,15 +185,16 @@ def ingest(config: Config, paths, sites_file, asterix_date):
 
 # ---- estimate -------------------------------------------------------------------
 @main.command()
-@click.option("--algorithm", type=click.Choice(["parametric", "nonparametric", "time-robust"]), required=True)
-@click.option("--terms", default="range,azimuth", show_default=True, help="Parametric constants: range,azimuth[,gain][,time].")
-@click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True)
+@click.option("--algorithm", type=click.Choice(list(ESTIMATORS)), required=True, help="The estimator.")
+@click.option("--terms", default="range,azimuth", show_default=True,
+              help="Constants to estimate (parametric): range,azimuth[,gain][,time].")
+@click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True,
+              help="Parametric: Gauss-Newton rounds to the joint solution, or one linearised round.")
 @click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
 @warehouse_option
 @command
 def estimate(config: Config, algorithm, terms, variant, scheduler):
     """Estimate the radars' biases and publish a new version of the bias tables."""
-    from pipeline.estimators.parametric import parse_terms
     from pipeline.run import run_estimate
 
     warehouse = Warehouse.from_config(config)
@@ -203,11 +204,12 @@ def estimate(config: Config, algorithm, terms, variant, scheduler):
         def on_round(i, n):
             bar.update(task, completed=i, total=n, description=f"{algorithm}: round {i + 1}")
 
-        outcome = run_estimate(warehouse, config, algorithm, parse_terms(terms), variant, scheduler, progress=on_round)
-    kind = f"{algorithm}, {variant}" if algorithm == "parametric" else algorithm
+        outcome = run_estimate(warehouse, config, algorithm, terms, variant, scheduler, progress=on_round)
+    fields = outcome.fields
+    kind = ", ".join(x for x in (algorithm, fields.get("variant")) if x)
     out.print(f"published version {outcome.version} ({kind}); gauge: {outcome.gauge}")
-    if getattr(outcome.estimator, "lambda_", None) is not None:
-        out.print(f"smoothing lambda {outcome.estimator.lambda_:.4g}: {outcome.estimator.lambda_method_}")
+    if fields.get("smoothing_lambda") is not None:
+        out.print(f"smoothing lambda {fields['smoothing_lambda']:.4g}: {fields['lambda_method']}")
     print_radar_bias(outcome.radar_bias)
     for w in outcome.warnings:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)
@@ -330,10 +332,10 @@ def nightly(config: Config, archive, sites_file, window_days, algorithms, schedu
     from pipeline.jobs.nightly import run_nightly
 
     names = tuple(a.strip() for a in algorithms.split(",") if a.strip())
-    unknown = [a for a in names if a not in ("parametric", "nonparametric", "time-robust")]
+    unknown = [a for a in names if a not in ESTIMATORS]
     if not names or unknown:
         raise EstimationError(f"--algorithms: unknown {', '.join(unknown) or '(none given)'}; "
-                              "choose from parametric, nonparametric, time-robust")
+                              f"choose from {', '.join(ESTIMATORS)}")
     warehouse = Warehouse.from_config(config, create=True)
     result = run_nightly(archive, sites_file, warehouse, config, window_days=window_days, algorithms=names,
                          scheduler=scheduler, dry_run=dry_run, say=out.print)

@@ -6,13 +6,13 @@ command line only parses options and prints.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import shutil
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 
 import polars as pl
@@ -20,7 +20,7 @@ import polars as pl
 from pipeline import __version__
 from pipeline.warehouse.cluster import WarehouseParts, dask_client
 from pipeline.config import Config
-from pipeline.estimators import make_estimator
+from pipeline.estimators import Estimator, estimator_class, make_estimator
 from pipeline.faults import checkpoint
 from pipeline.ingest import IngestResult, ingest
 from pipeline.sites import load_sites
@@ -89,13 +89,22 @@ def simulate_and_ingest(scenario, seed: int, out_dir: Path, config: Config, fmt:
 
 @dataclass
 class EstimateOutcome:
+    """A published estimate: its version, its rows, the catalog fields, the fitted estimator, timings."""
+
     version: int
     radar_bias: pl.DataFrame
     bias_field: pl.DataFrame
-    warnings: list[str]
-    gauge: str
-    estimator: object
+    fields: dict
+    estimator: Estimator
     timings: dict
+
+    @property
+    def warnings(self) -> list[str]:
+        return [w for w in (self.fields.get("warnings") or "").splitlines() if w]
+
+    @property
+    def gauge(self) -> str:
+        return self.fields["gauge"]
 
 
 def run_estimate(
@@ -109,84 +118,34 @@ def run_estimate(
     progress=None,
     window=None,
 ) -> EstimateOutcome:
-    estimator = make_estimator(algorithm, config, terms=terms, variant=variant, progress=progress)
+    """Fit the estimator ``algorithm`` (on ``client``, a ``scheduler``, or a new local cluster) and
+    publish what its ``tables()`` return as a new version. ``terms`` and ``variant`` reach the
+    estimators that take them; ``progress(step, total)`` hears its steps."""
+    estimator = make_estimator(algorithm, config, terms=terms, variant=variant)
     run_stages(warehouse, config, window=window)
-    if client is not None:
-        estimator.fit(WarehouseParts(warehouse, config, client))
-    else:
-        with dask_client(config, scheduler) as own_client:
-            estimator.fit(WarehouseParts(warehouse, config, own_client))
+    with contextlib.ExitStack() as stack:
+        if client is None:
+            client = stack.enter_context(dask_client(config, scheduler))
+        estimator.fit(WarehouseParts(warehouse, config, client, progress))
     checkpoint("estimate-before-publish")
-    source = WarehouseParts(warehouse, config)
-    used = pl.DataFrame({"encounter_id": estimator.used_encounters_}, schema={"encounter_id": pl.Utf8})
-    con = warehouse.connect()
-    try:
-        con.register("used_encounters", used.to_arrow())
-        counts = con.sql(
-            """
-            SELECT e.radar, count(DISTINCT e.track_id) AS n_tracks, any_value(p.n_plots) AS n_plots
-            FROM encounters e JOIN used_encounters u USING (encounter_id)
-            JOIN (SELECT radar, count(*) AS n_plots FROM encounter_plots
-                  WHERE encounter_id IN (SELECT encounter_id FROM used_encounters) GROUP BY radar) p USING (radar)
-            GROUP BY e.radar
-            """
-        ).pl()
-        cell_counts = con.sql(
-            """
-            SELECT ep.encounter_id, ep.radar, ep.cell, any_value(g.cell_col) AS cell_col,
-                   any_value(g.cell_row) AS cell_row, count(*) AS n_plots, avg(ep.height_m) AS mean_height_m
-            FROM encounter_plots ep JOIN grid g USING (plot_id)
-            GROUP BY ep.encounter_id, ep.radar, ep.cell
-            ORDER BY ep.encounter_id, ep.radar, ep.cell
-            """
-        ).pl()
-        span = con.execute(
-            "SELECT min(time_s), max(time_s), count(*) FROM encounter_plots "
-            "WHERE encounter_id IN (SELECT encounter_id FROM used_encounters)"
-        ).fetchone()
-    finally:
-        con.close()
-    radar_bias = estimator.radar_bias_table(counts)
-    bias_field = estimator.bias_field_table(cell_counts, source.frame, source.cell_size_m)
-    version_row = {
-        "algorithm": estimator.name,
-        "variant": variant if estimator.name == "parametric" else None,
-        "terms": ",".join(estimator.terms) if estimator.name == "parametric" else None,
-        "time_from": _ts(span[0]),
-        "time_to": _ts(span[1]),
-        "n_plots": int(span[2]),
-        "n_encounters": estimator.n_encounters_,
-        "gauge": estimator.gauge_,
-        "warnings": "\n".join(estimator.warnings_),
+    tables = estimator.tables()
+    fields = {
+        **tables.version,
         "config_sha256": config.sha256(),
         "config_json": config.to_json(),
         "input_fingerprint": warehouse.input_fingerprint(),
         "code_version": __version__,
-        "residual_sd": estimator.residual_sd_,
-        "smoothing_lambda": getattr(estimator, "lambda_", None),
-        "lambda_method": getattr(estimator, "lambda_method_", None),
     }
     t0 = time.perf_counter()
-    version = warehouse.publish(radar_bias.to_arrow(), _field_or_empty(bias_field).to_arrow(), version_row)
+    version = warehouse.publish(tables.radar_bias.to_arrow(), _field_or_empty(tables.bias_field).to_arrow(), fields)
     timings = {"publish_s": time.perf_counter() - t0, **estimator.timings_}
     warehouse.record_run(
         "estimate", config.to_json(),
-        {"version": version, "algorithm": algorithm, "variant": version_row["variant"], "terms": version_row["terms"],
+        {"version": version, "algorithm": algorithm, "variant": fields["variant"], "terms": fields["terms"],
          "warnings": estimator.warnings_, "timings": timings},
     )
-    return EstimateOutcome(
-        version,
-        radar_bias.with_columns(pl.lit(version).alias("version")),
-        bias_field,
-        estimator.warnings_,
-        estimator.gauge_,
-        estimator,
-        timings,
-    )
-
-
-def _ts(seconds):
-    return None if seconds is None else datetime.fromtimestamp(seconds, tz=timezone.utc)
+    return EstimateOutcome(version, tables.radar_bias.with_columns(pl.lit(version).alias("version")),
+                           tables.bias_field, fields, estimator, timings)
 
 
 def _field_or_empty(frame: pl.DataFrame) -> pl.DataFrame:
@@ -221,7 +180,7 @@ def corrected_frame(plots: pl.DataFrame, warehouse: Warehouse, config: Config, v
     row = _version(warehouse, version)
     radar_bias, field = _version_tables(warehouse, version)
     sites, frame = warehouse.read_sites(), warehouse.network_frame()
-    if row["algorithm"] == "parametric":
+    if estimator_class(row["algorithm"]).corrects_by == "constants":
         return correct_constants(plots, radar_bias, sites, frame)
     return correct_field(plots, field, radar_bias, sites, frame, config.grid.cell_size_m)
 
@@ -310,7 +269,7 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
     }
     if truth_path is not None:
         figures["truth"] = _truth_comparison(json.loads(Path(truth_path).read_text()), radar_bias, field, sites, frame,
-                                             cell_size, warehouse, row["algorithm"])
+                                             cell_size, warehouse, estimator_class(row["algorithm"]).absolute_constants)
     sites_enu = {s.id: tuple(frame.to_enu(s.frame.origin_ecef)[:2]) for s in sites}
     html_text = render(figures, field_maps(field, sites_enu, cell_size), distance_histogram(
         before["distance_m"].to_numpy(), after["distance_m"].to_numpy()),
@@ -324,7 +283,7 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
 
 
 def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame, sites, frame, cell_size, warehouse,
-                      algorithm: str) -> dict:
+                      absolute_constants: bool) -> dict:
     """The estimate against a simulation's truth. A field version's range and azimuth summaries are
     in the field's gauge (relative), so only its time biases and its field are compared."""
     from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
@@ -343,7 +302,7 @@ def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame
                                    ("range_gain_ppm", "range_gain_sd_ppm", t.range_gain_ppm),
                                    ("azimuth_bias_deg", "azimuth_bias_sd_deg", t.azimuth_bias_deg),
                                    ("time_bias_s", "time_bias_sd_s", t.time_bias_s - tau_mean)):
-            if row[col] is None or (algorithm != "parametric" and col != "time_bias_s"):
+            if row[col] is None or (not absolute_constants and col != "time_bias_s"):
                 continue
             err = row[col] - value
             constants.append({"radar": row["radar"], "quantity": col, "estimate": row[col], "sd": row[sd_col],

@@ -1,26 +1,22 @@
-"""The estimators, behind one interface (see base.py). A new one is a module and a line here."""
+"""The estimators, behind one shape (``base.Estimator``) and one registry.
 
-from pipeline.estimators.nonparametric import NonparametricEstimator
-from pipeline.estimators.parametric import ParametricEstimator
-from pipeline.estimators.time_robust import TimeRobustEstimator
+A new estimator is a module with an ``@register``-ed subclass of ``Estimator`` and one
+import line here; nothing outside this package names an estimator.
+"""
 
-ESTIMATORS = {
-    ParametricEstimator.name: ParametricEstimator,
-    NonparametricEstimator.name: NonparametricEstimator,
-    TimeRobustEstimator.name: TimeRobustEstimator,
-}
+# each registers itself; the order here is the order of the --algorithm choices
+from pipeline.estimators import parametric  # noqa: F401, I001
+from pipeline.estimators import nonparametric  # noqa: F401
+from pipeline.estimators import time_robust  # noqa: F401
+from pipeline.estimators.base import (
+    ESTIMATORS,
+    EstimateTables,
+    EstimationError,
+    Estimator,
+    estimator_class,
+    make_estimator,
+    register,
+)
 
-
-def make_estimator(name: str, config, *, terms=("range", "azimuth"), variant="nonlinear", progress=None):
-    """The estimator ``name`` configured from the run's configuration."""
-    if name == ParametricEstimator.name:
-        return ParametricEstimator(terms=terms, variant=variant, config=config.parametric, gauge=config.gauge, progress=progress)
-    if name == NonparametricEstimator.name:
-        return NonparametricEstimator(config=config.nonparametric, gauge=config.gauge, progress=progress)
-    if name == TimeRobustEstimator.name:
-        return TimeRobustEstimator(
-            config=config.nonparametric, time_robust=config.time_robust, gauge=config.gauge, progress=progress
-        )
-    from pipeline.estimators.base import EstimationError
-
-    raise EstimationError(f"algorithm {name!r} is not available; choose from {', '.join(ESTIMATORS)}")
+__all__ = ["ESTIMATORS", "EstimateTables", "EstimationError", "Estimator", "estimator_class", "make_estimator",
+           "register"]

@@ -14,76 +14,10 @@ the field is known, the radars' relative time biases follow (``time_biases``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.linalg import null_space
 
-
-@dataclass(frozen=True)
-class Line:
-    segment_id: str
-    radar: int
-    center: np.ndarray  # (2,)
-    direction: np.ndarray  # (2,) unit, along the motion
-    along_min: float
-    along_max: float
-    sum_along2: float
-    cross_sd: float
-    n: int
-    t_mean: float
-    t_min: float
-    t_max: float
-    sum_t2: float
-    along_at_t_mean: float  # the along-track coordinate at t_mean (the line fit in time)
-    speed: float
-    along_sd: float
-    height: float
-    t: np.ndarray  # the segment's plots, kept to refit on a common stretch
-    xy: np.ndarray
-    h: np.ndarray
-
-
-def segment_line(segment_id: str, radar: int, t: np.ndarray, xy: np.ndarray, height: np.ndarray) -> Line | None:
-    """PCA line of one segment's points, and its along-track position as a linear function of time."""
-    n = t.size
-    if n < 4:
-        return None
-    c = xy.mean(axis=0)
-    _, _, vt = np.linalg.svd(xy - c, full_matrices=False)
-    d = vt[0]
-    if d @ (xy[-1] - xy[0]) < 0:
-        d = -d
-    normal = np.array([-d[1], d[0]])
-    a = (xy - c) @ d
-    r = (xy - c) @ normal
-    tm = t.mean()
-    dt = t - tm
-    sum_t2 = float(dt @ dt)
-    if sum_t2 <= 0:
-        return None
-    v = float(dt @ a / sum_t2)
-    alpha = float(a.mean())
-    resid = a - alpha - v * dt
-    return Line(
-        segment_id, radar, c, d, float(a.min()), float(a.max()), float(a @ a), float(np.sqrt(r @ r / max(n - 2, 1))), n,
-        float(tm), float(t.min()), float(t.max()), sum_t2, alpha, v, float(np.sqrt(resid @ resid / max(n - 2, 1))),
-        float(height.mean()), t, xy, height,
-    )
-
-
-def _line_var(sd: float, n: int, offset: float, spread2: float) -> float:
-    """Variance of a fitted line's position at ``offset`` from its centre."""
-    return sd * sd * (1.0 / n + offset * offset / spread2)
-
-
-def _restrict(line: Line, axis_center: np.ndarray, axis: np.ndarray, lo: float, hi: float) -> Line | None:
-    """The line refitted to its plots whose position along ``axis`` lies in [lo, hi]."""
-    along = (line.xy - axis_center) @ axis
-    keep = (along >= lo) & (along <= hi)
-    if keep.sum() < 4:
-        return None
-    return segment_line(line.segment_id, line.radar, line.t[keep], line.xy[keep], line.h[keep])
+from pipeline.estimators.trajectory import Line, line_variance, restrict_line
 
 
 def pair_lines(
@@ -109,8 +43,8 @@ def pair_lines(
     edges = np.linspace(lo, hi, k + 1)
     out = []
     for p_lo, p_hi in zip(edges[:-1], edges[1:]):
-        pa = _restrict(a, a.center, a.direction, p_lo, p_hi)
-        pb = _restrict(b, a.center, a.direction, p_lo, p_hi)
+        pa = restrict_line(a, a.center, a.direction, p_lo, p_hi)
+        pb = restrict_line(b, a.center, a.direction, p_lo, p_hi)
         if pa is not None and pb is not None:
             piece = _offsets(pa, pb, max_cross_m)
             if piece is not None:
@@ -136,7 +70,7 @@ def _offsets(a: Line, b: Line, max_cross_m: float) -> dict | None:
     cross = float(normal @ (p_b - p_a))
     if abs(cross) > max_cross_m:
         return None
-    cross_var = _line_var(a.cross_sd, a.n, a_mid, a.sum_along2) + _line_var(b.cross_sd, b.n, b_mid, b.sum_along2)
+    cross_var = line_variance(a.cross_sd, a.n, a_mid, a.sum_along2) + line_variance(b.cross_sd, b.n, b_mid, b.sum_along2)
     out = {
         "normal": normal, "cross_m": cross, "cross_var_m2": cross_var, "direction": d, "middle": m,
         "speed_mps": 0.5 * (a.speed + b.speed), "height_m": 0.5 * (a.height + b.height),
@@ -148,7 +82,7 @@ def _offsets(a: Line, b: Line, max_cross_m: float) -> dict | None:
         pos_a = a.center + a.direction * (a.along_at_t_mean + a.speed * (t_star - a.t_mean))
         pos_b = b.center + b.direction * (b.along_at_t_mean + b.speed * (t_star - b.t_mean))
         out["along_m"] = float(d @ (pos_b - pos_a))
-        out["along_var_m2"] = _line_var(a.along_sd, a.n, t_star - a.t_mean, a.sum_t2) + _line_var(
+        out["along_var_m2"] = line_variance(a.along_sd, a.n, t_star - a.t_mean, a.sum_t2) + line_variance(
             b.along_sd, b.n, t_star - b.t_mean, b.sum_t2
         )
     return out

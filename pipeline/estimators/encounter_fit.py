@@ -1,7 +1,7 @@
 """One encounter: the trajectory and the radars' bias constants, by Gauss-Newton.
 
-Unknowns: the horizontal trajectory as a uniform cubic B-spline in time (2 coefficients
-per knot) and the bias constants of the radars in the encounter. For given biases the
+Unknowns: the horizontal trajectory (``trajectory.Spline``: a uniform cubic B-spline in
+time, 2 coefficients per knot) and the bias constants of the radars in the encounter. For given biases the
 trajectory is fitted (robust Gauss-Newton, a roughness penalty standing for the limits
 on acceleration); then the trajectory is eliminated by the Schur complement, leaving
 the encounter's reduced normal equations for the biases: information ``S`` and
@@ -9,8 +9,6 @@ gradient ``g`` (``S db = g`` is this encounter's Gauss-Newton step for the biase
 
 The trajectory block is banded (each plot touches 4 consecutive knots: half-bandwidth
 7 in interleaved east/north order), so the elimination is a banded Cholesky: O(plots).
-The uniform cubic B-spline basis is four closed-form polynomials; it is written out
-here because that form gives the band structure directly.
 """
 
 from __future__ import annotations
@@ -21,10 +19,10 @@ import numpy as np
 from scipy.linalg import solveh_banded
 
 from pipeline.estimators.measurement import NetworkGeometry, PlotPoints, predict
+from pipeline.estimators.trajectory import BAND, Spline, band_accumulate, scatter_rows
 from pipeline.geometry import wrap_difference_deg
 
 TERMS = ("range", "gain", "azimuth", "time")  # canonical order of the constants per radar
-BAND = 7  # upper bandwidth of the trajectory block
 
 
 @dataclass(frozen=True)
@@ -68,78 +66,6 @@ class EncounterResult:
     n_plots_by_radar: dict[int, int] = field(default_factory=dict)
     n_rejected: int = 0
     max_speed_mps: float = 0.0
-
-
-class Spline:
-    """Uniform cubic B-spline on [t0, t0 + h K]: K intervals, K + 3 coefficients per coordinate."""
-
-    def __init__(self, t_min: float, t_max: float, spacing: float, margin: float):
-        self.t0 = t_min - margin
-        self.h = spacing
-        self.k = max(1, int(np.ceil((t_max + margin - self.t0) / spacing)))
-        self.n_coef = self.k + 3
-
-    def basis(self, t: np.ndarray):
-        u = (np.asarray(t) - self.t0) / self.h
-        i = np.clip(np.floor(u), 0, self.k - 1).astype(np.int64)
-        f = np.clip(u - i, 0.0, 1.0)
-        f2, f3 = f * f, f * f * f
-        b = np.stack([(1 - f) ** 3, 3 * f3 - 6 * f2 + 4, -3 * f3 + 3 * f2 + 3 * f + 1, f3], axis=1) / 6.0
-        db = np.stack([-3 * (1 - f) ** 2, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], axis=1) / (6.0 * self.h)
-        return i, b, db
-
-    def penalty_band(self, scale: float) -> np.ndarray:
-        """Upper band of D^T D for second differences of the coefficients (each coordinate), times scale^2."""
-        n = 2 * self.n_coef
-        ab = np.zeros((BAND + 1, n))
-        weights = np.array([1.0, -2.0, 1.0])
-        j = np.arange(self.n_coef - 2)
-        for d in (0, 1):
-            for u in range(3):
-                for v in range(u, 3):
-                    col = 2 * (j + v) + d
-                    np.add.at(ab, (BAND - 2 * (v - u), col), scale**2 * weights[u] * weights[v])
-        return ab
-
-    def second_differences(self, coef: np.ndarray, scale: float) -> np.ndarray:
-        """(P c) for the penalty: D^T D c times scale^2, flattened like the coefficients."""
-        acc = coef[:-2] - 2 * coef[1:-1] + coef[2:]
-        out = np.zeros_like(coef)
-        out[:-2] += acc
-        out[1:-1] -= 2 * acc
-        out[2:] += acc
-        return scale**2 * out.ravel()
-
-
-def _sum_by_base(base: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sum ``values`` (n_plots, ...) over plots sharing a base index: (unique bases, sums)."""
-    if base.size > 1 and np.all(base[1:] >= base[:-1]):  # plots in time order: no sort needed
-        sorted_base, sorted_values = base, values
-    else:
-        order = np.argsort(base, kind="stable")
-        sorted_base, sorted_values = base[order], values[order]
-    starts = np.flatnonzero(np.concatenate([[True], sorted_base[1:] != sorted_base[:-1]]))
-    return sorted_base[starts], np.add.reduceat(sorted_values, starts, axis=0)
-
-
-def _band_accumulate(n: int, base: np.ndarray, jac: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Upper band of sum_p jac_p^T W_p jac_p, jac (n_plots, n_res, 8) on columns base_p .. base_p + 7."""
-    wj = jac * w[:, :, None]
-    bases, local = _sum_by_base(base, np.matmul(wj.transpose(0, 2, 1), jac))
-    a_idx, b_idx = np.triu_indices(8)
-    flat = (BAND + a_idx - b_idx)[None, :] * n + bases[:, None] + b_idx[None, :]
-    return np.bincount(flat.ravel(), weights=local[:, a_idx, b_idx].ravel(), minlength=(BAND + 1) * n).reshape(
-        BAND + 1, n
-    )
-
-
-def _scatter_rows(n: int, base: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """sum over plots of values (n_plots, 8, ...) into rows base_p + 0..7 of an (n, ...) array."""
-    bases, sums = _sum_by_base(base, values)
-    out = np.zeros((n,) + values.shape[2:])
-    for k in range(8):  # bases are distinct, so each of these adds hits distinct rows
-        out[bases + k] += sums[:, k]
-    return out
 
 
 class EncounterModel:
@@ -220,23 +146,23 @@ class EncounterModel:
         sigma = np.hypot(self.sigma_r, np.radians(self.sigma_a) * np.linalg.norm(d.points.measured_xy, axis=1))
         jac = (np.eye(2)[None, :, None, :] * basis[:, None, :, None]).reshape(-1, 2, 8) / sigma[:, None, None]
         w = np.ones((d.n_plots, 2))
-        ab = _band_accumulate(self.nc, 2 * base_idx, jac, w) + self.penalty
-        rhs = _scatter_rows(self.nc, 2 * base_idx, np.einsum("prc,pr->pc", jac, d.points.measured_xy / sigma[:, None]))
+        ab = band_accumulate(self.nc, 2 * base_idx, jac, w) + self.penalty
+        rhs = scatter_rows(self.nc, 2 * base_idx, np.einsum("prc,pr->pc", jac, d.points.measured_xy / sigma[:, None]))
         return solveh_banded(ab, rhs, lower=False)
 
     def normal_equations(self, coef: np.ndarray, b_local: np.ndarray, robust: bool = True, with_bias: bool = True):
         e, jc, jb, base, velocity = self.evaluate(coef, b_local, with_bias)
         w = self.weights(e) if robust else np.ones_like(e)
-        ab = _band_accumulate(self.nc, base, jc, w) + self.penalty
+        ab = band_accumulate(self.nc, base, jc, w) + self.penalty
         ab[BAND] += 1e-12 * (ab[BAND].max() or 1.0)
         we = w * e
-        g_c = _scatter_rows(self.nc, base, np.matmul(we[:, None, :], jc)[:, 0, :]) - self.spline.second_differences(
+        g_c = scatter_rows(self.nc, base, np.matmul(we[:, None, :], jc)[:, 0, :]) - self.spline.second_differences(
             coef.reshape(-1, 2), self.penalty_scale
         )
         if not with_bias:
             return e, w, ab, g_c, None, None, None, velocity
         wjb = jb * w[:, :, None]
-        h_cb = _scatter_rows(self.nc, base, np.matmul(jc.transpose(0, 2, 1), wjb))
+        h_cb = scatter_rows(self.nc, base, np.matmul(jc.transpose(0, 2, 1), wjb))
         h_bb = np.tensordot(jb, wjb, axes=([0, 1], [0, 1]))
         g_b = np.tensordot(jb, we, axes=([0, 1], [0, 1]))
         return e, w, ab, g_c, h_cb, h_bb, g_b, velocity

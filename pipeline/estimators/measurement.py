@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.geometry import Frame, height_slopes
+from pipeline.geometry import Frame, ecef_to_geodetic, height_slopes, horizontal_to_ecef
 from pipeline.sites import Site
 
 RAD_TO_DEG = 180.0 / np.pi
@@ -82,3 +82,40 @@ def predict(geom: NetworkGeometry, pts: PlotPoints, xy: np.ndarray):
     grad_az = np.stack([d[:, 1], -d[:, 0], np.zeros_like(rho)], axis=1) / ground2[:, None]
     d_az = RAD_TO_DEG * np.einsum("ni,nij->nj", grad_az, m)
     return rho, az, d_rho, d_az
+
+
+def position_information(geom: NetworkGeometry, pts: PlotPoints) -> np.ndarray:
+    """Per plot, the 2x2 information (inverse covariance) of its measured horizontal position."""
+    _, _, d_rho, d_az = predict(geom, pts, pts.measured_xy)
+    J = np.stack([d_rho, d_az], axis=1)  # d(range, azimuth)/d(east, north)
+    r_inv = np.stack([1.0 / geom.sigma_range_m[pts.radar] ** 2, 1.0 / geom.sigma_azimuth_deg[pts.radar] ** 2], axis=1)
+    return np.einsum("pki,pk,pkj->pij", J, r_inv, J)
+
+
+@dataclass(frozen=True)
+class LocalView:
+    """How radars see given network-frame points at given ellipsoidal heights (the cell-centre
+    geometry of the bias fields): geodetic position, range and azimuth, and their Jacobians
+    d(range, azimuth)/d(east, north), (n, 2) each."""
+
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    range_m: np.ndarray
+    azimuth_deg: np.ndarray
+    d_range: np.ndarray
+    d_azimuth: np.ndarray
+
+    @property
+    def jacobian(self) -> np.ndarray:
+        """(n, 2, 2): rows d(range)/d(east, north) and d(azimuth)/d(east, north)."""
+        return np.stack([self.d_range, self.d_azimuth], axis=1)
+
+
+def local_view(geom: NetworkGeometry, frame: Frame, radar_index, east_m, north_m, height_m) -> LocalView:
+    """Radar ``radar_index[k]``'s view of the point (east_m[k], north_m[k]) at height height_m[k]."""
+    east, north = np.asarray(east_m, float), np.asarray(north_m, float)
+    ecef = horizontal_to_ecef(frame, east, north, height_m)
+    lat, lon, _ = ecef_to_geodetic(ecef)
+    pts = plot_points(frame, np.asarray(radar_index), east, north, frame.to_enu(ecef)[:, 2], lat, lon)
+    rho, az, d_rho, d_az = predict(geom, pts, pts.measured_xy)
+    return LocalView(lat, lon, rho, az, d_rho, d_az)

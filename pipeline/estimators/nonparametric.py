@@ -21,72 +21,21 @@ import pyarrow as pa
 
 from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig
-from pipeline.estimators.base import EstimationError, PartSource
-from pipeline.estimators.cell_sets import (
-    accumulate_cell,
-    position_information,
-    set_dimension,
-    smooth_and_evaluate,
-    smooth_and_evaluate_cubic,
-)
+from pipeline.estimators.base import EstimationError, Estimator, PartSource, register
+from pipeline.estimators.cell_sets import accumulate_cell, set_dimension
 from pipeline.estimators.field_solve import CellSet, solve_field
-from pipeline.estimators.measurement import NetworkGeometry, plot_points, predict
-from pipeline.estimators.parametric import encounters_from_table
+from pipeline.estimators.measurement import NetworkGeometry, local_view
+from pipeline.estimators.partitions import cell_sets_table
+from pipeline.estimators.synchronised import synchronised_positions
+from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr
 
 log = logging.getLogger(__name__)
 
 
-def tuples_part(
-    plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame, cfg: NonparametricConfig,
-    cell_size_m: float,
-) -> list[pl.DataFrame]:
-    """One encounter partition: every radar's polyline evaluated at the encounter's epochs."""
-    if epochs is None or epochs.num_rows == 0:
-        return []
-    ep = pl.from_arrow(epochs)
-    wanted = {(e, r): g["epoch_s"].to_numpy() for (e, r), g in ep.group_by(["encounter_id", "radar"], maintain_order=True)}
-    rows = []
-    for enc in encounters_from_table(plots, geom, frame):
-        info = position_information(geom, enc.points)
-        for radar_idx in np.unique(enc.points.radar):
-            radar = geom.radars[radar_idx]
-            epochs_s = wanted.get((enc.encounter_id, radar))
-            if epochs_s is None:
-                continue
-            sel = enc.points.radar == radar_idx
-            if sel.sum() < 4:
-                continue
-            knot = max(cfg.polyline_knot_s, 2.0 * float(geom.rotation_s[radar_idx]))
-            smoother = smooth_and_evaluate_cubic if cfg.smoothing == "cubic" else smooth_and_evaluate
-            z, W = smoother(
-                enc.time_s[sel], enc.points.measured_xy[sel], info[sel], epochs_s, knot, cfg.sigma_acceleration_mps2
-            )
-            rows.append(
-                pl.DataFrame(
-                    {
-                        "encounter_id": enc.encounter_id, "epoch_s": epochs_s, "radar": radar,
-                        "east_m": z[:, 0], "north_m": z[:, 1],
-                        "w_ee": W[:, 0, 0], "w_en": W[:, 0, 1], "w_nn": W[:, 1, 1],
-                        "height_m": np.interp(epochs_s, enc.time_s, enc.height_m),
-                    }
-                )
-            )
-    if not rows:
-        return []
-    t = pl.concat(rows)
-    # the tuple's cell: the cell of the mean position of its radars' measurements
-    means = t.group_by(["encounter_id", "epoch_s"]).agg(
-        pl.col("east_m").mean().alias("_e"), pl.col("north_m").mean().alias("_n"), pl.len().alias("_k")
-    ).filter(pl.col("_k") >= 2)
-    t = t.join(means, on=["encounter_id", "epoch_s"], how="inner").with_columns(
-        (pl.col("_e") / cell_size_m).floor().cast(pl.Int64).alias("cell_col"),
-        (pl.col("_n") / cell_size_m).floor().cast(pl.Int64).alias("cell_row"),
-    )
-    return [t.drop("_e", "_n", "_k")]
-
-
 def cells_part(tuples: pa.Table, n_radars: int) -> list[dict]:
-    """One group of cells: the uncertainty set of each cell."""
+    """One group of cells (tuples with ``radar_idx``): the uncertainty set of each cell, as a dict
+    of cell, cell_col, cell_row, radar_idx, a, b, c (the quadratic), n_tuples, n_by_radar, dof,
+    set_dim, mean_height_m."""
     df = pl.from_arrow(tuples).sort(["cell", "encounter_id", "epoch_s", "radar"])
     out = []
     for (cell,), g in df.group_by(["cell"], maintain_order=True):
@@ -112,50 +61,65 @@ def cells_part(tuples: pa.Table, n_radars: int) -> list[dict]:
     return out
 
 
-class NonparametricEstimator:
+@register
+class NonparametricEstimator(Estimator):
+    """An unknown smooth bias field per radar, from per-cell uncertainty sets and one smoothing solve.
+
+    Parameters
+    ----------
+    config : the ``[nonparametric]`` section (epochs, smoothing, cell groups, lambda choice, support).
+    gauge : the ``[gauge]`` section (what fixes the shift shared by all radars of a cell).
+
+    Attributes
+    ----------
+    bias_field_ : the field rows (per radar and supported cell) with the cell Jacobians.
+    solution_ : the stage-2 solution (shifts, sds, keys); ``lambda_``, ``lambda_method_``: the
+        smoothing weight and how it was chosen.
+    cell_rows_ : the uncertainty sets; ``n_tuples_``, ``n_encounters_``, ``used_encounters_``.
+    residual_sd_ : sqrt(misfit / expected misfit) of stage 2.
+    warnings_, gauge_, timings_ : as every estimator.
+    """
+
     name = "nonparametric"
 
-    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, progress=None):
+    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig):
         self.config = config
         self.gauge = gauge
-        self.progress = progress
 
-    def fit(self, source: PartSource) -> "NonparametricEstimator":
+    @classmethod
+    def from_config(cls, config) -> "NonparametricEstimator":
+        """From the ``[nonparametric]`` and ``[gauge]`` sections."""
+        return cls(config=config.nonparametric, gauge=config.gauge)
+
+    def _fit(self, source: PartSource) -> None:
         geom, frame, cfg = source.geometry, source.frame, self.config
         self.timings_ = {}
         self.warnings_: list[str] = []
         reference = self._reference(geom)
         t0 = time.perf_counter()
-        if self.progress:
-            self.progress(0, 3)
-        parts = source.map_parts(("encounter_plots", "epochs"), tuples_part, geom, frame, cfg, source.cell_size_m)
+        source.progress(0, 3)
+        parts = source.map_parts(("encounter_plots", "epochs"), synchronised_positions, geom, frame, cfg, source.cell_size_m)
         if not parts:
             raise EstimationError(
                 "no encounters: the nonparametric estimator needs aircraft seen by at least two radars over a "
                 "common span (run the stages after ingesting plots of two or more radars)"
             )
-        size = int(source.cell_size_m)
-        tuples = pl.concat(parts).with_columns(pl.format(f"{size}_E{{}}_N{{}}", "cell_col", "cell_row").alias("cell"))
-        # cell groups: a fixed arithmetic hash of the cell's column and row (stable across runs)
-        tuples = tuples.with_columns(
-            ((pl.col("cell_col") * 7919 + pl.col("cell_row") * 104729) % cfg.cell_groups).abs().alias("cell_group")
-        )
+        tuples = pl.concat(parts).with_columns(cell_id_expr(source.cell_size_m))
+        tuples = tuples.with_columns(cell_group_expr(cfg.cell_groups))
         source.write_stage("tuples", tuples.to_arrow(), partition_by="cell_group")
         self.timings_["tuples_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        if self.progress:
-            self.progress(1, 3)
+        source.progress(1, 3)
         sets = source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         cell_rows = sorted(sets, key=lambda r: r["cell"])
-        source.write_stage("cell_sets", _cell_sets_table(cell_rows, geom))
-        solution = self._solve(cell_rows, reference)
+        source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
+        solution = self._solve(source, cell_rows, reference)
         self._store(source, solution, cell_rows, cfg.min_tuples)
         self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
         self.n_encounters_ = int(tuples["encounter_id"].n_unique())
         self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
-        return self
 
     def _reference(self, geom: NetworkGeometry) -> int | None:
         if self.gauge.kind != "reference":
@@ -164,11 +128,10 @@ class NonparametricEstimator:
             raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
         return geom.radars.index(self.gauge.reference_radar)
 
-    def _solve(self, cell_rows: list[dict], reference: int | None):
+    def _solve(self, source: PartSource, cell_rows: list[dict], reference: int | None):
         """Stage 2 over the cells' quadratics (cell_sets or cross_track_sets rows)."""
         t0 = time.perf_counter()
-        if self.progress:
-            self.progress(2, 3)
+        source.progress(2, 3)
         sets = [
             CellSet(r["cell"], r["cell_col"], r["cell_row"], tuple(r["radar_idx"]),
                     np.array(r["a"]).reshape(2 * len(r["radar_idx"]), -1), np.array(r["b"]), r["c"],
@@ -214,17 +177,13 @@ class NonparametricEstimator:
         if not rows:
             raise EstimationError("no grid cell has enough support (nonparametric.min_tuples, time_robust.min_pairs) for a field")
         radar_idx = np.array([r[0] for r in rows])
-        east = (np.array([r[2] for r in rows]) + 0.5) * self.cell_size_m_
-        north = (np.array([r[3] for r in rows]) + 0.5) * self.cell_size_m_
+        east, north = cell_centres(np.array([r[2] for r in rows]), np.array([r[3] for r in rows]), self.cell_size_m_)
         height = np.array([r[4] for r in rows])
-        ecef = geometry.horizontal_to_ecef(self.frame_, east, north, height)
-        lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-        up = self.frame_.to_enu(ecef)[:, 2]
-        pts = plot_points(self.frame_, radar_idx, east, north, up, lat, lon)
-        _, _, d_rho, d_az = predict(geom, pts, pts.measured_xy)
+        view = local_view(geom, self.frame_, radar_idx, east, north, height)
+        lat, lon, d_rho, d_az = view.lat_deg, view.lon_deg, view.d_range, view.d_azimuth
         shift = np.stack([r[5] for r in rows])
         sd = np.stack([r[6] for r in rows])
-        local = np.einsum("kij,kj->ki", np.stack([d_rho, d_az], axis=1), shift)
+        local = np.einsum("kij,kj->ki", view.jacobian, shift)
         return pl.DataFrame(
             {
                 "version": 0, "algorithm": self.name, "radar": [geom.radars[i] for i in radar_idx],
@@ -236,7 +195,11 @@ class NonparametricEstimator:
             }
         )
 
-    def radar_bias_table(self, counts: pl.DataFrame) -> pl.DataFrame:
+    def _version_fields(self) -> dict:
+        return {"smoothing_lambda": self.lambda_, "lambda_method": self.lambda_method_}
+
+    def _radar_bias(self, counts: pl.DataFrame) -> pl.DataFrame:
+        """Per radar, the field's local range and azimuth bias averaged over its cells (weights: samples)."""
         f = self.bias_field_
         w = pl.col("n_samples").cast(pl.Float64)
         # sd of a weighted mean of cells taken as independent: sqrt(sum w^2 var) / sum w, var projected by H
@@ -259,8 +222,8 @@ class NonparametricEstimator:
             .sort("radar")
         )
 
-    def bias_field_table(self, cell_counts=None, frame=None, cell_size_m=None) -> pl.DataFrame:
-        """The published field (the arguments are the parametric estimator's, unused here)."""
+    def _bias_field(self) -> pl.DataFrame:
+        """The published field: bias_field_ without its Jacobian columns."""
         return self.bias_field_.drop("_d_rho_e", "_d_rho_n", "_d_az_e", "_d_az_n")
 
 
@@ -268,12 +231,3 @@ def _cells_with_index(tuples: pa.Table, radars: tuple[str, ...], n_radars: int) 
     index = {r: i for i, r in enumerate(radars)}
     df = pl.from_arrow(tuples).with_columns(pl.col("radar").replace_strict(index, return_dtype=pl.Int64).alias("radar_idx"))
     return cells_part(df.to_arrow(), n_radars)
-
-
-def _cell_sets_table(rows: list[dict], geom: NetworkGeometry) -> pa.Table:
-    return pa.Table.from_pylist(
-        [
-            {**{k: v for k, v in r.items() if k != "radar_idx"}, "radars": [geom.radars[i] for i in r["radar_idx"]]}
-            for r in rows
-        ]
-    )

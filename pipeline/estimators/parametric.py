@@ -21,10 +21,12 @@ import pyarrow as pa
 
 from pipeline import geometry
 from pipeline.config import GaugeConfig, ParametricConfig
-from pipeline.estimators.base import TERM_COLUMNS, EstimationError, PartSource
-from pipeline.estimators.encounter_fit import TERMS, EncounterData, EncounterResult, FitSettings, fit_encounter
+from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, register
+from pipeline.estimators.encounter_fit import TERMS, EncounterResult, FitSettings, fit_encounter
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
-from pipeline.estimators.measurement import NetworkGeometry, plot_points, predict
+from pipeline.estimators.measurement import NetworkGeometry, local_view
+from pipeline.estimators.partitions import encounters_from_table
+from pipeline.grid import cell_centres
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +34,8 @@ VARIANTS = ("nonlinear", "linearized")
 
 
 def parse_terms(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The terms named in ``text`` ("range,azimuth,gain" or a sequence) in canonical order; range and
+    azimuth are required."""
     items = [t.strip() for t in text.split(",")] if isinstance(text, str) else list(text)
     unknown = [t for t in items if t not in TERMS]
     if unknown:
@@ -39,33 +43,6 @@ def parse_terms(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
     if not {"range", "azimuth"} <= set(items):
         raise EstimationError("--terms must include range and azimuth (gain and time are optional)")
     return tuple(t for t in TERMS if t in items)
-
-
-def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometry.Frame) -> list[EncounterData]:
-    """Split one encounter_plots partition into encounters (sorted by encounter, then time)."""
-    df = pl.from_arrow(table).sort(["encounter_id", "time_s", "plot_id"])
-    if df.height == 0:
-        return []
-    radar = df["radar"].replace_strict(list(geom.radars), list(range(len(geom.radars))), return_dtype=pl.Int64).to_numpy()
-    pts = plot_points(
-        frame, radar, df["east_m"].to_numpy(), df["north_m"].to_numpy(), df["up_m"].to_numpy(),
-        df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy(),
-    )
-    ids = df["encounter_id"].to_numpy()
-    starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [ids.size]])
-    t, r, a = df["time_s"].to_numpy(), df["range_m"].to_numpy(), df["azimuth_deg"].to_numpy()
-    h = df["height_m"].to_numpy()
-    out = []
-    for lo, hi in zip(starts[:-1], starts[1:]):
-        sl = slice(lo, hi)
-        out.append(
-            EncounterData(
-                str(ids[lo]), t[sl], r[sl], a[sl],
-                type(pts)(pts.radar[sl], pts.measured_xy[sl], pts.measured_up[sl], pts.slopes[sl]),
-                h[sl],
-            )
-        )
-    return out
 
 
 def fit_part(
@@ -86,23 +63,58 @@ class OwnEstimate:
     weight: float
 
 
-class ParametricEstimator:
-    name = "parametric"
+# per encounter, radar and cell: the plots there and their mean height (the parametric field's weights)
+CELL_COUNTS_SQL = """
+    SELECT ep.encounter_id, ep.radar, ep.cell, any_value(g.cell_col) AS cell_col,
+           any_value(g.cell_row) AS cell_row, count(*) AS n_plots, avg(ep.height_m) AS mean_height_m
+    FROM encounter_plots ep JOIN grid g USING (plot_id)
+    GROUP BY ep.encounter_id, ep.radar, ep.cell
+    ORDER BY ep.encounter_id, ep.radar, ep.cell
+"""
 
-    def __init__(
-        self,
-        *,
-        terms: tuple[str, ...] = ("range", "azimuth"),
-        variant: str = "nonlinear",
-        config: ParametricConfig,
-        gauge: GaugeConfig,
-        progress=None,
-    ):
+
+@register
+class ParametricEstimator(Estimator):
+    """Per-radar bias constants from per-encounter trajectory fits, fused over all encounters.
+
+    Parameters
+    ----------
+    terms : the constants per radar, of ``range``, ``gain``, ``azimuth``, ``time`` (range and
+        azimuth always); ``--terms``.
+    variant : ``nonlinear`` (robust Gauss-Newton rounds to the joint solution) or
+        ``linearized`` (one closed-form round at the measured positions); ``--variant``.
+    config : the ``[parametric]`` configuration section (knots, priors, robust loss, rounds).
+    gauge : the ``[gauge]`` section (what fixes a time offset shared by all radars).
+
+    Attributes
+    ----------
+    bias_, sd_ : (n_radars, n_terms) estimates and standard deviations (NaN: radar not seen).
+    cov_ : their covariance, scaled by the residual variance.
+    residual_sd_ : RMS of the normalised residuals (1 when the sigmas are right).
+    own_estimates_ : each encounter's own estimate (for outlier tests and the field).
+    encounter_weights_, used_encounters_, n_encounters_ : the robust weights and what was used.
+    rounds_, evaluations_, start_ : Gauss-Newton rounds, passes over all encounters, chosen start.
+    warnings_, gauge_, timings_ : as every estimator.
+    """
+
+    name = "parametric"
+    options = ("terms", "variant")
+    corrects_by = "constants"
+    absolute_constants = True
+
+    def __init__(self, *, terms: tuple[str, ...] = ("range", "azimuth"), variant: str = "nonlinear",
+                 config: ParametricConfig, gauge: GaugeConfig):
         self.terms = terms
         self.variant = variant
         self.config = config
         self.gauge = gauge
-        self.progress = progress
+
+    @classmethod
+    def from_config(cls, config, terms=("range", "azimuth"), variant="nonlinear") -> "ParametricEstimator":
+        """From the ``[parametric]`` and ``[gauge]`` sections and the ``--terms``/``--variant`` options."""
+        if variant not in VARIANTS:
+            raise EstimationError(f"unknown variant {variant!r}: choose {' or '.join(VARIANTS)}")
+        return cls(terms=parse_terms(terms), variant=variant, config=config.parametric, gauge=config.gauge)
 
     def _settings(self, reject: bool) -> FitSettings:
         c = self.config
@@ -120,7 +132,7 @@ class ParametricEstimator:
             max_speed_mps=c.max_speed_mps,
         )
 
-    def fit(self, source: PartSource) -> "ParametricEstimator":
+    def _fit(self, source: PartSource) -> None:
         terms = parse_terms(self.terms)
         self.terms = terms
         if self.variant not in VARIANTS:
@@ -166,8 +178,7 @@ class ParametricEstimator:
         fusion: Fusion | None = None
         b_eval = b
         for round_no in range(max_rounds):
-            if self.progress:
-                self.progress(round_no, max_rounds)
+            source.progress(round_no, max_rounds)
             if round_no == 1 and self.config.starts > 1:
                 b, results = self._best_start(b, fits)
             elif round_no > 0:
@@ -190,7 +201,8 @@ class ParametricEstimator:
                 break
         assert fusion is not None
         self._finish(geom, terms, b, b_eval, fusion, results)
-        return self
+        self.frame_, self.cell_size_m_ = source.frame, source.cell_size_m
+        self.cell_counts_ = source.query(CELL_COUNTS_SQL)
 
     def _best_start(self, seed: np.ndarray, fits) -> tuple[np.ndarray, list[EncounterResult]]:
         """Several starts for the bias block: the linearised seed, no bias, the seed mirrored.
@@ -260,8 +272,11 @@ class ParametricEstimator:
         return "time: time biases sum to zero over the radars (only relative time biases are observable)"
 
     # ---- result tables ---------------------------------------------------
-    def radar_bias_table(self, counts: pl.DataFrame) -> pl.DataFrame:
-        """radar_bias rows (without version); ``counts``: radar, n_tracks, n_plots of the data used."""
+    def _version_fields(self) -> dict:
+        return {"variant": self.variant, "terms": ",".join(self.terms)}
+
+    def _radar_bias(self, counts: pl.DataFrame) -> pl.DataFrame:
+        """radar_bias rows (version 0); ``counts``: radar, n_tracks, n_plots of the data used."""
         rows = []
         count_of = {r["radar"]: r for r in counts.to_dicts()}
         for i, radar in enumerate(self.geometry_.radars):
@@ -280,12 +295,10 @@ class ParametricEstimator:
             rows.append(row)
         return pl.DataFrame(rows)
 
-    def bias_field_table(self, cell_counts: pl.DataFrame, frame: geometry.Frame, cell_size_m: float) -> pl.DataFrame:
-        """Piecewise-constant field: per radar and cell, the encounters' own estimates weighted by their plots there.
-
-        ``cell_counts``: encounter_id, radar, cell, cell_col, cell_row, n_plots, mean_height_m.
-        """
-        geom, nt = self.geometry_, len(self.terms)
+    def _bias_field(self) -> pl.DataFrame:
+        """Piecewise-constant field: per radar and cell, the encounters' own estimates weighted by their
+        plots there (``cell_counts_``: encounter_id, radar, cell, cell_col, cell_row, n_plots, mean_height_m)."""
+        geom, nt, cell_counts = self.geometry_, len(self.terms), self.cell_counts_
         rows = {"encounter_id": [], "radar": []}
         values, covs = [], []
         for o in self.own_estimates_:
@@ -323,13 +336,9 @@ class ParametricEstimator:
         mean = np.stack([cells[f"v{j}"].to_numpy() for j in range(nt)], axis=1) / n_tot[:, None]
         cov = np.stack([cells[f"c{j}"].to_numpy() for j in range(nt * nt)], axis=1).reshape(-1, nt, nt) / (n_tot**2)[:, None, None]
         height = cells["h"].to_numpy() / n_tot
-        east = (cells["cell_col"].to_numpy() + 0.5) * cell_size_m
-        north = (cells["cell_row"].to_numpy() + 0.5) * cell_size_m
-        ecef = geometry.horizontal_to_ecef(frame, east, north, height)
-        lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-        up = frame.to_enu(ecef)[:, 2]
-        pts = plot_points(frame, radar_idx, east, north, up, lat, lon)
-        rho, _, d_rho, d_az = predict(geom, pts, pts.measured_xy)
+        east, north = cell_centres(cells["cell_col"].to_numpy(), cells["cell_row"].to_numpy(), self.cell_size_m_)
+        view = local_view(geom, self.frame_, radar_idx, east, north, height)
+        rho, d_rho, d_az, lat, lon = view.range_m, view.d_range, view.d_azimuth, view.lat_deg, view.lon_deg
         t = {term: i for i, term in enumerate(self.terms)}
         gain = mean[:, t["gain"]] if "gain" in t else 0.0
         d_range = mean[:, t["range"]] + rho * gain * 1e-6
@@ -341,8 +350,7 @@ class ParametricEstimator:
             J[:, 0, t["gain"]] = rho * 1e-6
         J[:, 1, t["azimuth"]] = 1.0
         cov_ra = np.einsum("kat,kts,kbs->kab", J, cov, J)
-        H = np.stack([d_rho, d_az], axis=1)  # d(range, azimuth)/d(east, north)
-        H_inv = np.linalg.inv(H)
+        H_inv = np.linalg.inv(view.jacobian)  # d(east, north)/d(range, azimuth)
         shift = np.einsum("kij,kj->ki", H_inv, np.stack([d_range, d_azimuth], axis=1))
         cov_shift = np.einsum("kij,kjl,kml->kim", H_inv, cov_ra, H_inv)
         return pl.DataFrame(

@@ -15,14 +15,21 @@ import polars as pl
 import pyarrow as pa
 
 from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
-from pipeline.estimators.base import EstimationError, PartSource
+from pipeline.estimators.base import EstimationError, PartSource, register
 from pipeline.estimators.cell_sets import set_dimension
-from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, segment_line, time_biases
-from pipeline.estimators.nonparametric import NonparametricEstimator, _cell_sets_table
+from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
+from pipeline.estimators.nonparametric import NonparametricEstimator
+from pipeline.estimators.partitions import cell_sets_table
+from pipeline.estimators.trajectory import segment_line
+from pipeline.grid import cell_group_expr, cell_id_expr, cell_index
 
 
 def pairs_part(plots: pa.Table, radars: tuple[str, ...], cfg: TimeRobustConfig, cell_size_m: float) -> list[pl.DataFrame]:
-    """One partition: the lines of its segments, paired within each encounter."""
+    """One partition of segment_plots: the lines of its segments, paired within each encounter.
+
+    Returns (in a list) one frame of segment_pairs rows: encounter_id, segment_a/b, radar_a/b,
+    normal_east/north, cross_m, cross_var_m2, along_m, along_var_m2, direction_east/north,
+    speed_mps, height_m, cell_col, cell_row (the cell of the middle of the common stretch)."""
     df = pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
     index = {r: i for i, r in enumerate(radars)}
     rows = []
@@ -39,6 +46,7 @@ def pairs_part(plots: pa.Table, radars: tuple[str, ...], cfg: TimeRobustConfig, 
             for b in lines[i + 1 :]:
                 first, second = (a, b) if a.radar < b.radar else (b, a)
                 for pair in pair_lines(first, second, cfg.max_heading_deg, cfg.min_overlap_m, cfg.max_cross_m, cfg.piece_m):
+                    col, row = cell_index(pair["middle"][0], pair["middle"][1], cell_size_m)
                     rows.append({
                         "encounter_id": encounter_id, "segment_a": first.segment_id, "segment_b": second.segment_id,
                         "radar_a": radars[first.radar], "radar_b": radars[second.radar],
@@ -47,8 +55,7 @@ def pairs_part(plots: pa.Table, radars: tuple[str, ...], cfg: TimeRobustConfig, 
                         "along_m": pair["along_m"], "along_var_m2": pair["along_var_m2"],
                         "direction_east": pair["direction"][0], "direction_north": pair["direction"][1],
                         "speed_mps": pair["speed_mps"], "height_m": pair["height_m"],
-                        "cell_col": int(np.floor(pair["middle"][0] / cell_size_m)),
-                        "cell_row": int(np.floor(pair["middle"][1] / cell_size_m)),
+                        "cell_col": int(col), "cell_row": int(row),
                     })
     if not rows:
         return []
@@ -92,40 +99,54 @@ def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | 
     return out
 
 
+@register
 class TimeRobustEstimator(NonparametricEstimator):
+    """The bias field from the cross-track geometry of straight segments; relative time biases after.
+
+    Parameters
+    ----------
+    config : the ``[nonparametric]`` section (cell groups, lambda choice): stage 2 is shared.
+    time_robust : the ``[time_robust]`` section (pairing of segments, support, along-track pass).
+    gauge : the ``[gauge]`` section (the common shift of a cell; the common time offset).
+
+    Attributes
+    ----------
+    As the nonparametric estimator, and ``time_bias_``, ``time_bias_sd_`` (per radar, NaN without
+    pairs), ``time_residual_factor_``, ``n_pairs_``.
+    """
+
     name = "time-robust"
 
-    def __init__(self, *, config: NonparametricConfig, time_robust: TimeRobustConfig, gauge: GaugeConfig, progress=None):
-        super().__init__(config=config, gauge=gauge, progress=progress)
+    def __init__(self, *, config: NonparametricConfig, time_robust: TimeRobustConfig, gauge: GaugeConfig):
+        super().__init__(config=config, gauge=gauge)
         self.time_robust = time_robust
 
-    def fit(self, source: PartSource) -> "TimeRobustEstimator":
+    @classmethod
+    def from_config(cls, config) -> "TimeRobustEstimator":
+        """From the ``[nonparametric]``, ``[time_robust]`` and ``[gauge]`` sections."""
+        return cls(config=config.nonparametric, time_robust=config.time_robust, gauge=config.gauge)
+
+    def _fit(self, source: PartSource) -> None:
         geom, cfg = source.geometry, self.config
         self.timings_, self.warnings_ = {}, []
         reference = self._reference(geom)
         t0 = time.perf_counter()
-        if self.progress:
-            self.progress(0, 3)
+        source.progress(0, 3)
         parts = source.map_parts("segment_plots", pairs_part, geom.radars, self.time_robust, source.cell_size_m)
         if not parts:
             raise EstimationError(
                 "no segment pairs: the time-robust estimator needs straight flight seen by at least two radars over "
                 "the same stretch (ingest plots of two or more radars and run the stages)"
             )
-        size = int(source.cell_size_m)
-        pairs = pl.concat(parts).with_columns(
-            pl.format(f"{size}_E{{}}_N{{}}", "cell_col", "cell_row").alias("cell"),
-            ((pl.col("cell_col") * 7919 + pl.col("cell_row") * 104729) % cfg.cell_groups).abs().alias("cell_group"),
-        )
+        pairs = pl.concat(parts).with_columns(cell_id_expr(source.cell_size_m), cell_group_expr(cfg.cell_groups))
         source.write_stage("segment_pairs", pairs.to_arrow(), partition_by="cell_group")
         self.timings_["pairs_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        if self.progress:
-            self.progress(1, 3)
+        source.progress(1, 3)
         cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars), key=lambda r: r["cell"])
-        source.write_stage("cross_track_sets", _cell_sets_table(cell_rows, geom))
+        source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
-        solution = self._solve(cell_rows, reference)
+        solution = self._solve(source, cell_rows, reference)
         self._time_biases(pairs, solution, cell_rows, geom, reference)
         if self.time_robust.use_along_track and np.isfinite(self.time_bias_).any():
             # second pass: the along-track offsets, corrected for the time biases, as more information
@@ -134,16 +155,15 @@ class TimeRobustEstimator(NonparametricEstimator):
             tau_sd = np.nan_to_num(self.time_bias_sd_, nan=1e3)
             cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd),
                                key=lambda r: r["cell"])
-            source.write_stage("cross_track_sets", _cell_sets_table(cell_rows, geom))
+            source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
             self.timings_["along_track_pass_s"] = time.perf_counter() - t3
-            solution = self._solve(cell_rows, reference)
+            solution = self._solve(source, cell_rows, reference)
         self._store(source, solution, cell_rows, self.time_robust.min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
         self.n_encounters_ = int(pairs["encounter_id"].n_unique())
         self.used_encounters_ = pairs["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
-        return self
 
     def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference) -> None:
         shift = {(cell_rows[k]["cell"], r): s for (k, r), s in zip(solution.keys, solution.shift)}
@@ -176,8 +196,9 @@ class TimeRobustEstimator(NonparametricEstimator):
             return f"; time: radar {self.gauge.reference_radar} taken as unbiased in time"
         return "; time: time biases sum to zero over the radars"
 
-    def radar_bias_table(self, counts: pl.DataFrame) -> pl.DataFrame:
-        table = super().radar_bias_table(counts)
+    def _radar_bias(self, counts: pl.DataFrame) -> pl.DataFrame:
+        """The nonparametric summary, with the relative time biases."""
+        table = super()._radar_bias(counts)
         index = {r: i for i, r in enumerate(self.geometry_.radars)}
         tau = [float(self.time_bias_[index[r]]) for r in table["radar"]]
         sd = [float(self.time_bias_sd_[index[r]]) for r in table["radar"]]

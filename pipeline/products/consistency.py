@@ -1,7 +1,7 @@
 """A truth-free quality figure: how far apart different radars put the same aircraft.
 
 Each radar's track of an encounter is smoothed and evaluated at the encounter's common
-epochs (the nonparametric stage-1 machinery); at each epoch the distance between every
+epochs (``estimators.synchronised``, the trajectory model); at each epoch the distance between every
 two radars' synchronised positions is taken. Its RMS, overall, per radar pair and per
 cell, before and after a correction, says whether the radars now agree.
 """
@@ -12,13 +12,13 @@ import numpy as np
 import polars as pl
 
 from pipeline.config import NonparametricConfig
-from pipeline.estimators.nonparametric import tuples_part
+from pipeline.estimators.synchronised import synchronised_positions
 
 
 def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, geom, frame,
                            cfg: NonparametricConfig, cell_size_m: float) -> pl.DataFrame:
     """One row per epoch and pair of radars: the distance between their synchronised positions."""
-    parts = tuples_part(encounter_plots.to_arrow(), epochs.to_arrow(), geom, frame, cfg, cell_size_m)
+    parts = synchronised_positions(encounter_plots.to_arrow(), epochs.to_arrow(), geom, frame, cfg, cell_size_m)
     if not parts:
         return pl.DataFrame(schema={"radar_a": pl.Utf8, "radar_b": pl.Utf8, "distance_m": pl.Float64, "cell_col": pl.Int64,
                                     "cell_row": pl.Int64})

@@ -16,6 +16,7 @@ import numpy as np
 import polars as pl
 
 from pipeline import geometry
+from pipeline.grid import cell_index, parse_cells
 from pipeline.sites import Site
 
 
@@ -58,9 +59,7 @@ def _place(df: pl.DataFrame, sites: list[Site], frame: geometry.Frame) -> pl.Dat
 def interpolate_shift(field: pl.DataFrame, radar: str, east: np.ndarray, north: np.ndarray, cell_size_m: float):
     """Bilinear shift (n, 2) between the radar's cell centres, and whether the plot's own cell is supported."""
     f = field.filter(pl.col("radar") == radar)
-    groups = f["cell"].str.extract_groups(r"_E(-?\d+)_N(-?\d+)")
-    cols = groups.struct.field("1").cast(pl.Int64).to_numpy()
-    rows = groups.struct.field("2").cast(pl.Int64).to_numpy()
+    cols, rows = parse_cells(f["cell"])
     if f.height == 0:
         return np.zeros((east.size, 2)), np.zeros(east.size, bool)
     c_min, r_min = cols.min() - 1, rows.min() - 1
@@ -84,7 +83,8 @@ def interpolate_shift(field: pl.DataFrame, radar: str, east: np.ndarray, north: 
         value, present = lookup(c0 + dc, r0 + dr)
         shift += np.where(present, w, 0.0)[:, None] * value
         weight += np.where(present, w, 0.0)
-    _, own = lookup(np.floor(east / cell_size_m).astype(np.int64) - c_min, np.floor(north / cell_size_m).astype(np.int64) - r_min)
+    own_col, own_row = cell_index(east, north, cell_size_m)
+    _, own = lookup(own_col - c_min, own_row - r_min)
     ok = own & (weight > 0)
     shift[ok] /= weight[ok, None]
     shift[~ok] = 0.0

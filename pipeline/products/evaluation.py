@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
+from pipeline.grid import cell_centres, parse_cells
+
 
 def relative_shift_error(field: pl.DataFrame, truth_east: np.ndarray, truth_north: np.ndarray) -> dict:
     """RMS of the relative-shift error over the published (cell, radar) rows, and of the true relative shifts.
@@ -38,9 +40,7 @@ def field_truth(field: pl.DataFrame, radars: dict, frame, cell_size_m: float, ce
     from pipeline.simulation.simulate import true_shifts
 
     f = field.join(cell_heights, on="cell", how="left")
-    groups = f["cell"].str.extract_groups(r"_E(-?\d+)_N(-?\d+)")
-    east = (groups.struct.field("1").cast(pl.Int64).to_numpy() + 0.5) * cell_size_m
-    north = (groups.struct.field("2").cast(pl.Int64).to_numpy() + 0.5) * cell_size_m
+    east, north = cell_centres(*parse_cells(f["cell"]), cell_size_m)
     return true_shifts(radars, frame, f["radar"].to_list(), east, north, f["h"].to_numpy())
 
 

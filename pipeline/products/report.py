@@ -29,11 +29,8 @@ def _png(fig) -> str:
 def field_maps(field: pl.DataFrame, sites_enu: dict[str, tuple[float, float]], cell_size_m: float) -> list[tuple[str, str]]:
     """Per radar: the shift at each supported cell centre as an arrow, coloured by its size."""
     out = []
-    groups = field["cell"].str.extract_groups(r"_E(-?\d+)_N(-?\d+)")
-    f = field.with_columns(
-        ((groups.struct.field("1").cast(pl.Int64) + 0.5) * cell_size_m / 1000).alias("e_km"),
-        ((groups.struct.field("2").cast(pl.Int64) + 0.5) * cell_size_m / 1000).alias("n_km"),
-    )
+    east, north = cell_centres(*parse_cells(field["cell"]), cell_size_m)
+    f = field.with_columns(pl.Series("e_km", east / 1000), pl.Series("n_km", north / 1000))
     for radar in sorted(f["radar"].unique().to_list()):
         g = f.filter(pl.col("radar") == radar)
         fig, ax = plt.subplots(figsize=(6.4, 5.6))

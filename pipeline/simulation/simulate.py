@@ -348,15 +348,14 @@ def scenario_by_name(name: str, hours: float | None = None, flights: int | None 
 def true_shifts(radars: dict[str, RadarTruth], frame: geometry.Frame, radar_ids, east_m, north_m, height_m) -> np.ndarray:
     """The true horizontal shift (measured minus true position, east and north) of each radar at
     the given network-frame points and heights: the contract's bias field of the simulation."""
-    from pipeline.estimators.measurement import NetworkGeometry, plot_points, predict
+    from pipeline.estimators.measurement import NetworkGeometry, local_view
 
     sites = [r.site for r in radars.values()]
     geom = NetworkGeometry.from_sites(sites, frame)
     idx = geom.index(list(radar_ids))
     ecef = geometry.horizontal_to_ecef(frame, east_m, north_m, height_m)
-    lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-    pts = plot_points(frame, idx, np.asarray(east_m, float), np.asarray(north_m, float), frame.to_enu(ecef)[:, 2], lat, lon)
-    rho, az, d_rho, d_az = predict(geom, pts, pts.measured_xy)
+    view = local_view(geom, frame, idx, east_m, north_m, height_m)
+    rho, az, d_rho, d_az = view.range_m, view.azimuth_deg, view.d_range, view.d_azimuth
     out = np.empty((idx.size, 2))
     for k, radar_id in enumerate(radar_ids):
         truth = radars[radar_id]

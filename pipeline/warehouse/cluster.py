@@ -63,9 +63,11 @@ def _run_part(paths: tuple[str | None, ...], fn: Callable[..., list], args: tupl
 class WarehouseParts:
     """A PartSource over the warehouse's stage tables: serial in-process, or one Dask task per partition."""
 
-    def __init__(self, warehouse: Warehouse, config: Config, client=None):
+    def __init__(self, warehouse: Warehouse, config: Config, client=None,
+                 progress: Callable[[int, int], None] | None = None):
         self.warehouse = warehouse
         self.client = client
+        self._progress = progress
         self.frame = warehouse.network_frame()
         sites = warehouse.read_sites()
         if not sites:
@@ -74,6 +76,7 @@ class WarehouseParts:
         self.cell_size_m = config.grid.cell_size_m
 
     def part_files(self, table: str) -> list[str]:
+        """The Parquet files of a stage table, in partition order."""
         root = self.warehouse.stage_dir(table)
         if not root.exists():
             raise WarehouseError(f"stage table {table} is missing: run the SQL stages first")
@@ -96,12 +99,20 @@ class WarehouseParts:
         """Replace a stage table computed by an estimator (tuples, cell_sets)."""
         self.warehouse.write_stage_table(name, table, partition_by)
 
-    def query(self, sql: str):
+    def query(self, sql: str, **frames):
+        """A small query over the warehouse views, with ``frames`` (polars) registered as tables."""
         con = self.warehouse.connect()
         try:
+            for name, frame in frames.items():
+                con.register(name, frame.to_arrow())
             return con.sql(sql).pl()
         finally:
             con.close()
+
+    def progress(self, step: int, total: int) -> None:
+        """Pass an estimator's progress to the command's progress bar, if any."""
+        if self._progress is not None:
+            self._progress(step, total)
 
 
 def _part_number(path: Path) -> int:

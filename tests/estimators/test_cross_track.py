@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, segment_line, time_biases
+from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
+from pipeline.estimators.trajectory import segment_line
 
 
 def _flight(radar, shift, tau, heading_deg=30.0, speed=220.0, dt=5.0, n=80, noise=15.0, seed=0, t0=0.0):

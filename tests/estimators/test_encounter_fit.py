@@ -7,7 +7,7 @@ import pytest
 from scipy.linalg import solveh_banded
 
 from pipeline import geometry
-from pipeline.estimators.encounter_fit import BAND, Spline, _band_accumulate
+from pipeline.estimators.trajectory import BAND, Spline, band_accumulate
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, predict
 from pipeline.sites import Site
 
@@ -65,7 +65,7 @@ def test_band_accumulation_matches_dense_and_solves():
     for p in range(n_plots):
         cols = base[p] + np.arange(8)
         dense[np.ix_(cols, cols)] += jac[p].T @ np.diag(w[p]) @ jac[p]
-    ab = _band_accumulate(nc, base, jac, w)
+    ab = band_accumulate(nc, base, jac, w)
     ab[BAND] += 1.0
     dense += np.eye(nc)
     np.testing.assert_allclose(_dense_from_band(ab), dense, atol=1e-12)

@@ -31,12 +31,7 @@ def fit(name, network, client=None):
     cfg = network["config"]
     source = WarehouseParts(network["warehouse"], cfg, client)
     est = make_estimator(name, cfg).fit(source)
-    cells = source.query(
-        "SELECT ep.encounter_id, ep.radar, ep.cell, any_value(g.cell_col) AS cell_col, any_value(g.cell_row) AS cell_row,"
-        " count(*) AS n_plots, avg(ep.height_m) AS mean_height_m FROM encounter_plots ep JOIN grid g USING (plot_id)"
-        " GROUP BY ep.encounter_id, ep.radar, ep.cell ORDER BY ALL"
-    )
-    field = est.bias_field_table(cells, source.frame, source.cell_size_m)
+    field = est.tables().bias_field
     # the field estimators leave out thin cells themselves; the parametric field is thinned like them
     min_support = getattr(est, "min_count_", cfg.nonparametric.min_tuples)
     return est, field.filter(pl.col("n_samples") >= min_support), source

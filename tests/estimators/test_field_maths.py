@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.estimators.cell_sets import accumulate_cell, set_dimension, smooth_and_evaluate
+from pipeline.estimators.cell_sets import accumulate_cell, set_dimension
+from pipeline.estimators.trajectory import smooth_polyline, smooth_spline
 from pipeline.estimators.field_solve import CellSet, solve_field
 
 
@@ -16,7 +17,7 @@ def test_polyline_recovers_a_line_and_its_covariance_matches_dense():
     info = np.broadcast_to(np.eye(2) / sd**2, (t.size, 2, 2)).copy()
     xy = truth + rng.normal(0, sd, truth.shape)
     epochs = np.array([20.0, 150.0, 280.0])
-    z, W = smooth_and_evaluate(t, xy, info, epochs, knot_s=30.0, sigma_acc=3.0)
+    z, W = smooth_polyline(t, xy, info, epochs, knot_s=30.0, sigma_acc=3.0)
     # dense reference: the same hat basis and penalty, normal matrix inverted in full
     k = int(np.ceil((t.max() - t.min()) / 30.0))
     h = (t.max() - t.min()) / k
@@ -108,7 +109,6 @@ def test_field_solve_recovers_relative_shifts_and_keeps_the_gauge():
 
 
 def test_cubic_smoother_matches_dense_and_follows_a_turn():
-    from pipeline.estimators.cell_sets import smooth_and_evaluate_cubic
 
     rng = np.random.default_rng(4)
     t = np.sort(rng.uniform(0, 240, 60))
@@ -119,8 +119,8 @@ def test_cubic_smoother_matches_dense_and_follows_a_turn():
     info = np.einsum("pij,pkj->pik", A, A) / sd**2 + np.eye(2) / sd**2
     xy = truth(t)
     epochs = np.array([30.0, 120.0, 210.0])
-    z_cubic, W_cubic = smooth_and_evaluate_cubic(t, xy, info, epochs, 24.0, 3.0)
-    z_poly, _ = smooth_and_evaluate(t, xy, info, epochs, 24.0, 3.0)
+    z_cubic, W_cubic = smooth_spline(t, xy, info, epochs, 24.0, 3.0)
+    z_poly, _ = smooth_polyline(t, xy, info, epochs, 24.0, 3.0)
     err_cubic = np.abs(z_cubic - truth(epochs)).max()
     err_poly = np.abs(z_poly - truth(epochs)).max()
     # noise-free, so only the approximation error: for a cubic spline about h^4 |x4| / 384 = h^4 v w^3 / 384

@@ -1,0 +1,70 @@
+"""Synchronised positions: every radar's smoothed track of an encounter at the encounter's epochs.
+
+Radars measure at different instants; evaluating each radar's track, smoothed by the
+trajectory model (``trajectory.smooth_track``), at the common epochs of ``sql/epochs.sql``
+makes "artificial" simultaneous measurements. The nonparametric estimator builds its
+tuples from them; the consistency figure measures how far apart the radars put them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from pipeline import geometry
+from pipeline.config import NonparametricConfig
+from pipeline.estimators.measurement import NetworkGeometry, position_information
+from pipeline.estimators.partitions import encounters_from_table
+from pipeline.estimators.trajectory import smooth_track
+from pipeline.grid import cell_index_exprs
+
+
+def synchronised_positions(
+    plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame, cfg: NonparametricConfig,
+    cell_size_m: float,
+) -> list[pl.DataFrame]:
+    """One encounter partition: every radar's smoothed track evaluated at the encounter's epochs.
+
+    Returns (in a list, as a partition function does) one frame of tuples rows: encounter_id,
+    epoch_s, radar, east_m, north_m (the synchronised position), w_ee, w_en, w_nn (its 2x2
+    information), height_m, cell_col, cell_row (the cell of the tuple's mean position)."""
+    if epochs is None or epochs.num_rows == 0:
+        return []
+    ep = pl.from_arrow(epochs)
+    wanted = {(e, r): g["epoch_s"].to_numpy() for (e, r), g in ep.group_by(["encounter_id", "radar"], maintain_order=True)}
+    rows = []
+    for enc in encounters_from_table(plots, geom, frame):
+        info = position_information(geom, enc.points)
+        for radar_idx in np.unique(enc.points.radar):
+            radar = geom.radars[radar_idx]
+            epochs_s = wanted.get((enc.encounter_id, radar))
+            if epochs_s is None:
+                continue
+            sel = enc.points.radar == radar_idx
+            if sel.sum() < 4:
+                continue
+            knot = max(cfg.polyline_knot_s, 2.0 * float(geom.rotation_s[radar_idx]))
+            z, W = smooth_track(cfg.smoothing, enc.time_s[sel], enc.points.measured_xy[sel], info[sel], epochs_s,
+                                knot, cfg.sigma_acceleration_mps2)
+            rows.append(
+                pl.DataFrame(
+                    {
+                        "encounter_id": enc.encounter_id, "epoch_s": epochs_s, "radar": radar,
+                        "east_m": z[:, 0], "north_m": z[:, 1],
+                        "w_ee": W[:, 0, 0], "w_en": W[:, 0, 1], "w_nn": W[:, 1, 1],
+                        "height_m": np.interp(epochs_s, enc.time_s, enc.height_m),
+                    }
+                )
+            )
+    if not rows:
+        return []
+    t = pl.concat(rows)
+    # the tuple's cell: the cell of the mean position of its radars' measurements
+    means = t.group_by(["encounter_id", "epoch_s"]).agg(
+        pl.col("east_m").mean().alias("_e"), pl.col("north_m").mean().alias("_n"), pl.len().alias("_k")
+    ).filter(pl.col("_k") >= 2)
+    t = t.join(means, on=["encounter_id", "epoch_s"], how="inner").with_columns(
+        *cell_index_exprs(pl.col("_e"), pl.col("_n"), cell_size_m)
+    )
+    return [t.drop("_e", "_n", "_k")]
