@@ -18,6 +18,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 
+from pipeline.grid import cell_centres, parse_cells  # noqa: E402
+
 
 def _png(fig) -> str:
     buffer = io.BytesIO()
