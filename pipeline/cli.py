@@ -59,6 +59,22 @@ def command(fn):
     return wrapper
 
 
+class EstimatorChoice(click.Choice):
+    """The registered estimators, read when the option is parsed: one registered after this module
+    was imported (a plugin, a test) is a choice too."""
+
+    def __init__(self):
+        super().__init__(())
+
+    @property
+    def choices(self):
+        return tuple(ESTIMATORS)
+
+    @choices.setter
+    def choices(self, value):  # click.Choice.__init__ assigns it; the registry is the truth
+        pass
+
+
 warehouse_option = click.option(
     "--warehouse", type=click.Path(file_okay=False), default=None, help="Warehouse root (default: warehouse.path in the configuration, ./warehouse)."
 )
@@ -185,7 +201,7 @@ def ingest(config: Config, paths, sites_file, asterix_date):
 
 # ---- estimate -------------------------------------------------------------------
 @main.command()
-@click.option("--algorithm", type=click.Choice(list(ESTIMATORS)), required=True, help="The estimator.")
+@click.option("--algorithm", type=EstimatorChoice(), required=True, help="The estimator.")
 @click.option("--terms", default="range,azimuth", show_default=True,
               help="Constants to estimate (parametric): range,azimuth[,gain][,time].")
 @click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True,
