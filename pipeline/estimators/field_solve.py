@@ -51,6 +51,8 @@ class FieldSolution:
 
 
 def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
+    """The pieces of the normal equations: unknown keys, the data matrix, the neighbour
+    Laplacian, the gauge penalty plus a ridge, the right-hand side, and the data's scale."""
     keys: list[tuple[int, int]] = []
     index: dict[tuple[int, int], int] = {}
     for k, cs in enumerate(sets):
@@ -58,6 +60,15 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
             index[(k, r)] = len(keys)
             keys.append((k, r))
     n = 2 * len(keys)
+    data, rhs, scale = _data_term(sets, index, n)
+    lap = _neighbour_laplacian(sets, index, n)
+    gauge_m = _gauge_penalty(sets, index, n, gauge, reference)
+    ridge = sp.identity(n, format="csr") * (1e-9 * scale)
+    return keys, data, lap, gauge_m * (1e4 * scale) + ridge, rhs, scale
+
+
+def _data_term(sets: list[CellSet], index: dict, n: int):
+    """sum_k q_k as a sparse matrix and right-hand side, and the median diagonal (the data's scale)."""
     rows, cols, vals = [], [], []
     rhs = np.zeros(n)
     diag_scale = []
@@ -70,8 +81,11 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
         rhs[idx] += cs.b
         diag_scale.append(np.diag(cs.A))
     data = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
-    scale = float(np.median(np.concatenate(diag_scale))) or 1.0
-    # neighbours: cells sharing an edge, radar by radar
+    return data, rhs, float(np.median(np.concatenate(diag_scale))) or 1.0
+
+
+def _neighbour_laplacian(sets: list[CellSet], index: dict, n: int):
+    """sum over cells sharing an edge, radar by radar, of |s_k - s_l|^2, as a sparse matrix."""
     where = {(cs.col, cs.row): k for k, cs in enumerate(sets)}
     r_l, c_l = [], []
     for k, cs in enumerate(sets):
@@ -90,12 +104,15 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
         lap_rows += [a, b, a, b]
         lap_cols += [a, b, b, a]
         lap_vals += [np.ones(a.size), np.ones(a.size), -np.ones(a.size), -np.ones(a.size)]
-    lap = sp.csr_matrix(
+    return sp.csr_matrix(
         (np.concatenate(lap_vals) if lap_vals else [], (np.concatenate(lap_rows) if lap_rows else [],
                                                         np.concatenate(lap_cols) if lap_cols else [])),
         shape=(n, n),
     )
-    # gauge: stiff penalty mu |sum_i s_ki|^2 per cell and coordinate (or |s_k,ref|^2)
+
+
+def _gauge_penalty(sets: list[CellSet], index: dict, n: int, gauge: str, reference: int | None):
+    """|sum_i s_ki|^2 per cell and coordinate (or |s_k,ref|^2 with a reference radar), unscaled."""
     g_rows, g_cols = [], []
     for k, cs in enumerate(sets):
         members = [index[(k, r)] for r in cs.radars]
@@ -107,9 +124,7 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
             g_rows.append(ii.ravel())
             g_cols.append(jj.ravel())
     g_r, g_c = np.concatenate(g_rows), np.concatenate(g_cols)
-    gauge_m = sp.csr_matrix((np.ones(g_r.size), (g_r, g_c)), shape=(n, n))
-    ridge = sp.identity(n, format="csr") * (1e-9 * scale)
-    return keys, data, lap, gauge_m * (1e4 * scale) + ridge, rhs, scale
+    return sp.csr_matrix((np.ones(g_r.size), (g_r, g_c)), shape=(n, n))
 
 
 EXACT_DIAGONAL_MAX = 8000  # unknowns up to which the diagonal of the inverse is computed exactly
@@ -135,6 +150,8 @@ def _inverse_diagonal(lu, n: int, n_probes: int, seed: int) -> np.ndarray:
 def solve_field(
     sets: list[CellSet], *, gauge: str, reference: int | None, method: str, fallback: float, n_probes: int, seed: int = 0
 ) -> FieldSolution:
+    """The field minimising data misfit + lambda * roughness + gauge, lambda chosen by ``method``
+    (``discrepancy``, ``gcv`` or ``fixed`` at ``fallback``), with sds from the inverse's diagonal."""
     import time
 
     keys, data, lap, fixed, rhs, scale = _assemble(sets, gauge, reference)
@@ -152,66 +169,76 @@ def solve_field(
         misfit = float(s @ (data @ s) - 2 * rhs @ s + c_total)
         return lu, s, misfit
 
-    lam, used = fallback, "fixed"
-    expected = dof
+    lam, used, expected = fallback, "fixed", dof
     if method == "gcv":
-        # generalised cross-validation: N misfit / (N - tr(M^-1 A))^2, the trace by fixed random probes
-        probes = np.random.default_rng(seed + 1).choice([-1.0, 1.0], size=(rhs.size, 24))
-        data_probes = data @ probes
-
-        def gcv(log_lam: float) -> float:
-            lu, _, misfit = solve(10**log_lam)
-            trace = float(np.mean(np.sum(probes * lu.solve(data_probes), axis=0)))
-            return dof * misfit / max(dof - trace, 1.0) ** 2
-
-        grid = np.arange(np.log10(scale) - 8.0, np.log10(scale) + 3.01, 1.0)
-        scores = [gcv(x) for x in grid]
-        best = int(np.argmin(scores))
-        lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, grid.size - 1)]
-        golden = (np.sqrt(5) - 1) / 2
-        x1, x2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
-        f1, f2 = gcv(x1), gcv(x2)
-        while hi - lo > 0.05:
-            if f1 < f2:
-                hi, x2, f2 = x2, x1, f1
-                x1 = hi - golden * (hi - lo)
-                f1 = gcv(x1)
-            else:
-                lo, x1, f1 = x1, x2, f2
-                x2 = lo + golden * (hi - lo)
-                f2 = gcv(x2)
-        lam, used = 10 ** (0.5 * (lo + hi)), "generalised cross-validation"
+        lam, used = _gcv_lambda(solve, data, rhs.size, dof, scale, seed)
     if method == "discrepancy":
-        lo, hi = np.log10(scale) - 8.0, np.log10(scale) + 3.0
-        _, _, m_lo = solve(10**lo)
-        _, _, m_hi = solve(10**hi)
-        # the noise level is estimated from the unsmoothed fit (the weights may be off by a factor)
-        variance = m_lo / max(dof - rank, 1.0)
-        expected = variance * dof
-        if m_lo <= expected <= m_hi:
-            # Illinois (regula falsi) on log10(lambda): the misfit rises smoothly with lambda
-            f_lo, f_hi, side, mid = m_lo - expected, m_hi - expected, 0, lo
-            for _ in range(40):
-                mid = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
-                _, _, m_mid = solve(10**mid)
-                f_mid = m_mid - expected
-                if abs(f_mid) < 1e-3 * expected or hi - lo < 0.02:
-                    break
-                if f_mid < 0:
-                    lo, f_lo = mid, f_mid
-                    f_hi = f_hi / 2 if side == -1 else f_hi
-                    side = -1
-                else:
-                    hi, f_hi = mid, f_mid
-                    f_lo = f_lo / 2 if side == 1 else f_lo
-                    side = 1
-            lam, used = 10**mid, f"discrepancy principle (noise variance factor {variance:.3f})"
-        elif expected > m_hi:  # even the smoothest field fits within the noise: take the upper limit
-            lam, used = 10**hi, f"discrepancy principle at its upper limit (noise variance factor {variance:.3f})"
-        else:
-            used = "fallback (discrepancy principle unreachable: misfit %.4g..%.4g, expected %.4g)" % (m_lo, m_hi, expected)
+        lam, used, expected = _discrepancy_lambda(solve, dof, rank, scale, fallback)
     t1 = time.perf_counter()
     lu, s, misfit = solve(lam)
     solve_s = time.perf_counter() - t1
     sd = np.sqrt(np.maximum(_inverse_diagonal(lu, s.size, n_probes, seed), 0.0))
     return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s)
+
+
+def _gcv_lambda(solve, data, n: int, dof: float, scale: float, seed: int) -> tuple[float, str]:
+    """Generalised cross-validation: N misfit / (N - tr(M^-1 A))^2, the trace by fixed random probes;
+    a decade grid, then a golden-section search around its best point."""
+    probes = np.random.default_rng(seed + 1).choice([-1.0, 1.0], size=(n, 24))
+    data_probes = data @ probes
+
+    def gcv(log_lam: float) -> float:
+        lu, _, misfit = solve(10**log_lam)
+        trace = float(np.mean(np.sum(probes * lu.solve(data_probes), axis=0)))
+        return dof * misfit / max(dof - trace, 1.0) ** 2
+
+    grid = np.arange(np.log10(scale) - 8.0, np.log10(scale) + 3.01, 1.0)
+    scores = [gcv(x) for x in grid]
+    best = int(np.argmin(scores))
+    lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, grid.size - 1)]
+    golden = (np.sqrt(5) - 1) / 2
+    x1, x2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    f1, f2 = gcv(x1), gcv(x2)
+    while hi - lo > 0.05:
+        if f1 < f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - golden * (hi - lo)
+            f1 = gcv(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + golden * (hi - lo)
+            f2 = gcv(x2)
+    return 10 ** (0.5 * (lo + hi)), "generalised cross-validation"
+
+
+def _discrepancy_lambda(solve, dof: float, rank: float, scale: float, fallback: float) -> tuple[float, str, float]:
+    """The discrepancy principle: the lambda whose misfit equals its expected value (lambda, how
+    it was chosen, the expected misfit), by Illinois regula falsi on log10(lambda)."""
+    lo, hi = np.log10(scale) - 8.0, np.log10(scale) + 3.0
+    _, _, m_lo = solve(10**lo)
+    _, _, m_hi = solve(10**hi)
+    # the noise level is estimated from the unsmoothed fit (the weights may be off by a factor)
+    variance = m_lo / max(dof - rank, 1.0)
+    expected = variance * dof
+    if expected > m_hi:  # even the smoothest field fits within the noise: take the upper limit
+        return 10**hi, f"discrepancy principle at its upper limit (noise variance factor {variance:.3f})", expected
+    if not m_lo <= expected:
+        return fallback, "fallback (discrepancy principle unreachable: misfit %.4g..%.4g, expected %.4g)" % (
+            m_lo, m_hi, expected), expected
+    # the misfit rises smoothly with lambda
+    f_lo, f_hi, side, mid = m_lo - expected, m_hi - expected, 0, lo
+    for _ in range(40):
+        mid = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
+        _, _, m_mid = solve(10**mid)
+        f_mid = m_mid - expected
+        if abs(f_mid) < 1e-3 * expected or hi - lo < 0.02:
+            break
+        if f_mid < 0:
+            lo, f_lo = mid, f_mid
+            f_hi = f_hi / 2 if side == -1 else f_hi
+            side = -1
+        else:
+            hi, f_hi = mid, f_mid
+            f_lo = f_lo / 2 if side == 1 else f_lo
+            side = 1
+    return 10**mid, f"discrepancy principle (noise variance factor {variance:.3f})", expected
