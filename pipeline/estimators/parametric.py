@@ -297,8 +297,46 @@ class ParametricEstimator(Estimator):
 
     def _bias_field(self) -> pl.DataFrame:
         """Piecewise-constant field: per radar and cell, the encounters' own estimates weighted by their
-        plots there (``cell_counts_``: encounter_id, radar, cell, cell_col, cell_row, n_plots, mean_height_m)."""
-        geom, nt, cell_counts = self.geometry_, len(self.terms), self.cell_counts_
+        plots there, as a shift at the cell centre with its sd."""
+        cells = self._cell_means()
+        if cells is None:
+            return pl.DataFrame()
+        geom, nt = self.geometry_, len(self.terms)
+        n_tot = cells["n"].to_numpy()
+        mean = np.stack([cells[f"v{j}"].to_numpy() for j in range(nt)], axis=1) / n_tot[:, None]
+        cov = np.stack([cells[f"c{j}"].to_numpy() for j in range(nt * nt)], axis=1).reshape(-1, nt, nt) / (n_tot**2)[:, None, None]
+        east, north = cell_centres(cells["cell_col"].to_numpy(), cells["cell_row"].to_numpy(), self.cell_size_m_)
+        view = local_view(geom, self.frame_, geom.index(cells["radar"].to_list()), east, north,
+                          cells["h"].to_numpy() / n_tot)
+        t = {term: i for i, term in enumerate(self.terms)}
+        gain = mean[:, t["gain"]] if "gain" in t else 0.0
+        d_range = mean[:, t["range"]] + view.range_m * gain * 1e-6
+        d_azimuth = mean[:, t["azimuth"]]
+        # covariance of (d_range, d_azimuth): J cov J^T, with J from the terms
+        J = np.zeros((cells.height, 2, nt))
+        J[:, 0, t["range"]] = 1.0
+        if "gain" in t:
+            J[:, 0, t["gain"]] = view.range_m * 1e-6
+        J[:, 1, t["azimuth"]] = 1.0
+        cov_ra = np.einsum("kat,kts,kbs->kab", J, cov, J)
+        H_inv = np.linalg.inv(view.jacobian)  # d(east, north)/d(range, azimuth)
+        shift = np.einsum("kij,kj->ki", H_inv, np.stack([d_range, d_azimuth], axis=1))
+        cov_shift = np.einsum("kij,kjl,kml->kim", H_inv, cov_ra, H_inv)
+        return pl.DataFrame(
+            {
+                "version": 0, "algorithm": self.name, "radar": cells["radar"].to_list(), "cell": cells["cell"].to_list(),
+                "center_lat_deg": view.lat_deg, "center_lon_deg": view.lon_deg,
+                "shift_east_m": shift[:, 0], "shift_north_m": shift[:, 1],
+                "sd_east_m": np.sqrt(cov_shift[:, 0, 0]), "sd_north_m": np.sqrt(cov_shift[:, 1, 1]),
+                "range_bias_m": d_range, "azimuth_bias_deg": d_azimuth, "n_samples": n_tot.astype(np.int64),
+            }
+        )
+
+    def _cell_means(self) -> pl.DataFrame | None:
+        """Per radar and cell, sums over the used encounters weighted by their plots there: n (plots),
+        h (n * height), v<j> (n * own estimate of term j), c<jk> (n^2 * its covariance); None if empty.
+        ``cell_counts_``: encounter_id, radar, cell, cell_col, cell_row, n_plots, mean_height_m."""
+        geom, nt = self.geometry_, len(self.terms)
         rows = {"encounter_id": [], "radar": []}
         values, covs = [], []
         for o in self.own_estimates_:
@@ -311,14 +349,14 @@ class ParametricEstimator(Estimator):
                 values.append(o.value[sel])
                 covs.append(o.cov[np.ix_(sel, sel)].ravel())
         if not values:
-            return pl.DataFrame()
+            return None
         own = pl.DataFrame(rows).with_columns(
             [pl.Series(f"v{j}", np.array(values)[:, j]) for j in range(nt)]
             + [pl.Series(f"c{j}", np.array(covs)[:, j]) for j in range(nt * nt)]
         )
         n = pl.col("n_plots").cast(pl.Float64)
         cells = (
-            cell_counts.join(own, on=["encounter_id", "radar"], how="inner")
+            self.cell_counts_.join(own, on=["encounter_id", "radar"], how="inner")
             .group_by(["radar", "cell"])
             .agg(
                 pl.col("cell_col").first(), pl.col("cell_row").first(), n.sum().alias("n"),
@@ -328,45 +366,4 @@ class ParametricEstimator(Estimator):
             )
             .sort(["radar", "cell"])
         )
-        if cells.height == 0:
-            return pl.DataFrame()
-        n_tot = cells["n"].to_numpy()
-        keys = list(zip(cells["radar"].to_list(), cells["cell"].to_list()))
-        radar_idx = geom.index(cells["radar"].to_list())
-        mean = np.stack([cells[f"v{j}"].to_numpy() for j in range(nt)], axis=1) / n_tot[:, None]
-        cov = np.stack([cells[f"c{j}"].to_numpy() for j in range(nt * nt)], axis=1).reshape(-1, nt, nt) / (n_tot**2)[:, None, None]
-        height = cells["h"].to_numpy() / n_tot
-        east, north = cell_centres(cells["cell_col"].to_numpy(), cells["cell_row"].to_numpy(), self.cell_size_m_)
-        view = local_view(geom, self.frame_, radar_idx, east, north, height)
-        rho, d_rho, d_az, lat, lon = view.range_m, view.d_range, view.d_azimuth, view.lat_deg, view.lon_deg
-        t = {term: i for i, term in enumerate(self.terms)}
-        gain = mean[:, t["gain"]] if "gain" in t else 0.0
-        d_range = mean[:, t["range"]] + rho * gain * 1e-6
-        d_azimuth = mean[:, t["azimuth"]]
-        # covariance of (d_range, d_azimuth): J cov J^T, with J from the terms
-        J = np.zeros((len(keys), 2, nt))
-        J[:, 0, t["range"]] = 1.0
-        if "gain" in t:
-            J[:, 0, t["gain"]] = rho * 1e-6
-        J[:, 1, t["azimuth"]] = 1.0
-        cov_ra = np.einsum("kat,kts,kbs->kab", J, cov, J)
-        H_inv = np.linalg.inv(view.jacobian)  # d(east, north)/d(range, azimuth)
-        shift = np.einsum("kij,kj->ki", H_inv, np.stack([d_range, d_azimuth], axis=1))
-        cov_shift = np.einsum("kij,kjl,kml->kim", H_inv, cov_ra, H_inv)
-        return pl.DataFrame(
-            {
-                "version": 0,
-                "algorithm": self.name,
-                "radar": [k[0] for k in keys],
-                "cell": [k[1] for k in keys],
-                "center_lat_deg": lat,
-                "center_lon_deg": lon,
-                "shift_east_m": shift[:, 0],
-                "shift_north_m": shift[:, 1],
-                "sd_east_m": np.sqrt(cov_shift[:, 0, 0]),
-                "sd_north_m": np.sqrt(cov_shift[:, 1, 1]),
-                "range_bias_m": d_range,
-                "azimuth_bias_deg": d_azimuth,
-                "n_samples": n_tot.astype(np.int64),
-            }
-        )
+        return cells if cells.height else None
