@@ -230,95 +230,16 @@ def _hermite(p0, v0, p1, v1, tau):
 
 
 def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
+    """Fly the scenario's traffic and let every radar measure it: plots with their truth, trajectories."""
     rng = np.random.default_rng(seed)
     frame = geometry.network_frame([r.site.lat_deg for r in scenario.radars], [r.site.lon_deg for r in scenario.radars])
-    horizon_s = scenario.hours * 3600.0
-    # flights: start times over the horizon, 30-90 minutes each
-    flights = []
-    for k in range(scenario.n_flights):
-        start = rng.uniform(-1800.0, horizon_s - 600.0)
-        duration = int(rng.uniform(*scenario.flight_s))
-        t = start + np.arange(duration, dtype=float)
-        keep = (t >= 0) & (t <= horizon_s)
-        if keep.sum() < 60:
-            continue
-        traj = {key: v[keep] for key, v in _fly(rng, scenario, duration).items()}
-        traj["t_s"] = t[keep]
-        traj["flight"] = np.full(keep.sum(), k)
-        flights.append(traj)
-    traj = {key: np.concatenate([f[key] for f in flights]) for key in flights[0]}
+    traj = _traffic(rng, scenario)
     mode_s = rng.random(scenario.n_flights) < scenario.mode_s_fraction
     addresses = np.array([f"{a:06X}" for a in rng.choice(2**24, scenario.n_flights, replace=False)])
     mode3a = np.array([f"{c:04o}" for c in rng.integers(0, 4096, scenario.n_flights)])
-
+    identity = (mode_s, addresses, mode3a)
     sample_ecef = geometry.horizontal_to_ecef(frame, traj["east_m"], traj["north_m"], traj["height_m"])
-    same_flight = traj["flight"][1:] == traj["flight"][:-1]
-    tables = []
-    for radar in scenario.radars:
-        site = radar.site
-        enu = geometry.Frame(site.lat_deg, site.lon_deg, site.alt_m).to_enu(sample_ecef)
-        az = np.degrees(np.arctan2(enu[:, 0], enu[:, 1]))
-        # unwrapped over the whole array: within a flight the same as per flight, up to a
-        # multiple of 360 deg that shifts no beam crossing (crossings never span two flights)
-        az_unwrapped = np.degrees(np.unwrap(np.radians(az)))
-        phase0 = rng.uniform(0, 360)
-        beam = phase0 + 360.0 * traj["t_s"] / site.rotation_s
-        k = (beam - az_unwrapped) / 360.0
-        crossing = same_flight & (np.floor(k[1:]) != np.floor(k[:-1]))
-        i0 = np.nonzero(crossing)[0]
-        frac = (np.ceil(k[i0]) - k[i0]) / (k[i0 + 1] - k[i0])
-        t_true = traj["t_s"][i0] + frac
-        pos = {}
-        for key, vkey in (("east_m", "v_east_mps"), ("north_m", "v_north_mps"), ("height_m", "v_up_mps")):
-            pos[key] = _hermite(traj[key][i0], traj[vkey][i0], traj[key][i0 + 1], traj[vkey][i0 + 1], frac)
-        ecef = geometry.horizontal_to_ecef(frame, pos["east_m"], pos["north_m"], pos["height_m"])
-        sframe = site.frame
-        true_range, true_az, _ = geometry.ecef_to_plot(sframe.origin_ecef, sframe.rotation, ecef)
-        local = sframe.to_enu(ecef)
-        ground = np.hypot(local[:, 0], local[:, 1])
-        elevation = np.degrees(np.arcsin(local[:, 2] / true_range))
-        seen = (
-            (true_range <= radar.max_range_m)
-            & (elevation >= radar.min_elevation_deg)
-            & (elevation <= radar.max_elevation_deg)
-            & (rng.random(true_range.size) < radar.detection_probability)
-        )
-        n = int(seen.sum())
-        true_range, true_az, ground, t_true = true_range[seen], true_az[seen], ground[seen], t_true[seen]
-        flight = traj["flight"][i0][seen]
-        height = pos["height_m"][seen]
-        meas_range = true_range + radar.range_error_m(true_range, ground) + rng.normal(0, site.sigma_range_m, n)
-        meas_az = true_az + radar.azimuth_error_deg(true_az) + rng.normal(0, site.sigma_azimuth_deg, n)
-        outlier = rng.random(n) < scenario.outlier_fraction
-        n_out = int(outlier.sum())
-        meas_range[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(500, 3000, n_out)
-        meas_az[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(0.5, 2.0, n_out)
-        meas_range = np.maximum(meas_range, 1.0)
-        fmode_s = mode_s[flight]
-        step_ft = np.where(fmode_s, 25.0, 100.0)
-        altitude_ft = np.round(height / geometry.FT_TO_M / step_ft) * step_ft
-        track_number = (flight * 7 + sum(map(ord, site.id))) % 4096 + 1
-        epoch = scenario.start.timestamp()
-        tables.append(
-            pl.DataFrame(
-                {
-                    "radar": np.full(n, site.id),
-                    "time_s": epoch + t_true + radar.time_bias_s,
-                    "range_m": meas_range,
-                    "azimuth_deg": geometry.wrap_azimuth_deg(meas_az),
-                    "altitude_ft": altitude_ft,
-                    "address": pl.Series(addresses[flight], dtype=pl.Utf8).set(pl.Series(~fmode_s), None),
-                    "mode3a": mode3a[flight],
-                    "track_number": track_number.astype(np.int64),
-                    "flight": flight.astype(np.int64),
-                    "true_time_s": epoch + t_true,
-                    "true_range_m": true_range,
-                    "true_azimuth_deg": geometry.wrap_azimuth_deg(true_az),
-                    "true_height_m": height,
-                    "outlier": outlier,
-                }
-            )
-        )
+    tables = [_radar_plots(rng, scenario, radar, frame, traj, sample_ecef, identity) for radar in scenario.radars]
     plots = pl.concat(tables).sort("time_s")
     trajectories = pl.DataFrame(
         {
@@ -332,6 +253,102 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
         }
     )
     return Simulation(scenario, seed, plots, trajectories, frame)
+
+
+def _traffic(rng: np.random.Generator, scenario: Scenario) -> dict[str, np.ndarray]:
+    """All flights at 1 s steps, concatenated: start times over the horizon, each inside it for at
+    least a minute (``_fly``'s columns plus t_s and flight)."""
+    horizon_s = scenario.hours * 3600.0
+    flights = []
+    for k in range(scenario.n_flights):
+        start = rng.uniform(-1800.0, horizon_s - 600.0)
+        duration = int(rng.uniform(*scenario.flight_s))
+        t = start + np.arange(duration, dtype=float)
+        keep = (t >= 0) & (t <= horizon_s)
+        if keep.sum() < 60:
+            continue
+        traj = {key: v[keep] for key, v in _fly(rng, scenario, duration).items()}
+        traj["t_s"] = t[keep]
+        traj["flight"] = np.full(keep.sum(), k)
+        flights.append(traj)
+    return {key: np.concatenate([f[key] for f in flights]) for key in flights[0]}
+
+
+def _beam_crossings(rng: np.random.Generator, site, traj: dict, sample_ecef: np.ndarray):
+    """Where the radar's beam sweeps over each flight: the 1 s sample before each crossing, the
+    fraction of the second to it, and the true position then (east_m, north_m, height_m)."""
+    enu = geometry.Frame(site.lat_deg, site.lon_deg, site.alt_m).to_enu(sample_ecef)
+    az = np.degrees(np.arctan2(enu[:, 0], enu[:, 1]))
+    # unwrapped over the whole array: within a flight the same as per flight, up to a
+    # multiple of 360 deg that shifts no beam crossing (crossings never span two flights)
+    az_unwrapped = np.degrees(np.unwrap(np.radians(az)))
+    phase0 = rng.uniform(0, 360)
+    beam = phase0 + 360.0 * traj["t_s"] / site.rotation_s
+    k = (beam - az_unwrapped) / 360.0
+    same_flight = traj["flight"][1:] == traj["flight"][:-1]
+    crossing = same_flight & (np.floor(k[1:]) != np.floor(k[:-1]))
+    i0 = np.nonzero(crossing)[0]
+    frac = (np.ceil(k[i0]) - k[i0]) / (k[i0 + 1] - k[i0])
+    pos = {}
+    for key, vkey in (("east_m", "v_east_mps"), ("north_m", "v_north_mps"), ("height_m", "v_up_mps")):
+        pos[key] = _hermite(traj[key][i0], traj[vkey][i0], traj[key][i0 + 1], traj[vkey][i0 + 1], frac)
+    return i0, frac, pos
+
+
+def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth, frame: geometry.Frame, traj: dict,
+                 sample_ecef: np.ndarray, identity: tuple) -> pl.DataFrame:
+    """One radar's plots of the traffic: detections within its coverage, measured with its biases
+    and noise (and the scenario's outliers), with the contract's columns and the truth."""
+    site = radar.site
+    i0, frac, pos = _beam_crossings(rng, site, traj, sample_ecef)
+    t_true = traj["t_s"][i0] + frac
+    ecef = geometry.horizontal_to_ecef(frame, pos["east_m"], pos["north_m"], pos["height_m"])
+    sframe = site.frame
+    true_range, true_az, _ = geometry.ecef_to_plot(sframe.origin_ecef, sframe.rotation, ecef)
+    local = sframe.to_enu(ecef)
+    ground = np.hypot(local[:, 0], local[:, 1])
+    elevation = np.degrees(np.arcsin(local[:, 2] / true_range))
+    seen = (
+        (true_range <= radar.max_range_m)
+        & (elevation >= radar.min_elevation_deg)
+        & (elevation <= radar.max_elevation_deg)
+        & (rng.random(true_range.size) < radar.detection_probability)
+    )
+    n = int(seen.sum())
+    true_range, true_az, ground, t_true = true_range[seen], true_az[seen], ground[seen], t_true[seen]
+    flight = traj["flight"][i0][seen]
+    height = pos["height_m"][seen]
+    meas_range = true_range + radar.range_error_m(true_range, ground) + rng.normal(0, site.sigma_range_m, n)
+    meas_az = true_az + radar.azimuth_error_deg(true_az) + rng.normal(0, site.sigma_azimuth_deg, n)
+    outlier = rng.random(n) < scenario.outlier_fraction
+    n_out = int(outlier.sum())
+    meas_range[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(500, 3000, n_out)
+    meas_az[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(0.5, 2.0, n_out)
+    meas_range = np.maximum(meas_range, 1.0)
+    mode_s, addresses, mode3a = identity
+    fmode_s = mode_s[flight]
+    step_ft = np.where(fmode_s, 25.0, 100.0)
+    altitude_ft = np.round(height / geometry.FT_TO_M / step_ft) * step_ft
+    track_number = (flight * 7 + sum(map(ord, site.id))) % 4096 + 1
+    epoch = scenario.start.timestamp()
+    return pl.DataFrame(
+        {
+            "radar": np.full(n, site.id),
+            "time_s": epoch + t_true + radar.time_bias_s,
+            "range_m": meas_range,
+            "azimuth_deg": geometry.wrap_azimuth_deg(meas_az),
+            "altitude_ft": altitude_ft,
+            "address": pl.Series(addresses[flight], dtype=pl.Utf8).set(pl.Series(~fmode_s), None),
+            "mode3a": mode3a[flight],
+            "track_number": track_number.astype(np.int64),
+            "flight": flight.astype(np.int64),
+            "true_time_s": epoch + t_true,
+            "true_range_m": true_range,
+            "true_azimuth_deg": geometry.wrap_azimuth_deg(true_az),
+            "true_height_m": height,
+            "outlier": outlier,
+        }
+    )
 
 
 def scenario_by_name(name: str, hours: float | None = None, flights: int | None = None) -> Scenario:
