@@ -25,12 +25,14 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class WarehouseConfig:
+    """[warehouse]: where the warehouse is and how much memory one DuckDB connection may take."""
     path: str
     duckdb_memory_limit: str
 
 
 @dataclass(frozen=True)
 class IngestConfig:
+    """[ingest]: parallelism, batch sizes, the plausibility limits of a plot, ASTERIX options."""
     threads: int
     chunk_rows: int
     batch_bytes: int
@@ -47,6 +49,7 @@ class IngestConfig:
 
 @dataclass(frozen=True)
 class GridConfig:
+    """[grid]: the cell size."""
     cell_size_m: float
     origin_lat_deg: float
     origin_lon_deg: float
@@ -54,11 +57,13 @@ class GridConfig:
 
 @dataclass(frozen=True)
 class TracksConfig:
+    """[tracks]: the gap that splits a track."""
     gap_limit_s: float
 
 
 @dataclass(frozen=True)
 class EncountersConfig:
+    """[encounters]: when tracks of different radars are one aircraft, and the partitions."""
     min_overlap_s: float
     min_plots_per_radar: int
     max_separation_m: float
@@ -67,6 +72,7 @@ class EncountersConfig:
 
 @dataclass(frozen=True)
 class SegmentsConfig:
+    """[segments]: what counts as a straight segment."""
     max_turn_rate_deg_s: float
     heading_window_plots: int
     min_duration_s: float
@@ -75,6 +81,8 @@ class SegmentsConfig:
 
 @dataclass(frozen=True)
 class ParametricConfig:
+    """[parametric]: trajectory knots and roughness, priors, robust loss, rounds, starts and
+    warnings."""
     knot_spacing_s: float
     sigma_acceleration_mps2: float
     max_speed_mps: float
@@ -96,6 +104,7 @@ class ParametricConfig:
 
 @dataclass(frozen=True)
 class NonparametricConfig:
+    """[nonparametric]: epochs, track smoothing, cell groups, the smoothing weight and support."""
     smoothing: str
     polyline_knot_s: float
     sigma_acceleration_mps2: float
@@ -110,6 +119,7 @@ class NonparametricConfig:
 
 @dataclass(frozen=True)
 class TimeRobustConfig:
+    """[time_robust]: pairing of segments, support, the along-track pass."""
     max_heading_deg: float
     min_overlap_m: float
     max_cross_m: float
@@ -120,12 +130,14 @@ class TimeRobustConfig:
 
 @dataclass(frozen=True)
 class GaugeConfig:
+    """[gauge]: what fixes what radar data cannot see (mean over radars, or a reference radar)."""
     kind: str
     reference_radar: str
 
 
 @dataclass(frozen=True)
 class DaskConfig:
+    """[dask]: the local cluster's workers, threads and memory."""
     n_workers: int
     threads_per_worker: int
     memory_limit: str
@@ -133,6 +145,8 @@ class DaskConfig:
 
 @dataclass(frozen=True)
 class Config:
+    """The whole configuration (conf/radar-bias.toml, a user's file over it, command-line
+    overrides), one frozen section per table."""
     warehouse: WarehouseConfig
     ingest: IngestConfig
     grid: GridConfig
@@ -160,12 +174,15 @@ class Config:
         return result
 
     def to_dict(self) -> dict:
+        """The configuration as nested dicts."""
         return dataclasses.asdict(self)
 
     def to_json(self) -> str:
+        """The configuration as canonical JSON (sorted keys): what a version records."""
         return json.dumps(self.to_dict(), sort_keys=True, default=_json_default)
 
     def sha256(self) -> str:
+        """The hash of ``to_json()``."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
 

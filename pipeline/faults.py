@@ -14,6 +14,8 @@ import signal
 
 
 def checkpoint(name: str) -> None:
+    """A named kill point: when RADAR_BIAS_KILL_AT names it, the process kills itself here
+    (SIGKILL), for the tests of atomic visibility."""
     if os.environ.get("RADAR_BIAS_KILL_AT") != name:
         return
     once = os.environ.get("RADAR_BIAS_KILL_ONCE")

@@ -83,16 +83,20 @@ class Frame:
 
     @property
     def origin_ecef(self) -> np.ndarray:
+        """The frame's origin in ECEF, metres."""
         return geodetic_to_ecef(self.lat_deg, self.lon_deg, self.height_m)
 
     @property
     def rotation(self) -> np.ndarray:
+        """The rotation ECEF -> local East-North-Up."""
         return enu_rotation(self.lat_deg, self.lon_deg)
 
     def to_enu(self, ecef) -> np.ndarray:
+        """ECEF points (n, 3) in this frame's East-North-Up, metres."""
         return _apply(self.rotation, np.asarray(ecef, float) - self.origin_ecef)
 
     def from_enu(self, enu) -> np.ndarray:
+        """Points in this frame's East-North-Up back to ECEF."""
         return _apply_transposed(self.rotation, np.asarray(enu, float)) + self.origin_ecef
 
 

@@ -33,6 +33,7 @@ OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type")
 
 @dataclass
 class FileResult:
+    """What ingest did with one file: status, counts, batches, service messages and notes."""
     source: str
     status: str  # "ingested", "already ingested", "unreadable"
     n_read: int = 0
@@ -46,20 +47,24 @@ class FileResult:
 
 @dataclass
 class IngestResult:
+    """What one ingest did: per file results, skipped paths, changed sites, totals."""
     files: list[FileResult] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     changed_sites: list[str] = field(default_factory=list)
 
     @property
     def n_read(self) -> int:
+        """Rows read over all files."""
         return sum(f.n_read for f in self.files)
 
     @property
     def n_accepted(self) -> int:
+        """Plots accepted over all files."""
         return sum(f.n_accepted for f in self.files)
 
     @property
     def n_rejected(self) -> int:
+        """Rows rejected (kept in rejects with a reason) over all files."""
         return sum(f.n_rejected for f in self.files)
 
 

@@ -51,6 +51,8 @@ def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool 
 
 
 def run_ingest(paths, sites_file, warehouse: Warehouse, config: Config, progress=None, stage_progress=None):
+    """Ingest paths with a sites file, rebuild the stages, record the run: (IngestResult, stage
+    statistics or None)."""
     sites = load_sites(sites_file)
     result: IngestResult = ingest(paths, sites, warehouse, config, progress)
     stats = run_stages(warehouse, config, stage_progress)
@@ -65,6 +67,8 @@ def run_ingest(paths, sites_file, warehouse: Warehouse, config: Config, progress
 
 @dataclass
 class SimulatedNetwork:
+    """A simulated network ingested into its own warehouse: the simulation, its files, the
+    configuration, the warehouse, the ingest and stage results."""
     sim: object  # simulate.Simulation
     files: dict
     config: Config
@@ -100,10 +104,12 @@ class EstimateOutcome:
 
     @property
     def warnings(self) -> list[str]:
+        """The version's warnings, one per line."""
         return [w for w in (self.fields.get("warnings") or "").splitlines() if w]
 
     @property
     def gauge(self) -> str:
+        """The gauge the version used."""
         return self.fields["gauge"]
 
 

@@ -15,6 +15,8 @@ TS = pa.timestamp("us", tz="UTC")
 
 @dataclass(frozen=True)
 class Table:
+    """One table the pipeline writes: name, grain key, one line on what it is, and its columns
+    (name, Arrow type, meaning)."""
     name: str
     grain: str
     description: str
@@ -22,10 +24,12 @@ class Table:
 
     @property
     def schema(self) -> pa.Schema:
+        """The Arrow schema."""
         return pa.schema([(name, kind) for name, kind, _ in self.columns])
 
     @property
     def names(self) -> list[str]:
+        """The column names, in order."""
         return [name for name, _, _ in self.columns]
 
 
@@ -358,6 +362,7 @@ TABLES: dict[str, Table] = {
 
 
 class SchemaError(RuntimeError):
+    """A table that does not match its schema: a bug, never the user's data."""
     pass
 
 

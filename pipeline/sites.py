@@ -23,6 +23,8 @@ class SitesError(ValueError):
 
 @dataclass(frozen=True)
 class Site:
+    """One radar site (contract section 3): id, WGS-84 position, antenna rotation period, noise
+    sigmas, SAC/SIC."""
     id: str
     lat_deg: float
     lon_deg: float
@@ -36,9 +38,11 @@ class Site:
 
     @property
     def frame(self) -> Frame:
+        """The site's local East-North-Up frame."""
         return Frame(self.lat_deg, self.lon_deg, self.alt_m)
 
     def to_dict(self) -> dict:
+        """The site's fields as a dict."""
         return asdict(self)
 
 
@@ -88,6 +92,7 @@ def _site_from_table(entry: dict, where: str) -> Site:
 
 
 def parse_sites(data: dict, source: str = "sites file") -> list[Site]:
+    """Sites from a parsed TOML document (``where`` names it in errors)."""
     radars = data.get("radar")
     if not isinstance(radars, list) or not radars:
         raise SitesError(f"{source}: no [[radar]] tables")
@@ -101,6 +106,7 @@ def parse_sites(data: dict, source: str = "sites file") -> list[Site]:
 
 
 def load_sites(path: str | Path) -> list[Site]:
+    """Sites from a TOML file (contract section 3); a SitesError says what is wrong."""
     path = Path(path)
     try:
         with open(path, "rb") as fh:
@@ -113,6 +119,7 @@ def load_sites(path: str | Path) -> list[Site]:
 
 
 def sites_to_toml(sites: list[Site]) -> str:
+    """Sites as a TOML document that load_sites reads back."""
     lines = []
     for site in sites:
         lines.append("[[radar]]")

@@ -89,6 +89,7 @@ class DataUsed:
 
     @classmethod
     def of(cls, source: PartSource, encounter_ids: list[str]) -> "DataUsed":
+        """What the encounters ``encounter_ids`` hold, from the stage tables."""
         used = pl.DataFrame({"encounter_id": encounter_ids}, schema={"encounter_id": pl.Utf8})
         counts = source.query(USED_COUNTS_SQL, used_encounters=used)
         span = source.query(USED_SPAN_SQL, used_encounters=used).row(0)

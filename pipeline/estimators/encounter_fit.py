@@ -27,6 +27,8 @@ TERMS = ("range", "gain", "azimuth", "time")  # canonical order of the constants
 
 @dataclass(frozen=True)
 class FitSettings:
+    """How one encounter is fitted: the terms, the trajectory's knots and roughness, the robust
+    loss, the weak priors of its own estimate and the speed limit."""
     terms: tuple[str, ...]
     knot_spacing_s: float
     sigma_acceleration_mps2: float
@@ -39,6 +41,8 @@ class FitSettings:
 
 @dataclass(frozen=True)
 class EncounterData:
+    """One encounter's plots in time order: measured time, range, azimuth, the plot points (radar
+    index, measured position, height surface) and the reported heights."""
     encounter_id: str
     time_s: np.ndarray  # measured plot times
     range_m: np.ndarray
@@ -48,11 +52,14 @@ class EncounterData:
 
     @property
     def n_plots(self) -> int:
+        """Number of plots."""
         return self.time_s.size
 
 
 @dataclass
 class EncounterResult:
+    """One encounter's reduced normal equations for the biases (S, g over global parameters
+    ``params``), its own estimate's covariance, and fit statistics."""
     encounter_id: str
     radars: np.ndarray  # global radar indices taking part
     params: np.ndarray  # global parameter indices of S and g
@@ -151,6 +158,8 @@ class EncounterModel:
         return solveh_banded(ab, rhs, lower=False)
 
     def normal_equations(self, coef: np.ndarray, b_local: np.ndarray, robust: bool = True, with_bias: bool = True):
+        """Residuals, robust weights, the banded trajectory block and its gradient, and
+        (``with_bias``) the trajectory-bias and bias blocks and the bias gradient."""
         e, jc, jb, base, velocity = self.evaluate(coef, b_local, with_bias)
         w = self.weights(e) if robust else np.ones_like(e)
         ab = band_accumulate(self.nc, base, jc, w) + self.penalty

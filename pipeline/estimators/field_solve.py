@@ -27,6 +27,8 @@ from scipy.sparse.linalg import splu
 
 @dataclass(frozen=True)
 class CellSet:
+    """One cell's uncertainty set: the quadratic q(s) = s'As - 2b's + c over the shifts of the
+    radars present, with its support."""
     cell: str
     col: int
     row: int
@@ -40,6 +42,8 @@ class CellSet:
 
 @dataclass(frozen=True)
 class FieldSolution:
+    """Stage 2's field: a shift and its sd per (cell index, radar) key, the smoothing weight and how
+    it was chosen, the misfit and its expected value, the final solve's time."""
     shift: np.ndarray  # (n_unknown_pairs, 2)
     sd: np.ndarray  # (n_unknown_pairs, 2)
     keys: list[tuple[int, int]]  # (cell index, radar) per pair

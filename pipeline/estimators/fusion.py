@@ -20,6 +20,8 @@ from pipeline.estimators.encounter_fit import EncounterResult
 
 @dataclass(frozen=True)
 class Fusion:
+    """The fused Gauss-Newton step of the global biases, its covariance, the residual variance, the
+    encounters' robust weights, which parameters the data sees and the weak directions."""
     step: np.ndarray  # update of the global bias vector (NaN where no data)
     cov: np.ndarray  # covariance of the biases, scaled by the residual variance
     sigma2: float  # residual variance of the normalised residuals
@@ -85,6 +87,8 @@ def fuse(
     weak_ratio: float,
     reweight_iterations: int = 4,
 ) -> Fusion:
+    """Fuse the encounters' reduced normal equations at biases ``b`` under the gauge ``G``, re-
+    weighting encounters whose own estimate is more than ``outlier_sd`` from the fused one."""
     n = b.size
     weights = np.ones(len(results))
     S, g = _sum_information(results, n, weights)

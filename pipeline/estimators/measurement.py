@@ -32,6 +32,8 @@ class NetworkGeometry:
 
     @classmethod
     def from_sites(cls, sites: list[Site], frame: Frame) -> "NetworkGeometry":
+        """The sites' positions and rotations in the network frame, with their noise sigmas and
+        rotation periods."""
         positions = np.stack([frame.to_enu(s.frame.origin_ecef) for s in sites])
         rotations = np.stack([s.frame.rotation @ frame.rotation.T for s in sites])
         return cls(
@@ -44,6 +46,7 @@ class NetworkGeometry:
         )
 
     def index(self, radar_ids) -> np.ndarray:
+        """Radar indices of radar ids."""
         lookup = {r: i for i, r in enumerate(self.radars)}
         return np.array([lookup[r] for r in radar_ids], dtype=np.int64)
 
@@ -59,6 +62,8 @@ class PlotPoints:
 
 
 def plot_points(frame: Frame, radar_index, east, north, up, lat_deg, lon_deg) -> PlotPoints:
+    """PlotPoints of plots from their radar index, network-frame position (east, north, up) and
+    geodetic position."""
     return PlotPoints(
         np.asarray(radar_index),
         np.stack([east, north], axis=-1),

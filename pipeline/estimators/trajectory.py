@@ -40,6 +40,8 @@ class Spline:
         self.n_coef = self.k + 3
 
     def basis(self, t: np.ndarray):
+        """For times t: the first coefficient index of each, the 4 basis values and their time
+        derivatives."""
         u = (np.asarray(t) - self.t0) / self.h
         i = np.clip(np.floor(u), 0, self.k - 1).astype(np.int64)
         f = np.clip(u - i, 0.0, 1.0)
@@ -202,6 +204,9 @@ def smooth_track(kind: str, t: np.ndarray, xy: np.ndarray, info: np.ndarray, epo
 
 @dataclass(frozen=True)
 class Line:
+    """A straight segment's line: centre, unit direction, extent along it, cross-track noise, and
+    its along-track position as a linear function of time (speed, noise); the plots are kept
+    to refit a piece."""
     segment_id: str
     radar: int
     center: np.ndarray  # (2,)

@@ -35,6 +35,8 @@ def comparison_rows(radar_bias, truth: dict):
 
 
 def run_demo(config: Config, keep: str | None, variant: str, console, out) -> list[tuple]:
+    """`radar-bias demo`: simulate the demo network, ingest, estimate, report, and print the
+    estimates beside the truth."""
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="radar-bias-demo-"))
     scenario = SCENARIOS["demo"]
     t0 = time.perf_counter()

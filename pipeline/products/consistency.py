@@ -32,6 +32,7 @@ def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, 
 
 
 def summary(distances: pl.DataFrame) -> dict:
+    """RMS of the distances overall, per radar pair and per cell, with counts."""
     rms = lambda col: (col**2).mean().sqrt()  # noqa: E731
     per_pair = distances.group_by(["radar_a", "radar_b"]).agg(rms(pl.col("distance_m")).alias("rms_m"), pl.len().alias("n")).sort(["radar_a", "radar_b"])
     per_cell = distances.group_by(["cell_col", "cell_row"]).agg(rms(pl.col("distance_m")).alias("rms_m"), pl.len().alias("n")).sort(["cell_col", "cell_row"])

@@ -55,6 +55,7 @@ def field_maps(field: pl.DataFrame, sites_enu: dict[str, tuple[float, float]], c
 
 
 def distance_histogram(before: np.ndarray, after: np.ndarray) -> str:
+    """The histogram of synchronised distances before and after, as a base64 PNG."""
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
     top = np.percentile(np.concatenate([before, after]), 99) if before.size + after.size else 1.0
     bins = np.linspace(0, top, 60)
@@ -67,6 +68,7 @@ def distance_histogram(before: np.ndarray, after: np.ndarray) -> str:
 
 
 def pair_bars(per_pair_before: list[dict], per_pair_after: list[dict]) -> str:
+    """Bars of the RMS distance per radar pair before and after, as a base64 PNG."""
     labels = [f"{p['radar_a']}-{p['radar_b']}" for p in per_pair_before]
     after = {(p["radar_a"], p["radar_b"]): p["rms_m"] for p in per_pair_after}
     x = np.arange(len(labels))
@@ -92,6 +94,7 @@ def _table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
 
 
 def render(figures: dict, maps: list[tuple[str, str]], histogram: str, bars: str) -> str:
+    """The self-contained report.html from the figures and the pictures."""
     v = figures["version"]
     radar_cols = [("radar", "radar"), ("range_bias_m", "range bias m"), ("range_bias_sd_m", "sd"),
                   ("range_gain_ppm", "gain ppm"), ("range_gain_sd_ppm", "sd"), ("azimuth_bias_deg", "azimuth bias deg"),

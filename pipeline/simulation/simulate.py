@@ -41,6 +41,7 @@ class RadarTruth:
     range_quadratic_m: float = 0.0
 
     def range_error_m(self, true_range_m, ground_range_m):
+        """The radar's true range error at a true range and ground range."""
         return (
             true_range_m * self.range_gain_ppm * 1e-6
             + self.range_bias_m
@@ -48,6 +49,7 @@ class RadarTruth:
         )
 
     def azimuth_error_deg(self, true_azimuth_deg):
+        """The radar's true azimuth error at a true azimuth."""
         return self.azimuth_bias_deg + self.azimuth_sine_deg * np.sin(
             np.radians(true_azimuth_deg + self.azimuth_sine_phase_deg)
         )
@@ -55,6 +57,8 @@ class RadarTruth:
 
 @dataclass(frozen=True)
 class Scenario:
+    """A simulated network and its traffic: the radars with their true errors, the time span, the
+    flights, their speeds, identities, headings and outliers."""
     name: str
     description: str
     radars: tuple[RadarTruth, ...]
@@ -174,6 +178,8 @@ SCENARIOS: dict[str, Scenario] = {
 
 @dataclass(frozen=True)
 class Simulation:
+    """A simulation's result: plots (contract columns plus the truth, true_*), the flights' 1 s
+    trajectories, the network frame."""
     scenario: Scenario
     seed: int
     plots: pl.DataFrame  # contract raw-log columns + truth columns (true_*)
@@ -352,6 +358,7 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
 
 
 def scenario_by_name(name: str, hours: float | None = None, flights: int | None = None) -> Scenario:
+    """A named scenario, with its duration or number of flights overridden."""
     if name not in SCENARIOS:
         raise KeyError(f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}")
     scenario = SCENARIOS[name]
