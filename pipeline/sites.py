@@ -92,7 +92,7 @@ def _site_from_table(entry: dict, where: str) -> Site:
 
 
 def parse_sites(data: dict, source: str = "sites file") -> list[Site]:
-    """Sites from a parsed TOML document (``where`` names it in errors)."""
+    """Sites from a parsed TOML document (``source`` names it in errors)."""
     radars = data.get("radar")
     if not isinstance(radars, list) or not radars:
         raise SitesError(f"{source}: no [[radar]] tables")

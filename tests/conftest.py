@@ -64,3 +64,13 @@ def pytest_addoption(parser):
         "--regenerate-golden", action="store_true", default=False,
         help="Rewrite tests/fixtures/golden/expected/ from the pinned input (tests/test_golden.py).",
     )
+
+
+# fixtures that download from PyPI: a test using one is marked `network` (`-m "not network"` offline)
+NETWORK_FIXTURES = {"samples", "sample_pcap"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if NETWORK_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.network)

@@ -87,6 +87,7 @@ def test_errors_are_one_line(tmp_path):
     assert result.exit_code == 1 and result.output.strip() == "radar-bias: error: sites file x.toml does not exist"
 
 
+@pytest.mark.slow
 def test_console_script_and_demo():
     """The README's first command: the installed console script runs the demo, estimates beside the truth."""
     result = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo"], capture_output=True, text=True, timeout=300)

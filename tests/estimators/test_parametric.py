@@ -121,6 +121,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_separate_scheduler_gives_the_same_numbers(tiny_network, tmp_path, dask_client):
     """`dask scheduler` and two `dask worker` processes on loopback, used through --scheduler."""
     from distributed import Client
@@ -163,6 +164,7 @@ def test_separate_scheduler_gives_the_same_numbers(tiny_network, tmp_path, dask_
             p.wait(timeout=30)
 
 
+@pytest.mark.slow
 def test_several_starts_keep_the_best(tiny_network):
     one = _fit(tiny_network, parametric__starts=1)
     three = _fit(tiny_network, parametric__starts=3, parametric__start_accept_cost=0.0)  # every start tried

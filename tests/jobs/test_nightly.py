@@ -20,6 +20,9 @@ from pipeline.stages import STAGES
 from pipeline.warehouse import Warehouse
 
 
+# whole nightly runs on simulated days, several of them killed and resumed
+pytestmark = pytest.mark.slow
+
 @pytest.fixture(scope="module")
 def days(tmp_path_factory):
     """Three simulated days of the same network, half an hour of traffic each."""

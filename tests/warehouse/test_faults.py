@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from pipeline.warehouse.cluster import WarehouseParts
 from pipeline.estimators import make_estimator
@@ -58,6 +59,7 @@ def _cli(*args, limit=None, timeout=300):
                           preexec_fn=_limited(limit) if limit else None)
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_ingest_and_publish_fails_clearly_and_publishes_nothing(tiny_network, tmp_path):
     logs, sites = tiny_network["files"]["logs"], tiny_network["files"]["sites"]
     wh = tmp_path / "wh"
