@@ -1,7 +1,7 @@
 """Plot geometry: radar measurements <-> ECEF, geodetic and local East-North-Up.
 
 Pure, vectorised functions over numpy arrays; nothing here reads a file.
-Conventions (contract section 1): WGS-84; slant range is the ECEF distance from
+Conventions (README, "Conventions"): WGS-84; slant range is the ECEF distance from
 the site; azimuth is clockwise from true north in the site's local ENU frame, in
 [0, 360); altitude is height above the ellipsoid.
 

@@ -292,7 +292,7 @@ CROSS_TRACK_SETS = Table(
 RADAR_BIAS = _t(
     "radar_bias",
     "one row per radar per version",
-    "Constant biases per radar (contract section 4).",
+    "Constant biases per radar.",
     ("version", pa.int64(), "version"),
     ("algorithm", pa.string(), "parametric, nonparametric or time-robust"),
     ("radar", pa.string(), "radar id"),
@@ -311,7 +311,7 @@ RADAR_BIAS = _t(
 BIAS_FIELD = _t(
     "bias_field",
     "one row per radar per grid cell per version",
-    "Position-dependent bias as a horizontal shift per cell (contract section 4).",
+    "Position-dependent bias as a horizontal shift per cell.",
     ("version", pa.int64(), "version"),
     ("algorithm", pa.string(), "estimator"),
     ("radar", pa.string(), "radar id"),

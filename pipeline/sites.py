@@ -1,4 +1,4 @@
-"""Radar sites: the sites TOML (contract section 3), validated."""
+"""Radar sites: the sites TOML (README, "Input"), validated."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ class SitesError(ValueError):
 
 @dataclass(frozen=True)
 class Site:
-    """One radar site (contract section 3): id, WGS-84 position, antenna rotation period, noise
+    """One radar site (README, "Input"): id, WGS-84 position, antenna rotation period, noise
     sigmas, SAC/SIC."""
     id: str
     lat_deg: float
@@ -106,7 +106,7 @@ def parse_sites(data: dict, source: str = "sites file") -> list[Site]:
 
 
 def load_sites(path: str | Path) -> list[Site]:
-    """Sites from a TOML file (contract section 3); a SitesError says what is wrong."""
+    """Sites from a TOML file (README, "Input"); a SitesError says what is wrong."""
     path = Path(path)
     try:
         with open(path, "rb") as fh:

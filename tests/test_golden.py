@@ -1,7 +1,7 @@
 """The golden run: the whole pipeline on a small pinned network, compared row for row.
 
 ``tests/fixtures/golden/input/`` holds a small simulated network as a user would hand it
-over: the plots of 3 radars over 30 minutes as one Parquet file (contract section 2) and
+over: the plots of 3 radars over 30 minutes as one Parquet file (README, "Input") and
 the sites TOML. ``expected/`` holds, as Parquet, every table the pipeline made from it:
 the SQL stage tables, the estimators' own stage tables, the bias tables of four published
 versions (parametric nonlinear with all four terms, parametric linearized, nonparametric,

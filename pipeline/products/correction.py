@@ -1,6 +1,6 @@
 """Applying a published version to plots: the exact inverse of the constants, or the field.
 
-Pure: frames in, frames out. Constants (contract section 1):
+Pure: frames in, frames out. Constants (README, "Conventions"):
 ``true_range = (measured_range - range_bias_m) / (1 + range_gain_ppm 1e-6)``,
 ``true_azimuth = measured_azimuth - azimuth_bias_deg``, ``true_time = measured_time - time_bias_s``.
 A field (nonparametric, time-robust) is a horizontal shift per radar and cell: the plot's
