@@ -19,7 +19,7 @@ import numpy as np
 from scipy.linalg import solveh_banded
 
 from pipeline.estimators.measurement import NetworkGeometry, PlotPoints, predict
-from pipeline.estimators.trajectory import BAND, Spline, band_accumulate, scatter_rows
+from pipeline.estimators.trajectory import BAND, HeightProfile, Spline, band_accumulate, scatter_rows
 from pipeline.geometry import wrap_difference_deg
 
 TERMS = ("range", "gain", "azimuth", "time")  # canonical order of the constants per radar
@@ -37,6 +37,8 @@ class FitSettings:
     trajectory_iterations: int
     prior_sd: dict[str, float]  # weak prior per term, for each encounter's own estimate
     max_speed_mps: float
+    height_terms: tuple[str, ...] = ()  # the encounter's height unknowns (trajectory.HEIGHT_TERMS); () trusts the reports
+    prior_height_sd: dict[str, float] = field(default_factory=dict)  # their prior sd (offset m, slope m per km)
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,10 @@ class EncounterResult:
     n_plots_by_radar: dict[int, int] = field(default_factory=dict)
     n_rejected: int = 0
     max_speed_mps: float = 0.0
+    height: np.ndarray = field(default_factory=lambda: np.zeros(0))  # height unknowns fitted at the biases b
+    height_gain: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # d(height)/d(b local): height(b + db) = height - gain db
+    height_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # their covariance given b (unscaled)
+    height_reference_m: float = 0.0  # the encounter's mean reported height (the slope's origin)
 
 
 class EncounterModel:
@@ -92,6 +98,10 @@ class EncounterModel:
         self.penalty = self.spline.penalty_band(self.penalty_scale)
         self.sigma_r = geom.sigma_range_m[data.points.radar]
         self.sigma_a = geom.sigma_azimuth_deg[data.points.radar]
+        self.heights = HeightProfile.of(settings.height_terms, data.height_m)
+        self.nh = self.heights.n
+        self.height_basis = self.heights.basis(data.height_m)
+        self.height_prior = np.array([1.0 / settings.prior_height_sd[t] ** 2 for t in self.heights.terms])
 
     def term_values(self, b_local: np.ndarray, term: str) -> np.ndarray:
         """Per-plot value of one bias term (0 if the term is not estimated)."""
@@ -100,9 +110,9 @@ class EncounterModel:
         nt = len(self.settings.terms)
         return b_local.reshape(-1, nt)[self.local_radar, self.settings.terms.index(term)]
 
-    def evaluate(self, coef: np.ndarray, b_local: np.ndarray, with_bias: bool = True):
-        """Normalised residuals (n, 2), Jacobians wrt the trajectory (n, 2, 8) and (``with_bias``)
-        the biases (n, 2, nb), else None."""
+    def evaluate(self, coef: np.ndarray, hpar: np.ndarray, b_local: np.ndarray, with_bias: bool = True):
+        """Normalised residuals (n, 2), Jacobians wrt the spline (n, 2, 8) and wrt the border: the
+        height unknowns and (``with_bias``) the biases, (n, 2, nh [+ nb]); spline column base, velocity."""
         d = self.data
         s = d.time_s - self.term_values(b_local, "time")
         base_idx, basis, dbasis = self.spline.basis(s)
@@ -110,7 +120,10 @@ class EncounterModel:
         window = c[base_idx[:, None] + np.arange(4)[None, :]]  # (n, 4, 2)
         xy = np.einsum("nk,nkd->nd", basis, window)
         velocity = np.einsum("nk,nkd->nd", dbasis, window)
-        rho, az, d_rho, d_az = predict(self.geom, d.points, xy)
+        if self.nh:
+            rho, az, d_rho, d_az, r_h, a_h = predict(self.geom, d.points, xy, self.height_basis @ hpar, with_height=True)
+        else:
+            rho, az, d_rho, d_az = predict(self.geom, d.points, xy)
         gain = 1.0 + self.term_values(b_local, "gain") * 1e-6
         pred_r = rho * gain + self.term_values(b_local, "range")
         pred_a = az + self.term_values(b_local, "azimuth")
@@ -119,8 +132,11 @@ class EncounterModel:
         )
         jx = np.stack([d_rho * (gain / self.sigma_r)[:, None], d_az / self.sigma_a[:, None]], axis=1)  # (n, 2, 2)
         jc = (jx[:, :, None, :] * basis[:, None, :, None]).reshape(-1, 2, 8)  # column 2k + d
+        jh = np.zeros((d.n_plots, 2, 0))
+        if self.nh:
+            jh = np.stack([r_h * gain / self.sigma_r, a_h / self.sigma_a], axis=1)[:, :, None] * self.height_basis[:, None, :]
         if not with_bias:
-            return e, jc, None, 2 * base_idx, velocity
+            return e, jc, jh, 2 * base_idx, velocity
         jb = np.zeros((d.n_plots, 2, self.nb))
         nt = len(self.settings.terms)
         rows = np.arange(d.n_plots)
@@ -134,7 +150,8 @@ class EncounterModel:
                 jb[rows, 1, col] = 1.0 / self.sigma_a
             elif term == "time":
                 jb[rows, :, col] = -np.einsum("nrd,nd->nr", jx, velocity)
-        return e, jc, jb, 2 * base_idx, velocity
+        border = np.concatenate([jh, jb], axis=2) if self.nh else jb
+        return e, jc, border, 2 * base_idx, velocity
 
     def weights(self, e: np.ndarray) -> np.ndarray:
         """Huber weights per residual; a plot with any residual beyond reject_sd gets weight 0."""
@@ -157,10 +174,12 @@ class EncounterModel:
         rhs = scatter_rows(self.nc, 2 * base_idx, np.einsum("prc,pr->pc", jac, d.points.measured_xy / sigma[:, None]))
         return solveh_banded(ab, rhs, lower=False)
 
-    def normal_equations(self, coef: np.ndarray, b_local: np.ndarray, robust: bool = True, with_bias: bool = True):
-        """Residuals, robust weights, the banded trajectory block and its gradient, and
-        (``with_bias``) the trajectory-bias and bias blocks and the bias gradient."""
-        e, jc, jb, base, velocity = self.evaluate(coef, b_local, with_bias)
+    def normal_equations(self, coef: np.ndarray, hpar: np.ndarray, b_local: np.ndarray, robust: bool = True,
+                         with_bias: bool = True):
+        """Residuals, robust weights, the banded spline block and its gradient, the spline-border block,
+        the border block and the border gradient (border: the height unknowns, then with ``with_bias``
+        the biases; the height prior included), and the velocity."""
+        e, jc, jx, base, velocity = self.evaluate(coef, hpar, b_local, with_bias)
         w = self.weights(e) if robust else np.ones_like(e)
         ab = band_accumulate(self.nc, base, jc, w) + self.penalty
         ab[BAND] += 1e-12 * (ab[BAND].max() or 1.0)
@@ -168,13 +187,26 @@ class EncounterModel:
         g_c = scatter_rows(self.nc, base, np.matmul(we[:, None, :], jc)[:, 0, :]) - self.spline.second_differences(
             coef.reshape(-1, 2), self.penalty_scale
         )
-        if not with_bias:
-            return e, w, ab, g_c, None, None, None, velocity
-        wjb = jb * w[:, :, None]
-        h_cb = scatter_rows(self.nc, base, np.matmul(jc.transpose(0, 2, 1), wjb))
-        h_bb = np.tensordot(jb, wjb, axes=([0, 1], [0, 1]))
-        g_b = np.tensordot(jb, we, axes=([0, 1], [0, 1]))
-        return e, w, ab, g_c, h_cb, h_bb, g_b, velocity
+        if jx.shape[2] == 0:  # no border: no height unknowns, biases not asked for
+            return e, w, ab, g_c, np.zeros((self.nc, 0)), np.zeros((0, 0)), np.zeros(0), velocity
+        wjx = jx * w[:, :, None]
+        h_cx = scatter_rows(self.nc, base, np.matmul(jc.transpose(0, 2, 1), wjx))
+        h_xx = np.tensordot(jx, wjx, axes=([0, 1], [0, 1]))
+        g_x = np.tensordot(jx, we, axes=([0, 1], [0, 1]))
+        if self.nh:
+            h_xx[: self.nh, : self.nh] += np.diag(self.height_prior)
+            g_x[: self.nh] -= self.height_prior * hpar
+        return e, w, ab, g_c, h_cx, h_xx, g_x, velocity
+
+    def trajectory_step(self, coef: np.ndarray, hpar: np.ndarray, b_local: np.ndarray, robust: bool):
+        """One Gauss-Newton step of the trajectory (spline and heights) at fixed biases."""
+        _, _, ab, g_c, h_ch, h_hh, g_h, _ = self.normal_equations(coef, hpar, b_local, robust, with_bias=False)
+        if not self.nh:
+            return coef + solveh_banded(ab, g_c, lower=False), hpar
+        solved = solveh_banded(ab, np.column_stack([g_c, h_ch]), lower=False)
+        s_hh = h_hh - h_ch.T @ solved[:, 1:]
+        step_h = np.linalg.solve(0.5 * (s_hh + s_hh.T), g_h - h_ch.T @ solved[:, 0])
+        return coef + solved[:, 0] - solved[:, 1:] @ step_h, hpar + step_h
 
 
 def fit_encounter(
@@ -184,21 +216,36 @@ def fit_encounter(
 
     ``linearized``: the model is linearised once at the measured positions (one
     closed-form least-squares solve, no robust weights); otherwise the trajectory is
-    refined by ``trajectory_iterations`` robust Gauss-Newton steps first.
+    refined by ``trajectory_iterations`` robust Gauss-Newton steps first. The trajectory
+    (spline and height unknowns) is eliminated: the spline by a banded Cholesky, then the
+    few height unknowns by a dense Schur complement, so the cost stays O(plots).
     """
     model = EncounterModel(data, geom, settings)
     b_local = b_global[model.params]
     coef = model.initial_trajectory(b_local).ravel()
+    hpar = np.zeros(model.nh)
     iterations = 0 if linearized else settings.trajectory_iterations
     robust = not linearized
     for _ in range(iterations):
-        _, _, ab, g_c, _, _, _, _ = model.normal_equations(coef, b_local, robust, with_bias=False)
-        coef = coef + solveh_banded(ab, g_c, lower=False)
-    e, w, ab, g_c, h_cb, h_bb, g_b, velocity = model.normal_equations(coef, b_local, robust)
-    solved = solveh_banded(ab, np.column_stack([g_c, h_cb]), lower=False)
-    S = h_bb - h_cb.T @ solved[:, 1:]
+        coef, hpar = model.trajectory_step(coef, hpar, b_local, robust)
+    e, w, ab, g_c, h_cx, h_xx, g_x, velocity = model.normal_equations(coef, hpar, b_local, robust)
+    solved = solveh_banded(ab, np.column_stack([g_c, h_cx]), lower=False)
+    S = h_xx - h_cx.T @ solved[:, 1:]
     S = 0.5 * (S + S.T)
-    g = g_b - h_cb.T @ solved[:, 0]
+    g = g_x - h_cx.T @ solved[:, 0]
+    rss = float(np.sum(w * e * e) - g_c @ solved[:, 0])
+    nh = model.nh
+    height = hpar
+    height_gain = height_cov = np.zeros((nh, model.nb))
+    if nh:  # eliminate the height unknowns from the border system
+        s_hh, s_hb = S[:nh, :nh], S[:nh, nh:]
+        height_cov = np.linalg.inv(s_hh)
+        k = height_cov @ np.column_stack([g[:nh], s_hb])
+        rss -= float(g[:nh] @ k[:, 0])
+        height, height_gain = hpar + k[:, 0], k[:, 1:]
+        S = S[nh:, nh:] - s_hb.T @ k[:, 1:]
+        S = 0.5 * (S + S.T)
+        g = g[nh:] - s_hb.T @ k[:, 0]
     prior = np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * model.radars.size)
     own_cov = np.linalg.inv(S + np.diag(prior))
     used = w > 0
@@ -213,11 +260,15 @@ def fit_encounter(
         S=S,
         g=g,
         own_cov=own_cov,
-        rss=float(np.sum(w * e * e) - g_c @ solved[:, 0]),
+        rss=rss,
         n_residuals=int(used.sum()),
-        n_trajectory=model.nc,
+        n_trajectory=model.nc + nh,
         cost=cost,
         n_plots_by_radar={int(r): int(n) for r, n in zip(model.radars, counts)},
         n_rejected=int((~used).all(axis=1).sum()),
         max_speed_mps=float(np.max(np.linalg.norm(velocity, axis=1))),
+        height=height,
+        height_gain=height_gain,
+        height_cov=height_cov if nh else np.zeros((0, 0)),
+        height_reference_m=model.heights.reference_m,
     )

@@ -72,9 +72,19 @@ def plot_points(frame: Frame, radar_index, east, north, up, lat_deg, lon_deg) ->
     )
 
 
-def predict(geom: NetworkGeometry, pts: PlotPoints, xy: np.ndarray):
-    """Range (m), azimuth (deg, unwrapped) and their Jacobians d/d(east, north): (n,), (n,), (n, 2), (n, 2)."""
+def predict(geom: NetworkGeometry, pts: PlotPoints, xy: np.ndarray, dh: np.ndarray | None = None,
+            with_height: bool = False):
+    """Range (m), azimuth (deg, unwrapped) and their Jacobians d/d(east, north): (n,), (n,), (n, 2), (n, 2).
+
+    ``dh`` (n,): the target's true height minus the one its plot was placed at (metres, along
+    the local vertical): the surface of constant height moves up by ``dh * sqrt(1 + |slopes|^2)``
+    in the network frame. ``with_height``: also d(range)/d(dh) and d(azimuth)/d(dh), (n,) each;
+    a metre of height moves the slant range by about sin(elevation) and the azimuth hardly.
+    """
     up = pts.measured_up + np.einsum("ij,ij->i", pts.slopes, xy - pts.measured_xy)
+    k = np.sqrt(1.0 + np.einsum("ij,ij->i", pts.slopes, pts.slopes)) if (dh is not None or with_height) else None
+    if dh is not None:
+        up = up + dh * k
     xyz = np.concatenate([xy, up[:, None]], axis=1)
     rot = geom.rotation[pts.radar]
     d = np.einsum("nij,nj->ni", rot, xyz - geom.position[pts.radar])
@@ -86,7 +96,11 @@ def predict(geom: NetworkGeometry, pts: PlotPoints, xy: np.ndarray):
     d_rho = np.einsum("ni,nij->nj", d / rho[:, None], m)
     grad_az = np.stack([d[:, 1], -d[:, 0], np.zeros_like(rho)], axis=1) / ground2[:, None]
     d_az = RAD_TO_DEG * np.einsum("ni,nij->nj", grad_az, m)
-    return rho, az, d_rho, d_az
+    if not with_height:
+        return rho, az, d_rho, d_az
+    up_dir = rot[:, :, 2] * k[:, None]  # d(site-ENU)/d(dh)
+    return (rho, az, d_rho, d_az, np.einsum("ni,ni->n", d / rho[:, None], up_dir),
+            RAD_TO_DEG * np.einsum("ni,ni->n", grad_az, up_dir))
 
 
 def position_information(geom: NetworkGeometry, pts: PlotPoints) -> np.ndarray:

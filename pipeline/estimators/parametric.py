@@ -130,6 +130,8 @@ class ParametricEstimator(Estimator):
                 "azimuth": c.prior_azimuth_bias_deg, "time": c.prior_time_bias_s,
             },
             max_speed_mps=c.max_speed_mps,
+            height_terms=tuple(t.strip() for t in c.height_terms.split(",") if t.strip()),
+            prior_height_sd={"offset": c.prior_height_offset_m, "slope": c.prior_height_slope_m_per_km},
         )
 
     def _fit(self, source: PartSource) -> None:

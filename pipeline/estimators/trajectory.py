@@ -269,3 +269,37 @@ def restrict_line(line: Line, axis_center: np.ndarray, axis: np.ndarray, lo: flo
     if keep.sum() < 4:
         return None
     return segment_line(line.segment_id, line.radar, line.t[keep], line.xy[keep], line.h[keep])
+
+
+HEIGHT_TERMS = ("offset", "slope")  # canonical order of an encounter's height unknowns
+
+
+@dataclass(frozen=True)
+class HeightProfile:
+    """The aircraft's true height as the reported (pressure) altitude plus an unknown correction.
+
+    Reported altitudes are pressure altitudes: the true height differs by tens to hundreds
+    of metres, nearly constant along one level flight and growing with the altitude flown
+    (about 3.5 % of it per 10 K above the standard atmosphere). The correction of a plot
+    reported at height ``h`` is ``offset + slope * (h - reference_m) / 1000`` with ``terms``
+    the unknowns used (of ``HEIGHT_TERMS``); ``reference_m`` is the encounter's mean
+    reported height, so offset and slope are nearly uncorrelated.
+    """
+
+    terms: tuple[str, ...]
+    reference_m: float
+
+    @classmethod
+    def of(cls, terms: tuple[str, ...], reported_height_m: np.ndarray) -> "HeightProfile":
+        """The profile of an encounter whose plots were reported at ``reported_height_m``."""
+        return cls(tuple(t for t in HEIGHT_TERMS if t in terms), float(np.mean(reported_height_m)))
+
+    @property
+    def n(self) -> int:
+        """Number of height unknowns."""
+        return len(self.terms)
+
+    def basis(self, reported_height_m: np.ndarray) -> np.ndarray:
+        """(n_plots, n): d(correction)/d(unknowns) at each plot."""
+        columns = {"offset": np.ones_like(reported_height_m), "slope": (reported_height_m - self.reference_m) / 1000.0}
+        return np.stack([columns[t] for t in self.terms], axis=1) if self.terms else np.zeros((reported_height_m.size, 0))
