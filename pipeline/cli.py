@@ -119,7 +119,7 @@ def _progress() -> Progress:
 def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
-    SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network.
+    SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network, pressure, pressure-tiny.
     """
     from pipeline.simulation.simulate import SCENARIOS, scenario_by_name, simulate as run_simulation
     from pipeline.simulation.files import write_simulation
@@ -142,7 +142,7 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
 # ---- ingest -------------------------------------------------------------------
 @main.command()
 @click.argument("paths", nargs=-1, required=True, type=click.Path())
-@click.option("--radars", "sites_file", required=True, type=click.Path(), help="Sites TOML (README, "Input").")
+@click.option("--radars", "sites_file", required=True, type=click.Path(), help='Sites TOML (README, "Input").')
 @click.option(
     "--date", "asterix_date", default=None, type=click.DateTime(formats=["%Y-%m-%d"]),
     help="UTC date of the first record of raw ASTERIX files without one in their name (captures carry their own).",
