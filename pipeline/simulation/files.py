@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
 from pathlib import Path
@@ -85,7 +86,13 @@ def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
 
 def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", truth_tables: bool = True) -> dict[str, Path]:
     """Files: logs/ (see ``write_logs``), sites.toml, truth.json, and (``truth_tables``)
-    truth_plots.parquet and trajectories.parquet."""
+    truth_plots.parquet and trajectories.parquet.
+
+    truth.json holds the radars' true errors and the weather: ``altitude_reference`` ("geometric":
+    the reports are the true heights; "pressure": pressure altitudes) and ``weather`` (the
+    ``Weather`` fields, null when geometric). truth_plots.parquet holds each plot's truth, among it
+    ``true_height_m`` (ellipsoidal) and ``true_height_offset_m`` (true height minus the pressure
+    altitude reported, metres, before the 25/100 ft steps)."""
     out = Path(out_dir)
     write_logs(sim, out / "logs", fmt)
     (out / "sites.toml").write_text(sites_to_toml([r.site for r in sim.scenario.radars]))
@@ -98,6 +105,8 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
             {k: v for k, v in r.__dict__.items() if k != "site"} | {"radar": r.site.id}
             for r in sim.scenario.radars
         ],
+        "altitude_reference": "geometric" if sim.scenario.weather is None else "pressure",
+        "weather": None if sim.scenario.weather is None else dataclasses.asdict(sim.scenario.weather),
         "n_plots": sim.plots.height,
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=2))

@@ -4,6 +4,8 @@ Flights (straight legs, coordinated turns, climbs and descents) are integrated a
 1 s; each radar's beam rotates at its own period and makes a plot whenever it
 sweeps over an aircraft (the plot time is that crossing). Measurements then get
 the radar's systematic errors (contract sign: measured = true + bias) and noise.
+The reported altitude is the true height, or, in a scenario with ``weather``, the
+pressure altitude the transponder reports on that day (``atmosphere.py``).
 
 Pure: returns data frames and dataclasses; `simulation_files.py` writes them.
 """
@@ -18,6 +20,7 @@ import numpy as np
 import polars as pl
 
 from pipeline import geometry
+from pipeline.simulation.atmosphere import Weather
 from pipeline.sites import Site
 
 
@@ -58,7 +61,12 @@ class RadarTruth:
 @dataclass(frozen=True)
 class Scenario:
     """A simulated network and its traffic: the radars with their true errors, the time span, the
-    flights, their speeds, identities, headings and outliers."""
+    flights, their speeds, identities, headings and outliers, and the day's weather.
+
+    ``weather=None`` (geometric reports): every aircraft reports its true ellipsoidal height (in
+    25 or 100 ft steps), as a reference trajectory would. With a ``Weather`` it reports its
+    pressure altitude on that day (temperature deviation, QNH field, geoid undulation), as real
+    transponders do; the plots' ``true_height_offset_m`` is the true height minus the report."""
     name: str
     description: str
     radars: tuple[RadarTruth, ...]
@@ -71,6 +79,7 @@ class Scenario:
     outlier_fraction: float = 0.0
     one_way_headings_deg: tuple[float, ...] = field(default=())  # corridors; empty = any heading
     flight_s: tuple[int, int] = (1800, 5400)  # time each flight spends in the area, uniform
+    weather: Weather | None = None  # None: reports are geometric (the true height)
 
 
 def _site(i, rid, lat, lon, alt, rot, sr, sa):
@@ -112,6 +121,19 @@ _NETWORK = tuple(
     for site, rb, ab in zip(_network_sites(), (120.0, -60.0, 40.0, -90.0, 75.0, 0.0, -30.0, 55.0),
                             (0.15, -0.08, 0.2, 0.1, -0.12, 0.05, 0.0, -0.18))
 )
+
+
+# the days the realistic scenarios fly in: temperature deviation, QNH field, geoid (the geoid figures
+# are illustrative, of the size found over the Urals, not a geoid model's values)
+_DEMO_WEATHER = Weather(temperature_deviation_k=6.0, qnh_hpa=1018.0, qnh_slope_east_hpa_per_100km=1.5,
+                        qnh_slope_north_hpa_per_100km=-1.0, qnh_trend_hpa_per_hour=-0.4, geoid_undulation_m=-6.0)
+_NETWORK_WEATHER = Weather(temperature_deviation_k=4.0, qnh_hpa=1009.0, qnh_slope_east_hpa_per_100km=1.2,
+                           qnh_slope_north_hpa_per_100km=0.8, qnh_trend_hpa_per_hour=0.35, geoid_undulation_m=-6.0,
+                           geoid_slope_east_m_per_100km=1.0, geoid_slope_north_m_per_100km=-0.5)
+# issue 15's warm day: ISA+10, QNH from about 1010 to 1034 hPa across the network (24 hPa over the
+# 360 km area, rising 0.5 hPa an hour): reports 100-450 m below the true heights
+_PRESSURE_WEATHER = Weather(temperature_deviation_k=10.0, qnh_hpa=1022.0, qnh_slope_east_hpa_per_100km=6.0,
+                            qnh_slope_north_hpa_per_100km=2.0, qnh_trend_hpa_per_hour=0.5, geoid_undulation_m=-6.0)
 
 
 def _with(radars, **per_radar_lists):
@@ -165,12 +187,25 @@ SCENARIOS: dict[str, Scenario] = {
             (*_CONSTANT, RadarTruth(_SITES[3], range_bias_m=-90.0, azimuth_bias_deg=0.1)),
             hours=2.0,
             n_flights=130,
+            weather=_DEMO_WEATHER,
         ),
         Scenario("tiny", "3 radars, 1 hour, constant biases: for tests (~35k plots)", _CONSTANT, hours=1.0, n_flights=90),
         Scenario(
             "network",
             "a network-day: 8 radars over 600 km x 600 km, 24 hours, 2,500 flights of 1-3 h, constant biases (~4.5M plots)",
             _NETWORK, hours=24.0, n_flights=2500, area_half_size_m=300_000.0, flight_s=(3600, 10800),
+            weather=_NETWORK_WEATHER,
+        ),
+        Scenario(
+            "pressure",
+            "as 'constant', aircraft reporting pressure altitude on a warm day (ISA+10, QNH 1010-1034 hPa "
+            "across the network): reports 100-450 m below the true heights",
+            _CONSTANT, weather=_PRESSURE_WEATHER,
+        ),
+        Scenario(
+            "pressure-tiny",
+            "as 'pressure', 1 hour: for tests",
+            _CONSTANT, hours=1.0, n_flights=90, weather=_PRESSURE_WEATHER,
         ),
     )
 }
@@ -185,6 +220,15 @@ class Simulation:
     plots: pl.DataFrame  # contract raw-log columns + truth columns (true_*)
     trajectories: pl.DataFrame
     frame: geometry.Frame
+
+
+def reported_altitude_m(scenario: Scenario, height_m, east_m, north_m, t_s) -> np.ndarray:
+    """The altitude (m, before the 25 or 100 ft steps) that aircraft at ellipsoidal heights
+    ``height_m``, network-frame positions (m) and times (s since the scenario start) report:
+    the height itself (the same array) without weather, else the pressure altitude."""
+    if scenario.weather is None:
+        return height_m
+    return scenario.weather.pressure_altitude_m(height_m, east_m, north_m, t_s)
 
 
 def _fly(rng: np.random.Generator, scenario: Scenario, duration_s: int) -> dict[str, np.ndarray]:
@@ -324,6 +368,7 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     true_range, true_az, ground, t_true = true_range[seen], true_az[seen], ground[seen], t_true[seen]
     flight = traj["flight"][i0][seen]
     height = pos["height_m"][seen]
+    report = reported_altitude_m(scenario, height, pos["east_m"][seen], pos["north_m"][seen], t_true)
     meas_range = true_range + radar.range_error_m(true_range, ground) + rng.normal(0, site.sigma_range_m, n)
     meas_az = true_az + radar.azimuth_error_deg(true_az) + rng.normal(0, site.sigma_azimuth_deg, n)
     outlier = rng.random(n) < scenario.outlier_fraction
@@ -334,7 +379,7 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     mode_s, addresses, mode3a = identity
     fmode_s = mode_s[flight]
     step_ft = np.where(fmode_s, 25.0, 100.0)
-    altitude_ft = np.round(height / geometry.FT_TO_M / step_ft) * step_ft
+    altitude_ft = np.round(report / geometry.FT_TO_M / step_ft) * step_ft
     track_number = (flight * 7 + sum(map(ord, site.id))) % 4096 + 1
     epoch = scenario.start.timestamp()
     return pl.DataFrame(
@@ -352,6 +397,7 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
             "true_range_m": true_range,
             "true_azimuth_deg": geometry.wrap_azimuth_deg(true_az),
             "true_height_m": height,
+            "true_height_offset_m": height - report,  # true height minus the pressure altitude
             "outlier": outlier,
         }
     )
