@@ -103,6 +103,7 @@ class ParametricConfig:
     encounter_outlier_sd: float
     weak_direction_ratio: float
     warn_correlation: float
+    misfit_inflate_above: float
 
 
 @dataclass(frozen=True)

@@ -349,6 +349,13 @@ VERSIONS = _t(
     ("residual_sd", pa.float64(), "normalised residual standard deviation of the fit (1 = as the site sigmas)"),
     ("smoothing_lambda", pa.float64(), "field estimators: the smoothing weight used"),
     ("lambda_method", pa.string(), "field estimators: how it was chosen (discrepancy principle or fallback)"),
+    ("residual_rms_by_radar", pa.string(),
+     "parametric: RMS of each radar's normalised residuals, JSON {radar: rms} (1 = noise as the site sigmas)"),
+    ("encounter_spread", pa.float64(),
+     "parametric: spread of the encounters' own estimates about the fused one, in their own sds "
+     "(sqrt of chi-square per degree of freedom; 1 when the model fits)"),
+    ("sd_inflation", pa.float64(),
+     "factor the published sds were multiplied by because the model does not fit (1: not inflated)"),
 )
 
 TABLES: dict[str, Table] = {

@@ -152,6 +152,7 @@ class Estimator:
             "time_from": used.time_from, "time_to": used.time_to, "n_plots": used.n_plots,
             "n_encounters": self.n_encounters_, "gauge": self.gauge_, "warnings": "\n".join(self.warnings_),
             "residual_sd": self.residual_sd_, "smoothing_lambda": None, "lambda_method": None,
+            "residual_rms_by_radar": None, "encounter_spread": None, "sd_inflation": 1.0,
             **self._version_fields(),
         }
         return EstimateTables(self._radar_bias(used.counts), self._bias_field(), version)

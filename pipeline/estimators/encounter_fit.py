@@ -79,6 +79,7 @@ class EncounterResult:
     height_gain: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # d(height)/d(b local): height(b + db) = height - gain db
     height_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # their covariance given b (unscaled)
     height_reference_m: float = 0.0  # the encounter's mean reported height (the slope's origin)
+    rss_by_radar: dict[int, float] = field(default_factory=dict)  # sum of weighted squared normalised residuals
 
 
 class EncounterModel:
@@ -271,4 +272,6 @@ def fit_encounter(
         height_gain=height_gain,
         height_cov=height_cov if nh else np.zeros((0, 0)),
         height_reference_m=model.heights.reference_m,
+        rss_by_radar={int(r): float(v) for r, v in zip(
+            model.radars, np.bincount(model.local_radar, weights=np.sum(w * e * e, axis=1), minlength=model.radars.size))},
     )

@@ -28,6 +28,7 @@ class Fusion:
     weights: np.ndarray  # per encounter
     active: np.ndarray  # bool per parameter: seen by some data
     weak_directions: list[tuple[float, dict[int, float]]]  # relative eigenvalue, {param: loading}
+    spread: float = float("nan")  # sqrt(sum w d2 / sum w dof): the encounters' own estimates about the fused one
 
 
 def _sum_information(results: list[EncounterResult], n: int, weights: np.ndarray):
@@ -116,10 +117,12 @@ def fuse(
         step = np.zeros(n)
         step[idx] = step_a
         new_weights = np.empty(len(results))
+        d2_all, dof_all = np.empty(len(results)), np.empty(len(results))
         for k, r in enumerate(results):
             disc = r.own_cov @ (r.g - r.S @ step[r.params])  # own estimate minus the fused one
             d2 = float(disc @ r.S @ disc) / sigma2
             dof_k = max(float(np.trace(r.S @ r.own_cov)), 1.0)
+            d2_all[k], dof_all[k] = d2, dof_k
             z = np.sqrt(d2 / dof_k)
             new_weights[k] = 1.0 if z <= outlier_sd else outlier_sd / z
         if np.allclose(new_weights, weights, atol=1e-3):
@@ -131,4 +134,7 @@ def fuse(
     step_full = np.full(n, np.nan)
     step_full[idx] = step_a
     weak_global = [(v, {int(idx[i]): x for i, x in load.items()}) for v, load in weak]
-    return Fusion(step_full, cov, sigma2, weights, active, weak_global)
+    # the encounters' spread about the fused estimate, in their own sds, robustly weighted: a few
+    # outlying encounters (down-weighted) barely move it, a model that does not fit moves it a lot
+    spread = float(np.sqrt(np.sum(weights * d2_all) / max(float(np.sum(weights * dof_all)), 1.0)))
+    return Fusion(step_full, cov, sigma2, weights, active, weak_global, spread)

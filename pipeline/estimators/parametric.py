@@ -11,6 +11,7 @@ comes out of it, not a mean of per-encounter estimates.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass
@@ -230,11 +231,13 @@ class ParametricEstimator(Estimator):
 
     def _finish(self, geom, terms, b, b_eval, fusion: Fusion, results: list[EncounterResult]) -> None:
         nt = len(terms)
+        self._goodness_of_fit(geom, fusion, results)
+        inflate2 = self.sd_inflation_**2
         value = np.where(fusion.active, b, np.nan)
-        sd = np.sqrt(np.diag(fusion.cov))
+        sd = np.sqrt(np.diag(fusion.cov) * inflate2)
         self.bias_ = value.reshape(-1, nt)
         self.sd_ = sd.reshape(-1, nt)
-        self.cov_ = fusion.cov
+        self.cov_ = fusion.cov * inflate2
         self.residual_sd_ = float(np.sqrt(fusion.sigma2))
         self.encounter_results_ = results
         self.n_encounters_ = int(np.sum(fusion.weights > 0))
@@ -259,12 +262,34 @@ class ParametricEstimator(Estimator):
             log.warning(w)
         self.own_estimates_ = [
             OwnEstimate(r.encounter_id, r.params, b[r.params] + r.own_cov @ (r.g - r.S @ (b - b_eval)[r.params]),
-                        r.own_cov * fusion.sigma2, float(w))
+                        r.own_cov * fusion.sigma2 * inflate2, float(w))
             for r, w in zip(results, fusion.weights)
         ]
         self.encounter_weights_ = fusion.weights
         self.used_encounters_ = [r.encounter_id for r, w in zip(results, fusion.weights) if w > 0]
         self.gauge_ = self._gauge_text(terms)
+
+    def _goodness_of_fit(self, geom: NetworkGeometry, fusion: Fusion, results: list[EncounterResult]) -> None:
+        """Whether the model fits: the normalised residual RMS per radar, and the spread of the
+        encounters' own estimates about the fused one in their own sds (``encounter_spread_``; 1 when
+        the model fits). Above ``misfit_inflate_above`` the sds are multiplied by that spread
+        (``sd_inflation_``) and a warning says why: an sd must not claim what the fit does not show."""
+        rss, n = np.zeros(len(geom.radars)), np.zeros(len(geom.radars))
+        for r in results:
+            for radar, value in r.rss_by_radar.items():
+                rss[radar] += value
+                n[radar] += 2 * r.n_plots_by_radar.get(radar, 0)
+        self.residual_rms_ = {geom.radars[i]: float(np.sqrt(rss[i] / n[i])) for i in np.nonzero(n)[0]}
+        self.encounter_spread_ = fusion.spread
+        limit = self.config.misfit_inflate_above
+        self.sd_inflation_ = float(fusion.spread) if fusion.spread > limit else 1.0
+        if self.sd_inflation_ > 1.0:
+            self.warnings_.append(
+                f"the model does not fit: the encounters' own estimates spread {fusion.spread:.2f} times their "
+                f"standard deviations about the fused estimate (1 when it fits; above {limit:g} the published sds "
+                f"are multiplied by it). Look for heights the model does not have (parametric.height_terms), "
+                "biases that vary with position (the field estimators), or a time bias not estimated (--terms ...,time)"
+            )
 
     def _gauge_text(self, terms) -> str:
         if "time" not in terms:
@@ -275,7 +300,9 @@ class ParametricEstimator(Estimator):
 
     # ---- result tables ---------------------------------------------------
     def _version_fields(self) -> dict:
-        return {"variant": self.variant, "terms": ",".join(self.terms)}
+        return {"variant": self.variant, "terms": ",".join(self.terms),
+                "residual_rms_by_radar": json.dumps(self.residual_rms_, sort_keys=True),
+                "encounter_spread": self.encounter_spread_, "sd_inflation": self.sd_inflation_}
 
     def _radar_bias(self, counts: pl.DataFrame) -> pl.DataFrame:
         """radar_bias rows (version 0); ``counts``: radar, n_tracks, n_plots of the data used."""
