@@ -95,9 +95,6 @@ class ParametricConfig:
     prior_azimuth_bias_deg: float
     prior_range_gain_ppm: float
     prior_time_bias_s: float
-    height_terms: str
-    prior_height_offset_m: float
-    prior_height_slope_m_per_km: float
     starts: int
     start_accept_cost: float
     encounter_outlier_sd: float
@@ -133,6 +130,19 @@ class TimeRobustConfig:
 
 
 @dataclass(frozen=True)
+class HeightsConfig:
+    """[heights]: each aircraft's true height as the reported (pressure) altitude plus unknowns."""
+    terms: str
+    prior_offset_m: float
+    prior_slope_m_per_km: float
+
+    @property
+    def term_tuple(self) -> tuple[str, ...]:
+        """The height unknowns as a tuple (empty: the reports are taken as true heights)."""
+        return tuple(t.strip() for t in self.terms.split(",") if t.strip())
+
+
+@dataclass(frozen=True)
 class GaugeConfig:
     """[gauge]: what fixes what radar data cannot see (mean over radars, or a reference radar)."""
     kind: str
@@ -160,6 +170,7 @@ class Config:
     parametric: ParametricConfig
     nonparametric: NonparametricConfig
     time_robust: TimeRobustConfig
+    heights: HeightsConfig
     gauge: GaugeConfig
     dask: DaskConfig
 
@@ -253,10 +264,10 @@ def _check(config: Config) -> None:
         raise ConfigError('gauge.kind = "reference" needs gauge.reference_radar')
     if config.encounters.partitions < 1 or config.dask.n_workers < 1:
         raise ConfigError("encounters.partitions and dask.n_workers must be at least 1")
-    unknown_heights = {t.strip() for t in config.parametric.height_terms.split(",") if t.strip()} - {"offset", "slope"}
+    unknown_heights = set(config.heights.term_tuple) - {"offset", "slope"}
     if unknown_heights:
-        raise ConfigError(f'parametric.height_terms: unknown {", ".join(sorted(unknown_heights))}; use "offset,slope", '
-                          '"offset" or "" (reports are true heights)')
+        raise ConfigError(f'heights.terms: unknown {", ".join(sorted(unknown_heights))}; use "offset,slope", '
+                          '"offset" or "" (the reports are true heights)')
     if config.nonparametric.smoothing not in ("cubic", "polyline"):
         raise ConfigError('nonparametric.smoothing must be "cubic" or "polyline"')
     if config.nonparametric.lambda_method not in ("gcv", "discrepancy", "fixed"):

@@ -21,7 +21,7 @@ import polars as pl
 import pyarrow as pa
 
 from pipeline import geometry
-from pipeline.config import GaugeConfig, ParametricConfig
+from pipeline.config import GaugeConfig, HeightsConfig, ParametricConfig
 from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, register
 from pipeline.estimators.encounter_fit import TERMS, EncounterResult, FitSettings, fit_encounter
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
@@ -85,6 +85,7 @@ class ParametricEstimator(Estimator):
     variant : ``nonlinear`` (robust Gauss-Newton rounds to the joint solution) or
         ``linearized`` (one closed-form round at the measured positions); ``--variant``.
     config : the ``[parametric]`` configuration section (knots, priors, robust loss, rounds).
+    heights : the ``[heights]`` section: each encounter's height unknowns and their priors.
     gauge : the ``[gauge]`` section (what fixes a time offset shared by all radars).
 
     Attributes
@@ -104,10 +105,11 @@ class ParametricEstimator(Estimator):
     absolute_constants = True
 
     def __init__(self, *, terms: tuple[str, ...] = ("range", "azimuth"), variant: str = "nonlinear",
-                 config: ParametricConfig, gauge: GaugeConfig):
+                 config: ParametricConfig, heights: HeightsConfig, gauge: GaugeConfig):
         self.terms = terms
         self.variant = variant
         self.config = config
+        self.heights = heights
         self.gauge = gauge
 
     @classmethod
@@ -115,7 +117,8 @@ class ParametricEstimator(Estimator):
         """From the ``[parametric]`` and ``[gauge]`` sections and the ``--terms``/``--variant`` options."""
         if variant not in VARIANTS:
             raise EstimationError(f"unknown variant {variant!r}: choose {' or '.join(VARIANTS)}")
-        return cls(terms=parse_terms(terms), variant=variant, config=config.parametric, gauge=config.gauge)
+        return cls(terms=parse_terms(terms), variant=variant, config=config.parametric, heights=config.heights,
+                   gauge=config.gauge)
 
     def _settings(self, reject: bool) -> FitSettings:
         c = self.config
@@ -131,8 +134,8 @@ class ParametricEstimator(Estimator):
                 "azimuth": c.prior_azimuth_bias_deg, "time": c.prior_time_bias_s,
             },
             max_speed_mps=c.max_speed_mps,
-            height_terms=tuple(t.strip() for t in c.height_terms.split(",") if t.strip()),
-            prior_height_sd={"offset": c.prior_height_offset_m, "slope": c.prior_height_slope_m_per_km},
+            height_terms=self.heights.term_tuple,
+            prior_height_sd={"offset": self.heights.prior_offset_m, "slope": self.heights.prior_slope_m_per_km},
         )
 
     def _fit(self, source: PartSource) -> None:
@@ -287,7 +290,7 @@ class ParametricEstimator(Estimator):
             self.warnings_.append(
                 f"the model does not fit: the encounters' own estimates spread {fusion.spread:.2f} times their "
                 f"standard deviations about the fused estimate (1 when it fits; above {limit:g} the published sds "
-                f"are multiplied by it). Look for heights the model does not have (parametric.height_terms), "
+                f"are multiplied by it). Look for heights the model does not have (heights.terms), "
                 "biases that vary with position (the field estimators), or a time bias not estimated (--terms ...,time)"
             )
 
