@@ -240,6 +240,7 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
                truth_path: str | Path | None = None) -> tuple[Path, Path, dict]:
     """report.html and report.json of a version: consistency before and after, biases, field maps, truth."""
     from pipeline.products.consistency import summary, synchronised_distances
+    from pipeline.estimators.encounter_fit import height_fit_settings
     from pipeline.estimators.measurement import NetworkGeometry
     from pipeline.products.report import distance_histogram, field_maps, pair_bars, render
 
@@ -254,9 +255,10 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
     finally:
         con.close()
     cell_size = config.grid.cell_size_m
-    before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, cell_size)
+    heights = height_fit_settings(config)
+    before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, cell_size, heights)
     after = synchronised_distances(corrected_frame(plots, warehouse, config, version), epochs, geom, frame,
-                                   config.nonparametric, cell_size)
+                                   config.nonparametric, cell_size, heights)
     s_before, s_after = summary(before), summary(after)
     figures = {
         "version": {k: (v.isoformat() if hasattr(v, "isoformat") else v) for k, v in row.items() if k != "config_json"},

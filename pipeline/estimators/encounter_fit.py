@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solveh_banded
 
-from pipeline.estimators.measurement import NetworkGeometry, PlotPoints, predict
+from pipeline.estimators.measurement import NetworkGeometry, PlotPoints, predict, raised
 from pipeline.estimators.trajectory import BAND, HeightProfile, Spline, band_accumulate, scatter_rows
 from pipeline.geometry import wrap_difference_deg
 
@@ -39,6 +39,26 @@ class FitSettings:
     max_speed_mps: float
     height_terms: tuple[str, ...] = ()  # the encounter's height unknowns (trajectory.HEIGHT_TERMS); () trusts the reports
     prior_height_sd: dict[str, float] = field(default_factory=dict)  # their prior sd (offset m, slope m per km)
+
+    @classmethod
+    def from_config(cls, parametric, heights, terms: tuple[str, ...], reject: bool) -> "FitSettings":
+        """From the ``[parametric]`` and ``[heights]`` sections; ``reject``: leave out gross outliers."""
+        c = parametric
+        return cls(
+            terms=terms,
+            knot_spacing_s=c.knot_spacing_s,
+            sigma_acceleration_mps2=c.sigma_acceleration_mps2,
+            huber_threshold=c.huber_threshold,
+            reject_sd=c.reject_sd if reject else None,
+            trajectory_iterations=c.trajectory_iterations,
+            prior_sd={
+                "range": c.prior_range_bias_m, "gain": c.prior_range_gain_ppm,
+                "azimuth": c.prior_azimuth_bias_deg, "time": c.prior_time_bias_s,
+            },
+            max_speed_mps=c.max_speed_mps,
+            height_terms=heights.term_tuple,
+            prior_height_sd={"offset": heights.prior_offset_m, "slope": heights.prior_slope_m_per_km},
+        )
 
 
 @dataclass(frozen=True)
@@ -80,6 +100,7 @@ class EncounterResult:
     height_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # their covariance given b (unscaled)
     height_reference_m: float = 0.0  # the encounter's mean reported height (the slope's origin)
     rss_by_radar: dict[int, float] = field(default_factory=dict)  # sum of weighted squared normalised residuals
+    height_own: np.ndarray = field(default_factory=lambda: np.zeros(0))  # height unknowns with this encounter's own biases free
 
 
 class EncounterModel:
@@ -238,7 +259,10 @@ def fit_encounter(
     nh = model.nh
     height = hpar
     height_gain = height_cov = np.zeros((nh, model.nb))
-    if nh:  # eliminate the height unknowns from the border system
+    prior = np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * model.radars.size)
+    height_own = hpar
+    if nh:  # the heights with the encounter's own biases free (weak priors), then the heights eliminated
+        height_own = hpar + np.linalg.solve(S + np.diag(np.r_[np.zeros(nh), prior]), g)[:nh]
         s_hh, s_hb = S[:nh, :nh], S[:nh, nh:]
         height_cov = np.linalg.inv(s_hh)
         k = height_cov @ np.column_stack([g[:nh], s_hb])
@@ -247,7 +271,6 @@ def fit_encounter(
         S = S[nh:, nh:] - s_hb.T @ k[:, 1:]
         S = 0.5 * (S + S.T)
         g = g[nh:] - s_hb.T @ k[:, 0]
-    prior = np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * model.radars.size)
     own_cov = np.linalg.inv(S + np.diag(prior))
     used = w > 0
     k = settings.huber_threshold
@@ -272,6 +295,33 @@ def fit_encounter(
         height_gain=height_gain,
         height_cov=height_cov if nh else np.zeros((0, 0)),
         height_reference_m=model.heights.reference_m,
+        height_own=height_own,
         rss_by_radar={int(r): float(v) for r, v in zip(
             model.radars, np.bincount(model.local_radar, weights=np.sum(w * e * e, axis=1), minlength=model.radars.size))},
     )
+
+
+def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings):
+    """Each encounter with its plots placed again at their fitted true heights: the height unknowns
+    estimated with the encounter's own biases free (one linearised fit each), so that what is
+    built from the positions (synchronised positions, segment lines) carries no height error.
+    Returns the encounters and, per encounter, the fitted unknowns (``HeightProfile``, values)."""
+    if not settings.height_terms:
+        return encounters, []
+    out, fitted = [], []
+    for d in encounters:
+        model = EncounterModel(d, geom, settings)
+        result = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True)
+        dh = model.height_basis @ result.height_own
+        out.append(EncounterData(d.encounter_id, d.time_s, d.range_m, d.azimuth_deg, raised(geom, d.points, dh),
+                                 d.height_m + dh))
+        fitted.append((model.heights, result.height_own))
+    return out, fitted
+
+
+def height_fit_settings(config) -> FitSettings | None:
+    """How the field estimators fit each encounter's heights (range and azimuth constants free per
+    encounter, no outlier rejection), or None when ``heights.terms`` is empty."""
+    if not config.heights.term_tuple:
+        return None
+    return FitSettings.from_config(config.parametric, config.heights, ("range", "azimuth"), reject=False)

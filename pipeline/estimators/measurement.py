@@ -103,6 +103,17 @@ def predict(geom: NetworkGeometry, pts: PlotPoints, xy: np.ndarray, dh: np.ndarr
             RAD_TO_DEG * np.einsum("ni,ni->n", grad_az, up_dir))
 
 
+def raised(geom: NetworkGeometry, pts: PlotPoints, dh: np.ndarray) -> PlotPoints:
+    """The plots placed again at true heights ``dh`` above the heights they were placed at: the same
+    slant range and azimuth, so the horizontal position moves (towards the radar as the height
+    rises, by about dh tan(elevation)). Linear in dh: the error is below a centimetre for 1 km."""
+    _, _, d_rho, d_az, r_h, a_h = predict(geom, pts, pts.measured_xy, with_height=True)
+    dx = -np.linalg.solve(np.stack([d_rho, d_az], axis=1), (np.stack([r_h, a_h], axis=1) * dh[:, None])[:, :, None])[:, :, 0]
+    k = np.sqrt(1.0 + np.einsum("ij,ij->i", pts.slopes, pts.slopes))
+    up = pts.measured_up + dh * k + np.einsum("ij,ij->i", pts.slopes, dx)
+    return PlotPoints(pts.radar, pts.measured_xy + dx, up, pts.slopes)
+
+
 def position_information(geom: NetworkGeometry, pts: PlotPoints) -> np.ndarray:
     """Per plot, the 2x2 information (inverse covariance) of its measured horizontal position."""
     _, _, d_rho, d_az = predict(geom, pts, pts.measured_xy)

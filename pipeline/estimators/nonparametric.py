@@ -23,6 +23,7 @@ from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig
 from pipeline.estimators.base import EstimationError, Estimator, PartSource, register
 from pipeline.estimators.cell_sets import accumulate_cell, set_dimension
+from pipeline.estimators.encounter_fit import FitSettings, height_fit_settings
 from pipeline.estimators.field_solve import CellSet, solve_field
 from pipeline.estimators.measurement import NetworkGeometry, local_view
 from pipeline.estimators.partitions import cell_sets_table
@@ -69,6 +70,8 @@ class NonparametricEstimator(Estimator):
     ----------
     config : the ``[nonparametric]`` section (epochs, smoothing, cell groups, lambda choice, support).
     gauge : the ``[gauge]`` section (what fixes the shift shared by all radars of a cell).
+    height_fit : how each encounter's height unknowns are fitted before its plots are smoothed
+        (None: the reported altitudes are taken as true heights).
 
     Attributes
     ----------
@@ -82,14 +85,16 @@ class NonparametricEstimator(Estimator):
 
     name = "nonparametric"
 
-    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig):
+    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, height_fit: FitSettings | None = None):
         self.config = config
         self.gauge = gauge
+        self.height_fit = height_fit
 
     @classmethod
     def from_config(cls, config) -> "NonparametricEstimator":
-        """From the ``[nonparametric]`` and ``[gauge]`` sections."""
-        return cls(config=config.nonparametric, gauge=config.gauge)
+        """From the ``[nonparametric]`` and ``[gauge]`` sections, and the ``[heights]`` unknowns fitted with
+        the ``[parametric]`` trajectory settings."""
+        return cls(config=config.nonparametric, gauge=config.gauge, height_fit=height_fit_settings(config))
 
     def _fit(self, source: PartSource) -> None:
         geom, frame, cfg = source.geometry, source.frame, self.config
@@ -98,7 +103,8 @@ class NonparametricEstimator(Estimator):
         reference = self._reference(geom)
         t0 = time.perf_counter()
         source.progress(0, 3)
-        parts = source.map_parts(("encounter_plots", "epochs"), synchronised_positions, geom, frame, cfg, source.cell_size_m)
+        parts = source.map_parts(("encounter_plots", "epochs"), synchronised_positions, geom, frame, cfg, source.cell_size_m,
+                                 self.height_fit)
         if not parts:
             raise EstimationError(
                 "no encounters: the nonparametric estimator needs aircraft seen by at least two radars over a "

@@ -121,22 +121,7 @@ class ParametricEstimator(Estimator):
                    gauge=config.gauge)
 
     def _settings(self, reject: bool) -> FitSettings:
-        c = self.config
-        return FitSettings(
-            terms=self.terms,
-            knot_spacing_s=c.knot_spacing_s,
-            sigma_acceleration_mps2=c.sigma_acceleration_mps2,
-            huber_threshold=c.huber_threshold,
-            reject_sd=c.reject_sd if reject else None,
-            trajectory_iterations=c.trajectory_iterations,
-            prior_sd={
-                "range": c.prior_range_bias_m, "gain": c.prior_range_gain_ppm,
-                "azimuth": c.prior_azimuth_bias_deg, "time": c.prior_time_bias_s,
-            },
-            max_speed_mps=c.max_speed_mps,
-            height_terms=self.heights.term_tuple,
-            prior_height_sd={"offset": self.heights.prior_offset_m, "slope": self.heights.prior_slope_m_per_km},
-        )
+        return FitSettings.from_config(self.config, self.heights, self.terms, reject)
 
     def _fit(self, source: PartSource) -> None:
         terms = parse_terms(self.terms)

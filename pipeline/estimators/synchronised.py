@@ -14,6 +14,7 @@ import pyarrow as pa
 
 from pipeline import geometry
 from pipeline.config import NonparametricConfig
+from pipeline.estimators.encounter_fit import FitSettings, at_fitted_heights
 from pipeline.estimators.measurement import NetworkGeometry, position_information
 from pipeline.estimators.partitions import encounters_from_table
 from pipeline.estimators.trajectory import smooth_track
@@ -22,9 +23,13 @@ from pipeline.grid import cell_index_exprs
 
 def synchronised_positions(
     plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame, cfg: NonparametricConfig,
-    cell_size_m: float,
+    cell_size_m: float, height_fit: FitSettings | None = None,
 ) -> list[pl.DataFrame]:
     """One encounter partition: every radar's smoothed track evaluated at the encounter's epochs.
+
+    With ``height_fit`` (settings with height unknowns) the plots are first placed at each
+    encounter's fitted true heights (``encounter_fit.at_fitted_heights``): reported altitudes
+    are pressure altitudes, and a height error moves each radar's plots differently.
 
     Returns (in a list, as a partition function does) one frame of tuples rows: encounter_id,
     epoch_s, radar, east_m, north_m (the synchronised position), w_ee, w_en, w_nn (its 2x2
@@ -34,7 +39,10 @@ def synchronised_positions(
     ep = pl.from_arrow(epochs)
     wanted = {(e, r): g["epoch_s"].to_numpy() for (e, r), g in ep.group_by(["encounter_id", "radar"], maintain_order=True)}
     rows = []
-    for enc in encounters_from_table(plots, geom, frame):
+    encounters = encounters_from_table(plots, geom, frame)
+    if height_fit is not None:
+        encounters, _ = at_fitted_heights(encounters, geom, height_fit)
+    for enc in encounters:
         info = position_information(geom, enc.points)
         for radar_idx in np.unique(enc.points.radar):
             radar = geom.radars[radar_idx]

@@ -14,23 +14,33 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
+from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
 from pipeline.estimators.base import EstimationError, PartSource, register
 from pipeline.estimators.cell_sets import set_dimension
 from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
+from pipeline.estimators.encounter_fit import FitSettings, at_fitted_heights, height_fit_settings
+from pipeline.estimators.measurement import NetworkGeometry, plot_points, raised
 from pipeline.estimators.nonparametric import NonparametricEstimator
-from pipeline.estimators.partitions import cell_sets_table
+from pipeline.estimators.partitions import cell_sets_table, encounters_from_table
 from pipeline.estimators.trajectory import segment_line
 from pipeline.grid import cell_group_expr, cell_id_expr, cell_index
 
 
-def pairs_part(plots: pa.Table, radars: tuple[str, ...], cfg: TimeRobustConfig, cell_size_m: float) -> list[pl.DataFrame]:
+def pairs_part(plots: pa.Table, encounter_plots: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame,
+               cfg: TimeRobustConfig, cell_size_m: float, height_fit: FitSettings | None = None) -> list[pl.DataFrame]:
     """One partition of segment_plots: the lines of its segments, paired within each encounter.
+
+    With ``height_fit``, each encounter's heights are fitted on its ``encounter_plots`` (the same
+    partition number) and the segment plots placed at them first (``at_fitted_heights``).
 
     Returns (in a list) one frame of segment_pairs rows: encounter_id, segment_a/b, radar_a/b,
     normal_east/north, cross_m, cross_var_m2, along_m, along_var_m2, direction_east/north,
     speed_mps, height_m, cell_col, cell_row (the cell of the middle of the common stretch)."""
+    radars = geom.radars
     df = pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
+    if height_fit is not None and encounter_plots is not None and df.height:
+        df = _at_fitted_heights(df, encounter_plots, geom, frame, height_fit)
     index = {r: i for i, r in enumerate(radars)}
     rows = []
     for (encounter_id,), enc in df.group_by(["encounter_id"], maintain_order=True):
@@ -99,6 +109,30 @@ def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | 
     return out
 
 
+def _at_fitted_heights(segment_plots: pl.DataFrame, encounter_plots: pa.Table, geom: NetworkGeometry,
+                       frame: geometry.Frame, height_fit: FitSettings) -> pl.DataFrame:
+    """Segment plots (encounter_id, radar, east_m, north_m, height_m, ...) placed at their encounter's
+    fitted true heights."""
+    encounters, fitted = at_fitted_heights(encounters_from_table(encounter_plots, geom, frame), geom, height_fit)
+    by_encounter = {d.encounter_id: f for d, f in zip(encounters, fitted)}
+    parts = []
+    for (encounter_id,), seg in segment_plots.group_by(["encounter_id"], maintain_order=True):
+        if encounter_id not in by_encounter:
+            parts.append(seg)
+            continue
+        profile, values = by_encounter[encounter_id]
+        h = seg["height_m"].to_numpy()
+        dh = profile.basis(h) @ values
+        radar = geom.index(seg["radar"].to_list())
+        east, north = seg["east_m"].to_numpy(), seg["north_m"].to_numpy()
+        ecef = geometry.horizontal_to_ecef(frame, east, north, h)
+        lat, lon, _ = geometry.ecef_to_geodetic(ecef)
+        pts = raised(geom, plot_points(frame, radar, east, north, frame.to_enu(ecef)[:, 2], lat, lon), dh)
+        parts.append(seg.with_columns(pl.Series("east_m", pts.measured_xy[:, 0]), pl.Series("north_m", pts.measured_xy[:, 1]),
+                                      pl.Series("height_m", h + dh)))
+    return pl.concat(parts)
+
+
 @register
 class TimeRobustEstimator(NonparametricEstimator):
     """The bias field from the cross-track geometry of straight segments; relative time biases after.
@@ -117,14 +151,16 @@ class TimeRobustEstimator(NonparametricEstimator):
 
     name = "time-robust"
 
-    def __init__(self, *, config: NonparametricConfig, time_robust: TimeRobustConfig, gauge: GaugeConfig):
-        super().__init__(config=config, gauge=gauge)
+    def __init__(self, *, config: NonparametricConfig, time_robust: TimeRobustConfig, gauge: GaugeConfig,
+                 height_fit: FitSettings | None = None):
+        super().__init__(config=config, gauge=gauge, height_fit=height_fit)
         self.time_robust = time_robust
 
     @classmethod
     def from_config(cls, config) -> "TimeRobustEstimator":
         """From the ``[nonparametric]``, ``[time_robust]`` and ``[gauge]`` sections."""
-        return cls(config=config.nonparametric, time_robust=config.time_robust, gauge=config.gauge)
+        return cls(config=config.nonparametric, time_robust=config.time_robust, gauge=config.gauge,
+                   height_fit=height_fit_settings(config))
 
     def _fit(self, source: PartSource) -> None:
         geom, cfg = source.geometry, self.config
@@ -132,7 +168,8 @@ class TimeRobustEstimator(NonparametricEstimator):
         reference = self._reference(geom)
         t0 = time.perf_counter()
         source.progress(0, 3)
-        parts = source.map_parts("segment_plots", pairs_part, geom.radars, self.time_robust, source.cell_size_m)
+        parts = source.map_parts(("segment_plots", "encounter_plots"), pairs_part, geom, source.frame, self.time_robust,
+                                 source.cell_size_m, self.height_fit)
         if not parts:
             raise EstimationError(
                 "no segment pairs: the time-robust estimator needs straight flight seen by at least two radars over "

@@ -16,9 +16,11 @@ from pipeline.estimators.synchronised import synchronised_positions
 
 
 def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, geom, frame,
-                           cfg: NonparametricConfig, cell_size_m: float) -> pl.DataFrame:
-    """One row per epoch and pair of radars: the distance between their synchronised positions."""
-    parts = synchronised_positions(encounter_plots.to_arrow(), epochs.to_arrow(), geom, frame, cfg, cell_size_m)
+                           cfg: NonparametricConfig, cell_size_m: float, height_fit=None) -> pl.DataFrame:
+    """One row per epoch and pair of radars: the distance between their synchronised positions
+    (with ``height_fit``, at each encounter's fitted true heights)."""
+    parts = synchronised_positions(encounter_plots.to_arrow(), epochs.to_arrow(), geom, frame, cfg, cell_size_m,
+                                   height_fit)
     if not parts:
         return pl.DataFrame(schema={"radar_a": pl.Utf8, "radar_b": pl.Utf8, "distance_m": pl.Float64, "cell_col": pl.Int64,
                                     "cell_row": pl.Int64})
