@@ -142,7 +142,7 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
 # ---- ingest -------------------------------------------------------------------
 @main.command()
 @click.argument("paths", nargs=-1, required=True, type=click.Path())
-@click.option("--radars", "sites_file", required=True, type=click.Path(), help="Sites TOML (README, "Input").")
+@click.option("--radars", "sites_file", required=True, type=click.Path(), help="Sites TOML (see the README, Input).")
 @click.option(
     "--date", "asterix_date", default=None, type=click.DateTime(formats=["%Y-%m-%d"]),
     help="UTC date of the first record of raw ASTERIX files without one in their name (captures carry their own).",
