@@ -252,14 +252,11 @@ def sql(config: Config, query, fmt, max_rows):
     if refused:
         raise WarehouseError(f"radar-bias sql is read-only: {', '.join(refused)} statements are not allowed")
     warehouse = Warehouse.from_config(config)
-    con = warehouse.connect(read_only_sql=True)
-    try:
+    with warehouse.connection(read_only_sql=True) as con:
         result = None
         for statement in statements:
             result = con.sql(statement.query)
         frame = result.pl() if result is not None else pl.DataFrame()
-    finally:
-        con.close()
     if fmt == "csv":
         sys.stdout.write(frame.write_csv())
     elif fmt == "json":

@@ -6,7 +6,6 @@ command line only parses options and prints.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import shutil
@@ -24,30 +23,10 @@ from pipeline.estimators import make_estimator
 from pipeline.faults import checkpoint
 from pipeline.ingest import IngestResult, ingest
 from pipeline.sites import load_sites
-from pipeline.stages import STAGES
+from pipeline.stages import run_stages, stage_state  # noqa: F401  (re-exported: pipeline.run.run_stages)
 from pipeline.warehouse import Warehouse, WarehouseError
 
 log = logging.getLogger(__name__)
-
-
-def stage_state(warehouse: Warehouse, config: Config, window=None) -> str:
-    """What the stages were built from: the ingested files, the stage parameters and the time window."""
-    params = {s.name: s.parameters(config) for s in STAGES}
-    span = None if window is None else [window[0].isoformat(), window[1].isoformat()]
-    text = json.dumps({"input": warehouse.input_fingerprint(), "params": params, "window": span}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool = False, window=None) -> dict | None:
-    """Rebuild the SQL stages if the plots, the stage parameters or the window changed since they were built."""
-    state_file = warehouse.root / "stages" / "_state.json"
-    state = stage_state(warehouse, config, window)
-    if not force and state_file.exists() and json.loads(state_file.read_text()).get("state") == state:
-        return None
-    stats = warehouse.run_stages(STAGES, config, progress, window)
-    state_file.parent.mkdir(parents=True, exist_ok=True)
-    state_file.write_text(json.dumps({"state": state, "stats": stats}, indent=1))
-    return stats
 
 
 def run_ingest(paths, sites_file, warehouse: Warehouse, config: Config, progress=None, stage_progress=None):

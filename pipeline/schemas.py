@@ -15,22 +15,31 @@ TS = pa.timestamp("us", tz="UTC")
 
 @dataclass(frozen=True)
 class Table:
+    """One table: its name, grain, a line on what it is, its columns (name, type, meaning).
+
+    ``stage`` marks the stage tables (``stages/<name>/`` in the warehouse, one view each):
+    those the SQL stages make and those the estimators write.
+    """
+
     name: str
     grain: str
     description: str
     columns: tuple[tuple[str, pa.DataType, str], ...]
+    stage: bool = False
 
     @property
     def schema(self) -> pa.Schema:
+        """The arrow schema."""
         return pa.schema([(name, kind) for name, kind, _ in self.columns])
 
     @property
     def names(self) -> list[str]:
+        """The column names, in order."""
         return [name for name, _, _ in self.columns]
 
 
-def _t(name, grain, description, *columns):
-    return Table(name, grain, description, tuple(columns))
+def _t(name, grain, description, *columns, stage=False):
+    return Table(name, grain, description, tuple(columns), stage)
 
 
 PLOTS = _t(
@@ -130,6 +139,27 @@ TRACKS = _t(
     ("time_start", TS, "first plot"),
     ("time_end", TS, "last plot"),
     ("n_plots", pa.int64(), "plots in the track"),
+    stage=True,
+)
+
+TRACK_PLOTS = _t(
+    "track_plots",
+    "one row per plot with a position of a track",
+    "The placed plots of every track, from sql/track_plots.sql: the track -> plots join the later stages read.",
+    ("track_id", pa.string(), "track"),
+    ("radar", pa.string(), "radar id"),
+    ("aircraft_key", pa.string(), "aircraft key"),
+    ("plot_id", pa.int64(), "plot"),
+    ("time", TS, "plot time (UTC) as reported"),
+    ("range_m", pa.float64(), "measured slant range"),
+    ("azimuth_deg", pa.float64(), "measured azimuth"),
+    ("height_m", pa.float64(), "height from the reported altitude"),
+    ("lat_deg", pa.float64(), "measured position"),
+    ("lon_deg", pa.float64(), "measured position"),
+    ("east_m", pa.float64(), "network frame"),
+    ("north_m", pa.float64(), "network frame"),
+    ("up_m", pa.float64(), "network frame"),
+    stage=True,
 )
 
 GRID = _t(
@@ -140,6 +170,7 @@ GRID = _t(
     ("cell", pa.string(), "cell id '<size_m>_E<col>_N<row>', stable for a grid configuration"),
     ("cell_col", pa.int64(), "floor(east_m / cell_size_m)"),
     ("cell_row", pa.int64(), "floor(north_m / cell_size_m)"),
+    stage=True,
 )
 
 ENCOUNTERS = _t(
@@ -154,6 +185,7 @@ ENCOUNTERS = _t(
     ("time_end", TS, "the track's last plot"),
     ("median_separation_m", pa.float64(), "median time-aligned distance to its partner tracks"),
     ("n_radars", pa.int64(), "radars in the encounter"),
+    stage=True,
 )
 
 ENCOUNTER_PLOTS = _t(
@@ -174,6 +206,7 @@ ENCOUNTER_PLOTS = _t(
     ("north_m", pa.float64(), "network frame"),
     ("up_m", pa.float64(), "network frame"),
     ("cell", pa.string(), "grid cell"),
+    stage=True,
 )
 
 EPOCHS = _t(
@@ -184,6 +217,7 @@ EPOCHS = _t(
     ("part", pa.int64(), "partition, as in encounter_plots"),
     ("epoch_s", pa.float64(), "the instant, seconds since the Unix epoch"),
     ("radar", pa.string(), "a radar whose track covers it"),
+    stage=True,
 )
 
 TUPLES = _t(
@@ -203,6 +237,7 @@ TUPLES = _t(
     ("cell_col", pa.int64(), "its column"),
     ("cell_row", pa.int64(), "its row"),
     ("cell_group", pa.int64(), "partition of cells: one Dask task each"),
+    stage=True,
 )
 
 CELL_SETS = _t(
@@ -221,6 +256,7 @@ CELL_SETS = _t(
     ("dof", pa.float64(), "expected value of q at the true shifts: sum over tuples of 2 (radars - 1)"),
     ("set_dim", pa.int64(), "dimension of the uncertainty set (2 = only the common shift is free)"),
     ("mean_height_m", pa.float64(), "mean aircraft height of the tuples"),
+    stage=True,
 )
 
 SEGMENTS = _t(
@@ -236,6 +272,7 @@ SEGMENTS = _t(
     ("n_plots", pa.int64(), "plots"),
     ("heading_deg", pa.float64(), "direction from first to last plot, clockwise from north"),
     ("length_m", pa.float64(), "distance from first to last plot"),
+    stage=True,
 )
 
 SEGMENT_PLOTS = _t(
@@ -251,6 +288,7 @@ SEGMENT_PLOTS = _t(
     ("east_m", pa.float64(), "network frame"),
     ("north_m", pa.float64(), "network frame"),
     ("height_m", pa.float64(), "height from the reported altitude"),
+    stage=True,
 )
 
 SEGMENT_PAIRS = _t(
@@ -276,6 +314,7 @@ SEGMENT_PAIRS = _t(
     ("cell_col", pa.int64(), "its column"),
     ("cell_row", pa.int64(), "its row"),
     ("cell_group", pa.int64(), "partition of cells"),
+    stage=True,
 )
 
 CROSS_TRACK_SETS = Table(
@@ -283,6 +322,7 @@ CROSS_TRACK_SETS = Table(
     "one row per grid cell",
     "As cell_sets, from the cross-track offsets of segment pairs only (time-robust estimator).",
     CELL_SETS.columns,
+    stage=True,
 )
 
 RADAR_BIAS = _t(
@@ -350,7 +390,7 @@ VERSIONS = _t(
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
-        PLOTS, REJECTS, SERVICE_MESSAGES, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
+        PLOTS, REJECTS, SERVICE_MESSAGES, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
         RADAR_BIAS, BIAS_FIELD, VERSIONS,
     )
@@ -358,7 +398,7 @@ TABLES: dict[str, Table] = {
 
 
 class SchemaError(RuntimeError):
-    pass
+    """A table that does not fit its schema (a missing column)."""
 
 
 def check(table: pa.Table, spec: Table) -> pa.Table:

@@ -1,7 +1,7 @@
 -- encounter_plots: the plots of every encounter, the input of the per-encounter fits.
 -- Grain: one row per plot of an encounter (encounter_id, plot_id); written partitioned by
 -- part, so that each Dask task reads its own partition.
--- Inputs: encounters, plots, grid.
+-- Inputs: encounters, track_plots, grid.
 -- Parameters:
 --   partitions  number of partitions; part = md5 of the encounter id modulo this
 SELECT
@@ -20,10 +20,6 @@ SELECT
     p.up_m,
     g.cell
 FROM encounters AS e
-JOIN plots AS p
-    ON p.radar = e.radar
-    AND p.aircraft_key = e.aircraft_key
-    AND p.time BETWEEN e.time_start AND e.time_end
+JOIN track_plots AS p ON p.track_id = e.track_id
 JOIN grid AS g USING (plot_id)
-WHERE p.east_m IS NOT NULL
 ORDER BY part, e.encounter_id, time_s, p.plot_id

@@ -1,11 +1,13 @@
 -- encounters: one aircraft seen by two or more radars over a common time span.
 -- Grain: one row per track taking part in an encounter (encounter_id, track_id).
--- Inputs: tracks, plots.
+-- Inputs: tracks, track_plots.
 -- Parameters:
 --   min_overlap_s        two tracks of different radars pair up only if they overlap this long
 --   min_plots_per_radar  a track needs this many plots to take part
 --   max_separation_m     and the median distance between its plots and its partner's
 --                        (interpolated at the same instants) must not exceed this
+--   gap_limit_s          as tracks: a partner's plots further apart in time than this do
+--                        not bracket a plot (no separation is taken across a gap)
 -- Identity: Mode S tracks pair by address; Mode 3/A-only tracks by code, and then only if
 -- they are close in space, so two aircraft squawking one code far apart stay apart.
 WITH eligible AS (
@@ -30,28 +32,24 @@ candidate_pairs AS (
             >= getvariable('min_overlap_s')
 ),
 
-track_plots AS (
-    SELECT t.track_id, p.time, p.east_m, p.north_m
-    FROM eligible AS t
-    JOIN plots AS p
-        ON p.radar = t.radar
-        AND p.aircraft_key = t.aircraft_key
-        AND p.time BETWEEN t.time_start AND t.time_end
-    WHERE p.east_m IS NOT NULL
-        AND t.track_id IN (SELECT track_a FROM candidate_pairs UNION SELECT track_b FROM candidate_pairs)
+-- the placed plots of the tracks that may pair up
+pair_plots AS (
+    SELECT track_id, time, east_m, north_m
+    FROM track_plots
+    WHERE track_id IN (SELECT track_a FROM candidate_pairs UNION SELECT track_b FROM candidate_pairs)
 ),
 
 a_side AS (
     SELECT c.track_a, c.track_b, tp.time, tp.east_m, tp.north_m
     FROM candidate_pairs AS c
-    JOIN track_plots AS tp ON tp.track_id = c.track_a
+    JOIN pair_plots AS tp ON tp.track_id = c.track_a
     WHERE tp.time BETWEEN c.overlap_start AND c.overlap_end
 ),
 
 b_side AS (
     SELECT c.track_a, c.track_b, tp.time, tp.east_m, tp.north_m
     FROM candidate_pairs AS c
-    JOIN track_plots AS tp ON tp.track_id = c.track_b
+    JOIN pair_plots AS tp ON tp.track_id = c.track_b
 ),
 
 -- time alignment: track b's plots just before and just after each plot of track a

@@ -1,7 +1,7 @@
 -- segment_plots: the plots of the straight segments of tracks that take part in encounters,
 -- the input of the time-robust estimator.
 -- Grain: one row per plot of a segment (segment_id, plot_id); written partitioned by part.
--- Inputs: segments, encounters, plots.
+-- Inputs: segments, encounters, track_plots.
 -- Parameters:
 --   partitions  as encounter_plots: part = md5 of the encounter id modulo this
 SELECT
@@ -16,9 +16,7 @@ SELECT
     p.height_m
 FROM segments AS s
 JOIN encounters AS e USING (track_id)
-JOIN plots AS p
-    ON p.radar = s.radar
-    AND p.aircraft_key = s.aircraft_key
+JOIN track_plots AS p
+    ON p.track_id = s.track_id
     AND p.time BETWEEN s.time_start AND s.time_end
-WHERE p.east_m IS NOT NULL
 ORDER BY part, e.encounter_id, s.segment_id, time_s, p.plot_id

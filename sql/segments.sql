@@ -1,19 +1,14 @@
 -- segments: nearly straight pieces of tracks, for the time-robust estimator.
 -- Grain: one row per segment (segment_id).
--- Inputs: tracks, plots.
+-- Inputs: track_plots.
 -- Parameters:
 --   heading_window_plots  headings into and out of a plot are taken over this many plots,
 --                         to average the measurement noise
 --   max_turn_rate_deg_s   a plot where the heading turns faster than this ends a segment
 --   min_duration_s, min_plots  a segment must last this long and hold this many plots
-WITH track_plots AS (
-    SELECT t.track_id, t.radar, t.aircraft_key, p.plot_id, p.time, epoch(p.time) AS time_s, p.east_m, p.north_m
-    FROM tracks AS t
-    JOIN plots AS p
-        ON p.radar = t.radar
-        AND p.aircraft_key = t.aircraft_key
-        AND p.time BETWEEN t.time_start AND t.time_end
-    WHERE p.east_m IS NOT NULL
+WITH timed AS (
+    SELECT track_id, radar, aircraft_key, plot_id, time, epoch(time) AS time_s, east_m, north_m
+    FROM track_plots
 ),
 
 headings AS (
@@ -29,7 +24,7 @@ headings AS (
         )) AS heading_out_deg,
         lead(time_s, getvariable('heading_window_plots')) OVER along
             - lag(time_s, getvariable('heading_window_plots')) OVER along AS span_s
-    FROM track_plots
+    FROM timed
     WINDOW along AS (PARTITION BY track_id ORDER BY time, plot_id)
 ),
 

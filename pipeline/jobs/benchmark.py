@@ -25,7 +25,8 @@ from rich.table import Table
 from pipeline.warehouse.cluster import dask_client
 from pipeline.config import Config
 from pipeline.ingest import ingest
-from pipeline.run import run_correct, run_estimate, run_stages
+from pipeline.run import run_correct, run_estimate
+from pipeline.stages import run_stages
 from pipeline.simulation.simulate import scenario_by_name, simulate
 from pipeline.simulation.files import write_simulation
 from pipeline.sites import load_sites
@@ -152,12 +153,11 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
     import duckdb
 
     with TreeMeter() as m:
-        con = duckdb.connect()
         floor_dir = work / "floor"
         floor_dir.mkdir(exist_ok=True)
-        for i, path in enumerate(logs):
-            con.execute(f"COPY (SELECT * FROM read_csv('{path}', all_varchar = true)) TO '{floor_dir}/{i}.parquet' (FORMAT parquet)")
-        con.close()
+        with duckdb.connect() as con:
+            for i, path in enumerate(logs):
+                con.execute(f"COPY (SELECT * FROM read_csv('{path}', all_varchar = true)) TO '{floor_dir}/{i}.parquet' (FORMAT parquet)")
     record("floor: DuckDB read_csv -> Parquet", m, n)
 
     warehouse = Warehouse.from_config(config, create=True)
@@ -166,9 +166,8 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
     record("ingest", m, result.n_read, f"{result.n_accepted:,} accepted, {result.n_rejected:,} rejected")
 
     with TreeMeter() as m:
-        con = warehouse.connect()
-        con.execute("SELECT count(*), sum(range_m), sum(azimuth_deg), sum(east_m), sum(north_m) FROM plots").fetchall()
-        con.close()
+        with warehouse.connection() as con:
+            con.execute("SELECT count(*), sum(range_m), sum(azimuth_deg), sum(east_m), sum(north_m) FROM plots").fetchall()
     record("floor: DuckDB scan of the plots", m, n)
 
     with TreeMeter() as m:

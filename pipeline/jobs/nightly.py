@@ -13,10 +13,6 @@ one even though it finds no new file. A night with nothing new publishes nothing
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
-import json
-import os
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
@@ -25,7 +21,8 @@ from pathlib import Path
 from pipeline.formats import rawlogs
 from pipeline.config import Config
 from pipeline.faults import checkpoint
-from pipeline.run import run_estimate, run_report, run_stages
+from pipeline.run import run_estimate, run_report
+from pipeline.stages import run_stages
 from pipeline.sites import load_sites
 from pipeline.ingest import ingest
 from pipeline.warehouse import Warehouse, utcnow
@@ -35,57 +32,22 @@ EXIT_OK, EXIT_FAILED, EXIT_NOTHING_NEW, EXIT_LOCKED = 0, 1, 2, 3
 
 @dataclass
 class NightlyResult:
+    """What a nightly run did: its exit code (``EXIT_*``), a one-line message, its run record."""
+
     exit_code: int
     message: str
     record: dict = field(default_factory=dict)
 
 
-@contextlib.contextmanager
 def nightly_lock(warehouse: Warehouse):
-    """Non-blocking: yields False when another nightly run holds it."""
-    path = warehouse.root / ".nightly.lock"
-    with open(path, "a+") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            fh.seek(0)
-            yield fh.read().strip() or "another nightly run"
-            return
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"nightly run (pid {os.getpid()}, since {utcnow().isoformat()})\n")
-        fh.flush()
-        try:
-            yield None
-        finally:
-            fh.seek(0)
-            fh.truncate()
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def _state(warehouse: Warehouse) -> dict:
-    path = warehouse.root / "nightly_state.json"
-    return json.loads(path.read_text()) if path.exists() else {}
-
-
-def _save_state(warehouse: Warehouse, state: dict) -> None:
-    path = warehouse.root / "nightly_state.json"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(state, indent=1))
-    tmp.replace(path)
-
-
-def _append_record(warehouse: Warehouse, record: dict) -> None:
-    with open(warehouse.root / "nightly.jsonl", "a") as fh:
-        fh.write(json.dumps(record, default=str) + "\n")
+    """The nightly lock (``.nightly.lock``), non-blocking: yields None when taken, else who holds it."""
+    return warehouse.try_lock("nightly", "nightly run")
 
 
 def _window(warehouse: Warehouse, days: int):
-    con = warehouse.connect()
-    try:
+    """The ``days`` whole UTC days ending with the newest plot's day, as (start, end); None without plots."""
+    with warehouse.connection() as con:
         newest = con.execute("SELECT max(time) FROM plots").fetchone()[0]
-    finally:
-        con.close()
     if newest is None:
         return None
     end_day = datetime(newest.year, newest.month, newest.day, tzinfo=timezone.utc) + timedelta(days=1)
@@ -110,6 +72,17 @@ def run_nightly(
     archive: str | Path, sites_file: str | Path, warehouse: Warehouse, config: Config, *, window_days: int,
     algorithms: tuple[str, ...], scheduler: str | None = None, dry_run: bool = False, client=None, say=print,
 ) -> NightlyResult:
+    """One nightly run over ``archive`` (see the module docstring); never raises for a failed step.
+
+    Parameters
+    ----------
+    window_days
+        The stages and estimates cover this many days, ending with the newest plot's day.
+    algorithms
+        The estimators to run; the report is of the first one's version.
+    dry_run
+        Only say what would be done (``say`` prints each new file).
+    """
     started = utcnow()
     t0 = time.perf_counter()
     record: dict = {"started_at": started.isoformat(), "archive": str(archive), "algorithms": list(algorithms),
@@ -119,7 +92,7 @@ def run_nightly(
             return NightlyResult(EXIT_LOCKED, f"another nightly run is in progress: {held_by}")
         sites = load_sites(sites_file)
         new, skipped = plan(archive, warehouse)
-        state = _state(warehouse)
+        state = warehouse.read_state("nightly")
         pending = state.get("estimated_fingerprint") != warehouse.input_fingerprint() and warehouse.manifest_path.exists()
         record.update(found=[str(r.path) for r in new], skipped=[str(p) for p in skipped])
         if dry_run:
@@ -132,7 +105,7 @@ def run_nightly(
             return NightlyResult(EXIT_OK, message, record)
         if not new and not pending:
             record.update(status="nothing new", seconds=time.perf_counter() - t0)
-            _append_record(warehouse, record)
+            warehouse.append_record("nightly", record)
             return NightlyResult(EXIT_NOTHING_NEW, "nothing new in the archive: nothing ingested, nothing published", record)
         timings = {}
         try:
@@ -164,12 +137,12 @@ def run_nightly(
         except Exception as exc:  # recorded for the scheduler, then reported as a failure
             record.update(status="failed", error=f"{type(exc).__name__}: {exc}", timings=timings,
                           seconds=time.perf_counter() - t0)
-            _append_record(warehouse, record)
+            warehouse.append_record("nightly", record)
             return NightlyResult(EXIT_FAILED, f"nightly run failed: {type(exc).__name__}: {exc}", record)
-        _save_state(warehouse, {"estimated_fingerprint": warehouse.input_fingerprint(), "versions": versions,
+        warehouse.write_state("nightly", {"estimated_fingerprint": warehouse.input_fingerprint(), "versions": versions,
                                 "at": utcnow().isoformat()})
         record.update(status="done", timings=timings, seconds=time.perf_counter() - t0)
-        _append_record(warehouse, record)
+        warehouse.append_record("nightly", record)
         return NightlyResult(EXIT_OK, f"ingested {len(new)} new file(s); published versions "
                              f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; report {report_path}", record)
 

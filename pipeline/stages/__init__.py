@@ -1,5 +1,17 @@
-"""The SQL stages (``sql/*.sql``): which file makes which table, in which order."""
+"""The SQL stages (``sql/*.sql``): which file makes which table, in which order, and their build.
 
-from pipeline.stages.registry import STAGES, Stage
+    graph       the order, from the files' ``-- Inputs:`` headers (a topological sort)
+    registry    ``Stage`` and ``STAGES``: each file's parameters from the configuration
+    executor    build stages into the warehouse: COPY, swap in, define the view
+    state       ``run_stages``: rebuild only when the input, the parameters or the window changed
+"""
 
-__all__ = ["STAGES", "Stage"]
+from pipeline.stages.executor import execute_stages
+from pipeline.stages.graph import SOURCES, StageOrderError, stage_order
+from pipeline.stages.registry import STAGES, Stage, load_stages
+from pipeline.stages.state import run_stages, stage_state
+
+__all__ = [
+    "SOURCES", "STAGES", "Stage", "StageOrderError", "execute_stages", "load_stages", "run_stages", "stage_order",
+    "stage_state",
+]

@@ -1,63 +1,126 @@
-"""The SQL stages: which `sql/` file makes which table, from which parameters.
+"""The SQL stages: which ``sql/`` file makes which table, from which configuration values.
 
-A stage is one SQL file (its header documents it) plus one line here. The
-warehouse runs them in this order, each replacing its table whole.
+A stage is one SQL file (its header documents it and names its inputs, from which the
+order is derived: ``graph``) plus one line here mapping its parameters to configuration
+keys, and its table's schema in ``pipeline/schemas.py`` (with ``stage=True``).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from pipeline import resource_dir
+from pipeline import resource_dir, schemas
 from pipeline.config import Config
+from pipeline.stages.graph import StageOrderError, stage_order
+
+Parameters = Callable[[Config], dict[str, float | int]]
 
 
 @dataclass(frozen=True)
 class Stage:
-    name: str
-    parameters: Callable[[Config], dict[str, float | int]]
-    partition_by: str | None = None
+    """One SQL stage: its table's name, its parameters from the configuration, its inputs.
 
-    @property
-    def sql_path(self) -> Path:
-        return resource_dir("sql") / f"{self.name}.sql"
+    Attributes
+    ----------
+    name
+        The table it makes, and its file ``sql/<name>.sql``.
+    parameters
+        ``config -> {variable: value}``: the values its SQL reads with ``getvariable``.
+    partition_by
+        A column to write one folder per value of (``part``: one Dask task each), or None.
+    inputs
+        The tables it reads, from its header.
+    sql_path
+        Its SQL file.
+    """
+
+    name: str
+    parameters: Parameters
+    partition_by: str | None = None
+    inputs: tuple[str, ...] = ()
+    sql_path: Path | None = None
 
     def sql(self) -> str:
+        """The stage's SELECT, as its file holds it."""
         return self.sql_path.read_text()
 
 
-STAGES: tuple[Stage, ...] = (
-    Stage("tracks", lambda c: {"gap_limit_s": c.tracks.gap_limit_s}),
-    Stage("grid", lambda c: {"cell_size_m": c.grid.cell_size_m}),
-    Stage(
-        "encounters",
+# per stage: its parameters from the configuration, and the column it is partitioned by
+SETTINGS: dict[str, tuple[Parameters, str | None]] = {
+    "tracks": (lambda c: {"gap_limit_s": c.tracks.gap_limit_s}, None),
+    "track_plots": (lambda c: {}, None),
+    "grid": (lambda c: {"cell_size_m": c.grid.cell_size_m}, None),
+    "encounters": (
         lambda c: {
             "min_overlap_s": c.encounters.min_overlap_s,
             "min_plots_per_radar": c.encounters.min_plots_per_radar,
             "max_separation_m": c.encounters.max_separation_m,
             "gap_limit_s": c.tracks.gap_limit_s,
         },
+        None,
     ),
-    Stage("encounter_plots", lambda c: {"partitions": c.encounters.partitions}, partition_by="part"),
-    Stage(
-        "epochs",
+    "encounter_plots": (lambda c: {"partitions": c.encounters.partitions}, "part"),
+    "epochs": (
         lambda c: {
             "epoch_spacing_s": c.nonparametric.epoch_spacing_s,
             "epoch_margin_s": c.nonparametric.epoch_margin_s,
             "partitions": c.encounters.partitions,
         },
-        partition_by="part",
+        "part",
     ),
-    Stage(
-        "segments",
+    "segments": (
         lambda c: {
             "heading_window_plots": c.segments.heading_window_plots,
             "max_turn_rate_deg_s": c.segments.max_turn_rate_deg_s,
             "min_duration_s": c.segments.min_duration_s,
             "min_plots": c.segments.min_plots,
         },
+        None,
     ),
-    Stage("segment_plots", lambda c: {"partitions": c.encounters.partitions}, partition_by="part"),
-)
+    "segment_plots": (lambda c: {"partitions": c.encounters.partitions}, "part"),
+}
+
+_VARIABLE = re.compile(r"getvariable\('([a-z_][a-z0-9_]*)'\)")
+
+
+def load_stages(sql_dir: Path | None = None, settings: dict[str, tuple[Parameters, str | None]] = SETTINGS,
+                config: Config | None = None) -> tuple[Stage, ...]:
+    """The stages of ``sql_dir`` (default: the project's ``sql/``) in build order.
+
+    Each file must have an entry in ``settings`` and a stage schema in ``pipeline.schemas``; with
+    ``config``, its header's parameters, the variables its SQL reads and the entry's keys must
+    be the same names. Raises StageOrderError saying which file breaks which rule."""
+    sql_dir = Path(sql_dir) if sql_dir is not None else resource_dir("sql")
+    stages = []
+    for header in stage_order(sql_dir):
+        if header.name not in settings:
+            raise StageOrderError(f"{header.path}: no entry for stage {header.name} in pipeline/stages/registry.py")
+        spec = schemas.TABLES.get(header.name)
+        if spec is None or not spec.stage:
+            raise StageOrderError(f"{header.path}: no stage schema {header.name} in pipeline/schemas.py")
+        parameters, partition_by = settings[header.name]
+        stage = Stage(header.name, parameters, partition_by, header.inputs, header.path)
+        if config is not None:
+            _check_parameters(stage, header.parameters, config)
+        stages.append(stage)
+    missing = sorted(set(settings) - {s.name for s in stages})
+    if missing:
+        raise StageOrderError(f"stage(s) {', '.join(missing)} listed in pipeline/stages/registry.py have no file in {sql_dir}")
+    return tuple(stages)
+
+
+def _check_parameters(stage: Stage, declared: tuple[str, ...], config: Config) -> None:
+    """The header's parameters, the SQL's variables and the registry's keys name the same values."""
+    used = set(_VARIABLE.findall(stage.sql()))
+    given = set(stage.parameters(config))
+    if not set(declared) == used == given:
+        raise StageOrderError(
+            f"{stage.sql_path}: parameters disagree: header {sorted(declared)}, SQL getvariable {sorted(used)}, "
+            f"registry {sorted(given)}"
+        )
+
+
+STAGES: tuple[Stage, ...] = load_stages()

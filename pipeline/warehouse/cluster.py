@@ -97,11 +97,8 @@ class WarehouseParts:
         self.warehouse.write_stage_table(name, table, partition_by)
 
     def query(self, sql: str):
-        con = self.warehouse.connect()
-        try:
-            return con.sql(sql).pl()
-        finally:
-            con.close()
+        """One read over the warehouse views, as a polars frame."""
+        return self.warehouse.query(sql)
 
 
 def _part_number(path: Path) -> int:

@@ -1,0 +1,74 @@
+"""Build SQL stages: COPY each stage's SELECT into a staging folder, swap it in, define its view.
+
+One DuckDB connection over the warehouse for the whole run, under the warehouse lock, so
+that every stage reads the tables its inputs just made. A killed run leaves the stages it
+had not swapped in as they were.
+"""
+
+from __future__ import annotations
+
+import time
+from datetime import datetime
+
+from pipeline.config import Config
+from pipeline.faults import checkpoint
+from pipeline.stages.registry import Stage
+from pipeline.warehouse import Warehouse
+from pipeline.warehouse.layout import sql_str
+
+
+def execute_stages(warehouse: Warehouse, stages: tuple[Stage, ...], config: Config, progress=None,
+                   window: tuple[datetime, datetime] | None = None) -> dict[str, dict]:
+    """Build ``stages`` in the order given; each replaces its table whole.
+
+    Parameters
+    ----------
+    progress
+        Called with each stage's name before it is built.
+    window
+        (start, end), UTC: the stages see only the plots with start <= time < end.
+
+    Returns {stage: {"rows": rows made, "seconds": time taken}}.
+    """
+    stats = {}
+    with warehouse.lock("stages"), warehouse.connection() as con:
+        if window is not None:
+            restrict_plots(con, *window)
+        for stage in stages:
+            if progress:
+                progress(stage.name)
+            start = time.perf_counter()
+            rows = build_stage(warehouse, con, stage, config)
+            stats[stage.name] = {"rows": rows, "seconds": time.perf_counter() - start}
+    return stats
+
+
+def restrict_plots(con, start: datetime, end: datetime) -> None:
+    """Make ``plots`` of connection ``con`` the plots with start <= time < end (SQL variables
+    ``window_start``, ``window_end``); the whole view stays readable as ``all_plots``."""
+    con.execute("SET VARIABLE window_start = ?::TIMESTAMPTZ", [start])
+    con.execute("SET VARIABLE window_end = ?::TIMESTAMPTZ", [end])
+    con.execute("ALTER VIEW plots RENAME TO all_plots")
+    con.execute(
+        "CREATE VIEW plots AS SELECT * FROM all_plots "
+        "WHERE time >= getvariable('window_start') AND time < getvariable('window_end')"
+    )
+
+
+def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config) -> int:
+    """Build one stage over connection ``con``, swap it in and redefine its view; returns its rows."""
+    for key, value in stage.parameters(config).items():
+        con.execute(f"SET VARIABLE {key} = {value!r}")
+    options = "FORMAT parquet"
+    with warehouse.building_stage(stage.name) as built:
+        target = built
+        if stage.partition_by:
+            options += f", PARTITION_BY ({stage.partition_by}), WRITE_PARTITION_COLUMNS true"
+        else:
+            target = built / "part-0.parquet"
+        query = stage.sql().strip().rstrip(";")
+        con.execute(f"COPY ({query}) TO '{sql_str(str(target))}' ({options})")
+        checkpoint(f"stage-{stage.name}-before-swap")
+        warehouse.replace_stage(stage.name, built)
+    con.execute(warehouse.stage_view(stage.name))
+    return con.execute(f"SELECT count(*) FROM {stage.name}").fetchone()[0]

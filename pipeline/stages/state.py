@@ -1,0 +1,46 @@
+"""The stages' cache: rebuild them only when what they are built from changed.
+
+What they are built from is the ingested files (the input fingerprint), every stage's
+parameters and the time window; its hash is kept in the warehouse's ``stages`` state
+file (``stages/_state.json``) with the last build's statistics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+from pipeline.config import Config
+from pipeline.stages.executor import execute_stages
+from pipeline.stages.registry import STAGES
+from pipeline.warehouse import Warehouse
+
+
+def stage_state(warehouse: Warehouse, config: Config, window=None) -> str:
+    """What the stages were built from: the ingested files, the stage parameters and the time window."""
+    params = {s.name: s.parameters(config) for s in STAGES}
+    span = None if window is None else [window[0].isoformat(), window[1].isoformat()]
+    text = json.dumps({"input": warehouse.input_fingerprint(), "params": params, "window": span}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool = False, window=None) -> dict | None:
+    """Rebuild the SQL stages if the plots, the stage parameters or the window changed since they were built.
+
+    Parameters
+    ----------
+    progress
+        Called with each stage's name before it is built.
+    force
+        Rebuild even if nothing changed.
+    window
+        (start, end), UTC: build the stages over the plots of that span only.
+
+    Returns the build statistics ({stage: {"rows", "seconds"}}), or None when nothing was rebuilt.
+    """
+    state = stage_state(warehouse, config, window)
+    if not force and warehouse.read_state("stages").get("state") == state:
+        return None
+    stats = execute_stages(warehouse, STAGES, config, progress, window)
+    warehouse.write_state("stages", {"state": state, "stats": stats})
+    return stats

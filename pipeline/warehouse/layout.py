@@ -1,0 +1,249 @@
+"""Where the warehouse keeps its files, how it writes them, and its locks.
+
+The layout under the root (the rest of the package writes only through these paths):
+
+    network.json                          the network reference point (set once)
+    sites/sites.parquet                   site records (a changed site is a new record)
+    manifest.parquet                      ingested files by content hash (the ingest commit record)
+    plots/day=D/radar=R/part-<sha>.parquet
+    rejects/part-<sha>.parquet
+    service/part-<sha>.parquet            ASTERIX CAT034 service messages
+    stages/<stage>/...                    stage tables, each replaced whole by a rename
+    stages/_state.json                    what the stages were last built from
+    bias/radar_bias/version=N/part-0.parquet
+    bias/bias_field/version=N/part-0.parquet
+    bias/versions.parquet                 the catalog: a version exists once it is listed here
+    corrected/version=N/part-*.parquet    corrected plots of a version
+    runs/<time>-<command>-<pid>.json      a record of every ingest, estimate and correct
+    nightly.jsonl, nightly_state.json     the nightly job's run records and resume state
+    .lock, .nightly.lock                  the warehouse lock and the nightly job's lock
+    _tmp/                                 staging folders and DuckDB's spill files
+
+Writes are all-or-nothing: a file is replaced by ``os.replace`` of a complete file,
+a folder by a rename of a complete folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import time
+import uuid
+from datetime import datetime, timezone
+from pathlib import Path
+
+import duckdb
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+DUCKDB_MEMORY_LIMIT = "2GB"  # default per connection (warehouse.duckdb_memory_limit); beyond it queries spill to disk
+
+# JSON state files (read and replaced whole) and JSON-lines run records (appended), by name
+STATE_FILES = {"stages": Path("stages") / "_state.json", "nightly": Path("nightly_state.json")}
+RECORD_FILES = {"nightly": Path("nightly.jsonl")}
+
+
+class WarehouseError(RuntimeError):
+    """A warehouse that cannot be used as asked; the message says what to do."""
+
+
+def utcnow() -> datetime:
+    """The current time, timezone-aware UTC."""
+    return datetime.now(timezone.utc)
+
+
+def sql_str(text: str) -> str:
+    """``text`` escaped for a single-quoted SQL string literal."""
+    return text.replace("'", "''")
+
+
+def write_parquet(table: pa.Table, path) -> None:
+    """Parquet as the warehouse writes it: dictionaries for text columns only, zstd level 1.
+
+    A failed write (a full disk, a file size limit) is a WarehouseError naming the file."""
+    text = [f.name for f in table.schema if pa.types.is_string(f.type)]
+    try:
+        pq.write_table(table, path, use_dictionary=text, compression="zstd", compression_level=1)
+    except OSError as exc:
+        raise WarehouseError(
+            f"cannot write {path}: {exc.strerror or exc} (disk full?); this step made nothing visible, re-run it when there is room"
+        ) from None
+
+
+def read_snapshot(path: Path) -> pa.Table:
+    """A Parquet file read through one open: a consistent snapshot even while a writer replaces it."""
+    return pq.read_table(pa.BufferReader(path.read_bytes()))
+
+
+def write_table_atomic(table: pa.Table, path: Path) -> None:
+    """Write a Parquet file so that readers see the old file or the new one, never half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        write_parquet(table, tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise WarehouseError(f"cannot write {path}: {exc.strerror or exc}; this step made nothing visible") from None
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _try_flock(fh) -> bool:
+    """Take an exclusive flock on an open file without waiting; False if another process holds it."""
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+
+
+def _holder(fh) -> str:
+    """What the holder of a lock file wrote into it."""
+    fh.seek(0)
+    return fh.read().strip()
+
+
+@contextlib.contextmanager
+def _holding(fh, what: str):
+    """With the flock on ``fh`` taken: say who holds it while inside, then clear and release it."""
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{what} (pid {os.getpid()}, since {utcnow().isoformat()})\n")
+    fh.flush()
+    try:
+        yield
+    finally:
+        fh.seek(0)
+        fh.truncate()
+        fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+class Layout:
+    """Paths, locks, state files and the bounded DuckDB of a warehouse (a mixin of ``Warehouse``)."""
+
+    root: Path
+
+    # ---- paths -------------------------------------------------------------
+    @property
+    def plots_dir(self) -> Path:
+        """Folder of the plot parts, ``day=D/radar=R/part-*.parquet``."""
+        return self.root / "plots"
+
+    @property
+    def rejects_dir(self) -> Path:
+        """Folder of the rejects parts."""
+        return self.root / "rejects"
+
+    @property
+    def service_dir(self) -> Path:
+        """Folder of the ASTERIX CAT034 service message parts."""
+        return self.root / "service"
+
+    @property
+    def manifest_path(self) -> Path:
+        """The manifest: the ingested files, the commit record of ingest."""
+        return self.root / "manifest.parquet"
+
+    @property
+    def sites_path(self) -> Path:
+        """The site records."""
+        return self.root / "sites" / "sites.parquet"
+
+    @property
+    def network_path(self) -> Path:
+        """The network reference point (JSON)."""
+        return self.root / "network.json"
+
+    @property
+    def catalog_path(self) -> Path:
+        """The catalog of published versions."""
+        return self.root / "bias" / "versions.parquet"
+
+    def stage_dir(self, name: str) -> Path:
+        """Folder of stage table ``name``."""
+        return self.root / "stages" / name
+
+    def version_dir(self, table: str, version: int) -> Path:
+        """Folder of one version of bias table ``table`` (radar_bias, bias_field)."""
+        return self.root / "bias" / table / f"version={version}"
+
+    def corrected_path(self, version: int) -> Path:
+        """Folder of a version's corrected plots."""
+        return self.root / "corrected" / f"version={version}"
+
+    def tmp_dir(self) -> Path:
+        """A new, empty staging folder under ``_tmp/``; the caller removes it."""
+        d = self.root / "_tmp" / uuid.uuid4().hex
+        d.mkdir(parents=True)
+        return d
+
+    # ---- locks ---------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self, what: str, wait_s: float = 600.0):
+        """An exclusive lock on the warehouse (ingest, stages, publish), waiting up to ``wait_s``.
+
+        ``what`` is written into the lock file, so that a waiter that gives up can say who holds it."""
+        with open(self.root / ".lock", "a+") as fh:
+            deadline = time.monotonic() + wait_s
+            while not _try_flock(fh):
+                if time.monotonic() > deadline:
+                    raise WarehouseError(f"warehouse {self.root} is locked by: {_holder(fh)}") from None
+                time.sleep(0.2)
+            with _holding(fh, what):
+                yield
+
+    @contextlib.contextmanager
+    def try_lock(self, name: str, what: str):
+        """A named lock (file ``.<name>.lock``) taken without waiting.
+
+        Yields None when taken (held until the block ends), else who holds it (``what`` of the holder)."""
+        with open(self.root / f".{name}.lock", "a+") as fh:
+            if not _try_flock(fh):
+                yield _holder(fh) or f"another {what}"
+                return
+            with _holding(fh, what):
+                yield None
+
+    # ---- state files and run records ------------------------------------------
+    def read_state(self, name: str) -> dict:
+        """The JSON state file ``name`` (one of ``STATE_FILES``); {} when it was never written."""
+        path = self.root / STATE_FILES[name]
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    def write_state(self, name: str, state: dict) -> None:
+        """Replace the JSON state file ``name`` whole (readers see the old state or the new one)."""
+        path = self.root / STATE_FILES[name]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+        tmp.write_text(json.dumps(state, indent=1, default=str))
+        os.replace(tmp, path)
+
+    def append_record(self, name: str, record: dict) -> None:
+        """Append one JSON line to the run-record file ``name`` (one of ``RECORD_FILES``)."""
+        with open(self.root / RECORD_FILES[name], "a") as fh:
+            fh.write(json.dumps(record, default=str) + "\n")
+
+    def record_run(self, command: str, config_json: str, summary: dict) -> Path:
+        """A JSON record of one run (command, configuration, what it did) under runs/."""
+        now = utcnow()
+        path = self.root / "runs" / f"{now.strftime('%Y%m%dT%H%M%S.%fZ')}-{command}-{os.getpid()}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        record = {"command": command, "at": now.isoformat(), "config": json.loads(config_json), "summary": summary}
+        path.write_text(json.dumps(record, indent=1, default=str))
+        return path
+
+    # ---- DuckDB --------------------------------------------------------------
+    def _duckdb(self, memory_limit: str) -> duckdb.DuckDBPyConnection:
+        """An in-memory DuckDB in UTC whose memory is bounded: beyond the limit it spills to _tmp/duckdb."""
+        con = duckdb.connect(":memory:")
+        spill = self.root / "_tmp" / "duckdb"
+        spill.mkdir(parents=True, exist_ok=True)
+        con.execute("SET TimeZone = 'UTC'")
+        con.execute(f"SET memory_limit = '{memory_limit}'")
+        con.execute(f"SET temp_directory = '{sql_str(str(spill))}'")
+        con.execute("SET enable_progress_bar = false")
+        return con

@@ -1,0 +1,187 @@
+"""What ingest writes: the network frame, the sites, the plot parts and the manifest that commits them.
+
+Visibility: a plot, reject or service-message part is visible only when its source hash
+is in the manifest, and the manifest is replaced whole; so a file is ingested all or
+nothing, and a killed ingest leaves only invisible parts, which ``remove_ingested``
+clears before the file is ingested again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import polars as pl
+import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute)
+import pyarrow.parquet as pq
+
+from pipeline import schemas
+from pipeline.geometry import Frame
+from pipeline.sites import Site
+from pipeline.warehouse.layout import WarehouseError, read_snapshot, sql_str, utcnow, write_table_atomic
+
+
+class Manifest:
+    """The network frame, sites, manifest and ingest parts of a warehouse (a mixin of ``Warehouse``)."""
+
+    # ---- network frame and sites ---------------------------------------------
+    def network_frame(self) -> Frame:
+        """The network reference point stored by the first ingest."""
+        if not self.network_path.exists():
+            raise WarehouseError(f"warehouse {self.root} has no network frame yet: ingest plots first")
+        data = json.loads(self.network_path.read_text())
+        return Frame(data["lat_deg"], data["lon_deg"], 0.0)
+
+    def set_network_frame(self, frame: Frame) -> Frame:
+        """Store the network reference point once; later calls return the stored one."""
+        path = self.network_path
+        if path.exists():
+            return self.network_frame()
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"lat_deg": frame.lat_deg, "lon_deg": frame.lon_deg}))
+        os.replace(tmp, path)
+        return frame
+
+    def read_sites(self) -> list[Site]:
+        """The site record in force (the newest) for every radar."""
+        if not self.sites_path.exists():
+            return []
+        newest: dict[str, dict] = {}
+        for row in read_snapshot(self.sites_path).to_pylist():
+            if row["radar"] not in newest or row["recorded_at"] >= newest[row["radar"]]["recorded_at"]:
+                newest[row["radar"]] = row
+        return [
+            Site(radar, r["lat_deg"], r["lon_deg"], r["alt_m"], r["rotation_s"], r["sigma_range_m"],
+                 r["sigma_azimuth_deg"], r["sac"], r["sic"])
+            for radar, r in sorted(newest.items())
+        ]
+
+    def record_sites(self, sites: list[Site]) -> list[str]:
+        """Append a record for each new or changed site; returns the ids that changed."""
+        rows = read_snapshot(self.sites_path).to_pylist() if self.sites_path.exists() else []
+        in_force = {s.id: s for s in self.read_sites()}
+        now = utcnow()
+        changed = []
+        for site in sites:
+            values = site.to_dict()
+            values.pop("name", None)
+            old = in_force.get(site.id)
+            if old is not None and old == Site(**{**values, "name": None}):
+                continue
+            changed.append(site.id)
+            rows.append(
+                {
+                    "radar": site.id, "lat_deg": site.lat_deg, "lon_deg": site.lon_deg, "alt_m": site.alt_m,
+                    "rotation_s": site.rotation_s, "sigma_range_m": site.sigma_range_m,
+                    "sigma_azimuth_deg": site.sigma_azimuth_deg, "sac": site.sac, "sic": site.sic,
+                    "recorded_at": now,
+                    "site_sha256": hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest(),
+                }
+            )
+        if changed:
+            write_table_atomic(pa.Table.from_pylist(rows, schema=schemas.SITES.schema), self.sites_path)
+        return changed
+
+    # ---- manifest ------------------------------------------------------------
+    def read_manifest(self) -> pa.Table:
+        """The manifest as a snapshot (an empty table before the first ingest)."""
+        if not self.manifest_path.exists():
+            return schemas.MANIFEST.schema.empty_table()
+        return read_snapshot(self.manifest_path)
+
+    def commit_files(self, entries: list[dict]) -> None:
+        """Append ingested files to the manifest: from now on their plots are visible."""
+        table = pa.concat_tables(
+            [self.read_manifest(), pa.Table.from_pylist(entries, schema=schemas.MANIFEST.schema)]
+        )
+        write_table_atomic(table, self.manifest_path)
+
+    def input_fingerprint(self) -> str:
+        """A hash of the content hashes of every ingested file: what the warehouse holds."""
+        hashes = sorted(self.read_manifest().column("source_sha256").to_pylist())
+        return hashlib.sha256("\n".join(hashes).encode()).hexdigest()
+
+    # ---- ingest parts ----------------------------------------------------------
+    def write_ingested(
+        self, raw_file, plots: pa.Table | None, rejects: pa.Table | None, service: pa.Table | None = None, part: int = 0
+    ) -> None:
+        """Write one batch of an input file: its plots (by day and radar), rejects and service
+        messages, invisible until the file is committed. File names carry the source hash and
+        the batch number; ``remove_ingested`` clears a killed run's leftovers before a re-run."""
+        name = f"part-{raw_file.sha256[:16]}-{part:05d}.parquet"
+        if plots is not None and plots.num_rows:
+            frame = pl.from_arrow(plots).with_columns(pl.col("time").dt.date().alias("_day"))
+            for (day, radar), piece in frame.partition_by(["_day", "radar"], as_dict=True).items():
+                path = self.plots_dir / f"day={day.isoformat()}" / f"radar={radar}" / name
+                write_table_atomic(piece.drop("_day").to_arrow().cast(schemas.PLOTS.schema), path)
+        if rejects is not None and rejects.num_rows:
+            write_table_atomic(schemas.check(rejects, schemas.REJECTS), self.rejects_dir / name)
+        if service is not None and service.num_rows:
+            write_table_atomic(schemas.check(service, schemas.SERVICE_MESSAGES), self.service_dir / name)
+
+    def _ingested_parts(self, raw_file) -> list[Path]:
+        pattern = f"part-{raw_file.sha256[:16]}-*.parquet"
+        return sorted(self.plots_dir.glob(f"day=*/radar=*/{pattern}"))
+
+    def _query(self, sql: str, **tables) -> list[tuple]:
+        """A short-lived DuckDB for a warehouse-internal query, memory bounded, spilling to _tmp."""
+        with contextlib.closing(self._duckdb("512MB")) as con:
+            for name, table in tables.items():
+                con.register(name, table)
+            return con.execute(sql).fetchall()
+
+    def duplicates_of_ingested(self, raw_file, key: list[str], within_file: bool) -> list[tuple[int, int, str | None, str]]:
+        """Plots of a not yet committed file equal on ``key`` to a committed plot, or (with
+        ``within_file``) to an earlier plot of the same file: (plot_id, earlier plot_id, earlier
+        source or None for this file, the part file holding it), cross-file ones first. Read
+        from disk by DuckDB: bounded memory."""
+        parts = self._ingested_parts(raw_file)
+        if not parts:
+            return []
+        new = "read_parquet([" + ", ".join(f"'{sql_str(str(p))}'" for p in parts) + "], filename = true, hive_partitioning = false)"
+        found = self._duplicates_within(new, ", ".join(key)) if within_file else []
+        dirs = sorted({p.parent for p in parts})
+        committed = [q for d in dirs for q in d.glob("*.parquet") if not q.name.startswith(f"part-{raw_file.sha256[:16]}-")]
+        manifest = self.read_manifest()
+        if committed and manifest.num_rows:
+            old = ", ".join(f"'{sql_str(str(q))}'" for q in committed)
+            on = " AND ".join(f"p.{k} = n.{k}" for k in key)
+            found += self._query(
+                f"SELECT n.plot_id, min(p.plot_id), first(m.source ORDER BY p.plot_id), first(n.filename) "
+                f"FROM {new} n "
+                f"JOIN read_parquet([{old}], hive_partitioning = false) p ON {on} "
+                f"JOIN _manifest m ON m.source_sha256 = p.source_sha256 GROUP BY n.plot_id",
+                _manifest=manifest.select(["source_sha256", "source"]),
+            )
+        return sorted(found, key=lambda row: (row[0], row[2] is None))
+
+    def _duplicates_within(self, new: str, keys: str) -> list[tuple]:
+        """Plots of ``new`` (a read_parquet expression) equal on ``keys`` to an earlier plot of it:
+        the keys seen more than once (rare, so cheap to look up again), then their plots."""
+        return self._query(
+            f"WITH again AS (SELECT {keys} FROM {new} GROUP BY ALL HAVING count(*) > 1) "
+            f"SELECT plot_id, first_id, NULL, filename FROM (SELECT plot_id, filename, "
+            f"min(plot_id) OVER (PARTITION BY {keys}) AS first_id FROM {new} SEMI JOIN again USING ({keys})) "
+            f"WHERE plot_id <> first_id"
+        )
+
+    def drop_ingested_plots(self, part_files: dict[str, set[int]]) -> None:
+        """Remove plots (by id) from parts of a not yet committed file: {part file: plot ids}."""
+        for name, ids in part_files.items():
+            table = pq.read_table(name)
+            kept = table.filter(pa.compute.invert(pa.compute.is_in(table.column("plot_id"), pa.array(sorted(ids), pa.int64()))))
+            if kept.num_rows:
+                write_table_atomic(kept, Path(name))
+            else:
+                Path(name).unlink()
+
+    def remove_ingested(self, raw_file) -> None:
+        """Remove every part of a not yet committed file (a killed run's leftovers, or to rewrite it)."""
+        pattern = f"part-{raw_file.sha256[:16]}*.parquet"
+        for path in [*self.plots_dir.glob(f"day=*/radar=*/{pattern}"), *self.rejects_dir.glob(pattern),
+                     *self.service_dir.glob(pattern)]:
+            path.unlink(missing_ok=True)

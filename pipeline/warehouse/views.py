@@ -1,0 +1,163 @@
+"""The DuckDB views over the warehouse files, and the one way to open a connection with them.
+
+``connection()`` (a context manager) and ``query()`` (one read, as a polars frame) are
+what callers use; ``connect()`` returns an open connection that the caller closes.
+Every connection is in-memory, in UTC, memory bounded (spilling to ``_tmp/duckdb``),
+and reads the manifest and the catalog once, as snapshots: all its views see the same
+files and versions whatever an ingest or a publish does meanwhile.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import duckdb
+import polars as pl
+import pyarrow as pa
+
+from pipeline import schemas
+from pipeline.warehouse.layout import sql_str
+
+
+def stage_names() -> list[str]:
+    """Every stage table, SQL stages and the estimators' own, as ``pipeline.schemas`` names them."""
+    return [t.name for t in schemas.TABLES.values() if t.stage]
+
+
+class Views:
+    """DuckDB connections with the contract's views (a mixin of ``Warehouse``)."""
+
+    memory_limit: str
+
+    @contextlib.contextmanager
+    def connection(self, read_only_sql: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
+        """``with warehouse.connection() as con:`` a DuckDB with every view defined, closed on exit.
+
+        Parameters
+        ----------
+        read_only_sql
+            Lock the connection for user SQL (``radar-bias sql``): no file access outside the
+            warehouse, no change of configuration.
+        """
+        con = self.connect(read_only_sql)
+        try:
+            yield con
+        finally:
+            con.close()
+
+    def query(self, sql: str, params: list | dict | None = None) -> pl.DataFrame:
+        """One read over the views: the result of ``sql`` (with ``?`` or ``$name`` parameters) as a frame."""
+        with self.connection() as con:
+            return con.execute(sql, params).pl()
+
+    def connect(self, read_only_sql: bool = False) -> duckdb.DuckDBPyConnection:
+        """An open in-memory DuckDB with the views; the caller closes it (prefer ``connection()``)."""
+        con = self._duckdb(self.memory_limit)
+        # the time alignment's ASOF joins: always the ASOF operator; the nested-loop rewrite that
+        # DuckDB picks when it expects a small left side costs O(n m) when the estimate is wrong
+        con.execute("SET asof_loop_join_threshold = 0")
+        manifest, catalog = self.read_manifest(), self.read_catalog()
+        con.register("_manifest_snapshot", manifest)
+        con.register("_catalog_snapshot", catalog)
+        for statement in self.view_statements(catalog.column("version").to_pylist()):
+            con.execute(statement)
+        if read_only_sql:
+            con.execute(f"SET allowed_directories = ['{sql_str(str(self.root))}/']")
+            con.execute("SET enable_external_access = false")
+            con.execute("SET lock_configuration = true")
+        return con
+
+    def view_statements(self, listed_versions: list[int]) -> list[str]:
+        """The views, over the snapshots _manifest_snapshot and _catalog_snapshot registered by connect()."""
+        return [
+            *self._ingest_views(),
+            *(self.stage_view(name) for name in stage_names()),
+            self._corrected_view(),
+            *self._version_views(listed_versions),
+        ]
+
+    def stage_view(self, name: str) -> str:
+        """The view of stage table ``name``: its files as built, or an empty table of its schema."""
+        spec = schemas.TABLES[name]
+        files = list(self.stage_dir(name).rglob("*.parquet")) if self.stage_dir(name).exists() else []
+        if not files:
+            return f"CREATE OR REPLACE VIEW {name} AS {empty_select(spec)}"
+        glob = sql_str(str(self.stage_dir(name) / "**" / "*.parquet"))
+        return f"CREATE OR REPLACE VIEW {name} AS SELECT {', '.join(spec.names)} FROM read_parquet('{glob}', hive_partitioning = false)"
+
+    def _ingest_views(self) -> list[str]:
+        """plots, rejects, service_messages (committed files only), manifest and sites."""
+        out = []
+        plots_files = list(self.plots_dir.glob("day=*/radar=*/*.parquet")) if self.plots_dir.exists() else []
+        if plots_files and self.manifest_path.exists():
+            glob = sql_str(str(self.plots_dir / "*" / "*" / "*.parquet"))
+            cols = ", ".join(f"p.{n}" for n in schemas.PLOTS.names)
+            out.append(
+                f"CREATE VIEW plots AS SELECT {cols} FROM read_parquet('{glob}', hive_partitioning = false) p "
+                "WHERE p.source_sha256 IN (SELECT source_sha256 FROM _manifest_snapshot)"
+            )
+        else:
+            out.append(f"CREATE VIEW plots AS {empty_select(schemas.PLOTS)}")
+        for spec, folder in ((schemas.REJECTS, self.rejects_dir), (schemas.SERVICE_MESSAGES, self.service_dir)):
+            if any(folder.glob("*.parquet")) and self.manifest_path.exists():
+                glob = sql_str(str(folder / "*.parquet"))
+                out.append(
+                    f"CREATE VIEW {spec.name} AS SELECT * FROM read_parquet('{glob}') r "
+                    "WHERE r.source_sha256 IN (SELECT source_sha256 FROM _manifest_snapshot)"
+                )
+            else:
+                out.append(f"CREATE VIEW {spec.name} AS {empty_select(spec)}")
+        out.append("CREATE VIEW manifest AS SELECT * FROM _manifest_snapshot")
+        out.append(
+            f"CREATE VIEW sites AS SELECT * FROM read_parquet('{sql_str(str(self.sites_path))}')"
+            if self.sites_path.exists()
+            else f"CREATE VIEW sites AS {empty_select(schemas.SITES)}"
+        )
+        return out
+
+    def _corrected_view(self) -> str:
+        """corrected_plots: every corrected version."""
+        corrected = sorted(self.root.glob("corrected/version=*/part-*.parquet"))
+        if not corrected:
+            return "CREATE VIEW corrected_plots AS SELECT NULL::BIGINT AS version, NULL::BIGINT AS plot_id WHERE false"
+        files = ", ".join(f"'{sql_str(str(p))}'" for p in corrected)
+        return f"CREATE VIEW corrected_plots AS SELECT * FROM read_parquet([{files}], hive_partitioning = false)"
+
+    def _version_views(self, listed: list[int]) -> list[str]:
+        """versions, radar_bias and bias_field (the listed versions only), and their *_latest views."""
+        out = ["CREATE VIEW versions AS SELECT * FROM _catalog_snapshot"]
+        for name in ("radar_bias", "bias_field"):
+            spec = schemas.TABLES[name]
+            if listed:
+                files = ", ".join(f"'{sql_str(str(self.version_dir(name, v) / 'part-0.parquet'))}'" for v in sorted(listed))
+                out.append(
+                    f"CREATE VIEW {name} AS SELECT {', '.join(spec.names)} FROM read_parquet([{files}], hive_partitioning = false)"
+                )
+            else:
+                out.append(f"CREATE VIEW {name} AS {empty_select(spec)}")
+        for name in ("radar_bias", "bias_field"):
+            out.append(
+                f"CREATE VIEW {name}_latest AS SELECT t.* FROM {name} t JOIN "
+                f"(SELECT algorithm, max(version) AS version FROM versions GROUP BY algorithm) v USING (algorithm, version)"
+            )
+        return out
+
+
+def empty_select(spec: schemas.Table) -> str:
+    """A SELECT of no rows with the columns and types of ``spec``."""
+    cols = ", ".join(f"NULL::{_duck_type(kind)} AS {name}" for name, kind, _ in spec.columns)
+    return f"SELECT {cols} WHERE false"
+
+
+def _duck_type(kind: pa.DataType) -> str:
+    if pa.types.is_timestamp(kind):
+        return "TIMESTAMPTZ"
+    if pa.types.is_list(kind):
+        return _duck_type(kind.value_type) + "[]"
+    return {
+        pa.int64(): "BIGINT",
+        pa.float64(): "DOUBLE",
+        pa.string(): "VARCHAR",
+        pa.bool_(): "BOOLEAN",
+    }[kind]
