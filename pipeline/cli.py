@@ -241,9 +241,9 @@ READ_ONLY_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAI
 def sql(config: Config, query, fmt, max_rows):
     """Run read-only DuckDB SQL over the warehouse views.
 
-    Views: plots, rejects, manifest, sites, tracks, grid, encounters, encounter_plots,
-    epochs, segments, segment_plots, tuples, cell_sets, segment_pairs, cross_track_sets,
-    radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
+    Views: plots, rejects, manifest, sites, tracks, track_plots, grid, encounters,
+    encounter_plots, epochs, segments, segment_plots, tuples, cell_sets, segment_pairs,
+    cross_track_sets, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
     """
     statements = duckdb.extract_statements(query)
     if not statements:

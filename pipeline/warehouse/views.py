@@ -49,7 +49,7 @@ class Views:
     def query(self, sql: str, params: list | dict | None = None) -> pl.DataFrame:
         """One read over the views: the result of ``sql`` (with ``?`` or ``$name`` parameters) as a frame."""
         with self.connection() as con:
-            return con.execute(sql, params).pl()
+            return con.sql(sql, params=params).pl()
 
     def connect(self, read_only_sql: bool = False) -> duckdb.DuckDBPyConnection:
         """An open in-memory DuckDB with the views; the caller closes it (prefer ``connection()``)."""
