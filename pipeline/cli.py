@@ -214,6 +214,7 @@ def estimate(config: Config, algorithm, terms, variant, scheduler):
 
 
 def print_radar_bias(frame: pl.DataFrame, truth: dict | None = None) -> None:
+    """Print ``radar_bias`` rows as a table (estimate ± sd), beside the truth when given."""
     table = Table("radar", "range bias m", "gain ppm", "azimuth bias deg", "time bias s", "tracks", "plots")
     def cell(row, col, sd_col, fmt):
         return "-" if row[col] is None else f"{row[col]:{fmt}} ± {row[sd_col]:{fmt}}"

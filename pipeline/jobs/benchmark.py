@@ -35,6 +35,8 @@ from pipeline.warehouse import Warehouse
 
 @dataclass
 class Measure:
+    """One measured step: wall and CPU seconds, the plots it handled, the peak memory of the process tree."""
+
     stage: str
     wall_s: float
     cpu_s: float
@@ -44,6 +46,7 @@ class Measure:
 
     @property
     def plots_per_s(self) -> float:
+        """Throughput: plots per wall-clock second."""
         return self.plots / self.wall_s if self.wall_s > 0 else float("nan")
 
 
@@ -126,6 +129,7 @@ def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12,
 
 
 def run_benchmark(config: Config, scenario_name: str, scale: float, hours, variant: str, workdir, out) -> list[Measure]:
+    """Simulate a scenario at ``scale`` and time every pipeline step on it (in ``workdir``, or a temporary folder)."""
     base = scenario_by_name(scenario_name, hours)
     scenario = dataclasses.replace(base, n_flights=max(2, int(round(base.n_flights * scale))))
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="radar-bias-bench-"))

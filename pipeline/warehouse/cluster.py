@@ -74,6 +74,7 @@ class WarehouseParts:
         self.cell_size_m = config.grid.cell_size_m
 
     def part_files(self, table: str) -> list[str]:
+        """The Parquet files of stage table ``table``, in partition-number order."""
         root = self.warehouse.stage_dir(table)
         if not root.exists():
             raise WarehouseError(f"stage table {table} is missing: run the SQL stages first")
