@@ -72,7 +72,8 @@ def run_nightly(
     archive: str | Path, sites_file: str | Path, warehouse: Warehouse, config: Config, *, window_days: int,
     algorithms: tuple[str, ...], scheduler: str | None = None, dry_run: bool = False, client=None, say=print,
 ) -> NightlyResult:
-    """One nightly run over ``archive`` (see the module docstring); never raises for a failed step.
+    """One nightly run over ``archive`` (see the module docstring). A failed ingest, stage build,
+    estimate or report is recorded in ``nightly.jsonl`` and returned as EXIT_FAILED, not raised.
 
     Parameters
     ----------
