@@ -232,7 +232,7 @@ def estimate(config: Config, algorithm, terms, variant, scheduler):
 
 
 def print_radar_bias(frame: pl.DataFrame, truth: dict | None = None) -> None:
-    """Print radar_bias rows as a table, estimate +- sd."""
+    """Print ``radar_bias`` rows as a table (estimate ± sd), beside the truth when given."""
     table = Table("radar", "range bias m", "gain ppm", "azimuth bias deg", "time bias s", "tracks", "plots")
     def cell(row, col, sd_col, fmt):
         return "-" if row[col] is None else f"{row[col]:{fmt}} ± {row[sd_col]:{fmt}}"
@@ -260,9 +260,9 @@ READ_ONLY_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAI
 def sql(config: Config, query, fmt, max_rows):
     """Run read-only DuckDB SQL over the warehouse views.
 
-    Views: plots, rejects, manifest, sites, tracks, grid, encounters, encounter_plots,
-    epochs, segments, segment_plots, tuples, cell_sets, segment_pairs, cross_track_sets,
-    radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
+    Views: plots, rejects, manifest, sites, tracks, track_plots, grid, encounters,
+    encounter_plots, epochs, segments, segment_plots, tuples, cell_sets, segment_pairs,
+    cross_track_sets, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
     """
     statements = duckdb.extract_statements(query)
     if not statements:
@@ -271,14 +271,11 @@ def sql(config: Config, query, fmt, max_rows):
     if refused:
         raise WarehouseError(f"radar-bias sql is read-only: {', '.join(refused)} statements are not allowed")
     warehouse = Warehouse.from_config(config)
-    con = warehouse.connect(read_only_sql=True)
-    try:
+    with warehouse.connection(read_only_sql=True) as con:
         result = None
         for statement in statements:
             result = con.sql(statement.query)
         frame = result.pl() if result is not None else pl.DataFrame()
-    finally:
-        con.close()
     if fmt == "csv":
         sys.stdout.write(frame.write_csv())
     elif fmt == "json":

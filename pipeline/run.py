@@ -7,7 +7,6 @@ command line only parses options and prints.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import shutil
@@ -24,30 +23,10 @@ from pipeline.estimators import Estimator, estimator_class, make_estimator
 from pipeline.faults import checkpoint
 from pipeline.ingest import IngestResult, ingest
 from pipeline.sites import load_sites
-from pipeline.stages import STAGES
+from pipeline.stages import run_stages, stage_state  # noqa: F401  (re-exported: pipeline.run.run_stages)
 from pipeline.warehouse import Warehouse, WarehouseError
 
 log = logging.getLogger(__name__)
-
-
-def stage_state(warehouse: Warehouse, config: Config, window=None) -> str:
-    """What the stages were built from: the ingested files, the stage parameters and the time window."""
-    params = {s.name: s.parameters(config) for s in STAGES}
-    span = None if window is None else [window[0].isoformat(), window[1].isoformat()]
-    text = json.dumps({"input": warehouse.input_fingerprint(), "params": params, "window": span}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool = False, window=None) -> dict | None:
-    """Rebuild the SQL stages if the plots, the stage parameters or the window changed since they were built."""
-    state_file = warehouse.root / "stages" / "_state.json"
-    state = stage_state(warehouse, config, window)
-    if not force and state_file.exists() and json.loads(state_file.read_text()).get("state") == state:
-        return None
-    stats = warehouse.run_stages(STAGES, config, progress, window)
-    state_file.parent.mkdir(parents=True, exist_ok=True)
-    state_file.write_text(json.dumps({"state": state, "stats": stats}, indent=1))
-    return stats
 
 
 def run_ingest(paths, sites_file, warehouse: Warehouse, config: Config, progress=None, stage_progress=None):
@@ -170,12 +149,9 @@ def _version(warehouse: Warehouse, version: int) -> dict:
 
 
 def _version_tables(warehouse: Warehouse, version: int):
-    con = warehouse.connect()
-    try:
-        radar_bias = con.sql(f"SELECT * FROM radar_bias WHERE version = {int(version)}").pl()
-        field = con.sql(f"SELECT * FROM bias_field WHERE version = {int(version)}").pl()
-    finally:
-        con.close()
+    with warehouse.connection() as con:
+        radar_bias = con.sql("SELECT * FROM radar_bias WHERE version = ?", params=[int(version)]).pl()
+        field = con.sql("SELECT * FROM bias_field WHERE version = ?", params=[int(version)]).pl()
     return radar_bias, field
 
 
@@ -196,27 +172,20 @@ def run_correct(warehouse: Warehouse, config: Config, version: int, progress=Non
 
     One day and radar at a time (bounded memory), into a staging folder swapped in whole."""
     _version(warehouse, version)
-    con = warehouse.connect()
-    try:
+    with warehouse.connection() as con:
         pieces = con.execute("SELECT DISTINCT time::DATE AS day, radar FROM plots ORDER BY ALL").fetchall()
         unplaced = con.execute("SELECT count(*) FROM plots WHERE height_m IS NULL").fetchone()[0]
-    finally:
-        con.close()
     staging = warehouse.tmp_dir()
     n_plots = n_corrected = 0
     try:
         for k, (day, radar) in enumerate(pieces):
             if progress:
                 progress(k, len(pieces))
-            con = warehouse.connect()
-            try:
-                plots = con.sql(
-                    "SELECT plot_id, radar, epoch_us(time) / 1e6 AS time_s, range_m, azimuth_deg, altitude_ft, height_m, "
-                    "east_m, north_m, up_m, lat_deg, lon_deg FROM plots WHERE radar = ? AND time::DATE = ? "
-                    "AND height_m IS NOT NULL ORDER BY plot_id", params=[radar, day],
-                ).pl()
-            finally:
-                con.close()
+            plots = warehouse.query(
+                "SELECT plot_id, radar, epoch_us(time) / 1e6 AS time_s, range_m, azimuth_deg, altitude_ft, height_m, "
+                "east_m, north_m, up_m, lat_deg, lon_deg FROM plots WHERE radar = ? AND time::DATE = ? "
+                "AND height_m IS NOT NULL ORDER BY plot_id", params=[radar, day],
+            )
             if plots.height == 0:
                 continue
             corrected = corrected_frame(plots, warehouse, config, version)
@@ -247,12 +216,9 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
     radar_bias, field = _version_tables(warehouse, version)
     sites, frame = warehouse.read_sites(), warehouse.network_frame()
     geom = NetworkGeometry.from_sites(sites, frame)
-    con = warehouse.connect()
-    try:
+    with warehouse.connection() as con:
         plots = con.sql("SELECT * FROM encounter_plots ORDER BY encounter_id, time_s, plot_id").pl()
         epochs = con.sql("SELECT * FROM epochs ORDER BY encounter_id, epoch_s, radar").pl()
-    finally:
-        con.close()
     cell_size = config.grid.cell_size_m
     before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, cell_size)
     after = synchronised_distances(corrected_frame(plots, warehouse, config, version), epochs, geom, frame,
@@ -313,11 +279,7 @@ def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame
             err = row[col] - value
             constants.append({"radar": row["radar"], "quantity": col, "estimate": row[col], "sd": row[sd_col],
                               "truth": value, "error": err, "error_sd": err / row[sd_col] if row[sd_col] else None})
-    con = warehouse.connect()
-    try:
-        heights = con.sql(CELL_HEIGHTS_SQL).pl()
-    finally:
-        con.close()
+    heights = warehouse.query(CELL_HEIGHTS_SQL)
     result = {"constants": constants}
     if field.height:
         shifts = field_truth(field, radars, frame, cell_size, heights)
