@@ -20,7 +20,7 @@ import pyarrow as pa
 
 from pipeline import geometry, schemas
 from pipeline.formats import rawlogs
-from pipeline.config import Config
+from pipeline.config import Config, IngestConfig
 from pipeline.faults import checkpoint
 from pipeline.sites import Site
 from pipeline.warehouse import Warehouse, utcnow
@@ -75,7 +75,7 @@ def _naive_time(col: pl.Expr) -> pl.Expr:
     )
 
 
-def _parse_time(col: pl.Expr) -> pl.Expr:
+def parse_time(col: pl.Expr) -> pl.Expr:
     """ISO 8601 (Z, +hh:mm or no zone = UTC) or seconds since the epoch -> UTC timestamp."""
     text = col.str.strip_chars()
     epoch = text.cast(pl.Float64, strict=False)
@@ -94,11 +94,12 @@ def _times(raw: pl.DataFrame) -> pl.Series:
     given = raw.select((pl.col("time").str.strip_chars().fill_null("") != "").sum()).item()
     if naive.count() == given:
         return naive
-    return raw.select(_parse_time(pl.col("time")).alias("time"))["time"]
+    return raw.select(parse_time(pl.col("time")).alias("time"))["time"]
 
 
-def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """Typed accepted rows (with ``location``) and rejected rows (``location``, ``reason``, ``raw``)."""
+def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Typed accepted rows (with ``location``) and rejected rows (``location``, ``reason``, ``raw``),
+    by the plausibility limits of the ``[ingest]`` settings ``ing``."""
     missing = [c for c in REQUIRED if c not in raw.columns]
     if missing:
         reason = f"file lacks required column(s) {', '.join(missing)} (has: {', '.join(c for c in raw.columns if c != 'location') or 'none'})"
@@ -109,7 +110,6 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
     for c in OPTIONAL:
         if c not in raw.columns:
             raw = raw.with_columns(pl.lit(None, pl.Utf8).alias(c))
-    ing = config.ingest
     known = [s.id for s in sites]
     earliest = pl.lit(datetime.fromisoformat(ing.min_time).replace(tzinfo=timezone.utc)).dt.cast_time_unit("us")
     latest = pl.lit(datetime.now(timezone.utc) + timedelta(seconds=ing.max_future_s)).dt.cast_time_unit("us")
@@ -275,7 +275,7 @@ def ingest(
         bytes_done = 0
         with ThreadPoolExecutor(config.ingest.threads) as pool, ThreadPoolExecutor(config.ingest.threads) as chunks:
             futures = [
-                pool.submit(_convert, raw, number, all_sites, frame, config, warehouse, chunks) for raw, number in todo
+                pool.submit(_convert, _FileJob(raw, number, all_sites, frame, config.ingest, warehouse, chunks)) for raw, number in todo
             ]
             for (raw_file, number), future in zip(todo, futures):
                 if progress:
@@ -294,18 +294,31 @@ def ingest(
     return result
 
 
-def _convert(
-    raw_file: rawlogs.RawFile, number: int, sites: list[Site], frame, config: Config, warehouse: Warehouse, chunks
-) -> FileResult:
+@dataclass(frozen=True)
+class _FileJob:
+    """One file to ingest and what its conversion needs: the file and its number in the manifest,
+    the sites, the network frame, the ``[ingest]`` settings, the warehouse, the chunk pool."""
+
+    raw_file: rawlogs.RawFile
+    number: int
+    sites: list[Site]
+    frame: object
+    ingest: IngestConfig
+    warehouse: Warehouse
+    chunks: object
+
+
+def _convert(job: _FileJob) -> FileResult:
     """Read, validate and place one file batch by batch (each in chunks on the ``chunks``
     pool), writing its not yet visible plots, rejects and service messages as it goes."""
+    raw_file, warehouse = job.raw_file, job.warehouse
     path = str(raw_file.path)
     warehouse.remove_ingested(raw_file)  # leftovers of a run killed before this file's commit
     result = FileResult(path, "ingested")
     k = -1
     try:
-        for k, batch in enumerate(rawlogs.iter_batches(raw_file, sites, config.ingest, config.ingest.batch_bytes)):
-            _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, chunks, result)
+        for k, batch in enumerate(rawlogs.iter_batches(raw_file, job.sites, job.ingest, job.ingest.batch_bytes)):
+            _convert_batch(job, batch, k, result)
     except rawlogs.CutShort as exc:  # what was read stands; the unread rest is one reject
         rejects = pl.DataFrame({"location": [exc.location], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
         warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file), part=k + 1)
@@ -324,11 +337,13 @@ def _convert(
     return result
 
 
-def _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, chunks, result: FileResult) -> None:
+def _convert_batch(job: _FileJob, batch, k: int, result: FileResult) -> None:
+    """Validate and place batch ``k`` of the job's file, write it (invisible until the commit), count it."""
+    raw_file, warehouse = job.raw_file, job.warehouse
     text = batch.text
-    size = config.ingest.chunk_rows
+    size = job.ingest.chunk_rows
     pieces = [text.slice(i, size) for i in range(0, text.height, size)] or [text]
-    done = list(chunks.map(lambda piece: _validate_and_place(piece, sites, frame, config), pieces))
+    done = list(job.chunks.map(lambda piece: _validate_and_place(piece, job.sites, job.frame, job.ingest), pieces))
     placed = pl.concat([p for p, _ in done if p.height]) if any(p.height for p, _ in done) else done[0][0]
     early = [batch.rejects] if batch.rejects is not None and batch.rejects.height else []
     rejected = early + [r for _, r in done if r.height]
@@ -336,7 +351,7 @@ def _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, 
     if repeated.height:
         rejected.append(repeated)
     rejects = pl.concat(rejected, how="vertical_relaxed") if rejected else done[0][1]
-    plots = _plots_table(placed, number, raw_file)
+    plots = _plots_table(placed, job.number, raw_file)
     service = _service_table(batch.service, raw_file) if batch.service is not None and batch.service.height else None
     n_service = service.num_rows if service is not None else 0
     n_read, n_rej = text.height + n_service + sum(r.height for r in early), rejects.height
@@ -397,8 +412,8 @@ def _drop_duplicates(warehouse: Warehouse, raw_file: rawlogs.RawFile, result: Fi
     result.n_rejected += len(rows)
 
 
-def _validate_and_place(text: pl.DataFrame, sites, frame, config) -> tuple[pl.DataFrame, pl.DataFrame]:
-    accepted, rejects = validate(text, sites, config)
+def _validate_and_place(text: pl.DataFrame, sites, frame, ingest: IngestConfig) -> tuple[pl.DataFrame, pl.DataFrame]:
+    accepted, rejects = validate(text, sites, ingest)
     placed, unreachable = place(accepted, sites, frame)
     if unreachable.height:
         rejects = pl.concat([rejects, unreachable]) if rejects.height else unreachable

@@ -133,47 +133,24 @@ class ParametricEstimator(Estimator):
         )
 
     def _fit(self, source: PartSource) -> None:
+        """Round 0 linearised at the measured positions, then (nonlinear) robust rounds to convergence."""
         terms = parse_terms(self.terms)
         self.terms = terms
         if self.variant not in VARIANTS:
             raise EstimationError(f"unknown variant {self.variant!r}: choose {' or '.join(VARIANTS)}")
         geom = source.geometry
-        nt, n_radars = len(terms), len(geom.radars)
-        reference = None
-        if self.gauge.kind == "reference":
-            if self.gauge.reference_radar not in geom.radars:
-                raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
-            reference = geom.radars.index(self.gauge.reference_radar)
-        linearized = self.variant == "linearized"
+        reference = self._reference_index(geom)
         self.warnings_: list[str] = []
         self.rounds_ = 0
         self.evaluations_ = 0  # passes of fits over all encounters (rounds, plus extra starts)
         self.start_ = 0
         self.timings_ = {"fits_s": 0.0, "fusion_s": 0.0}
-        max_rounds = 1 if linearized else 1 + self.config.max_rounds
+        max_rounds = 1 if self.variant == "linearized" else 1 + self.config.max_rounds
 
         def fits(b: np.ndarray, first: bool) -> list[EncounterResult]:
-            t0 = time.perf_counter()
-            settings = self._settings(reject=not first)
-            results = source.map_parts("encounter_plots", fit_part, geom, source.frame, settings, b, first)
-            self.timings_["fits_s"] += time.perf_counter() - t0
-            self.evaluations_ += 1
-            if not results:
-                raise EstimationError(
-                    "no encounters: the parametric estimator needs aircraft seen by at least two radars over a "
-                    "common span (run the stages after ingesting plots of two or more radars)"
-                )
-            kept = [r for r in results if r.max_speed_mps <= self.config.max_speed_mps]
-            if first and len(kept) < len(results):
-                self.warnings_.append(
-                    f"{len(results) - len(kept)} encounter(s) dropped: fitted speed above "
-                    f"{self.config.max_speed_mps:g} m/s (split or mislabelled tracks)"
-                )
-            if not kept:
-                raise EstimationError("every encounter was dropped as physically impossible (speed limit)")
-            return kept
+            return self._fits(source, b, first)
 
-        b = np.zeros(n_radars * nt)
+        b = np.zeros(len(geom.radars) * len(terms))
         results = fits(b, first=True)  # round 0: linearised at the measured positions
         fusion: Fusion | None = None
         b_eval = b
@@ -183,13 +160,7 @@ class ParametricEstimator(Estimator):
                 b, results = self._best_start(b, fits)
             elif round_no > 0:
                 results = fits(b, first=False)
-            active = np.zeros(b.size, bool)
-            for r in results:
-                active[r.params] = True
-            G = gauge_matrix(n_radars, terms, active, self.gauge.kind, reference)
-            t0 = time.perf_counter()
-            fusion = fuse(results, b, G, self.config.encounter_outlier_sd, self.config.weak_direction_ratio)
-            self.timings_["fusion_s"] += time.perf_counter() - t0
+            fusion = self._fuse(results, b, len(geom.radars), reference)
             b_eval = b
             step = np.nan_to_num(fusion.step)
             b = b + step
@@ -203,6 +174,48 @@ class ParametricEstimator(Estimator):
         self._finish(geom, terms, b, b_eval, fusion, results)
         self.frame_, self.cell_size_m_ = source.frame, source.cell_size_m
         self.cell_counts_ = source.query(CELL_COUNTS_SQL)
+
+    def _reference_index(self, geom: NetworkGeometry) -> int | None:
+        """The gauge's reference radar, if the gauge takes one."""
+        if self.gauge.kind != "reference":
+            return None
+        if self.gauge.reference_radar not in geom.radars:
+            raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
+        return geom.radars.index(self.gauge.reference_radar)
+
+    def _fits(self, source: PartSource, b: np.ndarray, first: bool) -> list[EncounterResult]:
+        """One pass over all encounters at biases ``b`` (``first``: linearised, no rejection), on the
+        cluster; encounters faster than the speed limit are dropped (with a warning on the first pass)."""
+        t0 = time.perf_counter()
+        settings = self._settings(reject=not first)
+        results = source.map_parts("encounter_plots", fit_part, source.geometry, source.frame, settings, b, first)
+        self.timings_["fits_s"] += time.perf_counter() - t0
+        self.evaluations_ += 1
+        if not results:
+            raise EstimationError(
+                "no encounters: the parametric estimator needs aircraft seen by at least two radars over a "
+                "common span (run the stages after ingesting plots of two or more radars)"
+            )
+        kept = [r for r in results if r.max_speed_mps <= self.config.max_speed_mps]
+        if first and len(kept) < len(results):
+            self.warnings_.append(
+                f"{len(results) - len(kept)} encounter(s) dropped: fitted speed above "
+                f"{self.config.max_speed_mps:g} m/s (split or mislabelled tracks)"
+            )
+        if not kept:
+            raise EstimationError("every encounter was dropped as physically impossible (speed limit)")
+        return kept
+
+    def _fuse(self, results: list[EncounterResult], b: np.ndarray, n_radars: int, reference: int | None) -> Fusion:
+        """The fused step of the global biases from the encounters' reduced normal equations, under the gauge."""
+        active = np.zeros(b.size, bool)
+        for r in results:
+            active[r.params] = True
+        G = gauge_matrix(n_radars, self.terms, active, self.gauge.kind, reference)
+        t0 = time.perf_counter()
+        fusion = fuse(results, b, G, self.config.encounter_outlier_sd, self.config.weak_direction_ratio)
+        self.timings_["fusion_s"] += time.perf_counter() - t0
+        return fusion
 
     def _best_start(self, seed: np.ndarray, fits) -> tuple[np.ndarray, list[EncounterResult]]:
         """Several starts for the bias block: the linearised seed, no bias, the seed mirrored.

@@ -134,110 +134,137 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
     scenario = dataclasses.replace(base, n_flights=max(2, int(round(base.n_flights * scale))))
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="radar-bias-bench-"))
     config = config.override(warehouse__path=str(work / "warehouse"))
-    rows: list[Measure] = []
-
-    def record(stage, meter, plots, note=""):
-        rows.append(Measure(stage, meter.wall, meter.cpu, plots, meter.peak / 2**20, note))
-
+    bench = _Run(config, work)
     # a scale above 1 is more days (each a day of scale / days times the flights): an
     # archive grows by days, and each day's simulation fits in memory
     n_days = max(1, int(scale)) if scenario.hours >= 24 else 1
     per_day = dataclasses.replace(scenario, n_flights=max(2, int(round(base.n_flights * scale / n_days))))
-    n, logs = 0, []
-    with TreeMeter() as m:
-        for day in range(n_days):
-            sim = simulate(dataclasses.replace(per_day, start=per_day.start + timedelta(days=day)), seed=1 + day)
-            files = write_simulation(sim, work / "sim" / f"day{day + 1}", truth_tables=False)
-            n += sim.plots.height
-            logs += sorted(Path(files["logs"]).glob("*.csv.gz"))
-            del sim  # what follows is measured without the simulation in memory
-            gc.collect()
-    record(f"simulate {n_days} day(s) (not part of the pipeline)", m, n)
+    logs, sites = bench.simulate(per_day, n_days)
+    warehouse = bench.ingest_and_stages(logs, sites)
+    parametric_version = bench.estimates(warehouse, variant)
+    bench.correct_and_solve(warehouse, parametric_version)
+    title = (f"benchmark: scenario {scenario.name}, {n_days} x {per_day.n_flights} flights, {n_days} x "
+             f"{scenario.hours:g} h, {bench.n:,} plots")
+    _print(bench.rows, title, work, out)
+    return bench.rows
 
-    import duckdb
 
-    with TreeMeter() as m:
-        floor_dir = work / "floor"
-        floor_dir.mkdir(exist_ok=True)
-        with duckdb.connect() as con:
+class _Run:
+    """One benchmark run: its measures in order, and the steps that add them."""
+
+    def __init__(self, config: Config, work: Path):
+        self.config, self.work = config, work
+        self.rows: list[Measure] = []
+        self.n = 0
+
+    def record(self, stage: str, meter: TreeMeter, plots: int, note: str = "") -> None:
+        self.rows.append(Measure(stage, meter.wall, meter.cpu, plots, meter.peak / 2**20, note))
+
+    def detail(self, stage: str, seconds: float, plots: int, note: str = "") -> None:
+        """A part of the step recorded next (its time only)."""
+        self.rows.append(Measure(stage, seconds, float("nan"), plots, float("nan"), note))
+
+    def simulate(self, per_day, n_days: int):
+        """Simulate ``n_days`` days and write their raw logs; the simulation is freed before measuring on."""
+        logs = []
+        with TreeMeter() as m:
+            for day in range(n_days):
+                sim = simulate(dataclasses.replace(per_day, start=per_day.start + timedelta(days=day)), seed=1 + day)
+                files = write_simulation(sim, self.work / "sim" / f"day{day + 1}", truth_tables=False)
+                self.n += sim.plots.height
+                logs += sorted(Path(files["logs"]).glob("*.csv.gz"))
+                del sim  # what follows is measured without the simulation in memory
+                gc.collect()
+        self.record(f"simulate {n_days} day(s) (not part of the pipeline)", m, self.n)
+        return logs, files["sites"]
+
+    def ingest_and_stages(self, logs, sites) -> Warehouse:
+        """Ingest and the SQL stages, each beside its DuckDB floor."""
+        import duckdb
+
+        n, config = self.n, self.config
+        with TreeMeter() as m:
+            con = duckdb.connect()
+            floor_dir = self.work / "floor"
+            floor_dir.mkdir(exist_ok=True)
             for i, path in enumerate(logs):
                 con.execute(f"COPY (SELECT * FROM read_csv('{path}', all_varchar = true)) TO '{floor_dir}/{i}.parquet' (FORMAT parquet)")
-    record("floor: DuckDB read_csv -> Parquet", m, n)
-
-    warehouse = Warehouse.from_config(config, create=True)
-    with TreeMeter() as m:
-        result = ingest(logs, load_sites(files["sites"]), warehouse, config)
-    record("ingest", m, result.n_read, f"{result.n_accepted:,} accepted, {result.n_rejected:,} rejected")
-
-    with TreeMeter() as m:
-        with warehouse.connection() as con:
-            con.execute("SELECT count(*), sum(range_m), sum(azimuth_deg), sum(east_m), sum(north_m) FROM plots").fetchall()
-    record("floor: DuckDB scan of the plots", m, n)
-
-    with TreeMeter() as m:
-        stats = run_stages(warehouse, config, force=True)
-    for name, s in stats.items():
-        rows.append(Measure(f"  sql {name}", s["seconds"], float("nan"), n, float("nan"), f"{s['rows']:,} rows"))
-    record("sql stages (all)", m, n)
-
-    with TreeMeter() as m, dask_client(config) as client:
-        client.wait_for_workers(config.dask.n_workers)
-    record(f"dask: start local cluster ({config.dask.n_workers} workers)", m, 0)
-
-    with dask_client(config) as client:
-        client.wait_for_workers(config.dask.n_workers)
+            con.close()
+        self.record("floor: DuckDB read_csv -> Parquet", m, n)
+        warehouse = Warehouse.from_config(config, create=True)
         with TreeMeter() as m:
-            outcome = run_estimate(warehouse, config, "parametric", ("range", "azimuth"), variant, client=client)
-        est = outcome.estimator
-        n_enc = sum(r.n_plots_by_radar and sum(r.n_plots_by_radar.values()) for r in est.encounter_results_)
-        rows.append(Measure(f"  fits ({est.evaluations_} passes, on Dask)", est.timings_["fits_s"], float("nan"),
-                            n_enc * est.evaluations_, float("nan"), f"plots x passes ({est.rounds_} rounds; starts tried: {est.evaluations_ - est.rounds_ + 1} of {config.parametric.starts})"))
-        rows.append(Measure("  fusion", est.timings_["fusion_s"], float("nan"), n_enc, float("nan")))
-        rows.append(Measure("  publish", outcome.timings["publish_s"], float("nan"), n_enc, float("nan")))
-        record(f"estimate parametric {variant}", m, n_enc, f"version {outcome.version}")
-        parametric_version = outcome.version
-
+            result = ingest(logs, load_sites(sites), warehouse, config)
+        self.record("ingest", m, result.n_read, f"{result.n_accepted:,} accepted, {result.n_rejected:,} rejected")
         with TreeMeter() as m:
-            outcome = run_estimate(warehouse, config, "nonparametric", client=client)
-        est = outcome.estimator
-        rows.append(Measure("  stage 1: tuples (smoothing, on Dask)", est.timings_["tuples_s"], float("nan"), n_enc, float("nan"),
-                            f"{est.n_tuples_:,} tuples"))
-        rows.append(Measure("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], float("nan"), n_enc, float("nan"),
-                            f"{len(est.cell_rows_):,} cells"))
-        rows.append(Measure("  stage 2: lambda search + solve", est.timings_["solve_s"], float("nan"), n_enc, float("nan"),
-                            f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s"))
-        record("estimate nonparametric", m, n_enc, f"version {outcome.version}")
-
+            warehouse.query("SELECT count(*), sum(range_m), sum(azimuth_deg), sum(east_m), sum(north_m) FROM plots")
+        self.record("floor: DuckDB scan of the plots", m, n)
         with TreeMeter() as m:
-            outcome = run_estimate(warehouse, config, "time-robust", client=client)
-        est = outcome.estimator
-        rows.append(Measure("  segment pairs (on Dask)", est.timings_["pairs_s"], float("nan"), n_enc, float("nan"),
-                            f"{est.n_pairs_:,} pairs"))
-        rows.append(Measure("  cross-track sets + along-track pass (on Dask)",
-                            est.timings_["cell_sets_s"] + est.timings_.get("along_track_pass_s", 0.0), float("nan"), n_enc,
-                            float("nan"), f"{len(est.cell_rows_):,} cells"))
-        rows.append(Measure("  stage 2 (two solves)", est.timings_["solve_s"], float("nan"), n_enc, float("nan")))
-        record("estimate time-robust", m, n_enc, f"version {outcome.version}")
+            stats = run_stages(warehouse, config, force=True)
+        for name, st in stats.items():
+            self.detail(f"  sql {name}", st["seconds"], n, f"{st['rows']:,} rows")
+        self.record("sql stages (all)", m, n)
+        return warehouse
 
-    with TreeMeter() as m:
-        _, stats = run_correct(warehouse, config, parametric_version)
-    record("correct (parametric version)", m, stats["n_plots"], f"{stats['n_corrected']:,} corrected")
+    def estimates(self, warehouse: Warehouse, variant: str) -> int:
+        """The three estimators on one local cluster (its start timed apart); the parametric version."""
+        config = self.config
+        with TreeMeter() as m, dask_client(config) as client:
+            client.wait_for_workers(config.dask.n_workers)
+        self.record(f"dask: start local cluster ({config.dask.n_workers} workers)", m, 0)
+        with dask_client(config) as client:
+            client.wait_for_workers(config.dask.n_workers)
+            with TreeMeter() as m:
+                outcome = run_estimate(warehouse, config, "parametric", ("range", "azimuth"), variant, client=client)
+            est = outcome.estimator
+            n_enc = sum(r.n_plots_by_radar and sum(r.n_plots_by_radar.values()) for r in est.encounter_results_)
+            self.detail(f"  fits ({est.evaluations_} passes, on Dask)", est.timings_["fits_s"], n_enc * est.evaluations_,
+                        f"plots x passes ({est.rounds_} rounds; starts tried: {est.evaluations_ - est.rounds_ + 1} of "
+                        f"{config.parametric.starts})")
+            self.detail("  fusion", est.timings_["fusion_s"], n_enc)
+            self.detail("  publish", outcome.timings["publish_s"], n_enc)
+            self.record(f"estimate parametric {variant}", m, n_enc, f"version {outcome.version}")
+            parametric_version = outcome.version
 
-    with TreeMeter() as m:
-        unknowns, sol, solve_s = synthetic_solve()
-    record("stage 2 alone: 600x600 km, 10 km cells, 8 radars", m, 0,
-           f"{unknowns:,} unknowns: factorise + solve {sol.solve_s:.2f} s, with sd {solve_s:.2f} s (fixed lambda)")
+            with TreeMeter() as m:
+                outcome = run_estimate(warehouse, config, "nonparametric", client=client)
+            est = outcome.estimator
+            self.detail("  stage 1: tuples (smoothing, on Dask)", est.timings_["tuples_s"], n_enc, f"{est.n_tuples_:,} tuples")
+            self.detail("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], n_enc, f"{len(est.cell_rows_):,} cells")
+            self.detail("  stage 2: lambda search + solve", est.timings_["solve_s"], n_enc,
+                        f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s")
+            self.record("estimate nonparametric", m, n_enc, f"version {outcome.version}")
 
+            with TreeMeter() as m:
+                outcome = run_estimate(warehouse, config, "time-robust", client=client)
+            est = outcome.estimator
+            self.detail("  segment pairs (on Dask)", est.timings_["pairs_s"], n_enc, f"{est.n_pairs_:,} pairs")
+            self.detail("  cross-track sets + along-track pass (on Dask)",
+                        est.timings_["cell_sets_s"] + est.timings_.get("along_track_pass_s", 0.0), n_enc,
+                        f"{len(est.cell_rows_):,} cells")
+            self.detail("  stage 2 (two solves)", est.timings_["solve_s"], n_enc)
+            self.record("estimate time-robust", m, n_enc, f"version {outcome.version}")
+        return parametric_version
+
+    def correct_and_solve(self, warehouse: Warehouse, version: int) -> None:
+        """Correction of a version, and stage 2 alone on a network-sized synthetic system."""
+        with TreeMeter() as m:
+            _, stats = run_correct(warehouse, self.config, version)
+        self.record("correct (parametric version)", m, stats["n_plots"], f"{stats['n_corrected']:,} corrected")
+        with TreeMeter() as m:
+            unknowns, sol, solve_s = synthetic_solve()
+        self.record("stage 2 alone: 600x600 km, 10 km cells, 8 radars", m, 0,
+                    f"{unknowns:,} unknowns: factorise + solve {sol.solve_s:.2f} s, with sd {solve_s:.2f} s (fixed lambda)")
+
+
+def _print(rows: list[Measure], title: str, work: Path, out) -> None:
+    """The table of measures (with the end-to-end sum) and the machine."""
     pipeline = [r for r in rows if r.stage in ("ingest", "sql stages (all)") or r.stage.startswith("estimate ")]
     rows.append(Measure(
         "end to end: ingest, SQL stages, three estimators, publish", sum(r.wall_s for r in pipeline),
-        sum(r.cpu_s for r in pipeline), n, max(r.peak_rss_mib for r in pipeline), "peak RSS: the largest of these steps",
+        sum(r.cpu_s for r in pipeline), rows[0].plots, max(r.peak_rss_mib for r in pipeline),
+        "peak RSS: the largest of these steps",
     ))
-    table = Table(
-        "stage", "wall s", "CPU s", "plots", "plots/s", "peak RSS MiB", "note",
-        title=f"benchmark: scenario {scenario.name}, {n_days} x {per_day.n_flights} flights, {n_days} x {scenario.hours:g} h, {n:,} plots",
-        title_justify="left",
-    )
+    table = Table("stage", "wall s", "CPU s", "plots", "plots/s", "peak RSS MiB", "note", title=title, title_justify="left")
     for r in rows:
         table.add_row(
             r.stage, f"{r.wall_s:.2f}", "" if r.cpu_s != r.cpu_s else f"{r.cpu_s:.2f}", f"{r.plots:,}",
@@ -248,4 +275,3 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
         f"machine: {platform.machine()}, {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB, "
         f"Python {platform.python_version()}; files in {work}"
     )
-    return rows

@@ -152,13 +152,13 @@ def _days(raw: rawlogs.RawFile, sites, config: Config) -> list[str]:
     """The UTC days a file's plots cover (for the plan; an unreadable file has none)."""
     import polars as pl
 
-    from pipeline.ingest import _parse_time
+    from pipeline.ingest import parse_time
 
     days: set[str] = set()
     try:
         for batch in rawlogs.iter_batches(raw, sites, config.ingest, config.ingest.batch_bytes):
             if "time" in batch.text.columns:
-                found = batch.text.select(_parse_time(pl.col("time")).dt.date().alias("d")).drop_nulls().unique()["d"]
+                found = batch.text.select(parse_time(pl.col("time")).dt.date().alias("d")).drop_nulls().unique()["d"]
                 days.update(d.isoformat() for d in found)
     except rawlogs.RawLogError:
         pass
