@@ -169,6 +169,15 @@ class Estimator:
         return {}
 
 
+def gauge_reference(gauge, radars: tuple[str, ...]) -> int | None:
+    """The index of the gauge's reference radar (``gauge.kind == "reference"``), else None."""
+    if gauge.kind != "reference":
+        return None
+    if gauge.reference_radar not in radars:
+        raise EstimationError(f"gauge reference radar {gauge.reference_radar!r} is not a known site")
+    return radars.index(gauge.reference_radar)
+
+
 ESTIMATORS: dict[str, type[Estimator]] = {}
 
 

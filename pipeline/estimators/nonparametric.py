@@ -21,7 +21,7 @@ import pyarrow as pa
 
 from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig
-from pipeline.estimators.base import EstimationError, Estimator, PartSource, register
+from pipeline.estimators.base import EstimationError, Estimator, PartSource, gauge_reference, register
 from pipeline.estimators.cell_sets import accumulate_cell, set_dimension
 from pipeline.estimators.field_solve import CellSet, solve_field
 from pipeline.estimators.measurement import NetworkGeometry, local_view
@@ -95,7 +95,7 @@ class NonparametricEstimator(Estimator):
         geom, frame, cfg = source.geometry, source.frame, self.config
         self.timings_ = {}
         self.warnings_: list[str] = []
-        reference = self._reference(geom)
+        reference = gauge_reference(self.gauge, geom.radars)
         t0 = time.perf_counter()
         source.progress(0, 3)
         parts = source.map_parts(("encounter_plots", "epochs"), synchronised_positions, geom, frame, cfg, source.cell_size_m)
@@ -120,13 +120,6 @@ class NonparametricEstimator(Estimator):
         self.n_encounters_ = int(tuples["encounter_id"].n_unique())
         self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
-
-    def _reference(self, geom: NetworkGeometry) -> int | None:
-        if self.gauge.kind != "reference":
-            return None
-        if self.gauge.reference_radar not in geom.radars:
-            raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
-        return geom.radars.index(self.gauge.reference_radar)
 
     def _solve(self, source: PartSource, cell_rows: list[dict], reference: int | None):
         """Stage 2 over the cells' quadratics (cell_sets or cross_track_sets rows)."""

@@ -21,7 +21,7 @@ import pyarrow as pa
 
 from pipeline import geometry
 from pipeline.config import GaugeConfig, ParametricConfig
-from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, register
+from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, gauge_reference, register
 from pipeline.estimators.encounter_fit import TERMS, EncounterResult, FitSettings, fit_encounter
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
 from pipeline.estimators.measurement import NetworkGeometry, local_view
@@ -139,7 +139,7 @@ class ParametricEstimator(Estimator):
         if self.variant not in VARIANTS:
             raise EstimationError(f"unknown variant {self.variant!r}: choose {' or '.join(VARIANTS)}")
         geom = source.geometry
-        reference = self._reference_index(geom)
+        reference = gauge_reference(self.gauge, geom.radars)
         self.warnings_: list[str] = []
         self.rounds_ = 0
         self.evaluations_ = 0  # passes of fits over all encounters (rounds, plus extra starts)
@@ -174,14 +174,6 @@ class ParametricEstimator(Estimator):
         self._finish(geom, terms, b, b_eval, fusion, results)
         self.frame_, self.cell_size_m_ = source.frame, source.cell_size_m
         self.cell_counts_ = source.query(CELL_COUNTS_SQL)
-
-    def _reference_index(self, geom: NetworkGeometry) -> int | None:
-        """The gauge's reference radar, if the gauge takes one."""
-        if self.gauge.kind != "reference":
-            return None
-        if self.gauge.reference_radar not in geom.radars:
-            raise EstimationError(f"gauge reference radar {self.gauge.reference_radar!r} is not a known site")
-        return geom.radars.index(self.gauge.reference_radar)
 
     def _fits(self, source: PartSource, b: np.ndarray, first: bool) -> list[EncounterResult]:
         """One pass over all encounters at biases ``b`` (``first``: linearised, no rejection), on the

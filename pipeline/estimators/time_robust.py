@@ -15,7 +15,7 @@ import polars as pl
 import pyarrow as pa
 
 from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
-from pipeline.estimators.base import EstimationError, PartSource, register
+from pipeline.estimators.base import EstimationError, PartSource, gauge_reference, register
 from pipeline.estimators.cell_sets import set_dimension
 from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
 from pipeline.estimators.nonparametric import NonparametricEstimator
@@ -129,7 +129,7 @@ class TimeRobustEstimator(NonparametricEstimator):
     def _fit(self, source: PartSource) -> None:
         geom, cfg = source.geometry, self.config
         self.timings_, self.warnings_ = {}, []
-        reference = self._reference(geom)
+        reference = gauge_reference(self.gauge, geom.radars)
         t0 = time.perf_counter()
         source.progress(0, 3)
         parts = source.map_parts("segment_plots", pairs_part, geom.radars, self.time_robust, source.cell_size_m)
