@@ -199,8 +199,11 @@ def _records(buf, start: int, end: int, cat: int, payload: int, out: dict, rejec
 
 def _plausible_block(buf, p: int, end: int) -> bool:
     """Where to resume after garbage: a block of a category we decode whose length fits, whose
-    first FSPEC announces items of its UAP, and which ends the payload or is followed by a
-    block header whose length fits. Constant work per offset, so resynchronising is linear."""
+    first FSPEC announces items of its UAP, and which either ends the payload, or is followed
+    by a block header whose length fits, or whose first record parses to the block's end or
+    to the start of a second one (so a block followed by junk, such as a recorder's trailer
+    after every block, is still found). Constant work per offset (at most two record
+    headers), so resynchronising is linear."""
     if end - p < 4 or buf[p] not in CATEGORIES:
         return False
     length = (buf[p + 1] << 8) | buf[p + 2]
@@ -213,7 +216,29 @@ def _plausible_block(buf, p: int, end: int) -> bool:
     if not plan or isinstance(plan[0], str):
         return False
     nxt = p + length
-    return nxt == end or (end - nxt >= 3 and buf[nxt] in CATEGORIES and _fits(buf, nxt, end))
+    if nxt == end or (end - nxt >= 3 and buf[nxt] in CATEGORIES and _fits(buf, nxt, end)):
+        return True
+    first = _record_end(buf, p + 3, nxt, buf[p])
+    return first == nxt or (0 < first < nxt and _record_end(buf, first, nxt, buf[p]) > 0)
+
+
+def _record_end(buf, p: int, end: int, cat: int) -> int:
+    """Where the record at p ends if it parses within ``end``, else -1 (resynchronisation only)."""
+    q = p
+    while q < end and buf[q] & 1:
+        q += 1
+    if q >= end or q - p > 6:
+        return -1
+    plan = _plan(cat, bytes(buf[p:q + 1]))
+    if not plan or isinstance(plan[0], str):
+        return -1
+    p = q + 1
+    try:
+        for step in plan:
+            p = p + step[1] if step[0] == "fixed" else _variable(buf, p, end, step[1], step[3], cat)
+    except _Bad:
+        return -1
+    return p if p <= end else -1
 
 
 def _fits(buf, q: int, end: int) -> bool:

@@ -18,7 +18,7 @@ import numpy as np
 import polars as pl
 from pyproj import Geod
 
-from pipeline.formats import asterix, captures
+from pipeline.formats import asterix, captures, recordings
 from pipeline.config import IngestConfig
 from pipeline.sites import Site
 
@@ -34,13 +34,6 @@ class AsterixRead:
     notes: list[str] = field(default_factory=list)
     n_records: int = 0
     n_copies: int = 0
-
-
-def looks_like_asterix(head: bytes) -> bool:
-    """A capture, or bytes that start with a CAT034/CAT048 data block header of a sane length."""
-    if captures.is_capture(head):
-        return True
-    return len(head) >= 3 and head[0] in asterix.CATEGORIES and ((head[1] << 8) | head[2]) >= 4
 
 
 def file_date(name: str, option: str) -> date | None:
@@ -92,10 +85,39 @@ def iter_asterix(data, name: str, sites: list[Site], config: IngestConfig, windo
                                    sites, config, start_day, None)
             yield read
         return
+    fmt, start = recordings.recognise(data)
+    if fmt != "raw":
+        yield from _framed(data, recordings.frames(data, fmt, start), sites, config, start_day, window_bytes)
+        return
     previous = None
     for lo, hi in _block_windows(data, window_bytes):
         read, previous = _read_window(data, [(lo, hi - lo)], np.full(1, np.nan), np.full(1, -1), [], sites, config,
                                       start_day, previous)
+        yield read
+
+
+def recording_times(tod_s: np.ndarray, start_day: date | None) -> np.ndarray:
+    """A recorder's times of day (s) as Unix seconds, unwrapped over midnight from ``start_day``
+    (NaN without a day): the reference that dates the records' own times of day."""
+    out = np.full(tod_s.size, np.nan)
+    ok = np.isfinite(tod_s)
+    if start_day is not None and ok.any():
+        day0 = datetime(start_day.year, start_day.month, start_day.day, tzinfo=timezone.utc).timestamp()
+        out[ok] = day0 + np.unwrap(tod_s[ok], period=DAY_S)
+    return out
+
+
+def _framed(data, framed: recordings.Framed, sites, config, start_day, window_bytes) -> Iterator[AsterixRead]:
+    """A wrapped recording (GPS, FINAL, IOSS, ORADIS, HDLC, RFF): its frames' payloads decoded a
+    window at a time, dated by the recorder's time stamps where it has them."""
+    payloads = framed.payloads()
+    times = recording_times(np.asarray(framed.tod_s, float), start_day)
+    copy_of = np.full(len(payloads), -1, np.int64)
+    windows = _windows(np.asarray(framed.lengths, np.int64), window_bytes) or [(0, 0)]
+    previous = None
+    for k, (lo, hi) in enumerate(windows):
+        read, previous = _read_window(data, payloads[lo:hi], times[lo:hi], copy_of[lo:hi],
+                                      framed.rejects if k == 0 else [], sites, config, start_day, previous)
         yield read
 
 

@@ -1,4 +1,4 @@
-"""Packet captures (pcap, pcapng) of ASTERIX over UDP: the UDP payloads, where they sit in
+"""Packet captures (pcap, pcapng) of ASTERIX over UDP or straight over IEEE 802.3 + 802.2 LLC: the UDP payloads, where they sit in
 the file, when they were captured, and which are identical copies from the second LAN.
 
 Written by hand (about 150 lines): the pure-Python pcap libraries (dpkt, scapy) parse
@@ -6,8 +6,10 @@ packets into objects, which costs more than the ASTERIX decoding itself, and do 
 say at which byte of the file a broken packet sits; here a payload is just an
 (offset, length) into the file's bytes, which the decoder reads in place.
 
-Link layers: Ethernet (with 802.1Q/802.1ad tags), Linux cooked v1 and v2, raw IP,
-BSD loopback. Network: IPv4 (fragments are not reassembled: rejected) and IPv6
+Link layers: Ethernet II (with 802.1Q/802.1ad tags) and IEEE 802.3 (a length where the
+ethertype would be: an LLC header follows; SNAP leads on to an ethertype, any other
+DSAP/SSAP is ASTERIX straight over LLC, as older radar LANs send it), Linux cooked v1
+and v2, raw IP, BSD loopback. Network: IPv4 (fragments are not reassembled: rejected) and IPv6
 without extension headers. Anything else is a reject with its offset and reason.
 """
 
@@ -126,7 +128,8 @@ def _tsresol(data: bytes, p: int, end: int, order: str) -> float:
 
 
 def _packet(data: bytes, p: int, incl: int, orig: int, linktype: int, ts: float, at: int, cap: Capture) -> None:
-    """Find the UDP payload of one captured packet (``at``: the packet record's offset, for rejects)."""
+    """Find the ASTERIX payload of one captured packet: UDP, or straight over 802.3/LLC (``at``:
+    the packet record's offset, for rejects)."""
     end = p + incl
     if linktype == 1:  # Ethernet
         if incl < 14:
@@ -134,6 +137,10 @@ def _packet(data: bytes, p: int, incl: int, orig: int, linktype: int, ts: float,
         ethertype, q = struct.unpack_from(">H", data, p + 12)[0], p + 14
         while ethertype in (0x8100, 0x88A8) and q + 4 <= end:
             ethertype, q = struct.unpack_from(">H", data, q + 2)[0], q + 4
+        if ethertype <= 1500:  # IEEE 802.3: a length, then an 802.2 LLC header
+            ethertype, q, end = _llc(data, q, ethertype, end, at, ts, cap)
+            if ethertype is None:
+                return None
     elif linktype == 113:  # Linux cooked v1
         ethertype, q = (struct.unpack_from(">H", data, p + 14)[0], p + 16) if incl >= 16 else (0, end)
     elif linktype == 276:  # Linux cooked v2
@@ -178,6 +185,31 @@ def _packet(data: bytes, p: int, incl: int, orig: int, linktype: int, ts: float,
     cap.copy_of.append(-1)
 
 
+def _llc(data: bytes, q: int, length: int, end: int, at: int, ts: float, cap: Capture):
+    """After an 802.3 length field: (ethertype, offset, end) of a SNAP-encapsulated packet, or
+    (None, ...) when the frame is ASTERIX straight over LLC (its payload is recorded here)
+    or cannot be read (a reject)."""
+    if q + length > end:
+        cap.rejects.append((at, f"802.3 frame says {length} bytes, {end - q} captured (snap length or a wrong length)"))
+        return None, q, end
+    end = q + length  # the rest is Ethernet padding
+    if length < 3:
+        cap.rejects.append((at, f"802.3 frame of {length} bytes has no LLC header"))
+        return None, q, end
+    dsap, ssap, control = data[q], data[q + 1], data[q + 2]
+    if dsap == ssap == 0xAA and length >= 8:  # SNAP: OUI and an ethertype follow
+        return struct.unpack_from(">H", data, q + 6)[0], q + 8, end
+    llc = 3 if control & 3 == 3 else 4  # unnumbered frames have a 1-byte control field
+    if length - llc < 3:
+        cap.rejects.append((at, f"802.3/LLC frame (DSAP {dsap:#04x}) of {length} bytes carries no data block"))
+        return None, q, end
+    cap.offsets.append(q + llc)
+    cap.lengths.append(length - llc)
+    cap.times.append(ts)
+    cap.copy_of.append(-1)
+    return None, q, end
+
+
 def _mark_copies(data: bytes, cap: Capture, window_s: float) -> None:
     """A payload identical to one seen within ``window_s`` before it is a copy (dual-LAN feeds)."""
     seen: dict[bytes, tuple[float, int]] = {}
@@ -192,9 +224,11 @@ def _mark_copies(data: bytes, cap: Capture, window_s: float) -> None:
             seen = {k: v for k, v in seen.items() if ts - v[0] <= window_s}
 
 
-def write_pcap(payloads: list[bytes], times: list[float], lans: int = 1, lan_delay_s: float = 0.0005) -> bytes:
-    """A classic pcap of the payloads as UDP/IPv4 over Ethernet; with ``lans=2`` each payload is
-    sent twice, from two source addresses (a dual-LAN feed), the second copy ``lan_delay_s`` later."""
+def write_pcap(payloads: list[bytes], times: list[float], lans: int = 1, lan_delay_s: float = 0.0005,
+               llc: bool = False) -> bytes:
+    """A classic pcap of the payloads as UDP/IPv4 over Ethernet (``llc``: straight over 802.3 +
+    LLC, DSAP/SSAP 0x9C, unnumbered information); with ``lans=2`` each payload is sent twice,
+    from two source addresses (a dual-LAN feed), the second copy ``lan_delay_s`` later."""
     out = bytearray(struct.pack("<IHHiIII", 0xA1B2C3D4, 2, 4, 0, 0, 65535, 1))
     for payload, ts in zip(payloads, times):
         for lan in range(lans):
@@ -202,6 +236,10 @@ def write_pcap(payloads: list[bytes], times: list[float], lans: int = 1, lan_del
             ip = struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + len(udp), 0, 0, 64, 17, 0,
                              bytes((10, 0, lan, 1)), bytes((232, 1 + lan, 1, 1))) + udp
             frame = bytes(6) + bytes((2, 0, 0, 0, 0, lan)) + b"\x08\x00" + ip
+            if llc:
+                body = bytes((0x9C, 0x9C, 0x03)) + payload
+                frame = bytes(6) + bytes((2, 0, 0, 0, 0, lan)) + len(body).to_bytes(2, "big") + body
+                frame += bytes(max(0, 60 - len(frame)))  # Ethernet pads short frames
             sec, usec = divmod(int(round((ts + lan * lan_delay_s) * 1e6)), 1_000_000)
             out += struct.pack("<IIII", sec, usec, len(frame), len(frame)) + frame
     return bytes(out)

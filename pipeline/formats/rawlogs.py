@@ -1,5 +1,6 @@
 """Reading raw plot logs as text columns, ready for validation: CSV and Parquet (contract
-section 2) and ASTERIX (raw data blocks, pcap, pcapng; see ``pipeline.formats.asterix_input``).
+section 2) and ASTERIX (raw data blocks, recorders' wrappers, pcap, pcapng; see
+``pipeline.formats.recordings`` and ``pipeline.formats.asterix_input``).
 
 Every column is read as text so that a bad value becomes a reject with its reason,
 not a parse error for the whole file. Mode 3/A codes keep their leading zeros. The
@@ -22,7 +23,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.formats import asterix_input
+from pipeline.formats import asterix_input, recordings
 from pipeline.config import IngestConfig
 from pipeline.sites import Site
 
@@ -60,19 +61,29 @@ def kind_of(path: Path) -> str | None:
     return None
 
 
+SNIFF_BYTES = 1 << 16
+
+
+def is_binary(head: bytes) -> bool:
+    """Control bytes other than tab, newline and carriage return: not text (an ASTERIX length's
+    high byte, a capture's header, a recorder's padding all have them)."""
+    return any(b < 9 or 13 < b < 32 or b == 127 for b in head)
+
+
 def sniff(head: bytes, path: Path) -> str:
-    """The format from the first bytes: Parquet or gzip magic, a capture, binary that starts
-    with a CAT034/CAT048 block header (text has no control bytes); else the extension's
-    format, text being CSV."""
+    """The format from the first ``SNIFF_BYTES`` bytes: Parquet or gzip magic; binary (control
+    bytes) is ASTERIX, whose recording format ``pipeline.formats.recordings`` then recognises
+    (a binary file is never read as CSV); text is CSV. An empty file takes its name's format."""
     if head[:4] == b"PAR1":
         return "parquet"
     if head[:2] == b"\x1f\x8b":
         return "csv"
-    binary = any(b < 9 or 13 < b < 32 or b == 127 for b in head)  # control bytes: an ASTERIX length's high byte, a capture's
     by_name = kind_of(path)
-    if asterix_input.looks_like_asterix(head) and binary or by_name == "asterix" and (binary or not head):
-        return "asterix"
-    return by_name if by_name == "parquet" else "csv"
+    if not head:
+        return by_name or "csv"
+    if is_binary(head):
+        return "parquet" if by_name == "parquet" else "asterix"
+    return "parquet" if by_name == "parquet" else "csv"
 
 
 def discover(paths: list[str | Path], exclude: Path | None = None) -> tuple[list[Path], list[Path]]:
@@ -98,7 +109,7 @@ def discover(paths: list[str | Path], exclude: Path | None = None) -> tuple[list
 def describe(path: Path) -> RawFile:
     digest = hashlib.sha256()
     with open(path, "rb") as fh:
-        head = fh.read(16)
+        head = fh.read(SNIFF_BYTES)
         digest.update(head)
         for block in iter(lambda: fh.read(1 << 20), b""):
             digest.update(block)
@@ -115,8 +126,11 @@ def _asterix_batches(raw: RawFile, sites: list[Site], config: IngestConfig, batc
     except OSError as exc:
         raise RawLogError(f"cannot read {raw.path}: {exc}") from None
     with fh, (mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if raw.size_bytes else contextlib.nullcontext(b"")) as data:
-        for read in asterix_input.iter_asterix(data, raw.path.name, sites, config, batch_bytes):
-            yield Batch(read.text, read.rejects, read.service, tuple(read.notes))
+        try:
+            for read in asterix_input.iter_asterix(data, raw.path.name, sites, config, batch_bytes):
+                yield Batch(read.text, read.rejects, read.service, tuple(read.notes))
+        except recordings.NotRecognised as exc:
+            raise RawLogError(f"{raw.path.name}: {exc}") from None
 
 
 @dataclass
