@@ -43,6 +43,7 @@ class IngestConfig:
     copy_window_s: float
     site_tolerance_m: float
     rotation_tolerance: float
+    mode3a_codes: str
 
 
 @dataclass(frozen=True)
@@ -236,6 +237,8 @@ def _check(config: Config) -> None:
         raise ConfigError('nonparametric.smoothing must be "cubic" or "polyline"')
     if config.nonparametric.lambda_method not in ("gcv", "discrepancy", "fixed"):
         raise ConfigError('nonparametric.lambda_method must be "gcv", "discrepancy" or "fixed"')
+    if config.ingest.mode3a_codes not in ("validated", "extracted", "any"):
+        raise ConfigError('ingest.mode3a_codes must be "validated", "extracted" or "any"')
     if math.isnan(config.grid.origin_lat_deg) != math.isnan(config.grid.origin_lon_deg):
         raise ConfigError("set both grid.origin_lat_deg and grid.origin_lon_deg, or neither")
 

@@ -28,7 +28,9 @@ from pipeline.warehouse import Warehouse, utcnow
 log = logging.getLogger(__name__)
 
 REQUIRED = ("radar", "time", "range_m", "azimuth_deg")
-OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type")
+OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type", *schemas.PLOT_FLAGS)
+MODE3A_CODES = ("validated", "extracted", "any")
+_BOOL_TEXT = {"1": True, "0": False, "true": True, "false": False}
 
 
 @dataclass
@@ -119,6 +121,8 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
         pl.col("mode3a").str.strip_chars().alias("mode3a"),
         pl.col("track_number").str.strip_chars().cast(pl.Int64, strict=False).alias("track_number"),
         pl.col("report_type").str.strip_chars().alias("report_type"),
+        *[pl.col(c).str.strip_chars().str.to_lowercase().replace_strict(_BOOL_TEXT, default=None, return_dtype=pl.Boolean).alias(c)
+          for c in schemas.PLOT_FLAGS],
     )
     given = {c: pl.col(f"_given_{c}") for c in (*REQUIRED, *OPTIONAL)}
     r, a, alt = pl.col("range_m"), pl.col("azimuth_deg"), pl.col("altitude_ft")
@@ -148,6 +152,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
         (given["address"] & ~pl.col("address").str.contains(r"^[0-9A-F]{6}$"), "address is not 6 hex digits"),
         (given["mode3a"] & ~pl.col("mode3a").str.contains(r"^[0-7]{4}$"), "mode3a is not 4 octal digits"),
         (given["track_number"] & pl.col("track_number").is_null(), "track_number is not an integer"),
+        *[(given[c] & pl.col(c).is_null(), f"{c} is not 0 or 1 (or true / false)") for c in schemas.PLOT_FLAGS],
     ]
     bad = typed.select(pl.any_horizontal([cond.fill_null(False) for cond, _ in checks]).alias("bad"))["bad"]
     reasons = pl.concat_list(
@@ -160,11 +165,25 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
     accepted = typed.filter(~bad).select(
         "location", "radar", "time", "range_m", "azimuth_deg", "altitude_ft",
         pl.when(given["address"]).then(pl.col("address")).alias("address"),
-        pl.when(given["mode3a"]).then(pl.col("mode3a")).alias("mode3a"),
+        pl.when(given["mode3a"] & mode3a_allowed(ing.mode3a_codes)).then(pl.col("mode3a")).alias("mode3a"),
         "track_number",
         pl.when(given["report_type"]).then(pl.col("report_type")).alias("report_type"),
+        *schemas.PLOT_FLAGS,
     )
     return accepted, rejects
+
+
+def mode3a_allowed(codes: str) -> pl.Expr:
+    """Whether a plot's Mode 3/A code is kept (and so links tracks), by ``ingest.mode3a_codes``
+    and the I048/070 bits (NULL bits, as from a CSV without them, count as 0): "validated"
+    (default) drops codes not validated (V) or garbled (G) and keeps the radar's smoothed
+    codes (L, not extracted this scan); "extracted" drops those too; "any" keeps every code."""
+    v, g, l = (pl.col(c).fill_null(False) for c in ("mode3a_v", "mode3a_g", "mode3a_l"))
+    if codes == "any":
+        return pl.lit(True)
+    if codes == "extracted":
+        return ~(v | g | l)
+    return ~(v | g)
 
 
 def _raw_json(raw: pl.DataFrame) -> pl.Expr:

@@ -47,6 +47,11 @@ PLOTS = _t(
     ("mode3a", pa.string(), "Mode 3/A code, 4 octal digits"),
     ("track_number", pa.int64(), "the radar's own track number"),
     ("report_type", pa.string(), "ASTERIX I048/020 TYP (PSR, SSR, SSR+PSR, Mode S all-call, Mode S roll-call, ...+PSR); NULL from CSV"),
+    ("mode3a_v", pa.bool_(), "I048/070 V: the Mode 3/A code is not validated (then mode3a is NULL); NULL when not given"),
+    ("mode3a_g", pa.bool_(), "I048/070 G: the code is garbled (then mode3a is NULL); NULL when not given"),
+    ("mode3a_l", pa.bool_(), "I048/070 L: the code was not extracted in this scan (the radar's smoothed code; kept by default, see ingest.mode3a_codes)"),
+    ("fl_v", pa.bool_(), "I048/090 V: the flight level is not validated (then altitude_ft is NULL); NULL when not given"),
+    ("fl_g", pa.bool_(), "I048/090 G: the flight level is garbled (then altitude_ft is NULL); NULL when not given"),
     ("aircraft_key", pa.string(), "S:<address>, else A:<mode3a>:<radar>:<track>, else T:<radar>:<track>"),
     ("lat_deg", pa.float64(), "WGS-84 latitude of the measured position; NULL without altitude"),
     ("lon_deg", pa.float64(), "WGS-84 longitude"),
@@ -56,6 +61,8 @@ PLOTS = _t(
     ("up_m", pa.float64(), "network-frame up, metres"),
     ("source_sha256", pa.string(), "content hash of the file the plot came from"),
 )
+
+PLOT_FLAGS = ("mode3a_v", "mode3a_g", "mode3a_l", "fl_v", "fl_g")
 
 REJECTS = _t(
     "rejects",

@@ -216,7 +216,7 @@ def _cat048(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame
     radar = [by_code.get((a, b)) for a, b in zip(f["sac"][good].tolist(), f["sic"][good].tolist())]
     alt = np.where(f["fl_valid"], f["fl"] * 100.0, np.nan)[good]
     addr = f["address"][good].tolist()
-    code = np.where(f["mode3a_valid"], f["mode3a_code"], -1)[good].tolist()
+    code = f["mode3a_code"][good].tolist()  # every code; validation (ingest.mode3a_codes) decides by the bits
     track = f["track_number"][good].tolist()
     typ = f["typ"][good].tolist()
     plots = pl.DataFrame({
@@ -230,6 +230,8 @@ def _cat048(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame
         "mode3a": pl.Series([f"{c:04o}" if c >= 0 else None for c in code], dtype=pl.Utf8),
         "track_number": pl.Series([str(k) if k >= 0 else None for k in track], dtype=pl.Utf8),
         "report_type": pl.Series([asterix.REPORT_TYPES.get(k) for k in typ], dtype=pl.Utf8),
+        **_bits(f["mode3a_vgl"][good], {"mode3a_v": 4, "mode3a_g": 2, "mode3a_l": 1}),
+        **_bits(f["fl_vg"][good], {"fl_v": 2, "fl_g": 1}),
     })
     reasons = _reasons(checks, bad)
     rejects = pl.DataFrame({"location": loc.filter(pl.Series(bad)), "reason": pl.Series(reasons, dtype=pl.Utf8)}).with_columns(
@@ -239,6 +241,12 @@ def _cat048(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame
         ).struct.json_encode().alias("raw")
     )
     return plots, rejects
+
+
+def _bits(value: np.ndarray, masks: dict[str, int]) -> dict[str, pl.Series]:
+    """Flag bits as text columns "1" / "0", NULL where the item is absent (value -1)."""
+    return {name: pl.Series(np.where(value < 0, None, np.where(value & mask, "1", "0")).tolist(), dtype=pl.Utf8)
+            for name, mask in masks.items()}
 
 
 def _cat034(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame]:
