@@ -24,6 +24,7 @@ from pipeline.config import Config
 from pipeline.faults import checkpoint
 from pipeline.sites import Site
 from pipeline.warehouse import Warehouse, utcnow
+from pipeline.warehouse.store import write_table_atomic
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,7 @@ class FileResult:
     n_rejected: int = 0
     message: str = ""
     n_service: int = 0  # of n_accepted: ASTERIX CAT034 service messages
+    n_adsb: int = 0  # of n_accepted: ASTERIX CAT021 ADS-B reports
     notes: list = field(default_factory=list)  # advisories (CAT034 site facts against the sites file)
     n_batches: int = 0
 
@@ -295,7 +297,7 @@ def ingest(
                 if progress:
                     progress(str(raw_file.path), bytes_done, total_bytes)
                 file_result = future.result()
-                if file_result.status == "ingested" and file_result.n_accepted > file_result.n_service:
+                if file_result.status == "ingested" and file_result.n_accepted > file_result.n_service + file_result.n_adsb:
                     _drop_duplicates(warehouse, raw_file, file_result)
                 checkpoint("ingest-before-commit")
                 warehouse.commit_files(
@@ -315,6 +317,8 @@ def _convert(
     pool), writing its not yet visible plots, rejects and service messages as it goes."""
     path = str(raw_file.path)
     warehouse.remove_ingested(raw_file)  # leftovers of a run killed before this file's commit
+    for leftover in adsb_dir(warehouse).glob(f"part-{raw_file.sha256[:16]}-*.parquet"):
+        leftover.unlink(missing_ok=True)
     result = FileResult(path, "ingested")
     k = -1
     try:
@@ -353,13 +357,19 @@ def _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, 
     plots = _plots_table(placed, number, raw_file)
     service = _service_table(batch.service, raw_file) if batch.service is not None and batch.service.height else None
     n_service = service.num_rows if service is not None else 0
-    n_read, n_rej = text.height + n_service + sum(r.height for r in early), rejects.height
-    if plots.num_rows + n_service + n_rej != n_read:
-        raise RuntimeError(f"{raw_file.path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_rej})")
+    # --- ADS-B (CAT021): kept apart, for independent checks only ---
+    adsb = _adsb_table(batch.adsb, raw_file) if batch.adsb is not None and batch.adsb.height else None
+    n_adsb = adsb.num_rows if adsb is not None else 0
+    if adsb is not None:
+        write_table_atomic(adsb, adsb_dir(warehouse) / f"part-{raw_file.sha256[:16]}-{k:05d}.parquet")
+    n_read, n_rej = text.height + n_service + n_adsb + sum(r.height for r in early), rejects.height
+    if plots.num_rows + n_service + n_adsb + n_rej != n_read:
+        raise RuntimeError(f"{raw_file.path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_adsb} + {n_rej})")
     warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None, service, part=k)
     checkpoint("ingest-after-batch")
     result.n_read += n_read
-    result.n_accepted += plots.num_rows + n_service
+    result.n_accepted += plots.num_rows + n_service + n_adsb
+    result.n_adsb += n_adsb
     result.n_rejected += n_rej
     result.n_service += n_service
     result.notes.extend(batch.notes)
@@ -436,6 +446,18 @@ def _rejects_table(rejects: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table
         pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
     )
     return schemas.check(frame.to_arrow(), schemas.REJECTS)
+
+
+def adsb_dir(warehouse: Warehouse) -> Path:
+    """Where ingest writes the ADS-B reports (the view ``adsb_reports`` reads them)."""
+    return warehouse.root / "adsb"
+
+
+def _adsb_table(adsb: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table:
+    frame = adsb.with_columns(
+        pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
+    ).select(schemas.ADSB_REPORTS.names)
+    return schemas.check(frame.to_arrow(), schemas.ADSB_REPORTS)
 
 
 def _service_table(service: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table:

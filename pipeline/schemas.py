@@ -108,6 +108,28 @@ SERVICE_MESSAGES = _t(
     ("source_sha256", pa.string(), "content hash of the input file"),
 )
 
+ADSB_REPORTS = _t(
+    "adsb_reports",
+    "one row per ASTERIX CAT021 record",
+    "ADS-B target reports (CAT021 editions 0.23, 0.26, 2.x), for independent checks only: no estimator reads them.",
+    ("location", pa.string(), "'byte N' in the input file"),
+    ("sac", pa.int64(), "I021/010 system area code of the ground station"),
+    ("sic", pa.int64(), "I021/010 system identification code"),
+    ("time", TS, "time of applicability for position (I021/071; else of reception, I021/073; 0.2x: I021/030), dated as the plots are"),
+    ("address", pa.string(), "I021/080 target address, 6 upper-case hex digits"),
+    ("lat_deg", pa.float64(), "WGS-84 latitude (I021/131 high resolution, else I021/130)"),
+    ("lon_deg", pa.float64(), "WGS-84 longitude"),
+    ("flight_level", pa.float64(), "I021/145 flight level (pressure altitude / 100 ft)"),
+    ("geometric_height_ft", pa.float64(), "I021/140 geometric height, feet (above the WGS-84 ellipsoid)"),
+    ("nucp_nic", pa.int64(), "I021/090 NUCp (0.2x) or NIC (2.x)"),
+    ("nacp", pa.int64(), "I021/090 NACp (2.x); NULL in 0.2x"),
+    ("sil", pa.int64(), "I021/090 SIL (2.x); NULL in 0.2x"),
+    ("ground", pa.bool_(), "I021/040 GBS: the target says it is on the ground"),
+    ("edition", pa.string(), "the CAT021 edition the record was read by: 2 (2.x), 0.26 or 0.23"),
+    ("source", pa.string(), "input file path"),
+    ("source_sha256", pa.string(), "content hash of the input file"),
+)
+
 SITES = _t(
     "sites",
     "one row per site record; a changed site is a new record",
@@ -357,7 +379,7 @@ VERSIONS = _t(
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
-        PLOTS, REJECTS, SERVICE_MESSAGES, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
+        PLOTS, REJECTS, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
         RADAR_BIAS, BIAS_FIELD, VERSIONS,
     )

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 NM_M = 1852.0
-CATEGORIES = (34, 48)
+CATEGORIES = (21, 34, 48)
 
 # item kinds: ("fixed", n) | ("fx",) extensible | ("rep", n) repetitive | ("explicit",) | ("compound", sub-lengths)
 # a compound's sub-lengths: int fixed, ("rep", n) repetitive
@@ -49,8 +49,39 @@ _UAP034 = {
     8: ("070", ("rep", 2)), 9: ("100", ("fixed", 8)), 10: ("110", ("fixed", 1)), 11: ("120", ("fixed", 8)),
     12: ("090", ("fixed", 2)), 13: ("RE", ("explicit",)), 14: ("SP", ("explicit",)),
 }
-WANTED = {48: ("010", "140", "020", "040", "070", "090", "220", "161"), 34: ("010", "000", "030", "020", "041", "120")}
-_UAPS = {48: _UAP048, 34: _UAP034}
+# CAT021 (ADS-B target reports), edition 2.x (2.1-2.6: the same UAP)
+_UAP021 = {
+    1: ("010", ("fixed", 2)), 2: ("040", ("fx",)), 3: ("161", ("fixed", 2)), 4: ("015", ("fixed", 1)),
+    5: ("071", ("fixed", 3)), 6: ("130", ("fixed", 6)), 7: ("131", ("fixed", 8)), 8: ("072", ("fixed", 3)),
+    9: ("150", ("fixed", 2)), 10: ("151", ("fixed", 2)), 11: ("080", ("fixed", 3)), 12: ("073", ("fixed", 3)),
+    13: ("074", ("fixed", 4)), 14: ("075", ("fixed", 3)), 15: ("076", ("fixed", 4)), 16: ("140", ("fixed", 2)),
+    17: ("090", ("fx",)), 18: ("210", ("fixed", 1)), 19: ("070", ("fixed", 2)), 20: ("230", ("fixed", 2)),
+    21: ("145", ("fixed", 2)), 22: ("152", ("fixed", 2)), 23: ("200", ("fixed", 1)), 24: ("155", ("fixed", 2)),
+    25: ("157", ("fixed", 2)), 26: ("160", ("fixed", 4)), 27: ("165", ("fixed", 2)), 28: ("077", ("fixed", 3)),
+    29: ("170", ("fixed", 6)), 30: ("020", ("fixed", 1)), 31: ("220", ("compound", (2, 2, 2, 1))),
+    32: ("146", ("fixed", 2)), 33: ("148", ("fixed", 2)), 34: ("110", ("compound", (("fx",), ("rep", 15)))),
+    35: ("016", ("fixed", 1)), 36: ("008", ("fixed", 1)), 37: ("271", ("fx",)), 38: ("132", ("fixed", 1)),
+    39: ("250", ("rep", 8)), 40: ("260", ("fixed", 7)), 41: ("400", ("fixed", 1)), 42: ("295", ("compound", (1,) * 23)),
+    48: ("RE", ("explicit",)), 49: ("SP", ("explicit",)),
+}
+# CAT021 editions 0.23 and 0.26: another UAP; they differ in I021/130 (0.23: 2 x 3 bytes, 0.26: 2 x 4 bytes)
+_UAP021_0 = {
+    1: ("010", ("fixed", 2)), 2: ("040", ("fixed", 2)), 3: ("030", ("fixed", 3)), 4: ("130", ("fixed", 8)),
+    5: ("080", ("fixed", 3)), 6: ("140", ("fixed", 2)), 7: ("090", ("fixed", 2)), 8: ("210", ("fixed", 1)),
+    9: ("230", ("fixed", 2)), 10: ("145", ("fixed", 2)), 11: ("150", ("fixed", 2)), 12: ("151", ("fixed", 2)),
+    13: ("152", ("fixed", 2)), 14: ("155", ("fixed", 2)), 15: ("157", ("fixed", 2)), 16: ("160", ("fixed", 4)),
+    17: ("165", ("fx",)), 18: ("170", ("fixed", 6)), 19: ("095", ("fixed", 1)), 20: ("032", ("fixed", 1)),
+    21: ("200", ("fixed", 1)), 22: ("020", ("fixed", 1)), 23: ("220", ("compound", (2, 2, 2, 1))),
+    24: ("146", ("fixed", 2)), 25: ("148", ("fixed", 2)), 26: ("110", ("compound", (("fx",), ("rep", 15)))),
+    27: ("070", ("fixed", 2)), 28: ("131", ("fixed", 1)), 34: ("RE", ("explicit",)), 35: ("SP", ("explicit",)),
+}
+CAT021_EDITIONS = ("2", "0.26", "0.23")  # tried in this order: the first whose records fill the block
+WANTED = {
+    48: ("010", "140", "020", "040", "070", "090", "220", "161"), 34: ("010", "000", "030", "020", "041", "120"),
+    21: ("010", "040", "071", "073", "030", "130", "131", "080", "140", "145", "090"),
+}
+_UAPS = {48: _UAP048, 34: _UAP034, 21: _UAP021, "21/2": _UAP021, "21/0.26": _UAP021_0,
+         "21/0.23": _UAP021_0 | {4: ("130", ("fixed", 6))}}
 
 REPORT_TYPES = {
     0: "no detection", 1: "PSR", 2: "SSR", 3: "SSR+PSR", 4: "Mode S all-call", 5: "Mode S roll-call",
@@ -80,12 +111,13 @@ class Decoded:
 
 
 def _empty_records(cat: int) -> dict[str, list[int]]:
-    return {"offset": [], "payload": [], "items": []}
+    return {"offset": [], "payload": [], "items": []} | ({"edition": []} if cat == 21 else {})
 
 
-def _plan(cat: int, fspec: bytes) -> tuple:
-    """The items an FSPEC announces, in order: (slot or None, kind), slot = wanted item index."""
-    uap, wanted = _UAPS[cat], WANTED[cat]
+def _plan(cat: int, fspec: bytes, key=None) -> tuple:
+    """The items an FSPEC announces, in order: (slot or None, kind), slot = wanted item index
+    (``key``: which UAP, for a category with several editions)."""
+    uap, wanted = _UAPS[key or cat], WANTED[cat]
     steps = []
     for k, octet in enumerate(fspec):
         for j in range(7):
@@ -146,6 +178,10 @@ def _variable(buf, p: int, end: int, kind: tuple, name: str, cat: int) -> int:
             raise _Bad(f"I{cat:03d}/{name} announces subfield {i + 1}, which is not defined")
         if isinstance(sub, int):
             p += sub
+        elif sub[0] == "fx":
+            while p < end and buf[p] & 1:
+                p += 1
+            p += 1
         else:
             if p >= end:
                 return end + 1
@@ -153,8 +189,8 @@ def _variable(buf, p: int, end: int, kind: tuple, name: str, cat: int) -> int:
     return p
 
 
-def _records(buf, start: int, end: int, cat: int, payload: int, out: dict, rejects: list, plans: dict) -> None:
-    """Decode the records of one data block (records end at ``end``)."""
+def _records(buf, start: int, end: int, cat: int, payload: int, out: dict, rejects: list, plans: dict, key=None) -> None:
+    """Decode the records of one data block (records end at ``end``; ``key``: the UAP, see ``_plan``)."""
     items, rec_offsets, rec_payloads = out["items"], out["offset"], out["payload"]
     p = start
     n_slots = len(WANTED[cat])
@@ -170,7 +206,7 @@ def _records(buf, start: int, end: int, cat: int, payload: int, out: dict, rejec
         p = q + 1
         plan = plans.get(fspec)
         if plan is None:
-            plan = plans[fspec] = _plan(cat, fspec)
+            plan = plans[fspec] = _plan(cat, fspec, key)
         if not plan or isinstance(plan[0], str):
             reason = plan[0] if plan else "FSPEC announces no item"
             rejects.append((rec, f"CAT{cat:03d} record: {reason}; rest of the data block skipped"))
@@ -251,6 +287,21 @@ def _fits(buf, q: int, end: int) -> bool:
     return length >= 3 and q + length <= end
 
 
+def _cat021_block(buf, start: int, end: int, payload: int, out: dict, rejects: list, plans: dict) -> None:
+    """A CAT021 block: its records read by the first edition's UAP (``CAT021_EDITIONS``) under
+    which they fill the block exactly; if none does, by edition 2.x, with its rejects."""
+    n0, width = len(out["offset"]), len(WANTED[21])
+    for edition in CAT021_EDITIONS:
+        trial: list = []
+        _records(buf, start, end, 21, payload, out, trial, plans[edition], f"21/{edition}")
+        if not trial:
+            out["edition"].extend([edition] * (len(out["offset"]) - n0))
+            return
+        del out["offset"][n0:], out["payload"][n0:], out["items"][n0 * width:]
+    _records(buf, start, end, 21, payload, out, rejects, plans["2"], "21/2")
+    out["edition"].extend(["2"] * (len(out["offset"]) - n0))
+
+
 def decode(data, payloads: list[tuple[int, int]] | None = None) -> Decoded:
     """Decode ``data`` (bytes), given as payloads (offset, length); by default one payload, the whole of it.
 
@@ -259,7 +310,7 @@ def decode(data, payloads: list[tuple[int, int]] | None = None) -> Decoded:
     if payloads is None:
         payloads = [(0, len(buf))]
     result = Decoded(records={c: _empty_records(c) for c in CATEGORIES})
-    plans = {c: {} for c in CATEGORIES}
+    plans = {c: {} for c in CATEGORIES} | {21: {e: {} for e in CAT021_EDITIONS}}
     rejects = result.rejects
     for index, (start, length) in enumerate(payloads):
         p, end = start, start + length
@@ -279,7 +330,9 @@ def decode(data, payloads: list[tuple[int, int]] | None = None) -> Decoded:
             if problem is None:
                 result.n_blocks += 1
                 if cat not in CATEGORIES:
-                    rejects.append((p, f"data block of category {cat} ({blen} bytes) not decoded: only CAT034 and CAT048 are"))
+                    rejects.append((p, f"data block of category {cat} ({blen} bytes) not decoded: only CAT021, CAT034 and CAT048 are"))
+                elif cat == 21:
+                    _cat021_block(buf, p + 3, p + blen, index, result.records[21], rejects, plans[21])
                 else:
                     _records(buf, p + 3, p + blen, cat, index, result.records[cat], rejects, plans[cat])
                 p += blen
@@ -358,6 +411,94 @@ def cat034_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
     out["site_lat_deg"] = np.where(has["120"], lat * (180.0 / 2**23), np.nan)
     out["site_lon_deg"] = np.where(has["120"], lon * (180.0 / 2**23), np.nan)
     return out
+
+
+def _signed(v: np.ndarray, bits: int) -> np.ndarray:
+    return np.where(v >= 1 << (bits - 1), v - (1 << bits), v)
+
+
+def cat021_fields(data, decoded: Decoded) -> dict[str, np.ndarray]:
+    """CAT021 (ADS-B) fields, NaN / -1 where absent: time of applicability (2.x: I021/071, else
+    the time of reception I021/073; 0.2x: I021/030), WGS-84 position (2.x: the high-resolution
+    I021/131 where present, else I021/130), flight level (I021/145), geometric height
+    (I021/140, ft), NUCp or NIC, NACp and SIL (I021/090; 0.2x: NUCp only), ground bit (I021/040 GBS)."""
+    buf, c, has, out = _common(data, decoded, 21)
+    edition = np.asarray((decoded.records.get(21) or {}).get("edition", []), dtype=object)
+    old = edition != "2" if edition.size else np.zeros(0, bool)
+    out["edition"] = edition.astype(str)
+    tod = np.where(has["071"], _u(buf, c["071"], 3), np.where(has["073"], _u(buf, c["073"], 3), _u(buf, c["030"], 3)))
+    out["tod_s"] = np.where(has["071"] | has["073"] | has["030"], tod / 128.0, np.nan)
+    at130 = c["130"]
+    wide = old & (edition == "0.26")  # 0.26: 2 x 4 bytes, LSB 180 / 2^25
+    lat3 = _signed(_u(buf, at130, 3), 24) * (180.0 / 2**23)
+    lon3 = _signed(_u(buf, np.where(at130 >= 0, at130 + 3, -1), 3), 24) * (180.0 / 2**23)
+    lat4 = _signed(_u(buf, at130, 4), 32) * (180.0 / 2**25)
+    lon4 = _signed(_u(buf, np.where(at130 >= 0, at130 + 4, -1), 4), 32) * (180.0 / 2**25)
+    at131 = c["131"]
+    hi = has["131"] & ~old  # 0.2x's I021/131 is the signal amplitude
+    lat_hi = _signed(_u(buf, at131, 4), 32) * (180.0 / 2**30)
+    lon_hi = _signed(_u(buf, np.where(at131 >= 0, at131 + 4, -1), 4), 32) * (180.0 / 2**30)
+    out["lat_deg"] = np.where(hi, lat_hi, np.where(has["130"], np.where(wide, lat4, lat3), np.nan))
+    out["lon_deg"] = np.where(hi, lon_hi, np.where(has["130"], np.where(wide, lon4, lon3), np.nan))
+    out["address"] = np.where(has["080"], _u(buf, c["080"], 3), -1)
+    out["fl"] = np.where(has["145"], _signed(_u(buf, c["145"], 2), 16) / 4.0, np.nan)
+    out["geometric_height_ft"] = np.where(has["140"], _signed(_u(buf, c["140"], 2), 16) * 6.25, np.nan)
+    q = c["090"]
+    q1 = _u(buf, q, 1)
+    q2 = np.where(has["090"] & ((q1 & 1) == 1) & ~old, _u(buf, np.where(q >= 0, q + 1, -1), 1), -1)
+    old_q = _u(buf, np.where(q >= 0, q + 1, -1), 1) & 0x0F  # 0.2x: PA (NUCp) in the low bits of the second octet
+    out["nucp_nic"] = np.where(has["090"], np.where(old, old_q, (q1 >> 1) & 0x0F), -1)
+    out["nacp"] = np.where(q2 >= 0, (q2 >> 1) & 0x0F, -1)
+    out["sil"] = np.where(q2 >= 0, (q2 >> 5) & 0x03, -1)
+    t1 = _u(buf, c["040"], 1)
+    t2 = np.where(has["040"] & (((t1 & 1) == 1) | old), _u(buf, np.where(c["040"] >= 0, c["040"] + 1, -1), 1), -1)
+    out["ground"] = np.where(has["040"], np.where(old, (t1 >> 6) & 1, np.where(t2 >= 0, (t2 >> 6) & 1, 0)), -1)
+    return out
+
+
+def encode_cat021(sac: int, sic: int, tod_s, lat_deg, lon_deg, address, fl=None, geometric_height_ft=None,
+                  nacp=None, nic=None, sil=None, ground=None, edition: str = "2") -> bytes:
+    """CAT021 records, one data block, with I021/010, /040, the time, position, /080, /090 and
+    (per record where given, not NaN) /140 and /145. Edition "2" (time I021/071, position
+    I021/131) or "0.26" (I021/030, I021/130 in 2 x 4 bytes)."""
+    n = len(tod_s)
+
+    def opt(values, default):
+        return np.full(n, default) if values is None else np.asarray(values)
+
+    fl, gh = opt(fl, np.nan).astype(float), opt(geometric_height_ft, np.nan).astype(float)
+    nacp, nic, sil, ground = opt(nacp, 9), opt(nic, 8), opt(sil, 3), opt(ground, 0)
+    records = []
+    for i in range(n):
+        tod = (int(round(float(tod_s[i]) * 128)) % (86400 * 128)).to_bytes(3, "big")
+        if edition == "2":
+            lat = (int(round(lat_deg[i] / 180 * 2**30)) & 0xFFFFFFFF).to_bytes(4, "big")
+            lon = (int(round(lon_deg[i] / 180 * 2**30)) & 0xFFFFFFFF).to_bytes(4, "big")
+            items = {1: bytes((sac, sic)), 2: bytes((0x01, 0x40 if ground[i] else 0)), 5: tod, 7: lat + lon,
+                     11: int(address[i]).to_bytes(3, "big"),
+                     17: bytes((((int(nic[i]) & 15) << 1) | 1, ((int(sil[i]) & 3) << 5) | ((int(nacp[i]) & 15) << 1)))}
+            if np.isfinite(gh[i]):
+                items[16] = (int(round(gh[i] / 6.25)) & 0xFFFF).to_bytes(2, "big")
+            if np.isfinite(fl[i]):
+                items[21] = (int(round(fl[i] * 4)) & 0xFFFF).to_bytes(2, "big")
+        else:
+            lat = (int(round(lat_deg[i] / 180 * 2**25)) & 0xFFFFFFFF).to_bytes(4, "big")
+            lon = (int(round(lon_deg[i] / 180 * 2**25)) & 0xFFFFFFFF).to_bytes(4, "big")
+            items = {1: bytes((sac, sic)), 2: bytes((0x40 if ground[i] else 0, 0)), 3: tod, 4: lat + lon,
+                     5: int(address[i]).to_bytes(3, "big"), 7: bytes((0, int(nic[i]) & 15))}
+            if np.isfinite(gh[i]):
+                items[6] = (int(round(gh[i] / 6.25)) & 0xFFFF).to_bytes(2, "big")
+            if np.isfinite(fl[i]):
+                items[10] = (int(round(fl[i] * 4)) & 0xFFFF).to_bytes(2, "big")
+        top = max(items)
+        octets = bytearray((top + 6) // 7)
+        for frn in items:
+            octets[(frn - 1) // 7] |= 0x80 >> ((frn - 1) % 7)
+        for k in range(len(octets) - 1):
+            octets[k] |= 1
+        records.append(bytes(octets) + b"".join(items[f] for f in sorted(items)))
+    body = b"".join(records)
+    return bytes((21,)) + (len(body) + 3).to_bytes(2, "big") + body
 
 
 # --- encoder (for simulated data and tests) -----------------------------------------------------------

@@ -34,6 +34,7 @@ class AsterixRead:
     notes: list[str] = field(default_factory=list)
     n_records: int = 0
     n_copies: int = 0
+    adsb: pl.DataFrame | None = None
 
 
 def file_date(name: str, option: str) -> date | None:
@@ -154,30 +155,33 @@ def _read_window(data, payloads, payload_time, copy_of, capture_rejects, sites, 
     piece_rejects = capture_rejects + decoded.rejects
     f48 = asterix.cat048_fields(data, decoded)
     f34 = asterix.cat034_fields(data, decoded)
-    # one time base for both categories, in file order (so a roll-over is followed across them)
-    offsets = np.concatenate([f48["offset"], f34["offset"]])
+    f21 = asterix.cat021_fields(data, decoded)
+    # one time base for all categories, in file order (so a roll-over is followed across them)
+    offsets = np.concatenate([f48["offset"], f34["offset"], f21["offset"]])
     order = np.argsort(offsets, kind="stable")
-    tod = np.concatenate([f48["tod_s"], f34["tod_s"]])[order]
-    ref = np.concatenate([payload_time[f48["payload"]], payload_time[f34["payload"]]])[order]
+    tod = np.concatenate([f48["tod_s"], f34["tod_s"], f21["tod_s"]])[order]
+    ref = np.concatenate([payload_time[f48["payload"]], payload_time[f34["payload"]], payload_time[f21["payload"]]])[order]
     in_order = absolute_times(tod, ref, start_day, previous)
     times = np.empty(offsets.size)
     times[order] = in_order
     known = in_order[np.isfinite(in_order)]
     last = float(known[-1]) if known.size else previous
-    t48, t34 = times[: f48["offset"].size], times[f48["offset"].size:]
+    n48, n34 = f48["offset"].size, f34["offset"].size
+    t48, t34, t21 = times[:n48], times[n48:n48 + n34], times[n48 + n34:]
     by_code = {(s.sac, s.sic): s.id for s in sites if s.sac is not None and s.sic is not None}
     no_date = "time of day cannot be dated: give --date YYYY-MM-DD (ingest.asterix_date) or put the date in the file name"
 
     plots, rejected48 = _cat048(f48, t48, copy_of, by_code, no_date)
     service, rejected34 = _cat034(f34, t34, copy_of, by_code, no_date)
+    adsb, rejected21 = _cat021(f21, t21, copy_of, no_date)
     pieces = pl.DataFrame(
         {"location": [f"byte {o}" for o, _ in piece_rejects], "reason": [r for _, r in piece_rejects]},
         schema={"location": pl.Utf8, "reason": pl.Utf8},
     ).with_columns(pl.lit(None, pl.Utf8).alias("raw"))
-    rejects = pl.concat([pieces, rejected48, rejected34], how="vertical_relaxed")
-    n_copies = int((copy_of[f48["payload"]] >= 0).sum() + (copy_of[f34["payload"]] >= 0).sum())
+    rejects = pl.concat([pieces, rejected48, rejected34, rejected21], how="vertical_relaxed")
+    n_copies = int(sum((copy_of[f["payload"]] >= 0).sum() for f in (f48, f34, f21)))
     notes = compare_with_sites(service, sites, config)
-    return AsterixRead(plots, rejects, service, notes, int(offsets.size), n_copies), last
+    return AsterixRead(plots, rejects, service, notes, int(offsets.size), n_copies, adsb), last
 
 
 def _reasons(checks: list[tuple[np.ndarray, object]], bad: np.ndarray) -> list[str]:
@@ -271,6 +275,42 @@ def _cat034(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame
         pl.lit(None, pl.Utf8).alias("raw")
     )
     return service, rejects
+
+
+def _cat021(f, t, copy_of, no_date) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """CAT021 ADS-B reports (any ground station: no site needed) and the unusable ones."""
+    n = f["offset"].size
+    copy = copy_of[f["payload"]] if n else np.zeros(0, np.int64)
+    checks = [
+        (copy >= 0, lambda i: f"identical copy of the UDP payload at byte {copy[i]} (second LAN of a dual-LAN feed)"),
+        ((copy < 0) & (f["sac"] < 0), "no data source identifier (I021/010)"),
+        ((copy < 0) & np.isnan(f["tod_s"]), "no time of applicability or reception (I021/071, /073, /030)"),
+        ((copy < 0) & np.isfinite(f["tod_s"]) & np.isnan(t), no_date),
+        ((copy < 0) & (f["address"] < 0), "no target address (I021/080)"),
+    ]
+    bad = np.zeros(n, bool)
+    for mask, _ in checks:
+        bad |= mask
+    good = ~bad
+    loc = pl.Series([f"byte {o}" for o in f["offset"].tolist()], dtype=pl.Utf8)
+
+    def opt(key):
+        v = f[key][good]
+        return pl.Series(v, nan_to_null=True) if v.dtype.kind == "f" else pl.Series(np.where(v < 0, None, v).tolist(), dtype=pl.Int64)
+
+    adsb = pl.DataFrame({
+        "location": loc.filter(pl.Series(good)), "sac": f["sac"][good], "sic": f["sic"][good],
+        "time": pl.Series((t[good] * 1e6).round().astype(np.int64)).cast(pl.Datetime("us", "UTC")),
+        "address": pl.Series([f"{a:06X}" for a in f["address"][good].tolist()], dtype=pl.Utf8),
+        "lat_deg": opt("lat_deg"), "lon_deg": opt("lon_deg"), "flight_level": opt("fl"),
+        "geometric_height_ft": opt("geometric_height_ft"), "nucp_nic": opt("nucp_nic"), "nacp": opt("nacp"),
+        "sil": opt("sil"), "ground": pl.Series(np.where(f["ground"][good] < 0, None, f["ground"][good] == 1).tolist(), dtype=pl.Boolean),
+        "edition": pl.Series(f["edition"][good].tolist(), dtype=pl.Utf8),
+    })
+    rejects = pl.DataFrame({"location": loc.filter(pl.Series(bad)), "reason": pl.Series(_reasons(checks, bad), dtype=pl.Utf8)}).with_columns(
+        pl.lit(None, pl.Utf8).alias("raw")
+    )
+    return adsb, rejects
 
 
 def compare_with_sites(service: pl.DataFrame, sites: list[Site], config: IngestConfig) -> list[str]:

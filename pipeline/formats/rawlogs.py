@@ -128,7 +128,7 @@ def _asterix_batches(raw: RawFile, sites: list[Site], config: IngestConfig, batc
     with fh, (mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if raw.size_bytes else contextlib.nullcontext(b"")) as data:
         try:
             for read in asterix_input.iter_asterix(data, raw.path.name, sites, config, batch_bytes):
-                yield Batch(read.text, read.rejects, read.service, tuple(read.notes))
+                yield Batch(read.text, read.rejects, read.service, tuple(read.notes), read.adsb)
         except recordings.NotRecognised as exc:
             raise RawLogError(f"{raw.path.name}: {exc}") from None
 
@@ -142,6 +142,7 @@ class Batch:
     rejects: pl.DataFrame | None = None
     service: pl.DataFrame | None = None
     notes: tuple[str, ...] = ()
+    adsb: pl.DataFrame | None = None  # ASTERIX CAT021 reports
 
 
 def iter_batches(raw: RawFile, sites: list[Site], config: IngestConfig, batch_bytes: int = 64 << 20) -> Iterator[Batch]:

@@ -540,6 +540,14 @@ class Warehouse:
                 )
             else:
                 out.append(f"CREATE VIEW {spec.name} AS {empty(spec)}")
+        # --- adsb_reports (ASTERIX CAT021, written by pipeline.ingest into <root>/adsb/) ---
+        adsb = self.root / "adsb"
+        if any(adsb.glob("*.parquet")) and self.manifest_path.exists():
+            out.append(f"CREATE VIEW adsb_reports AS SELECT * FROM read_parquet('{_sql_str(str(adsb / '*.parquet'))}') r "
+                       "WHERE r.source_sha256 IN (SELECT source_sha256 FROM _manifest_snapshot)")
+        else:
+            out.append(f"CREATE VIEW adsb_reports AS {empty(schemas.ADSB_REPORTS)}")
+        # --- end adsb_reports ---
         out.append("CREATE VIEW manifest AS SELECT * FROM _manifest_snapshot")
         out.append(
             f"CREATE VIEW sites AS SELECT * FROM read_parquet('{_sql_str(str(self.sites_path))}')"
