@@ -28,7 +28,9 @@ from pipeline.warehouse import Warehouse, utcnow
 log = logging.getLogger(__name__)
 
 REQUIRED = ("radar", "time", "range_m", "azimuth_deg")
-OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type")
+OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type", *schemas.PLOT_FLAGS)
+MODE3A_CODES = ("validated", "extracted", "any")
+_BOOL_TEXT = {"1": True, "0": False, "true": True, "false": False}
 
 
 @dataclass
@@ -41,6 +43,7 @@ class FileResult:
     n_rejected: int = 0
     message: str = ""
     n_service: int = 0  # of n_accepted: ASTERIX CAT034 service messages
+    n_adsb: int = 0  # of n_accepted: ASTERIX CAT021 ADS-B reports
     notes: list = field(default_factory=list)  # advisories (CAT034 site facts against the sites file)
     n_batches: int = 0
 
@@ -124,6 +127,8 @@ def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[p
         pl.col("mode3a").str.strip_chars().alias("mode3a"),
         pl.col("track_number").str.strip_chars().cast(pl.Int64, strict=False).alias("track_number"),
         pl.col("report_type").str.strip_chars().alias("report_type"),
+        *[pl.col(c).str.strip_chars().str.to_lowercase().replace_strict(_BOOL_TEXT, default=None, return_dtype=pl.Boolean).alias(c)
+          for c in schemas.PLOT_FLAGS],
     )
     given = {c: pl.col(f"_given_{c}") for c in (*REQUIRED, *OPTIONAL)}
     r, a, alt = pl.col("range_m"), pl.col("azimuth_deg"), pl.col("altitude_ft")
@@ -153,6 +158,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[p
         (given["address"] & ~pl.col("address").str.contains(r"^[0-9A-F]{6}$"), "address is not 6 hex digits"),
         (given["mode3a"] & ~pl.col("mode3a").str.contains(r"^[0-7]{4}$"), "mode3a is not 4 octal digits"),
         (given["track_number"] & pl.col("track_number").is_null(), "track_number is not an integer"),
+        *[(given[c] & pl.col(c).is_null(), f"{c} is not 0 or 1 (or true / false)") for c in schemas.PLOT_FLAGS],
     ]
     bad = typed.select(pl.any_horizontal([cond.fill_null(False) for cond, _ in checks]).alias("bad"))["bad"]
     reasons = pl.concat_list(
@@ -165,11 +171,25 @@ def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[p
     accepted = typed.filter(~bad).select(
         "location", "radar", "time", "range_m", "azimuth_deg", "altitude_ft",
         pl.when(given["address"]).then(pl.col("address")).alias("address"),
-        pl.when(given["mode3a"]).then(pl.col("mode3a")).alias("mode3a"),
+        pl.when(given["mode3a"] & mode3a_allowed(ing.mode3a_codes)).then(pl.col("mode3a")).alias("mode3a"),
         "track_number",
         pl.when(given["report_type"]).then(pl.col("report_type")).alias("report_type"),
+        *schemas.PLOT_FLAGS,
     )
     return accepted, rejects
+
+
+def mode3a_allowed(codes: str) -> pl.Expr:
+    """Whether a plot's Mode 3/A code is kept (and so links tracks), by ``ingest.mode3a_codes``
+    and the I048/070 bits (NULL bits, as from a CSV without them, count as 0): "validated"
+    (default) drops codes not validated (V) or garbled (G) and keeps the radar's smoothed
+    codes (L, not extracted this scan); "extracted" drops those too; "any" keeps every code."""
+    v, g, l = (pl.col(c).fill_null(False) for c in ("mode3a_v", "mode3a_g", "mode3a_l"))
+    if codes == "any":
+        return pl.lit(True)
+    if codes == "extracted":
+        return ~(v | g | l)
+    return ~(v | g)
 
 
 def _raw_json(raw: pl.DataFrame) -> pl.Expr:
@@ -281,7 +301,7 @@ def ingest(
                 if progress:
                     progress(str(raw_file.path), bytes_done, total_bytes)
                 file_result = future.result()
-                if file_result.status == "ingested" and file_result.n_accepted > file_result.n_service:
+                if file_result.status == "ingested" and file_result.n_accepted > file_result.n_service + file_result.n_adsb:
                     _drop_duplicates(warehouse, raw_file, file_result)
                 checkpoint("ingest-before-commit")
                 warehouse.commit_files(
@@ -310,7 +330,7 @@ class _FileJob:
 
 def _convert(job: _FileJob) -> FileResult:
     """Read, validate and place one file batch by batch (each in chunks on the ``chunks``
-    pool), writing its not yet visible plots, rejects and service messages as it goes."""
+    pool), writing its not yet visible plots, rejects, service messages and ADS-B reports as it goes."""
     raw_file, warehouse = job.raw_file, job.warehouse
     path = str(raw_file.path)
     warehouse.remove_ingested(raw_file)  # leftovers of a run killed before this file's commit
@@ -354,13 +374,18 @@ def _convert_batch(job: _FileJob, batch, k: int, result: FileResult) -> None:
     plots = _plots_table(placed, job.number, raw_file)
     service = _service_table(batch.service, raw_file) if batch.service is not None and batch.service.height else None
     n_service = service.num_rows if service is not None else 0
-    n_read, n_rej = text.height + n_service + sum(r.height for r in early), rejects.height
-    if plots.num_rows + n_service + n_rej != n_read:
-        raise RuntimeError(f"{raw_file.path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_rej})")
-    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None, service, part=k)
+    # --- ADS-B (CAT021): kept apart, for independent checks only ---
+    adsb = _adsb_table(batch.adsb, raw_file) if batch.adsb is not None and batch.adsb.height else None
+    n_adsb = adsb.num_rows if adsb is not None else 0
+    n_read, n_rej = text.height + n_service + n_adsb + sum(r.height for r in early), rejects.height
+    if plots.num_rows + n_service + n_adsb + n_rej != n_read:
+        raise RuntimeError(f"{raw_file.path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_adsb} + {n_rej})")
+    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None, service, part=k,
+                             adsb=adsb)
     checkpoint("ingest-after-batch")
     result.n_read += n_read
-    result.n_accepted += plots.num_rows + n_service
+    result.n_accepted += plots.num_rows + n_service + n_adsb
+    result.n_adsb += n_adsb
     result.n_rejected += n_rej
     result.n_service += n_service
     result.notes.extend(batch.notes)
@@ -437,6 +462,13 @@ def _rejects_table(rejects: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table
         pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
     )
     return schemas.check(frame.to_arrow(), schemas.REJECTS)
+
+
+def _adsb_table(adsb: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table:
+    frame = adsb.with_columns(
+        pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
+    ).select(schemas.ADSB_REPORTS.names)
+    return schemas.check(frame.to_arrow(), schemas.ADSB_REPORTS)
 
 
 def _service_table(service: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table:

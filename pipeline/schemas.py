@@ -56,6 +56,11 @@ PLOTS = _t(
     ("mode3a", pa.string(), "Mode 3/A code, 4 octal digits"),
     ("track_number", pa.int64(), "the radar's own track number"),
     ("report_type", pa.string(), "ASTERIX I048/020 TYP (PSR, SSR, SSR+PSR, Mode S all-call, Mode S roll-call, ...+PSR); NULL from CSV"),
+    ("mode3a_v", pa.bool_(), "I048/070 V: the Mode 3/A code is not validated (then mode3a is NULL); NULL when not given"),
+    ("mode3a_g", pa.bool_(), "I048/070 G: the code is garbled (then mode3a is NULL); NULL when not given"),
+    ("mode3a_l", pa.bool_(), "I048/070 L: the code was not extracted in this scan (the radar's smoothed code; kept by default, see ingest.mode3a_codes)"),
+    ("fl_v", pa.bool_(), "I048/090 V: the flight level is not validated (then altitude_ft is NULL); NULL when not given"),
+    ("fl_g", pa.bool_(), "I048/090 G: the flight level is garbled (then altitude_ft is NULL); NULL when not given"),
     ("aircraft_key", pa.string(), "S:<address>, else A:<mode3a>:<radar>:<track>, else T:<radar>:<track>"),
     ("lat_deg", pa.float64(), "WGS-84 latitude of the measured position; NULL without altitude"),
     ("lon_deg", pa.float64(), "WGS-84 longitude"),
@@ -65,6 +70,8 @@ PLOTS = _t(
     ("up_m", pa.float64(), "network-frame up, metres"),
     ("source_sha256", pa.string(), "content hash of the file the plot came from"),
 )
+
+PLOT_FLAGS = ("mode3a_v", "mode3a_g", "mode3a_l", "fl_v", "fl_g")
 
 REJECTS = _t(
     "rejects",
@@ -106,6 +113,28 @@ SERVICE_MESSAGES = _t(
     ("site_lat_deg", pa.float64(), "I034/120 site latitude (WGS-84)"),
     ("site_lon_deg", pa.float64(), "I034/120 site longitude"),
     ("site_height_m", pa.float64(), "I034/120 site height, metres"),
+    ("source", pa.string(), "input file path"),
+    ("source_sha256", pa.string(), "content hash of the input file"),
+)
+
+ADSB_REPORTS = _t(
+    "adsb_reports",
+    "one row per ASTERIX CAT021 record",
+    "ADS-B target reports (CAT021 editions 0.23, 0.26, 2.x), for independent checks only: no estimator reads them.",
+    ("location", pa.string(), "'byte N' in the input file"),
+    ("sac", pa.int64(), "I021/010 system area code of the ground station"),
+    ("sic", pa.int64(), "I021/010 system identification code"),
+    ("time", TS, "time of applicability for position (I021/071; else of reception, I021/073; 0.2x: I021/030), dated as the plots are"),
+    ("address", pa.string(), "I021/080 target address, 6 upper-case hex digits"),
+    ("lat_deg", pa.float64(), "WGS-84 latitude (I021/131 high resolution, else I021/130)"),
+    ("lon_deg", pa.float64(), "WGS-84 longitude"),
+    ("flight_level", pa.float64(), "I021/145 flight level (pressure altitude / 100 ft)"),
+    ("geometric_height_ft", pa.float64(), "I021/140 geometric height, feet (above the WGS-84 ellipsoid)"),
+    ("nucp_nic", pa.int64(), "I021/090 NUCp (0.2x) or NIC (2.x)"),
+    ("nacp", pa.int64(), "I021/090 NACp (2.x); NULL in 0.2x"),
+    ("sil", pa.int64(), "I021/090 SIL (2.x); NULL in 0.2x"),
+    ("ground", pa.bool_(), "I021/040 GBS: the target says it is on the ground"),
+    ("edition", pa.string(), "the CAT021 edition the record was read by: 2 (2.x), 0.26 or 0.23"),
     ("source", pa.string(), "input file path"),
     ("source_sha256", pa.string(), "content hash of the input file"),
 )
@@ -390,7 +419,8 @@ VERSIONS = _t(
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
-        PLOTS, REJECTS, SERVICE_MESSAGES, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS, ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
+        PLOTS, REJECTS, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS,
+        ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
         RADAR_BIAS, BIAS_FIELD, VERSIONS,
     )

@@ -18,7 +18,7 @@ import numpy as np
 import polars as pl
 from pyproj import Geod
 
-from pipeline.formats import asterix, captures
+from pipeline.formats import asterix, captures, recordings
 from pipeline.config import IngestConfig
 from pipeline.sites import Site
 
@@ -34,13 +34,7 @@ class AsterixRead:
     notes: list[str] = field(default_factory=list)
     n_records: int = 0
     n_copies: int = 0
-
-
-def looks_like_asterix(head: bytes) -> bool:
-    """A capture, or bytes that start with a CAT034/CAT048 data block header of a sane length."""
-    if captures.is_capture(head):
-        return True
-    return len(head) >= 3 and head[0] in asterix.CATEGORIES and ((head[1] << 8) | head[2]) >= 4
+    adsb: pl.DataFrame | None = None
 
 
 def file_date(name: str, option: str) -> date | None:
@@ -92,10 +86,39 @@ def iter_asterix(data, name: str, sites: list[Site], config: IngestConfig, windo
                                    sites, config, start_day, None)
             yield read
         return
+    fmt, start = recordings.recognise(data)
+    if fmt != "raw":
+        yield from _framed(data, recordings.frames(data, fmt, start), sites, config, start_day, window_bytes)
+        return
     previous = None
     for lo, hi in _block_windows(data, window_bytes):
         read, previous = _read_window(data, [(lo, hi - lo)], np.full(1, np.nan), np.full(1, -1), [], sites, config,
                                       start_day, previous)
+        yield read
+
+
+def recording_times(tod_s: np.ndarray, start_day: date | None) -> np.ndarray:
+    """A recorder's times of day (s) as Unix seconds, unwrapped over midnight from ``start_day``
+    (NaN without a day): the reference that dates the records' own times of day."""
+    out = np.full(tod_s.size, np.nan)
+    ok = np.isfinite(tod_s)
+    if start_day is not None and ok.any():
+        day0 = datetime(start_day.year, start_day.month, start_day.day, tzinfo=timezone.utc).timestamp()
+        out[ok] = day0 + np.unwrap(tod_s[ok], period=DAY_S)
+    return out
+
+
+def _framed(data, framed: recordings.Framed, sites, config, start_day, window_bytes) -> Iterator[AsterixRead]:
+    """A wrapped recording (GPS, FINAL, IOSS, ORADIS, HDLC, RFF): its frames' payloads decoded a
+    window at a time, dated by the recorder's time stamps where it has them."""
+    payloads = framed.payloads()
+    times = recording_times(np.asarray(framed.tod_s, float), start_day)
+    copy_of = np.full(len(payloads), -1, np.int64)
+    windows = _windows(np.asarray(framed.lengths, np.int64), window_bytes) or [(0, 0)]
+    previous = None
+    for k, (lo, hi) in enumerate(windows):
+        read, previous = _read_window(data, payloads[lo:hi], times[lo:hi], copy_of[lo:hi],
+                                      framed.rejects if k == 0 else [], sites, config, start_day, previous)
         yield read
 
 
@@ -132,30 +155,33 @@ def _read_window(data, payloads, payload_time, copy_of, capture_rejects, sites, 
     piece_rejects = capture_rejects + decoded.rejects
     f48 = asterix.cat048_fields(data, decoded)
     f34 = asterix.cat034_fields(data, decoded)
-    # one time base for both categories, in file order (so a roll-over is followed across them)
-    offsets = np.concatenate([f48["offset"], f34["offset"]])
+    f21 = asterix.cat021_fields(data, decoded)
+    # one time base for all categories, in file order (so a roll-over is followed across them)
+    offsets = np.concatenate([f48["offset"], f34["offset"], f21["offset"]])
     order = np.argsort(offsets, kind="stable")
-    tod = np.concatenate([f48["tod_s"], f34["tod_s"]])[order]
-    ref = np.concatenate([payload_time[f48["payload"]], payload_time[f34["payload"]]])[order]
+    tod = np.concatenate([f48["tod_s"], f34["tod_s"], f21["tod_s"]])[order]
+    ref = np.concatenate([payload_time[f48["payload"]], payload_time[f34["payload"]], payload_time[f21["payload"]]])[order]
     in_order = absolute_times(tod, ref, start_day, previous)
     times = np.empty(offsets.size)
     times[order] = in_order
     known = in_order[np.isfinite(in_order)]
     last = float(known[-1]) if known.size else previous
-    t48, t34 = times[: f48["offset"].size], times[f48["offset"].size:]
+    n48, n34 = f48["offset"].size, f34["offset"].size
+    t48, t34, t21 = times[:n48], times[n48:n48 + n34], times[n48 + n34:]
     by_code = {(s.sac, s.sic): s.id for s in sites if s.sac is not None and s.sic is not None}
     no_date = "time of day cannot be dated: give --date YYYY-MM-DD (ingest.asterix_date) or put the date in the file name"
 
     plots, rejected48 = _cat048(f48, t48, copy_of, by_code, no_date)
     service, rejected34 = _cat034(f34, t34, copy_of, by_code, no_date)
+    adsb, rejected21 = _cat021(f21, t21, copy_of, no_date)
     pieces = pl.DataFrame(
         {"location": [f"byte {o}" for o, _ in piece_rejects], "reason": [r for _, r in piece_rejects]},
         schema={"location": pl.Utf8, "reason": pl.Utf8},
     ).with_columns(pl.lit(None, pl.Utf8).alias("raw"))
-    rejects = pl.concat([pieces, rejected48, rejected34], how="vertical_relaxed")
-    n_copies = int((copy_of[f48["payload"]] >= 0).sum() + (copy_of[f34["payload"]] >= 0).sum())
+    rejects = pl.concat([pieces, rejected48, rejected34, rejected21], how="vertical_relaxed")
+    n_copies = int(sum((copy_of[f["payload"]] >= 0).sum() for f in (f48, f34, f21)))
     notes = compare_with_sites(service, sites, config)
-    return AsterixRead(plots, rejects, service, notes, int(offsets.size), n_copies), last
+    return AsterixRead(plots, rejects, service, notes, int(offsets.size), n_copies, adsb), last
 
 
 def _reasons(checks: list[tuple[np.ndarray, object]], bad: np.ndarray) -> list[str]:
@@ -194,7 +220,7 @@ def _cat048(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame
     radar = [by_code.get((a, b)) for a, b in zip(f["sac"][good].tolist(), f["sic"][good].tolist())]
     alt = np.where(f["fl_valid"], f["fl"] * 100.0, np.nan)[good]
     addr = f["address"][good].tolist()
-    code = np.where(f["mode3a_valid"], f["mode3a_code"], -1)[good].tolist()
+    code = f["mode3a_code"][good].tolist()  # every code; validation (ingest.mode3a_codes) decides by the bits
     track = f["track_number"][good].tolist()
     typ = f["typ"][good].tolist()
     plots = pl.DataFrame({
@@ -208,6 +234,8 @@ def _cat048(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame
         "mode3a": pl.Series([f"{c:04o}" if c >= 0 else None for c in code], dtype=pl.Utf8),
         "track_number": pl.Series([str(k) if k >= 0 else None for k in track], dtype=pl.Utf8),
         "report_type": pl.Series([asterix.REPORT_TYPES.get(k) for k in typ], dtype=pl.Utf8),
+        **_bits(f["mode3a_vgl"][good], {"mode3a_v": 4, "mode3a_g": 2, "mode3a_l": 1}),
+        **_bits(f["fl_vg"][good], {"fl_v": 2, "fl_g": 1}),
     })
     reasons = _reasons(checks, bad)
     rejects = pl.DataFrame({"location": loc.filter(pl.Series(bad)), "reason": pl.Series(reasons, dtype=pl.Utf8)}).with_columns(
@@ -217,6 +245,12 @@ def _cat048(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame
         ).struct.json_encode().alias("raw")
     )
     return plots, rejects
+
+
+def _bits(value: np.ndarray, masks: dict[str, int]) -> dict[str, pl.Series]:
+    """Flag bits as text columns "1" / "0", NULL where the item is absent (value -1)."""
+    return {name: pl.Series(np.where(value < 0, None, np.where(value & mask, "1", "0")).tolist(), dtype=pl.Utf8)
+            for name, mask in masks.items()}
 
 
 def _cat034(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame]:
@@ -241,6 +275,42 @@ def _cat034(f, t, copy_of, by_code, no_date) -> tuple[pl.DataFrame, pl.DataFrame
         pl.lit(None, pl.Utf8).alias("raw")
     )
     return service, rejects
+
+
+def _cat021(f, t, copy_of, no_date) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """CAT021 ADS-B reports (any ground station: no site needed) and the unusable ones."""
+    n = f["offset"].size
+    copy = copy_of[f["payload"]] if n else np.zeros(0, np.int64)
+    checks = [
+        (copy >= 0, lambda i: f"identical copy of the UDP payload at byte {copy[i]} (second LAN of a dual-LAN feed)"),
+        ((copy < 0) & (f["sac"] < 0), "no data source identifier (I021/010)"),
+        ((copy < 0) & np.isnan(f["tod_s"]), "no time of applicability or reception (I021/071, /073, /030)"),
+        ((copy < 0) & np.isfinite(f["tod_s"]) & np.isnan(t), no_date),
+        ((copy < 0) & (f["address"] < 0), "no target address (I021/080)"),
+    ]
+    bad = np.zeros(n, bool)
+    for mask, _ in checks:
+        bad |= mask
+    good = ~bad
+    loc = pl.Series([f"byte {o}" for o in f["offset"].tolist()], dtype=pl.Utf8)
+
+    def opt(key):
+        v = f[key][good]
+        return pl.Series(v, nan_to_null=True) if v.dtype.kind == "f" else pl.Series(np.where(v < 0, None, v).tolist(), dtype=pl.Int64)
+
+    adsb = pl.DataFrame({
+        "location": loc.filter(pl.Series(good)), "sac": f["sac"][good], "sic": f["sic"][good],
+        "time": pl.Series((t[good] * 1e6).round().astype(np.int64)).cast(pl.Datetime("us", "UTC")),
+        "address": pl.Series([f"{a:06X}" for a in f["address"][good].tolist()], dtype=pl.Utf8),
+        "lat_deg": opt("lat_deg"), "lon_deg": opt("lon_deg"), "flight_level": opt("fl"),
+        "geometric_height_ft": opt("geometric_height_ft"), "nucp_nic": opt("nucp_nic"), "nacp": opt("nacp"),
+        "sil": opt("sil"), "ground": pl.Series(np.where(f["ground"][good] < 0, None, f["ground"][good] == 1).tolist(), dtype=pl.Boolean),
+        "edition": pl.Series(f["edition"][good].tolist(), dtype=pl.Utf8),
+    })
+    rejects = pl.DataFrame({"location": loc.filter(pl.Series(bad)), "reason": pl.Series(_reasons(checks, bad), dtype=pl.Utf8)}).with_columns(
+        pl.lit(None, pl.Utf8).alias("raw")
+    )
+    return adsb, rejects
 
 
 def compare_with_sites(service: pl.DataFrame, sites: list[Site], config: IngestConfig) -> list[str]:

@@ -144,6 +144,11 @@ class Layout:
         return self.root / "service"
 
     @property
+    def adsb_dir(self) -> Path:
+        """Folder of the ASTERIX CAT021 ADS-B report parts."""
+        return self.root / "adsb"
+
+    @property
     def manifest_path(self) -> Path:
         """The manifest: the ingested files, the commit record of ingest."""
         return self.root / "manifest.parquet"

@@ -107,10 +107,11 @@ class Manifest:
 
     # ---- ingest parts ----------------------------------------------------------
     def write_ingested(
-        self, raw_file, plots: pa.Table | None, rejects: pa.Table | None, service: pa.Table | None = None, part: int = 0
+        self, raw_file, plots: pa.Table | None, rejects: pa.Table | None, service: pa.Table | None = None, part: int = 0,
+        adsb: pa.Table | None = None,
     ) -> None:
-        """Write one batch of an input file: its plots (by day and radar), rejects and service
-        messages, invisible until the file is committed. File names carry the source hash and
+        """Write one batch of an input file: its plots (by day and radar), rejects, service
+        messages and ADS-B reports, invisible until the file is committed. File names carry the source hash and
         the batch number; ``remove_ingested`` clears a killed run's leftovers before a re-run."""
         name = f"part-{raw_file.sha256[:16]}-{part:05d}.parquet"
         if plots is not None and plots.num_rows:
@@ -122,6 +123,8 @@ class Manifest:
             write_table_atomic(schemas.check(rejects, schemas.REJECTS), self.rejects_dir / name)
         if service is not None and service.num_rows:
             write_table_atomic(schemas.check(service, schemas.SERVICE_MESSAGES), self.service_dir / name)
+        if adsb is not None and adsb.num_rows:
+            write_table_atomic(schemas.check(adsb, schemas.ADSB_REPORTS), self.adsb_dir / name)
 
     def _ingested_parts(self, raw_file) -> list[Path]:
         pattern = f"part-{raw_file.sha256[:16]}-*.parquet"
@@ -183,5 +186,5 @@ class Manifest:
         """Remove every part of a not yet committed file (a killed run's leftovers, or to rewrite it)."""
         pattern = f"part-{raw_file.sha256[:16]}*.parquet"
         for path in [*self.plots_dir.glob(f"day=*/radar=*/{pattern}"), *self.rejects_dir.glob(pattern),
-                     *self.service_dir.glob(pattern)]:
+                     *self.service_dir.glob(pattern), *self.adsb_dir.glob(pattern)]:
             path.unlink(missing_ok=True)

@@ -87,7 +87,7 @@ class Views:
         return f"CREATE OR REPLACE VIEW {name} AS SELECT {', '.join(spec.names)} FROM read_parquet('{glob}', hive_partitioning = false)"
 
     def _ingest_views(self) -> list[str]:
-        """plots, rejects, service_messages (committed files only), manifest and sites."""
+        """plots, rejects, service_messages, adsb_reports (committed files only), manifest and sites."""
         out = []
         plots_files = list(self.plots_dir.glob("day=*/radar=*/*.parquet")) if self.plots_dir.exists() else []
         if plots_files and self.manifest_path.exists():
@@ -99,7 +99,8 @@ class Views:
             )
         else:
             out.append(f"CREATE VIEW plots AS {empty_select(schemas.PLOTS)}")
-        for spec, folder in ((schemas.REJECTS, self.rejects_dir), (schemas.SERVICE_MESSAGES, self.service_dir)):
+        for spec, folder in ((schemas.REJECTS, self.rejects_dir), (schemas.SERVICE_MESSAGES, self.service_dir),
+                             (schemas.ADSB_REPORTS, self.adsb_dir)):
             if any(folder.glob("*.parquet")) and self.manifest_path.exists():
                 glob = sql_str(str(folder / "*.parquet"))
                 out.append(

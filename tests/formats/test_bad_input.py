@@ -145,6 +145,7 @@ BIG = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_a_1_gb_file_is_ingested_in_bounded_memory(tmp_path):
     """1 GiB of CSV (13M plots) in a separate process: its peak RSS stays far below the file's
     size (reading it whole takes several times the file), and every row is accounted for."""
@@ -219,6 +220,7 @@ def test_random_valid_rows_round_trip(tmp_path_factory, config, rows):
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(st.binary(max_size=400), st.sampled_from(["x.csv", "x.csv.gz", "x.parquet", "x.ast"]),
        st.booleans())
+@pytest.mark.slow
 def test_random_bytes_never_crash_the_reader(tmp_path_factory, config, data, name, with_header):
     """Any bytes under any name: the file is ingested or unreadable, never a crash; counts balance."""
     tmp = tmp_path_factory.mktemp("bytes")
