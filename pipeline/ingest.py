@@ -20,7 +20,7 @@ import pyarrow as pa
 
 from pipeline import geometry, schemas
 from pipeline.formats import rawlogs
-from pipeline.config import Config
+from pipeline.config import Config, IngestConfig
 from pipeline.faults import checkpoint
 from pipeline.sites import Site
 from pipeline.warehouse import Warehouse, utcnow
@@ -28,7 +28,9 @@ from pipeline.warehouse import Warehouse, utcnow
 log = logging.getLogger(__name__)
 
 REQUIRED = ("radar", "time", "range_m", "azimuth_deg")
-OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type")
+OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type", *schemas.PLOT_FLAGS)
+MODE3A_CODES = ("validated", "extracted", "any")
+_BOOL_TEXT = {"1": True, "0": False, "true": True, "false": False}
 
 
 @dataclass
@@ -41,6 +43,7 @@ class FileResult:
     n_rejected: int = 0
     message: str = ""
     n_service: int = 0  # of n_accepted: ASTERIX CAT034 service messages
+    n_adsb: int = 0  # of n_accepted: ASTERIX CAT021 ADS-B reports
     notes: list = field(default_factory=list)  # advisories (CAT034 site facts against the sites file)
     n_batches: int = 0
 
@@ -75,7 +78,7 @@ def _naive_time(col: pl.Expr) -> pl.Expr:
     )
 
 
-def _parse_time(col: pl.Expr) -> pl.Expr:
+def parse_time(col: pl.Expr) -> pl.Expr:
     """ISO 8601 (Z, +hh:mm or no zone = UTC) or seconds since the epoch -> UTC timestamp."""
     text = col.str.strip_chars()
     epoch = text.cast(pl.Float64, strict=False)
@@ -94,11 +97,12 @@ def _times(raw: pl.DataFrame) -> pl.Series:
     given = raw.select((pl.col("time").str.strip_chars().fill_null("") != "").sum()).item()
     if naive.count() == given:
         return naive
-    return raw.select(_parse_time(pl.col("time")).alias("time"))["time"]
+    return raw.select(parse_time(pl.col("time")).alias("time"))["time"]
 
 
-def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """Typed accepted rows (with ``location``) and rejected rows (``location``, ``reason``, ``raw``)."""
+def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Typed accepted rows (with ``location``) and rejected rows (``location``, ``reason``, ``raw``),
+    by the plausibility limits of the ``[ingest]`` settings ``ing``."""
     missing = [c for c in REQUIRED if c not in raw.columns]
     if missing:
         reason = f"file lacks required column(s) {', '.join(missing)} (has: {', '.join(c for c in raw.columns if c != 'location') or 'none'})"
@@ -109,7 +113,6 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
     for c in OPTIONAL:
         if c not in raw.columns:
             raw = raw.with_columns(pl.lit(None, pl.Utf8).alias(c))
-    ing = config.ingest
     known = [s.id for s in sites]
     earliest = pl.lit(datetime.fromisoformat(ing.min_time).replace(tzinfo=timezone.utc)).dt.cast_time_unit("us")
     latest = pl.lit(datetime.now(timezone.utc) + timedelta(seconds=ing.max_future_s)).dt.cast_time_unit("us")
@@ -124,6 +127,8 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
         pl.col("mode3a").str.strip_chars().alias("mode3a"),
         pl.col("track_number").str.strip_chars().cast(pl.Int64, strict=False).alias("track_number"),
         pl.col("report_type").str.strip_chars().alias("report_type"),
+        *[pl.col(c).str.strip_chars().str.to_lowercase().replace_strict(_BOOL_TEXT, default=None, return_dtype=pl.Boolean).alias(c)
+          for c in schemas.PLOT_FLAGS],
     )
     given = {c: pl.col(f"_given_{c}") for c in (*REQUIRED, *OPTIONAL)}
     r, a, alt = pl.col("range_m"), pl.col("azimuth_deg"), pl.col("altitude_ft")
@@ -153,6 +158,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
         (given["address"] & ~pl.col("address").str.contains(r"^[0-9A-F]{6}$"), "address is not 6 hex digits"),
         (given["mode3a"] & ~pl.col("mode3a").str.contains(r"^[0-7]{4}$"), "mode3a is not 4 octal digits"),
         (given["track_number"] & pl.col("track_number").is_null(), "track_number is not an integer"),
+        *[(given[c] & pl.col(c).is_null(), f"{c} is not 0 or 1 (or true / false)") for c in schemas.PLOT_FLAGS],
     ]
     bad = typed.select(pl.any_horizontal([cond.fill_null(False) for cond, _ in checks]).alias("bad"))["bad"]
     reasons = pl.concat_list(
@@ -165,11 +171,25 @@ def validate(raw: pl.DataFrame, sites: list[Site], config: Config) -> tuple[pl.D
     accepted = typed.filter(~bad).select(
         "location", "radar", "time", "range_m", "azimuth_deg", "altitude_ft",
         pl.when(given["address"]).then(pl.col("address")).alias("address"),
-        pl.when(given["mode3a"]).then(pl.col("mode3a")).alias("mode3a"),
+        pl.when(given["mode3a"] & mode3a_allowed(ing.mode3a_codes)).then(pl.col("mode3a")).alias("mode3a"),
         "track_number",
         pl.when(given["report_type"]).then(pl.col("report_type")).alias("report_type"),
+        *schemas.PLOT_FLAGS,
     )
     return accepted, rejects
+
+
+def mode3a_allowed(codes: str) -> pl.Expr:
+    """Whether a plot's Mode 3/A code is kept (and so links tracks), by ``ingest.mode3a_codes``
+    and the I048/070 bits (NULL bits, as from a CSV without them, count as 0): "validated"
+    (default) drops codes not validated (V) or garbled (G) and keeps the radar's smoothed
+    codes (L, not extracted this scan); "extracted" drops those too; "any" keeps every code."""
+    v, g, l = (pl.col(c).fill_null(False) for c in ("mode3a_v", "mode3a_g", "mode3a_l"))
+    if codes == "any":
+        return pl.lit(True)
+    if codes == "extracted":
+        return ~(v | g | l)
+    return ~(v | g)
 
 
 def _raw_json(raw: pl.DataFrame) -> pl.Expr:
@@ -275,13 +295,13 @@ def ingest(
         bytes_done = 0
         with ThreadPoolExecutor(config.ingest.threads) as pool, ThreadPoolExecutor(config.ingest.threads) as chunks:
             futures = [
-                pool.submit(_convert, raw, number, all_sites, frame, config, warehouse, chunks) for raw, number in todo
+                pool.submit(_convert, _FileJob(raw, number, all_sites, frame, config.ingest, warehouse, chunks)) for raw, number in todo
             ]
             for (raw_file, number), future in zip(todo, futures):
                 if progress:
                     progress(str(raw_file.path), bytes_done, total_bytes)
                 file_result = future.result()
-                if file_result.status == "ingested" and file_result.n_accepted > file_result.n_service:
+                if file_result.status == "ingested" and file_result.n_accepted > file_result.n_service + file_result.n_adsb:
                     _drop_duplicates(warehouse, raw_file, file_result)
                 checkpoint("ingest-before-commit")
                 warehouse.commit_files(
@@ -294,18 +314,31 @@ def ingest(
     return result
 
 
-def _convert(
-    raw_file: rawlogs.RawFile, number: int, sites: list[Site], frame, config: Config, warehouse: Warehouse, chunks
-) -> FileResult:
+@dataclass(frozen=True)
+class _FileJob:
+    """One file to ingest and what its conversion needs: the file and its number in the manifest,
+    the sites, the network frame, the ``[ingest]`` settings, the warehouse, the chunk pool."""
+
+    raw_file: rawlogs.RawFile
+    number: int
+    sites: list[Site]
+    frame: object
+    ingest: IngestConfig
+    warehouse: Warehouse
+    chunks: object
+
+
+def _convert(job: _FileJob) -> FileResult:
     """Read, validate and place one file batch by batch (each in chunks on the ``chunks``
-    pool), writing its not yet visible plots, rejects and service messages as it goes."""
+    pool), writing its not yet visible plots, rejects, service messages and ADS-B reports as it goes."""
+    raw_file, warehouse = job.raw_file, job.warehouse
     path = str(raw_file.path)
     warehouse.remove_ingested(raw_file)  # leftovers of a run killed before this file's commit
     result = FileResult(path, "ingested")
     k = -1
     try:
-        for k, batch in enumerate(rawlogs.iter_batches(raw_file, sites, config.ingest, config.ingest.batch_bytes)):
-            _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, chunks, result)
+        for k, batch in enumerate(rawlogs.iter_batches(raw_file, job.sites, job.ingest, job.ingest.batch_bytes)):
+            _convert_batch(job, batch, k, result)
     except rawlogs.CutShort as exc:  # what was read stands; the unread rest is one reject
         rejects = pl.DataFrame({"location": [exc.location], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
         warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file), part=k + 1)
@@ -324,11 +357,13 @@ def _convert(
     return result
 
 
-def _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, chunks, result: FileResult) -> None:
+def _convert_batch(job: _FileJob, batch, k: int, result: FileResult) -> None:
+    """Validate and place batch ``k`` of the job's file, write it (invisible until the commit), count it."""
+    raw_file, warehouse = job.raw_file, job.warehouse
     text = batch.text
-    size = config.ingest.chunk_rows
+    size = job.ingest.chunk_rows
     pieces = [text.slice(i, size) for i in range(0, text.height, size)] or [text]
-    done = list(chunks.map(lambda piece: _validate_and_place(piece, sites, frame, config), pieces))
+    done = list(job.chunks.map(lambda piece: _validate_and_place(piece, job.sites, job.frame, job.ingest), pieces))
     placed = pl.concat([p for p, _ in done if p.height]) if any(p.height for p, _ in done) else done[0][0]
     early = [batch.rejects] if batch.rejects is not None and batch.rejects.height else []
     rejected = early + [r for _, r in done if r.height]
@@ -336,16 +371,21 @@ def _convert_batch(batch, k, raw_file, number, sites, frame, config, warehouse, 
     if repeated.height:
         rejected.append(repeated)
     rejects = pl.concat(rejected, how="vertical_relaxed") if rejected else done[0][1]
-    plots = _plots_table(placed, number, raw_file)
+    plots = _plots_table(placed, job.number, raw_file)
     service = _service_table(batch.service, raw_file) if batch.service is not None and batch.service.height else None
     n_service = service.num_rows if service is not None else 0
-    n_read, n_rej = text.height + n_service + sum(r.height for r in early), rejects.height
-    if plots.num_rows + n_service + n_rej != n_read:
-        raise RuntimeError(f"{raw_file.path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_rej})")
-    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None, service, part=k)
+    # --- ADS-B (CAT021): kept apart, for independent checks only ---
+    adsb = _adsb_table(batch.adsb, raw_file) if batch.adsb is not None and batch.adsb.height else None
+    n_adsb = adsb.num_rows if adsb is not None else 0
+    n_read, n_rej = text.height + n_service + n_adsb + sum(r.height for r in early), rejects.height
+    if plots.num_rows + n_service + n_adsb + n_rej != n_read:
+        raise RuntimeError(f"{raw_file.path}: rows do not balance ({n_read} read, {plots.num_rows} + {n_service} + {n_adsb} + {n_rej})")
+    warehouse.write_ingested(raw_file, plots, _rejects_table(rejects, raw_file) if n_rej else None, service, part=k,
+                             adsb=adsb)
     checkpoint("ingest-after-batch")
     result.n_read += n_read
-    result.n_accepted += plots.num_rows + n_service
+    result.n_accepted += plots.num_rows + n_service + n_adsb
+    result.n_adsb += n_adsb
     result.n_rejected += n_rej
     result.n_service += n_service
     result.notes.extend(batch.notes)
@@ -397,8 +437,8 @@ def _drop_duplicates(warehouse: Warehouse, raw_file: rawlogs.RawFile, result: Fi
     result.n_rejected += len(rows)
 
 
-def _validate_and_place(text: pl.DataFrame, sites, frame, config) -> tuple[pl.DataFrame, pl.DataFrame]:
-    accepted, rejects = validate(text, sites, config)
+def _validate_and_place(text: pl.DataFrame, sites, frame, ingest: IngestConfig) -> tuple[pl.DataFrame, pl.DataFrame]:
+    accepted, rejects = validate(text, sites, ingest)
     placed, unreachable = place(accepted, sites, frame)
     if unreachable.height:
         rejects = pl.concat([rejects, unreachable]) if rejects.height else unreachable
@@ -422,6 +462,13 @@ def _rejects_table(rejects: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table
         pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
     )
     return schemas.check(frame.to_arrow(), schemas.REJECTS)
+
+
+def _adsb_table(adsb: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table:
+    frame = adsb.with_columns(
+        pl.lit(str(raw_file.path)).alias("source"), pl.lit(raw_file.sha256).alias("source_sha256")
+    ).select(schemas.ADSB_REPORTS.names)
+    return schemas.check(frame.to_arrow(), schemas.ADSB_REPORTS)
 
 
 def _service_table(service: pl.DataFrame, raw_file: rawlogs.RawFile) -> pa.Table:

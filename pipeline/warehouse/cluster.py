@@ -76,7 +76,7 @@ class WarehouseParts:
         self.cell_size_m = config.grid.cell_size_m
 
     def part_files(self, table: str) -> list[str]:
-        """The Parquet files of a stage table, in partition order."""
+        """The Parquet files of stage table ``table``, in partition-number order."""
         root = self.warehouse.stage_dir(table)
         if not root.exists():
             raise WarehouseError(f"stage table {table} is missing: run the SQL stages first")
@@ -100,14 +100,13 @@ class WarehouseParts:
         self.warehouse.write_stage_table(name, table, partition_by)
 
     def query(self, sql: str, **frames):
-        """A small query over the warehouse views, with ``frames`` (polars) registered as tables."""
-        con = self.warehouse.connect()
-        try:
+        """One read over the warehouse views, with ``frames`` (polars) registered as tables, as a polars frame."""
+        if not frames:
+            return self.warehouse.query(sql)
+        with self.warehouse.connection() as con:
             for name, frame in frames.items():
                 con.register(name, frame.to_arrow())
             return con.sql(sql).pl()
-        finally:
-            con.close()
 
     def progress(self, step: int, total: int) -> None:
         """Pass an estimator's progress to the command's progress bar, if any."""
