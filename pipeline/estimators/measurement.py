@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.geometry import Frame, ecef_to_geodetic, height_slopes, horizontal_to_ecef
+from pipeline.geometry import Frame, ecef_to_geodetic, height_slopes, horizontal_to_ecef, wrap_difference_deg
 from pipeline.sites import Site
 
 RAD_TO_DEG = 180.0 / np.pi
@@ -103,15 +103,20 @@ def predict(geom: NetworkGeometry, pts: PlotPoints, xy: np.ndarray, dh: np.ndarr
             RAD_TO_DEG * np.einsum("ni,ni->n", grad_az, up_dir))
 
 
-def raised(geom: NetworkGeometry, pts: PlotPoints, dh: np.ndarray) -> PlotPoints:
+def raised(geom: NetworkGeometry, pts: PlotPoints, dh: np.ndarray, iterations: int = 3) -> PlotPoints:
     """The plots placed again at true heights ``dh`` above the heights they were placed at: the same
     slant range and azimuth, so the horizontal position moves (towards the radar as the height
-    rises, by about dh tan(elevation)). Linear in dh: the error is below a centimetre for 1 km."""
-    _, _, d_rho, d_az, r_h, a_h = predict(geom, pts, pts.measured_xy, with_height=True)
-    dx = -np.linalg.solve(np.stack([d_rho, d_az], axis=1), (np.stack([r_h, a_h], axis=1) * dh[:, None])[:, :, None])[:, :, 0]
+    rises, by about dh tan(elevation)). Newton on (range, azimuth): three steps leave below a
+    centimetre where the first (linear) one leaves metres, at steep elevations near the radar."""
+    rho0, az0, _, _ = predict(geom, pts, pts.measured_xy)
+    xy = pts.measured_xy.copy()
+    for _ in range(iterations):
+        rho, az, d_rho, d_az = predict(geom, pts, xy, dh)
+        miss = np.stack([rho0 - rho, wrap_difference_deg(az0 - az)], axis=1)
+        xy = xy + np.linalg.solve(np.stack([d_rho, d_az], axis=1), miss[:, :, None])[:, :, 0]
     k = np.sqrt(1.0 + np.einsum("ij,ij->i", pts.slopes, pts.slopes))
-    up = pts.measured_up + dh * k + np.einsum("ij,ij->i", pts.slopes, dx)
-    return PlotPoints(pts.radar, pts.measured_xy + dx, up, pts.slopes)
+    up = pts.measured_up + dh * k + np.einsum("ij,ij->i", pts.slopes, xy - pts.measured_xy)
+    return PlotPoints(pts.radar, xy, up, pts.slopes)
 
 
 def position_information(geom: NetworkGeometry, pts: PlotPoints) -> np.ndarray:
