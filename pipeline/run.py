@@ -122,7 +122,9 @@ def run_estimate(
         "code_version": __version__,
     }
     t0 = time.perf_counter()
-    version = warehouse.publish(tables.radar_bias.to_arrow(), _field_or_empty(tables.bias_field).to_arrow(), fields)
+    offsets = None if tables.height_offsets is None else tables.height_offsets.to_arrow()
+    version = warehouse.publish(tables.radar_bias.to_arrow(), _field_or_empty(tables.bias_field).to_arrow(), fields,
+                                offsets)
     timings = {"publish_s": time.perf_counter() - t0, **estimator.timings_}
     warehouse.record_run(
         "estimate", config.to_json(),
@@ -211,7 +213,7 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
     from pipeline.products.consistency import summary, synchronised_distances
     from pipeline.estimators.encounter_fit import height_fit_settings
     from pipeline.estimators.measurement import NetworkGeometry
-    from pipeline.products.report import distance_histogram, field_maps, pair_bars, render
+    from pipeline.products.report import distance_histogram, field_maps, height_offset_map, pair_bars, render
 
     row = _version(warehouse, version)
     radar_bias, field = _version_tables(warehouse, version)
@@ -244,10 +246,16 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
     if truth_path is not None:
         figures["truth"] = _truth_comparison(json.loads(Path(truth_path).read_text()), radar_bias, field, sites, frame,
                                              cell_size, warehouse, estimator_class(row["algorithm"]).absolute_constants)
+    offsets = warehouse.query("SELECT * FROM height_offsets WHERE version = ?", params=[int(version)])
+    if offsets.height:
+        figures["height_offsets"] = {
+            "n_encounters": offsets.height, "mean_offset_m": float(offsets["offset_m"].mean()),
+            "spread_m": float(offsets["offset_m"].std() or 0.0), "median_sd_m": float(offsets["offset_sd_m"].median()),
+        }
     sites_enu = {s.id: tuple(frame.to_enu(s.frame.origin_ecef)[:2]) for s in sites}
     html_text = render(figures, field_maps(field, sites_enu, cell_size), distance_histogram(
         before["distance_m"].to_numpy(), after["distance_m"].to_numpy()),
-        pair_bars(s_before["per_pair"], s_after["per_pair"]))
+        pair_bars(s_before["per_pair"], s_after["per_pair"]), height_offset_map(offsets) if offsets.height else None)
     out = Path(out_dir) if out_dir else warehouse.version_dir("radar_bias", version)
     out.mkdir(parents=True, exist_ok=True)
     html_path, json_path = out / "report.html", out / "report.json"

@@ -392,6 +392,28 @@ BIAS_FIELD = _t(
     ("n_samples", pa.int64(), "measurements behind the estimate"),
 )
 
+HEIGHT_OFFSETS = _t(
+    "height_offsets",
+    "one row per encounter per version (estimators that fit heights: parametric)",
+    "Each encounter's fitted true height minus its reported (pressure) altitude: a meteorological "
+    "by-product to hold against the day's QNH and temperature. View height_offsets_latest: the newest "
+    "version of each algorithm; height_offsets_by_cell_hour: mean offset per cell and hour.",
+    ("version", pa.int64(), "version"),
+    ("algorithm", pa.string(), "estimator"),
+    ("encounter_id", pa.string(), "encounter"),
+    ("time_from", TS, "first plot"),
+    ("time_to", TS, "last plot"),
+    ("cell", pa.string(), "grid cell of the encounter's mean position"),
+    ("mean_lat_deg", pa.float64(), "mean position of its plots"),
+    ("mean_lon_deg", pa.float64(), "mean position of its plots"),
+    ("reported_altitude_ft", pa.float64(), "mean reported altitude (the slope's origin)"),
+    ("offset_m", pa.float64(), "true height minus reported altitude at reported_altitude_ft, metres"),
+    ("offset_sd_m", pa.float64(), "its standard deviation"),
+    ("slope_m_per_km", pa.float64(), "change of the offset per km of reported altitude; NULL where not estimated"),
+    ("slope_sd_m_per_km", pa.float64(), "its standard deviation"),
+    ("n_plots", pa.int64(), "plots of the encounter"),
+)
+
 VERSIONS = _t(
     "versions",
     "one row per published version (the catalog)",
@@ -429,7 +451,7 @@ TABLES: dict[str, Table] = {
         PLOTS, REJECTS, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS,
         ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
-        RADAR_BIAS, BIAS_FIELD, VERSIONS,
+        RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, VERSIONS,
     )
 }
 

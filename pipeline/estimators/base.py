@@ -108,6 +108,7 @@ class EstimateTables:
     radar_bias: pl.DataFrame
     bias_field: pl.DataFrame
     version: dict[str, Any] = field(default_factory=dict)
+    height_offsets: pl.DataFrame | None = None  # per encounter, for estimators that fit heights
 
 
 class Estimator:
@@ -155,7 +156,7 @@ class Estimator:
             "residual_rms_by_radar": None, "encounter_spread": None, "sd_inflation": 1.0,
             **self._version_fields(),
         }
-        return EstimateTables(self._radar_bias(used.counts), self._bias_field(), version)
+        return EstimateTables(self._radar_bias(used.counts), self._bias_field(), version, self._height_offsets())
 
     def _fit(self, source: PartSource) -> None:
         raise NotImplementedError
@@ -168,6 +169,9 @@ class Estimator:
 
     def _version_fields(self) -> dict[str, Any]:
         return {}
+
+    def _height_offsets(self) -> pl.DataFrame | None:
+        return None
 
 
 def gauge_reference(gauge, radars: tuple[str, ...]) -> int | None:

@@ -81,6 +81,18 @@ def pair_bars(per_pair_before: list[dict], per_pair_after: list[dict]) -> str:
     return _png(fig)
 
 
+def height_offset_map(offsets: pl.DataFrame) -> str:
+    """Each encounter's fitted height offset (true height minus pressure altitude) at its mean position,
+    as a base64 PNG: the day's weather as the radars saw it."""
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    sc = ax.scatter(offsets["mean_lon_deg"], offsets["mean_lat_deg"], c=offsets["offset_m"], cmap="coolwarm", s=18)
+    fig.colorbar(sc, ax=ax, label="true height minus pressure altitude, m")
+    ax.set_xlabel("longitude, deg")
+    ax.set_ylabel("latitude, deg")
+    ax.set_title("fitted height offsets per encounter")
+    return _png(fig)
+
+
 def _table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
     head = "".join(f"<th>{html.escape(label)}</th>" for _, label in columns)
     body = []
@@ -93,7 +105,7 @@ def _table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
     return f"<table><tr>{head}</tr>{''.join(body)}</table>"
 
 
-def render(figures: dict, maps: list[tuple[str, str]], histogram: str, bars: str) -> str:
+def render(figures: dict, maps: list[tuple[str, str]], histogram: str, bars: str, offsets_map: str | None = None) -> str:
     """The self-contained report.html from the figures and the pictures."""
     v = figures["version"]
     radar_cols = [("radar", "radar"), ("range_bias_m", "range bias m"), ("range_bias_sd_m", "sd"),
@@ -115,6 +127,16 @@ def render(figures: dict, maps: list[tuple[str, str]], histogram: str, bars: str
                       f"{f['rms_true_m']:.1f} m of truth ({100 * f['ratio']:.1f}%) over {f['n_cells']} cells.</p>")
     lam = "" if v.get("smoothing_lambda") is None else (
         f"<p>Smoothing weight lambda = {v['smoothing_lambda']:.4g}, chosen by {html.escape(str(v.get('lambda_method')))}.</p>")
+    heights = ""
+    if figures.get("height_offsets"):
+        h = figures["height_offsets"]
+        heights = (f"<h2>Heights: true height minus pressure altitude</h2><p>{h['n_encounters']} encounters: mean "
+                   f"{h['mean_offset_m']:.0f} m, spread {h['spread_m']:.0f} m, median sd {h['median_sd_m']:.1f} m "
+                   f"(table height_offsets). Fit: encounters' spread about the fused estimate "
+                   f"{v.get('encounter_spread') or float('nan'):.2f} of their sds; published sds multiplied by "
+                   f"{v.get('sd_inflation') or 1.0:.2f}.</p>")
+        if offsets_map:
+            heights += f'<img alt="height offsets per encounter" src="{offsets_map}">'
     images = "".join(f'<figure><img alt="bias field of {html.escape(r)}" src="{src}"><figcaption>{html.escape(r)}</figcaption></figure>'
                      for r, src in maps)
     return f"""<!DOCTYPE html>
@@ -140,6 +162,7 @@ th {{ background: #eef; }} figure {{ display: inline-block; margin: 0.5em; }} im
 {_table(figures['radar_bias'], radar_cols)}
 <h3>Observability and data warnings</h3><ul>{warnings}</ul>
 {truth}
+{heights}
 <h2>Bias field per radar</h2>
 <p>Arrows: the horizontal shift (measured minus true position) at each supported cell centre; red triangle: the radar.</p>
 {images}

@@ -126,22 +126,33 @@ class Views:
         return f"CREATE VIEW corrected_plots AS SELECT * FROM read_parquet([{files}], hive_partitioning = false)"
 
     def _version_views(self, listed: list[int]) -> list[str]:
-        """versions, radar_bias and bias_field (the listed versions only), and their *_latest views."""
+        """versions, radar_bias, bias_field and height_offsets (the listed versions only; a version
+        published before a table existed has no file of it), their *_latest views, and
+        height_offsets_by_cell_hour."""
         out = ["CREATE VIEW versions AS SELECT * FROM _catalog_snapshot"]
-        for name in ("radar_bias", "bias_field"):
+        names = ("radar_bias", "bias_field", "height_offsets")
+        for name in names:
             spec = schemas.TABLES[name]
-            if listed:
-                files = ", ".join(f"'{sql_str(str(self.version_dir(name, v) / 'part-0.parquet'))}'" for v in sorted(listed))
+            paths = [self.version_dir(name, v) / "part-0.parquet" for v in sorted(listed)]
+            paths = [p for p in paths if p.exists()]
+            if paths:
+                files = ", ".join(f"'{sql_str(str(p))}'" for p in paths)
                 out.append(
                     f"CREATE VIEW {name} AS SELECT {', '.join(spec.names)} FROM read_parquet([{files}], hive_partitioning = false)"
                 )
             else:
                 out.append(f"CREATE VIEW {name} AS {empty_select(spec)}")
-        for name in ("radar_bias", "bias_field"):
+        for name in names:
             out.append(
                 f"CREATE VIEW {name}_latest AS SELECT t.* FROM {name} t JOIN "
                 f"(SELECT algorithm, max(version) AS version FROM versions GROUP BY algorithm) v USING (algorithm, version)"
             )
+        out.append(
+            "CREATE VIEW height_offsets_by_cell_hour AS SELECT version, algorithm, cell, "
+            "date_trunc('hour', time_from) AS hour, avg(offset_m) AS mean_offset_m, "
+            "stddev_samp(offset_m) AS spread_m, count(*) AS n_encounters, sum(n_plots)::BIGINT AS n_plots "
+            "FROM height_offsets GROUP BY ALL"
+        )
         return out
 
 
