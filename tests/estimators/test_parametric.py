@@ -29,7 +29,7 @@ def _fit(network, terms=("range", "azimuth"), variant="nonlinear", client=None, 
     cfg = network["config"]
     if overrides:
         cfg = cfg.override(**overrides)
-    est = ParametricEstimator(terms=terms, variant=variant, config=cfg.parametric, gauge=cfg.gauge)
+    est = ParametricEstimator.from_config(cfg, terms=terms, variant=variant)
     return est.fit(WarehouseParts(network["warehouse"], cfg, client))
 
 

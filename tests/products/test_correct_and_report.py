@@ -83,7 +83,7 @@ def test_report_is_self_contained_and_consistency_improves(tiny_network, paramet
     outside = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", text)
     assert not re.search(r"(?i)(https?:|//[a-z]|<link|<script|@import|url\(|src=\"(?!\"))", outside)
     images = re.findall(r'<img alt="[^"]*" src="([^"]*)"', text)
-    assert len(images) == 2 + 3  # pair bars, histogram, one field map per radar
+    assert len(images) == 2 + 3 + 1  # pair bars, histogram, one field map per radar, the height offsets
     for src in images:
         assert src.startswith("data:image/png;base64,")
         picture = matplotlib.image.imread(io.BytesIO(base64.b64decode(src.split(",", 1)[1])), format="png")

@@ -1,0 +1,76 @@
+"""Reported altitudes are pressure altitudes: every estimator fits each aircraft's height.
+
+The network: `pressure-tiny` (3 radars, 1 hour, ISA+10 and QNH sloping across the network,
+so the reports sit 100-600 m below the true heights), cut to 45 minutes and 70 flights to
+keep the suite short. Tolerances: with the height unknowns the parametric range sds are
+about 1.5-2.5 m here, so an error within 4 sd and within 10 m is what a right model gives
+and a wrong one (about 30 m) cannot; without them the range biases must be visibly off
+(more than 10 m) and the version must say that the model does not fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import polars as pl
+import pytest
+
+from conftest import build_network
+from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
+from pipeline.run import run_estimate
+from pipeline.simulation.simulate import SCENARIOS
+
+
+@pytest.fixture(scope="module")
+def pressure_network(tmp_path_factory, config):
+    scenario = dataclasses.replace(SCENARIOS["pressure-tiny"], hours=0.75, n_flights=70)
+    return build_network(tmp_path_factory, "pressure", scenario, 2, config)
+
+
+def _errors(outcome, network):
+    truth = {r["radar"]: r for r in network["truth"]["radars"]}
+    rb = outcome.radar_bias.sort("radar")
+    err_r = np.array([row["range_bias_m"] - truth[row["radar"]]["range_bias_m"] for row in rb.iter_rows(named=True)])
+    err_a = np.array([row["azimuth_bias_deg"] - truth[row["radar"]]["azimuth_bias_deg"] for row in rb.iter_rows(named=True)])
+    return err_r, err_a, rb["range_bias_sd_m"].to_numpy(), rb["azimuth_bias_sd_deg"].to_numpy()
+
+
+@pytest.mark.parametrize("variant", ["nonlinear", "linearized"])
+def test_parametric_with_height_unknowns_recovers_the_biases(pressure_network, dask_client, variant):
+    offsets = pressure_network["sim"].plots["true_height_offset_m"].to_numpy()
+    assert np.median(offsets) > 150  # the reports really are far below the true heights
+    outcome = run_estimate(pressure_network["warehouse"], pressure_network["config"], "parametric",
+                           ("range", "azimuth"), variant, client=dask_client)
+    err_r, err_a, sd_r, sd_a = _errors(outcome, pressure_network)
+    assert np.all(np.abs(err_r) < 10.0) and np.all(np.abs(err_r) < 4 * sd_r), (err_r, sd_r)
+    assert np.all(np.abs(err_a) < 0.003) and np.all(np.abs(err_a) < 4 * sd_a), (err_a, sd_a)
+    assert outcome.fields["sd_inflation"] == 1.0 and outcome.fields["encounter_spread"] < 1.5
+    # the by-product: each encounter's fitted offset against the simulated one, at its mean height
+    offsets = pressure_network["warehouse"].query(
+        "SELECT * FROM height_offsets WHERE version = ?", params=[outcome.version])
+    assert offsets.height == outcome.fields["n_encounters"]
+    assert 150 < offsets["offset_m"].median() < 600
+
+
+def test_without_height_unknowns_the_biases_are_off_and_the_version_says_so(pressure_network, dask_client):
+    cfg = pressure_network["config"].override(heights__terms="")
+    outcome = run_estimate(pressure_network["warehouse"], cfg, "parametric", client=dask_client)
+    err_r, _, sd_r, _ = _errors(outcome, pressure_network)
+    assert np.all(err_r > 10.0)  # the reports below the true heights read as longer ranges: positive errors
+    assert outcome.fields["sd_inflation"] > 1.5
+    assert any(w.startswith("the model does not fit") for w in outcome.warnings)
+    inflated = outcome.radar_bias["range_bias_sd_m"].to_numpy()
+    assert np.all(inflated > 1.5 * 0.2)  # not the fraction of a metre the unscaled fit would claim
+
+
+def test_nonparametric_field_with_heights(pressure_network, dask_client):
+    outcome = run_estimate(pressure_network["warehouse"], pressure_network["config"], "nonparametric", client=dask_client)
+    field = outcome.bias_field
+    radars = {r.site.id: r for r in SCENARIOS["pressure-tiny"].radars}
+    wh = pressure_network["warehouse"]
+    truth = field_truth(field, radars, wh.network_frame(), pressure_network["config"].grid.cell_size_m,
+                        wh.query(CELL_HEIGHTS_SQL))
+    result = relative_shift_error(field, truth[:, 0], truth[:, 1])
+    assert result["n_cells"] > 30
+    assert result["ratio"] < 0.10, result  # the contract test's 15% on geometric data, tighter: heights fitted
