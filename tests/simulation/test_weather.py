@@ -16,7 +16,7 @@ from pipeline import geometry
 from pipeline.simulation.files import raw_log, write_simulation
 from pipeline.simulation.simulate import SCENARIOS, simulate
 
-GOLDEN_INPUT = Path(__file__).parent / "fixtures" / "golden" / "input"
+GOLDEN_INPUT = Path(__file__).parents[1] / "fixtures" / "golden" / "input"
 
 
 @pytest.fixture(scope="module")
