@@ -59,21 +59,23 @@ def height_errors(outcome, net) -> tuple[float, float, int]:
         "SELECT encounter_id, radar, round(time_s * 1e6)::BIGINT AS t_us, height_m, cell FROM encounter_plots")
     plots = plots.join(truth, on=["radar", "t_us"], how="inner")
     rows = []
-    for r in est.encounter_results_:
+    for r, height in zip(est.encounter_results_, est.encounter_heights_):
         if r.height.size == 0:
             continue
         names = ("offset", "slope")[: r.height.size]
-        rows.append({"encounter_id": r.encounter_id, **{n: float(v) for n, v in zip(names, r.height)},
-                     "ref": r.height_reference_m})
+        rows.append({"encounter_id": r.encounter_id, **{n: float(v) for n, v in zip(names, height)},
+                     "ref": r.height_reference_m, "sd": float(np.sqrt(r.height_cov[0, 0])) * outcome.fields["residual_sd"]})
     fitted = pl.DataFrame(rows)
     joined = plots.join(fitted, on="encounter_id", how="inner")
     slope = pl.col("slope") if "slope" in fitted.columns else pl.lit(0.0)
     # the reports are pressure altitudes: the true offset is measured against the reported height
     joined = joined.with_columns((pl.col("offset") + slope * (pl.col("height_m") - pl.col("ref")) / 1000).alias("est"))
     err = joined.with_columns((pl.col("est") - pl.col("true_height_offset_m")).alias("e"))
-    per_enc = err.group_by("encounter_id").agg(pl.col("e").mean())["e"].to_numpy()
+    per_enc = err.group_by("encounter_id").agg(pl.col("e").mean(), pl.col("sd").first())
     per_cell = err.group_by("cell").agg(pl.col("e").mean())["e"].to_numpy()
-    return float(np.sqrt(np.mean(per_enc**2))), float(np.sqrt(np.mean(per_cell**2))), per_enc.size
+    e, sd = per_enc["e"].to_numpy(), per_enc["sd"].to_numpy()
+    return (float(np.sqrt(np.mean(e**2))), float(np.sqrt(np.mean(per_cell**2))), e.size,
+            float(np.median(np.abs(e))), float(np.sqrt(np.mean((e / sd) ** 2))))
 
 
 def main() -> int:
@@ -109,10 +111,11 @@ def main() -> int:
             for variant in ("nonlinear", "linearized"):
                 outcome = run_estimate(net.warehouse, cfg, "parametric", terms, variant, client=client)
                 constants_rows(outcome, radars, constants, label)
-                if height_terms and variant == "nonlinear":
-                    enc, cell, n = height_errors(outcome, net)
-                    console.print(f"estimated height offsets against the truth ({n} encounters): RMS {enc:.1f} m per "
-                                  f"encounter, {cell:.1f} m per cell")
+                if height_terms:
+                    enc, cell, n, med, z = height_errors(outcome, net)
+                    console.print(f"{variant}: fitted height offsets against the truth ({n} encounters): RMS {enc:.1f} m "
+                                  f"per encounter (median |error| {med:.1f} m; RMS of error / own sd {z:.2f}), "
+                                  f"{cell:.1f} m per cell")
             heights = net.warehouse.query(CELL_HEIGHTS_SQL)
             for algorithm in ("nonparametric", "time-robust"):
                 outcome = run_estimate(net.warehouse, cfg, algorithm, client=client)

@@ -267,6 +267,8 @@ class ParametricEstimator(Estimator):
             for r, w in zip(results, fusion.weights)
         ]
         self.encounter_weights_ = fusion.weights
+        # each encounter's height unknowns at the final biases (they were fitted at the last round's)
+        self.encounter_heights_ = [r.height - r.height_gain @ (b - b_eval)[r.params] for r in results]
         self.used_encounters_ = [r.encounter_id for r, w in zip(results, fusion.weights) if w > 0]
         self.gauge_ = self._gauge_text(terms)
 
@@ -306,11 +308,11 @@ class ParametricEstimator(Estimator):
             return None
         terms = self.heights.term_tuple
         rows = []
-        for r, w in zip(self.encounter_results_, self.encounter_weights_):
+        for r, w, height in zip(self.encounter_results_, self.encounter_weights_, self.encounter_heights_):
             if w <= 0 or r.height.size == 0:
                 continue
             sd = np.sqrt(np.diag(r.height_cov) * self.residual_sd_**2 * self.sd_inflation_**2)
-            value = dict(zip(terms, r.height))
+            value = dict(zip(terms, height))
             sds = dict(zip(terms, sd))
             rows.append({"encounter_id": r.encounter_id, "reported_altitude_ft": r.height_reference_m / geometry.FT_TO_M,
                          "offset_m": value.get("offset"), "offset_sd_m": sds.get("offset"),
