@@ -44,7 +44,7 @@ CORRECTED_VERSIONS = (1, 3)
 TABLES = {
     name: f"SELECT * FROM {name} ORDER BY ALL"
     for name in ("tracks", "grid", "encounters", "encounter_plots", "epochs", "segments", "segment_plots",
-                 "tuples", "segment_pairs", "radar_bias", "bias_field", "corrected_plots")
+                 "tuples", "segment_pairs", "radar_bias", "bias_field", "height_offsets", "corrected_plots")
 }
 # list columns sort poorly; their cells are keyed
 TABLES["cell_sets"] = "SELECT * FROM cell_sets ORDER BY cell"
