@@ -152,6 +152,7 @@ SITES = _t(
     ("sigma_azimuth_deg", pa.float64(), "azimuth noise, 1 sigma"),
     ("sac", pa.int64(), "ASTERIX SAC"),
     ("sic", pa.int64(), "ASTERIX SIC"),
+    ("altitude_reference", pa.string(), "'pressure' (the default: reported altitudes are pressure altitudes) or 'geometric'"),
     ("recorded_at", TS, "when this record was first ingested"),
     ("site_sha256", pa.string(), "hash of the record's values"),
 )

@@ -14,7 +14,8 @@ from pipeline.geometry import Frame
 
 RADAR_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")
 REQUIRED_KEYS = ("id", "lat_deg", "lon_deg", "alt_m", "rotation_s", "sigma_range_m", "sigma_azimuth_deg")
-OPTIONAL_KEYS = ("sac", "sic", "name")
+OPTIONAL_KEYS = ("sac", "sic", "name", "altitude_reference")
+ALTITUDE_REFERENCES = ("pressure", "geometric")  # what the altitudes of a site's plots are
 
 
 class SitesError(ValueError):
@@ -35,6 +36,7 @@ class Site:
     sac: int | None = None
     sic: int | None = None
     name: str | None = None
+    altitude_reference: str = "pressure"  # "geometric": its plots' altitudes are true heights (a test rig, references)
 
     @property
     def frame(self) -> Frame:
@@ -88,6 +90,11 @@ def _site_from_table(entry: dict, where: str) -> Site:
             extra[key] = entry[key]
     if "name" in entry:
         extra["name"] = str(entry["name"])
+    if "altitude_reference" in entry:
+        if entry["altitude_reference"] not in ALTITUDE_REFERENCES:
+            raise SitesError(f"radar {radar_id}: altitude_reference must be \"pressure\" or \"geometric\", "
+                             f"not {entry['altitude_reference']!r}")
+        extra["altitude_reference"] = entry["altitude_reference"]
     return Site(id=radar_id, **values, **extra)
 
 
@@ -124,7 +131,7 @@ def sites_to_toml(sites: list[Site]) -> str:
     for site in sites:
         lines.append("[[radar]]")
         for key, value in site.to_dict().items():
-            if value is None:
+            if value is None or (key == "altitude_reference" and value == "pressure"):
                 continue
             lines.append(f"{key} = {value!r}" if not isinstance(value, str) else f'{key} = "{value}"')
         lines.append("")

@@ -122,7 +122,9 @@ class EncounterModel:
         self.sigma_a = geom.sigma_azimuth_deg[data.points.radar]
         self.heights = HeightProfile.of(settings.height_terms, data.height_m)
         self.nh = self.heights.n
-        self.height_basis = self.heights.basis(data.height_m)
+        # a plot from a site whose altitudes are geometric has its true height: no correction
+        pressure = ~geom.geometric_heights[data.points.radar]
+        self.height_basis = self.heights.basis(data.height_m) * pressure[:, None]
         self.height_prior = np.array([1.0 / settings.prior_height_sd[t] ** 2 for t in self.heights.terms])
 
     def term_values(self, b_local: np.ndarray, term: str) -> np.ndarray:

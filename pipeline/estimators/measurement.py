@@ -29,6 +29,7 @@ class NetworkGeometry:
     sigma_range_m: np.ndarray
     sigma_azimuth_deg: np.ndarray
     rotation_s: np.ndarray
+    geometric_heights: np.ndarray  # bool per radar: its plots' altitudes are true heights (no height unknowns)
 
     @classmethod
     def from_sites(cls, sites: list[Site], frame: Frame) -> "NetworkGeometry":
@@ -43,6 +44,7 @@ class NetworkGeometry:
             np.array([s.sigma_range_m for s in sites]),
             np.array([s.sigma_azimuth_deg for s in sites]),
             np.array([s.rotation_s for s in sites]),
+            np.array([s.altitude_reference == "geometric" for s in sites]),
         )
 
     def index(self, radar_ids) -> np.ndarray:

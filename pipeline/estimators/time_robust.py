@@ -122,8 +122,8 @@ def _at_fitted_heights(segment_plots: pl.DataFrame, encounter_plots: pa.Table, g
             continue
         profile, values = by_encounter[encounter_id]
         h = seg["height_m"].to_numpy()
-        dh = profile.basis(h) @ values
         radar = geom.index(seg["radar"].to_list())
+        dh = (profile.basis(h) @ values) * ~geom.geometric_heights[radar]
         east, north = seg["east_m"].to_numpy(), seg["north_m"].to_numpy()
         ecef = geometry.horizontal_to_ecef(frame, east, north, h)
         lat, lon, _ = geometry.ecef_to_geodetic(ecef)

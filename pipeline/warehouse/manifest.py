@@ -56,7 +56,8 @@ class Manifest:
                 newest[row["radar"]] = row
         return [
             Site(radar, r["lat_deg"], r["lon_deg"], r["alt_m"], r["rotation_s"], r["sigma_range_m"],
-                 r["sigma_azimuth_deg"], r["sac"], r["sic"])
+                 r["sigma_azimuth_deg"], r["sac"], r["sic"],
+                 altitude_reference=r.get("altitude_reference") or "pressure")  # records before the key: pressure
             for radar, r in sorted(newest.items())
         ]
 
@@ -78,7 +79,7 @@ class Manifest:
                     "radar": site.id, "lat_deg": site.lat_deg, "lon_deg": site.lon_deg, "alt_m": site.alt_m,
                     "rotation_s": site.rotation_s, "sigma_range_m": site.sigma_range_m,
                     "sigma_azimuth_deg": site.sigma_azimuth_deg, "sac": site.sac, "sic": site.sic,
-                    "recorded_at": now,
+                    "altitude_reference": site.altitude_reference, "recorded_at": now,
                     "site_sha256": hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest(),
                 }
             )

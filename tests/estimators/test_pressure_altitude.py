@@ -74,3 +74,31 @@ def test_nonparametric_field_with_heights(pressure_network, dask_client):
     result = relative_shift_error(field, truth[:, 0], truth[:, 1])
     assert result["n_cells"] > 30
     assert result["ratio"] < 0.10, result  # the contract test's 15% on geometric data, tighter: heights fitted
+
+
+def test_a_geometric_site_needs_no_height_unknowns(pressure_network, tmp_path):
+    """Sites may declare their altitudes geometric: their plots get no height correction, so an
+    encounter seen only by such sites keeps its reports, however the others' are fitted."""
+    from pipeline.estimators.encounter_fit import EncounterModel, FitSettings
+    from pipeline.estimators.measurement import NetworkGeometry
+    from pipeline.estimators.partitions import encounters_from_table
+    from pipeline.sites import load_sites, sites_to_toml
+    import dataclasses as dc
+    import pyarrow.parquet as pq
+
+    sites = load_sites(pressure_network["files"]["sites"])
+    text = sites_to_toml([dc.replace(s, altitude_reference="geometric") if s.id == "KOLT" else s for s in sites])
+    assert text.count('altitude_reference = "geometric"') == 1  # the default is not written
+    (tmp_path / "sites.toml").write_text(text)
+    reloaded = load_sites(tmp_path / "sites.toml")
+    wh = pressure_network["warehouse"]
+    geom = NetworkGeometry.from_sites(reloaded, wh.network_frame())
+    assert geom.geometric_heights.tolist() == [s.id == "KOLT" for s in reloaded]
+    cfg = pressure_network["config"]
+    kolt_index = geom.radars.index("KOLT")
+    encounters = [e for p in sorted(wh.stage_dir("encounter_plots").rglob("*.parquet"))
+                  for e in encounters_from_table(pq.read_table(p), geom, wh.network_frame())]
+    enc = next(e for e in encounters if len(set(e.points.radar.tolist()) - {kolt_index}) and kolt_index in e.points.radar)
+    model = EncounterModel(enc, geom, FitSettings.from_config(cfg.parametric, cfg.heights, ("range", "azimuth"), False))
+    kolt = enc.points.radar == kolt_index
+    assert kolt.any() and np.all(model.height_basis[kolt] == 0) and np.any(model.height_basis[~kolt] != 0)
