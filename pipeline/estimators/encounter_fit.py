@@ -321,9 +321,9 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
     return out, fitted
 
 
-def height_fit_settings(config) -> FitSettings | None:
-    """How the field estimators fit each encounter's heights (range and azimuth constants free per
+def height_fit_settings(config, terms: tuple[str, ...] = ("range", "azimuth")) -> FitSettings | None:
+    """How the field estimators fit each encounter's heights (the constants ``terms`` free per
     encounter, no outlier rejection), or None when ``heights.terms`` is empty."""
     if not config.heights.term_tuple:
         return None
-    return FitSettings.from_config(config.parametric, config.heights, ("range", "azimuth"), reject=False)
+    return FitSettings.from_config(config.parametric, config.heights, terms, reject=False)

@@ -94,7 +94,8 @@ class NonparametricEstimator(Estimator):
     def from_config(cls, config) -> "NonparametricEstimator":
         """From the ``[nonparametric]`` and ``[gauge]`` sections, and the ``[heights]`` unknowns fitted with
         the ``[parametric]`` trajectory settings."""
-        return cls(config=config.nonparametric, gauge=config.gauge, height_fit=height_fit_settings(config))
+        return cls(config=config.nonparametric, gauge=config.gauge,
+                   height_fit=height_fit_settings(config, ("range", "gain", "azimuth")))
 
     def _fit(self, source: PartSource) -> None:
         geom, frame, cfg = source.geometry, source.frame, self.config

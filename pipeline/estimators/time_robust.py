@@ -160,7 +160,7 @@ class TimeRobustEstimator(NonparametricEstimator):
     def from_config(cls, config) -> "TimeRobustEstimator":
         """From the ``[nonparametric]``, ``[time_robust]`` and ``[gauge]`` sections."""
         return cls(config=config.nonparametric, time_robust=config.time_robust, gauge=config.gauge,
-                   height_fit=height_fit_settings(config))
+                   height_fit=height_fit_settings(config, ("range", "gain", "azimuth", "time")))
 
     def _fit(self, source: PartSource) -> None:
         geom, cfg = source.geometry, self.config
