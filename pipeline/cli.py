@@ -392,5 +392,27 @@ def tables():
 
 
 
+def run() -> None:
+    """The console script: the command, then an exit that skips the interpreter's teardown.
+
+    Everything a command writes is complete (atomic) when it returns, so nothing is lost by
+    leaving with ``os._exit`` after flushing; what it avoids is a C++ thread pool torn down
+    while a thread is alive at interpreter exit ("terminate called without an active
+    exception", SIGABRT; seen here after a run on a separate Dask scheduler, as in
+    duckdb/duckdb#13904), which would turn a finished run into exit status -6."""
+    import os
+
+    try:
+        main()
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if not isinstance(exc.code, (int, type(None))):
+            print(exc.code, file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    main()
+    run()

@@ -210,7 +210,7 @@ def run_correct(warehouse: Warehouse, config: Config, version: int, progress=Non
 def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str | Path | None = None,
                truth_path: str | Path | None = None) -> tuple[Path, Path, dict]:
     """report.html and report.json of a version: consistency before and after, biases, field maps, truth."""
-    from pipeline.products.consistency import summary, synchronised_distances
+    from pipeline.products.consistency import fitted_heights, summary, synchronised_distances
     from pipeline.estimators.encounter_fit import height_fit_settings
     from pipeline.estimators.measurement import NetworkGeometry
     from pipeline.products.report import distance_histogram, field_maps, height_offset_map, pair_bars, render
@@ -224,9 +224,10 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
         epochs = con.sql("SELECT * FROM epochs ORDER BY encounter_id, epoch_s, radar").pl()
     cell_size = config.grid.cell_size_m
     heights = height_fit_settings(config)
-    before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, cell_size, heights)
+    known = fitted_heights(plots, geom, frame, heights)
+    before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, cell_size, heights, known)
     after = synchronised_distances(corrected_frame(plots, warehouse, config, version), epochs, geom, frame,
-                                   config.nonparametric, cell_size, heights)
+                                   config.nonparametric, cell_size, heights, known)
     s_before, s_after = summary(before), summary(after)
     figures = {
         "version": {k: (v.isoformat() if hasattr(v, "isoformat") else v) for k, v in row.items() if k != "config_json"},

@@ -59,6 +59,15 @@ def time_gain_network(tmp_path_factory, config):
     return build_network(tmp_path_factory, "time_gain", scenario, 5, config)
 
 
+def free_port() -> int:
+    """A free TCP port on loopback (for a separate Dask scheduler)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def truth_of(network, radar: str) -> dict:
     return next(r for r in network["truth"]["radars"] if r["radar"] == radar)
 

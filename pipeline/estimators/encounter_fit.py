@@ -303,21 +303,27 @@ def fit_encounter(
     )
 
 
-def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings):
+def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings,
+                      known: dict[str, np.ndarray] | None = None):
     """Each encounter with its plots placed again at their fitted true heights: the height unknowns
     estimated with the encounter's own biases free (one linearised fit each), so that what is
     built from the positions (synchronised positions, segment lines) carries no height error.
-    Returns the encounters and, per encounter, the fitted unknowns (``HeightProfile``, values)."""
+    ``known``: height unknowns already fitted, by encounter id (the same encounters corrected
+    by a version: a correction moves plots, not heights). Returns the encounters and, per
+    encounter, the fitted unknowns (``HeightProfile``, values)."""
     if not settings.height_terms:
         return encounters, []
     out, fitted = [], []
     for d in encounters:
         model = EncounterModel(d, geom, settings)
-        result = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True)
-        dh = model.height_basis @ result.height_own
+        if known is not None and d.encounter_id in known:
+            values = known[d.encounter_id]
+        else:
+            values = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True).height_own
+        dh = model.height_basis @ values
         out.append(EncounterData(d.encounter_id, d.time_s, d.range_m, d.azimuth_deg, raised(geom, d.points, dh),
                                  d.height_m + dh))
-        fitted.append((model.heights, result.height_own))
+        fitted.append((model.heights, values))
     return out, fitted
 
 

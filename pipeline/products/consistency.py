@@ -12,15 +12,19 @@ import numpy as np
 import polars as pl
 
 from pipeline.config import NonparametricConfig
+from pipeline.estimators.encounter_fit import at_fitted_heights
+from pipeline.estimators.partitions import encounters_from_table
 from pipeline.estimators.synchronised import synchronised_positions
 
 
 def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, geom, frame,
-                           cfg: NonparametricConfig, cell_size_m: float, height_fit=None) -> pl.DataFrame:
+                           cfg: NonparametricConfig, cell_size_m: float, height_fit=None,
+                           known_heights: dict | None = None) -> pl.DataFrame:
     """One row per epoch and pair of radars: the distance between their synchronised positions
-    (with ``height_fit``, at each encounter's fitted true heights)."""
+    (with ``height_fit``, at each encounter's fitted true heights; ``known_heights`` by encounter
+    id where they are fitted already)."""
     parts = synchronised_positions(encounter_plots.to_arrow(), epochs.to_arrow(), geom, frame, cfg, cell_size_m,
-                                   height_fit)
+                                   height_fit, known_heights)
     if not parts:
         return pl.DataFrame(schema={"radar_a": pl.Utf8, "radar_b": pl.Utf8, "distance_m": pl.Float64, "cell_col": pl.Int64,
                                     "cell_row": pl.Int64})
@@ -31,6 +35,16 @@ def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, 
         ((pl.col("east_m") - pl.col("east_m_b")) ** 2 + (pl.col("north_m") - pl.col("north_m_b")) ** 2).sqrt().alias("distance_m"),
         "cell_col", "cell_row",
     )
+
+
+def fitted_heights(encounter_plots: pl.DataFrame, geom, frame, height_fit) -> dict | None:
+    """Each encounter's height unknowns (by encounter id), fitted once for the figures before and
+    after a correction (a correction moves plots, not heights); None without height unknowns."""
+    if height_fit is None:
+        return None
+    encounters = encounters_from_table(encounter_plots.to_arrow(), geom, frame)
+    _, fitted = at_fitted_heights(encounters, geom, height_fit)
+    return {d.encounter_id: values for d, (_, values) in zip(encounters, fitted)}
 
 
 def summary(distances: pl.DataFrame) -> dict:

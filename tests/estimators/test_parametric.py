@@ -22,7 +22,7 @@ from pipeline.estimators.parametric import ParametricEstimator, parse_terms
 from pipeline.run import run_estimate
 from pipeline.simulation.simulate import SCENARIOS
 
-from conftest import build_network, truth_of
+from conftest import build_network, free_port, truth_of
 
 
 def _fit(network, terms=("range", "azimuth"), variant="nonlinear", client=None, **overrides):
@@ -115,18 +115,12 @@ def test_terms_are_checked():
         parse_terms("range")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_separate_scheduler_gives_the_same_numbers(tiny_network, tmp_path, dask_client):
     """`dask scheduler` and two `dask worker` processes on loopback, used through --scheduler."""
     from distributed import Client
 
-    port = _free_port()
+    port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
     scheduler = subprocess.Popen(

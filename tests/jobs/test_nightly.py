@@ -25,11 +25,12 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def days(tmp_path_factory):
-    """Three simulated days of the same network, half an hour of traffic each."""
+    """Three simulated days of the same network, 25 minutes of traffic each (small: the module runs
+    some 35 nightly commands, each paying the fixed cost of a cluster and a report)."""
     root = tmp_path_factory.mktemp("days")
     out = []
     for d in (1, 2, 3):
-        scenario = dataclasses.replace(SCENARIOS["tiny"], hours=0.75, n_flights=60,
+        scenario = dataclasses.replace(SCENARIOS["tiny"], hours=0.42, n_flights=40,
                                        start=datetime(2026, 3, d, 8, 0, tzinfo=timezone.utc))
         files = write_simulation(simulate(scenario, seed=d), root / f"day{d}")
         out.append(files)
@@ -119,9 +120,9 @@ def test_a_second_run_exits_at_once_while_the_first_holds_the_lock(days, tmp_pat
 
 
 def test_separate_scheduler_gives_the_same_tables(days, tmp_path):
-    from test_parametric import _free_port  # the same loopback helper
+    from conftest import free_port
 
-    port = _free_port()
+    port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
                                   "--port", str(port), "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
