@@ -24,10 +24,11 @@ log = logging.getLogger("radar-bias")
 # errors whose message is the whole story: printed as one line, no traceback
 from pipeline.estimators import ESTIMATORS, EstimationError  # noqa: E402
 from pipeline.formats.rawlogs import RawLogError  # noqa: E402
+from pipeline.met import MetError, read_met  # noqa: E402
 from pipeline.sites import SitesError  # noqa: E402
 from pipeline.warehouse import Warehouse, WarehouseError  # noqa: E402
 
-USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, duckdb.Error, KeyError)
+USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, MetError, duckdb.Error, KeyError)
 
 
 def _fail(message: str) -> None:
@@ -207,12 +208,21 @@ def ingest(config: Config, paths, sites_file, asterix_date):
 @click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True,
               help="Parametric: Gauss-Newton rounds to the joint solution, or one linearised round.")
 @click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
+@click.option("--met", type=click.Path(dir_okay=False), default=None,
+              help="Weather table (CSV/Parquet: time, lat_deg, lon_deg, qnh_hpa, temperature_deviation_k) "
+                   "as the prior mean of the aircraft's height offsets (README, 'Weather prior'); "
+                   "default: heights.met_file, else the standard atmosphere.")
 @warehouse_option
 @command
-def estimate(config: Config, algorithm, terms, variant, scheduler):
+def estimate(config: Config, algorithm, terms, variant, scheduler, met):
     """Estimate the radars' biases and publish a new version of the bias tables."""
     from pipeline.run import run_estimate
 
+    if met is not None:
+        config = config.override(heights__met_file=str(Path(met).resolve()))
+        table = read_met(config.heights.met_file, config.heights.met_length_km, config.heights.met_hours)
+        out.print(f"weather table: {table.n:,} observations used, {table.rejects.height:,} left out"
+                  + "".join(f"\n  line {r['line']}: {r['reason']}" for r in table.rejects.head(5).iter_rows(named=True)))
     warehouse = Warehouse.from_config(config)
     with _progress() as bar:
         task = bar.add_task(f"{algorithm} estimate", total=None)

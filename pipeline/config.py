@@ -136,6 +136,9 @@ class HeightsConfig:
     terms: str
     prior_offset_m: float
     prior_slope_m_per_km: float
+    met_file: str  # a weather table (pipeline.met): the prior mean of the offsets; "" centres them on 0
+    met_length_km: float  # its observations' reach in space ...
+    met_hours: float  # ... and in time (Gaussian scales)
 
     @property
     def term_tuple(self) -> tuple[str, ...]:
@@ -269,6 +272,8 @@ def _check(config: Config) -> None:
     if unknown_heights:
         raise ConfigError(f'heights.terms: unknown {", ".join(sorted(unknown_heights))}; use "offset,slope", '
                           '"offset" or "" (the reports are true heights)')
+    if config.heights.met_length_km <= 0 or config.heights.met_hours <= 0:
+        raise ConfigError("heights.met_length_km and heights.met_hours must be positive")
     if config.nonparametric.smoothing not in ("cubic", "polyline"):
         raise ConfigError('nonparametric.smoothing must be "cubic" or "polyline"')
     if config.nonparametric.lambda_method not in ("gcv", "discrepancy", "fixed"):

@@ -81,6 +81,10 @@ def test_errors_are_one_line(tmp_path):
     assert result.output.strip().splitlines() == [
         f"radar-bias: error: no warehouse at {tmp_path / 'none'}: run `radar-bias ingest ... --warehouse {tmp_path / 'none'}` first"
     ]
+    result = runner.invoke(main, ["estimate", "--algorithm", "parametric", "--met", str(tmp_path / "met.csv"),
+                                  "--warehouse", str(tmp_path / "none")])
+    assert result.exit_code == 1 and result.output.strip().splitlines() == [
+        f"radar-bias: error: weather table {tmp_path / 'met.csv'}: no such file (give a CSV or Parquet file; README, 'Weather prior')"]
     result = runner.invoke(main, ["simulate", "nowhere", str(tmp_path / "x")])
     assert result.exit_code == 1 and "unknown scenario 'nowhere'" in result.output
     result = runner.invoke(main, ["nightly", "--archive", str(tmp_path), "--radars", "x.toml", "--warehouse", str(tmp_path / "w")])

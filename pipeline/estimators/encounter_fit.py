@@ -13,6 +13,7 @@ The trajectory block is banded (each plot touches 4 consecutive knots: half-band
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +22,7 @@ from scipy.linalg import solveh_banded
 from pipeline.estimators.measurement import NetworkGeometry, PlotPoints, predict, raised
 from pipeline.estimators.trajectory import BAND, HeightProfile, Spline, band_accumulate, scatter_rows
 from pipeline.geometry import wrap_difference_deg
+from pipeline.met import MetTable, prior_offsets_m, read_met
 
 TERMS = ("range", "gain", "azimuth", "time")  # canonical order of the constants per radar
 
@@ -39,6 +41,7 @@ class FitSettings:
     max_speed_mps: float
     height_terms: tuple[str, ...] = ()  # the encounter's height unknowns (trajectory.HEIGHT_TERMS); () trusts the reports
     prior_height_sd: dict[str, float] = field(default_factory=dict)  # their prior sd (offset m, slope m per km)
+    met: MetTable | None = None  # the day's weather: the prior mean of the height unknowns (None: 0)
 
     @classmethod
     def from_config(cls, parametric, heights, terms: tuple[str, ...], reject: bool) -> "FitSettings":
@@ -58,6 +61,8 @@ class FitSettings:
             max_speed_mps=c.max_speed_mps,
             height_terms=heights.term_tuple,
             prior_height_sd={"offset": heights.prior_offset_m, "slope": heights.prior_slope_m_per_km},
+            met=read_met(heights.met_file, heights.met_length_km, heights.met_hours)
+            if heights.met_file and heights.term_tuple else None,
         )
 
 
@@ -71,6 +76,7 @@ class EncounterData:
     azimuth_deg: np.ndarray
     points: PlotPoints  # radar index, measured position, height surface
     height_m: np.ndarray | None = None  # reported height of each plot
+    lat_lon_deg: tuple[float, float] | None = None  # mean position (for the weather prior)
 
     @property
     def n_plots(self) -> int:
@@ -126,6 +132,18 @@ class EncounterModel:
         pressure = ~geom.geometric_heights[data.points.radar]
         self.height_basis = self.heights.basis(data.height_m) * pressure[:, None]
         self.height_prior = np.array([1.0 / settings.prior_height_sd[t] ** 2 for t in self.heights.terms])
+        self.height_prior_mean = self._height_prior_mean()
+
+    def _height_prior_mean(self) -> np.ndarray:
+        """The prior mean of the height unknowns: what the day's weather predicts at each plot
+        (``pipeline.met``), projected on the unknowns; 0 (the standard atmosphere) without it."""
+        d, met = self.data, self.settings.met
+        if not self.nh or met is None or d.lat_lon_deg is None:
+            return np.zeros(self.nh)
+        offsets = prior_offsets_m(met, d.time_s, *d.lat_lon_deg, d.height_m)
+        if offsets is None:
+            return np.zeros(self.nh)
+        return np.linalg.lstsq(self.heights.basis(d.height_m), offsets, rcond=None)[0]
 
     def term_values(self, b_local: np.ndarray, term: str) -> np.ndarray:
         """Per-plot value of one bias term (0 if the term is not estimated)."""
@@ -219,7 +237,7 @@ class EncounterModel:
         g_x = np.tensordot(jx, we, axes=([0, 1], [0, 1]))
         if self.nh:
             h_xx[: self.nh, : self.nh] += np.diag(self.height_prior)
-            g_x[: self.nh] -= self.height_prior * hpar
+            g_x[: self.nh] -= self.height_prior * (hpar - self.height_prior_mean)
         return e, w, ab, g_c, h_cx, h_xx, g_x, velocity
 
     def trajectory_step(self, coef: np.ndarray, hpar: np.ndarray, b_local: np.ndarray, robust: bool):
@@ -247,7 +265,7 @@ def fit_encounter(
     model = EncounterModel(data, geom, settings)
     b_local = b_global[model.params]
     coef = model.initial_trajectory(b_local).ravel()
-    hpar = np.zeros(model.nh)
+    hpar = model.height_prior_mean.copy()
     iterations = 0 if linearized else settings.trajectory_iterations
     robust = not linearized
     for _ in range(iterations):
@@ -321,8 +339,7 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
         else:
             values = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True).height_own
         dh = model.height_basis @ values
-        out.append(EncounterData(d.encounter_id, d.time_s, d.range_m, d.azimuth_deg, raised(geom, d.points, dh),
-                                 d.height_m + dh))
+        out.append(dataclasses.replace(d, points=raised(geom, d.points, dh), height_m=d.height_m + dh))
         fitted.append((model.heights, values))
     return out, fitted
 

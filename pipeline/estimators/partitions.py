@@ -31,6 +31,7 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
     starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [ids.size]])
     t, r, a = df["time_s"].to_numpy(), df["range_m"].to_numpy(), df["azimuth_deg"].to_numpy()
     h = df["height_m"].to_numpy()
+    lat, lon = df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy()
     out = []
     for lo, hi in zip(starts[:-1], starts[1:]):
         sl = slice(lo, hi)
@@ -38,7 +39,7 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
             EncounterData(
                 str(ids[lo]), t[sl], r[sl], a[sl],
                 type(pts)(pts.radar[sl], pts.measured_xy[sl], pts.measured_up[sl], pts.slopes[sl]),
-                h[sl],
+                h[sl], (float(np.nanmean(lat[sl])), float(np.nanmean(lon[sl]))),
             )
         )
     return out

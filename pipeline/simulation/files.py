@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from pipeline import geometry
 from pipeline.formats import asterix, captures
 from pipeline.simulation.simulate import Simulation
 from pipeline.sites import sites_to_toml
@@ -84,6 +85,31 @@ def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
         (logs / f"network_{day}.pcap").write_bytes(pcap)
 
 
+def weather_observations(sim: Simulation, spacing_km: float = 50.0, every_h: float = 0.5) -> pl.DataFrame | None:
+    """The day's weather as a weather table (``pipeline.met``): stations on a ``spacing_km`` grid
+    over the traffic, reporting every ``every_h`` hours; None when the reports are geometric."""
+    weather = sim.scenario.weather
+    if weather is None:
+        return None
+    tr = sim.trajectories
+    step = spacing_km * 1000.0
+    east = np.arange(tr["east_m"].min(), tr["east_m"].max() + step, step)
+    north = np.arange(tr["north_m"].min(), tr["north_m"].max() + step, step)
+    ee, nn = (a.ravel() for a in np.meshgrid(east, north))
+    lat, lon, _ = geometry.ecef_to_geodetic(geometry.horizontal_to_ecef(sim.frame, ee, nn, np.zeros_like(ee)))
+    start = sim.scenario.start.timestamp()
+    rows = []
+    for t in np.arange(0.0, sim.scenario.hours * 3600.0 + 1.0, every_h * 3600.0):
+        rows.append(pl.DataFrame({
+            "time": pl.Series([start + t] * ee.size).cast(pl.Float64),
+            "lat_deg": lat, "lon_deg": lon,
+            "qnh_hpa": weather.qnh_at(ee, nn, t),
+            "temperature_deviation_k": np.full(ee.size, weather.temperature_deviation_k),
+            "geoid_undulation_m": weather.geoid_at(ee, nn),
+        }))
+    return pl.concat(rows)
+
+
 def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", truth_tables: bool = True) -> dict[str, Path]:
     """Files: logs/ (see ``write_logs``), sites.toml, truth.json, and (``truth_tables``)
     truth_plots.parquet and trajectories.parquet.
@@ -92,7 +118,8 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
     the reports are the true heights; "pressure": pressure altitudes) and ``weather`` (the
     ``Weather`` fields, null when geometric). truth_plots.parquet holds each plot's truth, among it
     ``true_height_m`` (ellipsoidal) and ``true_height_offset_m`` (true height minus the pressure
-    altitude reported, metres, before the 25/100 ft steps)."""
+    altitude reported, metres, before the 25/100 ft steps). With weather, weather.csv is the day's
+    weather as a weather table for ``estimate --met`` (``weather_observations``)."""
     out = Path(out_dir)
     write_logs(sim, out / "logs", fmt)
     (out / "sites.toml").write_text(sites_to_toml([r.site for r in sim.scenario.radars]))
@@ -110,7 +137,12 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
         "n_plots": sim.plots.height,
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=2))
+    files = {"logs": out / "logs", "sites": out / "sites.toml", "truth": out / "truth.json"}
+    observations = weather_observations(sim)
+    if observations is not None:
+        observations.write_csv(out / "weather.csv", float_precision=6)
+        files["weather"] = out / "weather.csv"
     if truth_tables:
         sim.plots.write_parquet(out / "truth_plots.parquet")
         sim.trajectories.write_parquet(out / "trajectories.parquet")
-    return {"logs": out / "logs", "sites": out / "sites.toml", "truth": out / "truth.json"}
+    return files

@@ -102,3 +102,50 @@ def test_a_geometric_site_needs_no_height_unknowns(pressure_network, tmp_path):
     model = EncounterModel(enc, geom, FitSettings.from_config(cfg.parametric, cfg.heights, ("range", "azimuth"), False))
     kolt = enc.points.radar == kolt_index
     assert kolt.any() and np.all(model.height_basis[kolt] == 0) and np.any(model.height_basis[~kolt] != 0)
+
+
+def test_the_days_weather_as_the_prior_mean_of_the_offsets(pressure_network, dask_client):
+    """A weather table (the simulated day's QNH and temperature, as stations 50 km apart every
+    30 min: ``weather.csv``) centres each encounter's height prior on what it predicts. Held to a
+    tight prior (10 m on the offset, 3 m/km on the slope), the fit is then as right as the free
+    one: the prior mean is within a few metres of the true offsets, which are 100-600 m. The same
+    tight prior centred on 0 (no table) drags the heights to the reports, and the range biases go
+    off by tens of metres as if there were no height unknowns: so the table is what is used."""
+    cfg = pressure_network["config"].override(heights__prior_offset_m=10.0, heights__prior_slope_m_per_km=3.0)
+    with_met = cfg.override(heights__met_file=str(pressure_network["files"]["weather"]))
+    outcome = run_estimate(pressure_network["warehouse"], with_met, "parametric", ("range", "azimuth"), "linearized",
+                           client=dask_client)
+    err_r, err_a, sd_r, sd_a = _errors(outcome, pressure_network)
+    assert np.all(np.abs(err_r) < 10.0) and np.all(np.abs(err_r) < 4 * sd_r), (err_r, sd_r)
+    assert np.all(np.abs(err_a) < 0.003) and np.all(np.abs(err_a) < 4 * sd_a), (err_a, sd_a)
+    offsets = pressure_network["warehouse"].query("SELECT * FROM height_offsets WHERE version = ?",
+                                                  params=[outcome.version])
+    assert 150 < offsets["offset_m"].median() < 600
+    without = run_estimate(pressure_network["warehouse"], cfg, "parametric", ("range", "azimuth"), "linearized",
+                           client=dask_client)
+    err_r0, _, _, _ = _errors(without, pressure_network)
+    assert np.all(err_r0 > 10.0), err_r0
+
+
+def test_weather_table_rows_are_checked(tmp_path):
+    """Each unusable row is left out with its reason; METAR-style temperature and elevation give
+    the ISA deviation; a table without QNH is one error naming the columns."""
+    from pipeline.met import MetError, read_met
+
+    path = tmp_path / "met.csv"
+    path.write_text("time,lat_deg,lon_deg,qnh_hpa,temperature_c,elevation_m\n"
+                    "2026-03-01T00:00:00Z,46.0,14.5,1020.0,25.0,0\n"
+                    "2026-03-01T00:30:00,46.0,14.5,1020.0,18.5,1000\n"
+                    "yesterday,46.0,14.5,1020.0,25.0,0\n"
+                    "2026-03-01T01:00:00Z,95.0,14.5,1020.0,25.0,0\n"
+                    "2026-03-01T01:00:00Z,46.0,14.5,720.0,25.0,0\n")
+    met = read_met(path)
+    assert met.n == 2 and met.temperature_deviation_k.tolist() == [10.0, 10.0]
+    assert met.rejects["line"].to_list() == [4, 5, 6]
+    assert [r.split(" ")[0] for r in met.rejects["reason"]] == ["time", "lat_deg", "qnh_hpa"]
+    weather = met.at(met.time_s[0] + 600.0, 46.1, 14.6)
+    assert weather.qnh_hpa == pytest.approx(1020.0, abs=1e-9) and weather.temperature_deviation_k == pytest.approx(10.0)
+    assert met.at(met.time_s[0] + 86400.0, 46.0, 14.5) is None  # a day away: out of reach
+    (tmp_path / "bad.csv").write_text("time,lat_deg,lon_deg,temperature_deviation_k\n")
+    with pytest.raises(MetError, match="lacks column.*qnh_hpa"):
+        read_met(tmp_path / "bad.csv")

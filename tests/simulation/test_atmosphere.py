@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.simulation import atmosphere as atm
+from pipeline import atmosphere as atm
 from pipeline.simulation.atmosphere import Weather
 
 FT = 0.3048
