@@ -269,6 +269,7 @@ class ParametricEstimator(Estimator):
         self.encounter_weights_ = fusion.weights
         # each encounter's height unknowns at the final biases (they were fitted at the last round's)
         self.encounter_heights_ = [r.height - r.height_gain @ (b - b_eval)[r.params] for r in results]
+        self._check_offsets_physical(results, fusion.weights)
         self.used_encounters_ = [r.encounter_id for r, w in zip(results, fusion.weights) if w > 0]
         self.gauge_ = self._gauge_text(terms)
 
@@ -293,6 +294,22 @@ class ParametricEstimator(Estimator):
                 f"are multiplied by it). Look for heights the model does not have (heights.terms), "
                 "biases that vary with position (the field estimators), or a time bias not estimated (--terms ...,time)"
             )
+
+    def _check_offsets_physical(self, results: list[EncounterResult], weights: np.ndarray) -> None:
+        """Warn of used encounters whose fitted height offset lies beyond twice its prior sd (1.5 km
+        with the default 750 m): no day's weather does that, so their plots are not what the model
+        assumes (a wrong altitude, a geometric site declared pressure, a mixed-up track)."""
+        terms = self.heights.term_tuple
+        if "offset" not in terms:
+            return
+        limit = 2.0 * self.heights.prior_offset_m
+        k = terms.index("offset")
+        far = [r.encounter_id for r, w, h in zip(results, weights, self.encounter_heights_)
+               if w > 0 and h.size and abs(h[k]) > limit]
+        if far:
+            self.warnings_.append(
+                f"{len(far)} encounter(s) fitted a height offset beyond {limit:,.0f} m, which no weather gives "
+                f"(e.g. {', '.join(far[:3])}): check their altitudes and the sites' altitude_reference")
 
     def _gauge_text(self, terms) -> str:
         if "time" not in terms:

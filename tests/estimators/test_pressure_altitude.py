@@ -51,6 +51,21 @@ def test_parametric_with_height_unknowns_recovers_the_biases(pressure_network, d
         "SELECT * FROM height_offsets WHERE version = ?", params=[outcome.version])
     assert offsets.height == outcome.fields["n_encounters"]
     assert 150 < offsets["offset_m"].median() < 600
+    assert not any("beyond" in w and "height offset" in w for w in outcome.warnings)  # 100-600 m: physical
+
+
+def test_an_offset_beyond_the_physical_bound_is_a_warning(pressure_network, dask_client):
+    """The bound is twice the prior sd (1.5 km by default): with a 100 m prior, the 150-600 m offsets
+    of this day lie beyond its 200 m (those the 100 m prior does not pull back), and the version
+    says exactly how many encounters do: as many as the published offsets show."""
+    cfg = pressure_network["config"].override(heights__prior_offset_m=100.0)
+    outcome = run_estimate(pressure_network["warehouse"], cfg, "parametric", ("range", "azimuth"), "linearized",
+                           client=dask_client)
+    offsets = pressure_network["warehouse"].query("SELECT offset_m FROM height_offsets WHERE version = ?",
+                                                  params=[outcome.version])["offset_m"]
+    n_far = int((offsets.abs() > 200.0).sum())
+    assert n_far >= 5
+    assert f"{n_far} encounter(s) fitted a height offset beyond 200 m" in " ".join(outcome.warnings)
 
 
 def test_without_height_unknowns_the_biases_are_off_and_the_version_says_so(pressure_network, dask_client):
