@@ -6,6 +6,8 @@ that reads the files and hands the results to the warehouse.
 
 from __future__ import annotations
 
+import difflib
+import hashlib
 import logging
 import math
 from concurrent.futures import ThreadPoolExecutor
@@ -46,6 +48,9 @@ class FileResult:
     n_adsb: int = 0  # of n_accepted: ASTERIX CAT021 ADS-B reports
     notes: list = field(default_factory=list)  # advisories (CAT034 site facts against the sites file)
     n_batches: int = 0
+    n_blank: int = 0  # CSV blank lines skipped (not rows)
+    n_unplaced: int = 0  # of n_accepted: plots without a position (no altitude)
+    n_mode3a_padded: int = 0  # of n_accepted: mode3a codes of 1-3 digits padded with leading zeros
 
 
 @dataclass
@@ -70,6 +75,16 @@ class IngestResult:
         """Rows rejected (kept in rejects with a reason) over all files."""
         return sum(f.n_rejected for f in self.files)
 
+    @property
+    def n_blank(self) -> int:
+        """Blank lines skipped over all files."""
+        return sum(f.n_blank for f in self.files)
+
+    @property
+    def n_unplaced(self) -> int:
+        """Plots accepted without a position (no altitude) over all files."""
+        return sum(f.n_unplaced for f in self.files)
+
 
 def _naive_time(col: pl.Expr) -> pl.Expr:
     """ISO 8601 with 'Z' or no zone (UTC): the common case, one parse."""
@@ -78,17 +93,31 @@ def _naive_time(col: pl.Expr) -> pl.Expr:
     )
 
 
+def _iso_extended(text: pl.Expr) -> pl.Expr:
+    """ISO 8601's common forms written as ``YYYY-MM-DDThh:mm:ss[.f][+hh:mm]``: basic format
+    (``20260301T001800Z``), lower-case ``t`` / ``z``, a space for ``T``, a comma before the
+    fraction, minutes without seconds (``hh:mm``), offsets ``+hhmm``, ``+hh`` and ``Z``."""
+    t = text.str.to_uppercase().str.replace(" ", "T").str.replace(",", ".")
+    t = t.str.replace(r"^(\d{4})(\d{2})(\d{2})T(\d{2})(\d{2})(\d{2})", "${1}-${2}-${3}T${4}:${5}:${6}")
+    t = t.str.replace(r"^(\d{4}-\d{2}-\d{2})T?$", "${1}T00:00:00")
+    t = t.str.replace(r"^(\d{4}-\d{2}-\d{2}T\d{2}:\d{2})([^:\d]|$)", "${1}:00$2")
+    t = t.str.replace(r"Z$", "+00:00")
+    t = t.str.replace(r"([+-]\d{2})(\d{2})$", "$1:$2")
+    return t.str.replace(r"([+-]\d{2})$", "$1:00")
+
+
 def parse_time(col: pl.Expr) -> pl.Expr:
-    """ISO 8601 (Z, +hh:mm or no zone = UTC) or seconds since the epoch -> UTC timestamp."""
+    """ISO 8601 (Z, +hh:mm or no zone = UTC; the common forms of ``_iso_extended``) or seconds
+    since the epoch -> UTC timestamp."""
     text = col.str.strip_chars()
     epoch = text.cast(pl.Float64, strict=False)
     from_epoch = pl.when(epoch.is_finite()).then(
         pl.from_epoch((epoch * 1e6).round().cast(pl.Int64, strict=False), time_unit="us").dt.replace_time_zone("UTC")
     )
-    zoned = text.str.replace(" ", "T").str.to_datetime(
-        "%Y-%m-%dT%H:%M:%S%.f%:z", strict=False, time_unit="us", time_zone="UTC"
-    )
-    return pl.coalesce(_naive_time(col), from_epoch, zoned)
+    extended = _iso_extended(text)
+    zoned = extended.str.to_datetime("%Y-%m-%dT%H:%M:%S%.f%:z", strict=False, time_unit="us", time_zone="UTC")
+    naive = extended.str.to_datetime("%Y-%m-%dT%H:%M:%S%.f", strict=False, time_unit="us", time_zone="UTC")
+    return pl.coalesce(_naive_time(col), from_epoch, zoned, naive)
 
 
 def _times(raw: pl.DataFrame) -> pl.Series:
@@ -124,7 +153,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[p
         pl.col("azimuth_deg").str.strip_chars().cast(pl.Float64, strict=False).alias("azimuth_deg"),
         pl.col("altitude_ft").str.strip_chars().cast(pl.Float64, strict=False).alias("altitude_ft"),
         pl.col("address").str.strip_chars().str.to_uppercase().alias("address"),
-        pl.col("mode3a").str.strip_chars().alias("mode3a"),
+        pad_mode3a(pl.col("mode3a")).alias("mode3a"),
         pl.col("track_number").str.strip_chars().cast(pl.Int64, strict=False).alias("track_number"),
         pl.col("report_type").str.strip_chars().alias("report_type"),
         *[pl.col(c).str.strip_chars().str.to_lowercase().replace_strict(_BOOL_TEXT, default=None, return_dtype=pl.Boolean).alias(c)
@@ -177,6 +206,48 @@ def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[p
         *schemas.PLOT_FLAGS,
     )
     return accepted, rejects
+
+
+def pad_mode3a(col: pl.Expr) -> pl.Expr:
+    """A Mode 3/A code of 1-3 octal digits (a spreadsheet dropped its leading zeros: ``754``)
+    padded to 4 (``0754``); other text stripped and left to the check."""
+    text = col.str.strip_chars()
+    return pl.when(text.str.contains(r"^[0-7]{1,3}$")).then(text.str.zfill(4)).otherwise(text)
+
+
+def padded_mode3a(text: pl.DataFrame) -> int:
+    """How many rows of raw ``text`` give a Mode 3/A code that ``pad_mode3a`` pads."""
+    if "mode3a" not in text.columns:
+        return 0
+    return int(text.select(pl.col("mode3a").str.strip_chars().str.contains(r"^[0-7]{1,3}$").sum()).item() or 0)
+
+
+# names users write for the known columns, for "did you mean" (suggestions only: never read as them)
+COLUMN_ALIASES = {
+    "icao": "address", "icao24": "address", "mode_s": "address", "modes": "address", "squawk": "mode3a",
+    "mode_a": "mode3a", "modea": "mode3a", "alt": "altitude_ft", "altitude": "altitude_ft", "fl": "altitude_ft",
+    "flight_level": "altitude_ft", "range": "range_m", "rho": "range_m", "azimuth": "azimuth_deg",
+    "theta": "azimuth_deg", "az": "azimuth_deg", "timestamp": "time", "sensor_id": "radar", "site": "radar",
+    "track": "track_number", "track_id": "track_number",
+}
+
+
+def unknown_columns_note(columns) -> str | None:
+    """One line naming a file's columns that ingest does not read, each with the nearest known
+    name ("altitude (did you mean altitude_ft?)"); None when every column is known."""
+    known = (*REQUIRED, *OPTIONAL)
+    unknown = [c for c in columns if c and c != "location" and c not in known]
+    if not unknown:
+        return None
+    parts = []
+    for name in unknown:
+        guess = COLUMN_ALIASES.get(name.strip().lower())
+        if guess is None:
+            lowered = {k.lower(): k for k in known}
+            close = difflib.get_close_matches(name.strip().lower(), list(lowered), n=1, cutoff=0.6)
+            guess = lowered[close[0]] if close else None
+        parts.append(f"{name} (did you mean {guess}?)" if guess else name)
+    return f"column(s) not used: {', '.join(parts)}"
 
 
 def mode3a_allowed(codes: str) -> pl.Expr:
@@ -284,7 +355,12 @@ def ingest(
         next_number = max(manifest.column("file_number").to_pylist() + [0]) + 1
         todo = []
         for path in files:
-            raw_file = rawlogs.describe(path)
+            try:
+                raw_file = rawlogs.describe(path)
+            except OSError as exc:  # permission denied, vanished: one reject, the other files go on
+                result.files.append(_unreadable(warehouse, path, exc, next_number))
+                next_number += 1
+                continue
             if raw_file.sha256 in done:
                 result.files.append(FileResult(str(path), "already ingested"))
                 continue
@@ -314,6 +390,18 @@ def ingest(
     return result
 
 
+def _unreadable(warehouse: Warehouse, path: Path, exc: OSError, number: int) -> FileResult:
+    """A file that cannot even be opened: one ``file`` reject, committed at once under a hash of
+    its path and this attempt (its content is unknown; once readable it is ingested as new)."""
+    reason = f"cannot read {path}: {exc.strerror or exc}"
+    stamp = utcnow()
+    pseudo = rawlogs.RawFile(Path(path), hashlib.sha256(f"unreadable\0{path}\0{stamp.isoformat()}".encode()).hexdigest(), 0, "csv")
+    rejects = pl.DataFrame({"location": ["file"], "reason": [reason], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
+    warehouse.write_ingested(pseudo, None, _rejects_table(rejects, pseudo))
+    warehouse.commit_files([_manifest_row(pseudo, number, 0, 0, 0)])
+    return FileResult(str(path), "unreadable", message=reason)
+
+
 @dataclass(frozen=True)
 class _FileJob:
     """One file to ingest and what its conversion needs: the file and its number in the manifest,
@@ -338,6 +426,10 @@ def _convert(job: _FileJob) -> FileResult:
     k = -1
     try:
         for k, batch in enumerate(rawlogs.iter_batches(raw_file, job.sites, job.ingest, job.ingest.batch_bytes)):
+            if k == 0 and raw_file.kind != "asterix":
+                note = unknown_columns_note(batch.columns or batch.text.columns)
+                if note:
+                    result.notes.append(note)
             _convert_batch(job, batch, k, result)
     except rawlogs.CutShort as exc:  # what was read stands; the unread rest is one reject
         rejects = pl.DataFrame({"location": [exc.location], "reason": [str(exc)], "raw": [None]}, schema_overrides={"raw": pl.Utf8})
@@ -351,6 +443,8 @@ def _convert(job: _FileJob) -> FileResult:
         warehouse.write_ingested(raw_file, None, _rejects_table(rejects, raw_file))
         return FileResult(path, "unreadable", message=str(exc))
     result.n_batches = k + 1
+    if result.n_mode3a_padded:
+        result.notes.append(f"{result.n_mode3a_padded:,} mode3a code(s) of 1-3 digits read with leading zeros (754 as 0754)")
     result.notes = list(dict.fromkeys(result.notes))  # windows of one file may repeat a note
     for note in result.notes:
         log.warning("%s: %s", raw_file.path.name, note)
@@ -388,6 +482,9 @@ def _convert_batch(job: _FileJob, batch, k: int, result: FileResult) -> None:
     result.n_adsb += n_adsb
     result.n_rejected += n_rej
     result.n_service += n_service
+    result.n_blank += batch.n_blank
+    result.n_unplaced += plots.column("lat_deg").null_count if plots.num_rows else 0
+    result.n_mode3a_padded += padded_mode3a(text) if raw_file.kind != "asterix" else 0
     result.notes.extend(batch.notes)
 
 

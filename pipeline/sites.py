@@ -105,10 +105,16 @@ def parse_sites(data: dict, source: str = "sites file") -> list[Site]:
         raise SitesError(f"{source}: no [[radar]] tables")
     sites = [_site_from_table(entry, f"{source}, radar #{i + 1}") for i, entry in enumerate(radars)]
     seen: set[str] = set()
+    codes: dict[tuple[int, int], str] = {}
     for site in sites:
         if site.id in seen:
-            raise SitesError(f"{source}: radar id {site.id} appears twice")
+            raise SitesError(f"{source}: radar id {site.id} appears twice: keep one [[radar]] table per radar")
         seen.add(site.id)
+        if site.sac is not None and site.sic is not None:
+            other = codes.setdefault((site.sac, site.sic), site.id)
+            if other != site.id:
+                raise SitesError(f"{source}: radars {other} and {site.id} both have sac = {site.sac}, sic = {site.sic}: "
+                                 "ASTERIX records could not say which radar they are from; give each its own")
     return sites
 
 

@@ -9,9 +9,12 @@ format is recognised from the content; the extension only selects files in folde
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import csv
 import gzip
+import io
+import itertools
 import mmap
 import hashlib
 import zlib
@@ -70,13 +73,39 @@ def is_binary(head: bytes) -> bool:
     return any(b < 9 or 13 < b < 32 or b == 127 for b in head)
 
 
+def text_encoding(head: bytes) -> str:
+    """The encoding of text starting with ``head``: "utf-16-le" / "utf-16-be" by their byte-order
+    mark, or without one when the first 256 bytes are ASCII text with a NUL beside every
+    character (what a spreadsheet's "Unicode text" writes); "utf-8-sig" with the UTF-8 mark;
+    else "utf-8"."""
+    if head[:3] == codecs.BOM_UTF8:
+        return "utf-8-sig"
+    if head[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE):
+        return "utf-16"
+    sample = head[: min(len(head), 256) // 2 * 2]
+    if len(sample) >= 4:
+        even, odd = sample[0::2], sample[1::2]
+        if not any(odd) and _ascii_text(even):
+            return "utf-16-le"
+        if not any(even) and _ascii_text(odd):
+            return "utf-16-be"
+    return "utf-8"
+
+
+def _ascii_text(data: bytes) -> bool:
+    return all(32 <= c < 127 or c in (9, 10, 13) for c in data)
+
+
 def sniff(head: bytes, path: Path) -> str:
-    """The format from the first ``SNIFF_BYTES`` bytes: Parquet or gzip magic; binary (control
-    bytes) is ASTERIX, whose recording format ``pipeline.formats.recordings`` then recognises
-    (a binary file is never read as CSV); text is CSV. An empty file takes its name's format."""
+    """The format from the first ``SNIFF_BYTES`` bytes: Parquet or gzip magic; UTF-16 text is
+    CSV; binary (control bytes) is ASTERIX, whose recording format
+    ``pipeline.formats.recordings`` then recognises (a binary file is never read as CSV); text
+    is CSV. An empty file takes its name's format."""
     if head[:4] == b"PAR1":
         return "parquet"
     if head[:2] == b"\x1f\x8b":
+        return "csv"
+    if text_encoding(head).startswith("utf-16"):
         return "csv"
     by_name = kind_of(path)
     if not head:
@@ -143,6 +172,8 @@ class Batch:
     service: pl.DataFrame | None = None
     notes: tuple[str, ...] = ()
     adsb: pl.DataFrame | None = None  # ASTERIX CAT021 reports
+    n_blank: int = 0  # CSV: blank lines skipped (not rows: neither accepted nor rejected)
+    columns: tuple[str, ...] = ()  # CSV and Parquet: the file's column names as given
 
 
 def iter_batches(raw: RawFile, sites: list[Site], config: IngestConfig, batch_bytes: int = 64 << 20) -> Iterator[Batch]:
@@ -167,8 +198,93 @@ class CutShort(RawLogError):
         self.location = location
 
 
+def _text_blocks(fh, batch_bytes: int, encoding: str) -> Iterator[bytes]:
+    """The file's text as UTF-8 blocks of about ``batch_bytes``, without a byte-order mark.
+
+    UTF-8 input passes through as bytes (a byte that is not UTF-8 becomes a reject of its
+    row later); UTF-16 is decoded incrementally (a file that is not valid UTF-16 is
+    unreadable)."""
+    if encoding.startswith("utf-16"):
+        decoder = codecs.getincrementaldecoder(encoding)()
+        for block in iter(lambda: fh.read(batch_bytes), b""):
+            try:
+                yield decoder.decode(block).encode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise RawLogError(f"the file looks like {encoding.upper()} text but is not: {exc.reason}") from None
+        try:
+            tail = decoder.decode(b"", final=True)
+        except UnicodeDecodeError as exc:
+            raise RawLogError(f"the file looks like {encoding.upper()} text but is not: {exc.reason}") from None
+        if tail:
+            yield tail.encode("utf-8")
+        return
+    first = True
+    for block in iter(lambda: fh.read(batch_bytes), b""):
+        if first and block.startswith(codecs.BOM_UTF8):
+            block = block[len(codecs.BOM_UTF8):]
+        first = False
+        yield block
+
+
+def _lf_lines(blocks: Iterator[bytes]) -> Iterator[bytes]:
+    """Blocks with every line end (CR LF, LF, or CR alone: old Mac files) made LF, a CR at a
+    block's end held back until the next block says whether an LF follows it."""
+    held = b""
+    for block in blocks:
+        data = held + block
+        held = b""
+        if data.endswith(b"\r"):
+            data, held = data[:-1], b"\r"
+        if b"\r" in data:
+            data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+        if data:
+            yield data
+    if held:
+        yield b"\n"
+
+
+def _rechunk(blocks: Iterator[bytes], size: int) -> Iterator[bytes]:
+    """The same bytes in blocks of exactly ``size`` (the last one shorter): the rows after the
+    header are cut where a plain read of ``size`` bytes would cut them, whatever came before."""
+    buffer = bytearray()
+    for block in blocks:
+        buffer += block
+        while len(buffer) >= size:
+            yield bytes(buffer[:size])
+            del buffer[:size]
+    if buffer:
+        yield bytes(buffer)
+
+
+def header_names(line: bytes) -> list[str]:
+    """The column names of a CSV header line, stripped of spaces; a RawLogError for a name
+    given twice (which of the two columns holds the values is not knowable)."""
+    try:
+        text = line.decode("utf-8")
+    except UnicodeDecodeError:
+        raise RawLogError("the header line is not UTF-8 text (save the file as UTF-8 or UTF-16)") from None
+    names = [n.strip() for n in next(csv.reader([text]), [])]
+    seen, twice = set(), []
+    for name in names:
+        if name and name in seen and name not in twice:
+            twice.append(name)
+        seen.add(name)
+    if twice:
+        raise RawLogError(f"column(s) {', '.join(twice)} appear more than once in the header: keep one of each")
+    return names
+
+
+def _header_line(names: list[str]) -> bytes:
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerow(names)
+    return buffer.getvalue().encode("utf-8")
+
+
 def _csv_batches(raw: RawFile, batch_bytes: int) -> Iterator[Batch]:
-    """CSV read by blocks cut at line ends outside quotes; each block parsed with the header."""
+    """CSV read by blocks cut at line ends outside quotes; each block parsed with the header.
+
+    Any line end (LF, CR LF, CR), UTF-8 with or without a byte-order mark, UTF-16; header
+    names stripped of spaces; blank lines skipped and counted (``Batch.n_blank``)."""
     next_line = 2  # the header is line 1
     try:
         fh = gzip.open(raw.path, "rb") if raw.path.name.lower().endswith(".gz") else open(raw.path, "rb")
@@ -176,27 +292,38 @@ def _csv_batches(raw: RawFile, batch_bytes: int) -> Iterator[Batch]:
         raise RawLogError(f"cannot read {raw.path}: {exc}") from None
     with fh:
         try:
-            header = fh.readline()
+            head = fh.peek(SNIFF_BYTES)[:SNIFF_BYTES] if hasattr(fh, "peek") else b""
+            blocks = _lf_lines(_text_blocks(fh, batch_bytes, text_encoding(head)))
+            carry = b""
+            header = None
+            while header is None:  # the header: the first line
+                block = next(blocks, b"")
+                carry += block
+                if b"\n" in carry or not block:
+                    line, _, carry = carry.partition(b"\n")
+                    header = line
+            names = header_names(header)
             if not header.strip():
                 yield Batch(pl.DataFrame({"location": pl.Series([], dtype=pl.Utf8)}))
                 return
-            if not header.endswith(b"\n"):
-                header += b"\n"
-            carry = b""
+            header = _header_line(names)
+            blocks, carry = _rechunk(itertools.chain([carry], blocks), batch_bytes), b""
             while True:
-                block = fh.read(batch_bytes)
-                data = carry + block
-                if not block:
-                    carry = b""
-                elif (cut := _last_line_end(data)) < 0:
-                    carry = data
-                    continue
-                else:
+                block = next(blocks, b"")
+                data, carry = carry + block, b""
+                if block:
+                    cut = _last_line_end(data)
+                    if cut < 0:
+                        carry = data
+                        continue
                     data, carry = data[:cut + 1], data[cut + 1:]
-                if data.strip():
+                if data.strip(b"\n"):
                     batch = _parse_csv(header + data, raw, next_line)
-                    next_line += batch.text.height + (batch.rejects.height if batch.rejects is not None else 0)
+                    batch.columns = tuple(names)
+                    next_line += batch.text.height + batch.n_blank + (batch.rejects.height if batch.rejects is not None else 0)
                     yield batch
+                elif data:
+                    next_line += data.count(b"\n")
                 if not block:
                     return
         except (OSError, EOFError, gzip.BadGzipFile, zlib.error) as exc:
@@ -213,15 +340,30 @@ def _last_line_end(data: bytes) -> int:
     return cut
 
 
+def _blank(frame: pl.DataFrame) -> pl.Series:
+    """Rows whose every field is empty or spaces: what a blank line parses to."""
+    cols = [c for c in frame.columns if c != "location"]
+    if not cols:
+        return pl.Series([False] * frame.height)
+    return frame.select(
+        pl.all_horizontal([pl.col(c).str.strip_chars().fill_null("") == "" for c in cols]).alias("b")
+    )["b"]
+
+
 def _parse_csv(data: bytes, raw: RawFile, first_line: int) -> Batch:
     """One block (header first) as text columns. A block polars cannot parse (a row with
     too many or too few fields, bytes that are not UTF-8) is read again row by row with
-    the csv module, and each such row becomes a reject."""
+    the csv module, and each such row becomes a reject. Blank lines are dropped and counted."""
     try:
         frame = pl.read_csv(data, infer_schema=False, truncate_ragged_lines=False)
-        return Batch(frame.with_columns(pl.format("line {}", pl.int_range(first_line, first_line + pl.len())).alias("location")))
     except (pl.exceptions.PolarsError, UnicodeDecodeError):
         return _parse_csv_rows(data, first_line)
+    frame = frame.with_columns(pl.format("line {}", pl.int_range(first_line, first_line + pl.len())).alias("location"))
+    blank = _blank(frame)
+    n_blank = int(blank.sum())
+    if n_blank:
+        frame = frame.filter(~blank)
+    return Batch(frame, n_blank=n_blank)
 
 
 def _parse_csv_rows(data: bytes, first_line: int) -> Batch:
@@ -229,6 +371,7 @@ def _parse_csv_rows(data: bytes, first_line: int) -> Batch:
     header = next(csv.reader([lines[0].decode("utf-8", "replace")]))
     good, bad = [], []
     row_number = first_line
+    n_blank = 0
     pending = b""
     for line in lines[1:]:
         pending += line
@@ -236,10 +379,11 @@ def _parse_csv_rows(data: bytes, first_line: int) -> Batch:
             pending += b"\n"
             continue
         text, pending = pending, b""
-        if not text.strip():
-            continue
         location = f"line {row_number}"
         row_number += 1
+        if not text.strip() or not text.replace(b",", b"").strip():
+            n_blank += 1
+            continue
         try:
             fields = next(csv.reader([text.decode("utf-8")]))
         except UnicodeDecodeError:
@@ -249,12 +393,15 @@ def _parse_csv_rows(data: bytes, first_line: int) -> Batch:
             bad.append((location, f"{len(fields)} fields where the header has {len(header)}", text[:200].decode()))
             continue
         good.append([location, *fields])
+    if data.endswith(b"\n"):  # the split's empty piece after the last line end is not a line
+        row_number -= 1
+        n_blank -= 1
     frame = pl.DataFrame(good, schema=["location", *header], orient="row") if good else pl.DataFrame(
         schema={"location": pl.Utf8, **{h: pl.Utf8 for h in header}}
     )
     rejects = pl.DataFrame(bad, schema={"location": pl.Utf8, "reason": pl.Utf8, "raw": pl.Utf8}, orient="row")
     rejects = rejects.with_columns(pl.struct(line=pl.col("raw")).struct.json_encode().alias("raw"))
-    return Batch(frame.select([*header, "location"]), rejects if rejects.height else None)
+    return Batch(frame.select([*header, "location"]), rejects if rejects.height else None, n_blank=n_blank)
 
 
 def _parquet_batches(raw: RawFile, batch_rows: int = 500_000) -> Iterator[Batch]:
