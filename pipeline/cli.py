@@ -192,8 +192,15 @@ def ingest(config: Config, paths, sites_file, asterix_date):
             out.print(f"[yellow]warning[/]: {Path(f.source).name}: {note}")
     for s in result.skipped:
         out.print(f"skipped (not .csv, .csv.gz, .parquet, .ast, .raw, .pcap or .pcapng, or inside the warehouse): {s}")
+    if result.n_blank:
+        out.print(f"blank lines skipped: {result.n_blank:,}")
+    if result.n_unplaced:
+        out.print(f"plots accepted without a position (no altitude_ft: primary-only, or no altitude column; "
+                  f"they take no part in the estimates): {result.n_unplaced:,}")
     if result.changed_sites:
         out.print(f"site records added or changed: {', '.join(result.changed_sites)}")
+    for radar, n in result.replaced.items():
+        out.print(f"site of {radar} moved: {n:,} plots placed again from the new site record (stages rebuilt)")
     if stats:
         out.print("stages: " + ", ".join(f"{k} {v['rows']:,} rows ({v['seconds']:.2f} s)" for k, v in stats.items()))
     out.print(f"warehouse: {warehouse.root}")

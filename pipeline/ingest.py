@@ -59,6 +59,7 @@ class IngestResult:
     files: list[FileResult] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     changed_sites: list[str] = field(default_factory=list)
+    replaced: dict[str, int] = field(default_factory=dict)  # radar: plots placed again (its site moved)
 
     @property
     def n_read(self) -> int:
@@ -283,19 +284,17 @@ def aircraft_key() -> pl.Expr:
     )
 
 
-def place(accepted: pl.DataFrame, sites: list[Site], frame: geometry.Frame) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """Add positions; plots whose range cannot reach their altitude are returned as rejects.
+POSITION_COLUMNS = ("lat_deg", "lon_deg", "height_m", "east_m", "north_m", "up_m")  # derived from the site record
 
-    A plot without altitude (primary only) is kept with NULL positions: without a
-    height its elevation, and so its position, is unknown.
-    """
-    if accepted.height == 0:
-        return accepted, pl.DataFrame()
+
+def positions(radar: np.ndarray, rng: np.ndarray, az: np.ndarray, altitude_ft: np.ndarray, sites: list[Site],
+              frame: geometry.Frame) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """What the pipeline derives from the sites file for plots measured as (radar, range,
+    azimuth, altitude): {column of ``POSITION_COLUMNS``: values, NaN without a position}, and
+    which plots their range can reach (longer than the height difference to the site)."""
     by_id = {s.id: s for s in sites}
-    masks = {r: (accepted["radar"] == r).to_numpy() for r in accepted["radar"].unique().sort().to_list()}
-    rng = accepted["range_m"].to_numpy()
-    az = accepted["azimuth_deg"].to_numpy()
-    height = accepted["altitude_ft"].to_numpy(allow_copy=True).astype(float) * geometry.FT_TO_M
+    masks = {r: radar == r for r in sorted(set(radar.tolist()))}
+    height = altitude_ft.astype(float) * geometry.FT_TO_M
     site_alt = np.zeros(rng.size)
     for radar_id, mask in masks.items():
         site_alt[mask] = by_id[radar_id].alt_m
@@ -312,20 +311,96 @@ def place(accepted: pl.DataFrame, sites: list[Site], frame: geometry.Frame) -> t
         ecef = geometry.plot_to_ecef(site.origin_ecef, site.rotation, rng[sel], az[sel], height[sel])
         lat[sel], lon[sel], _ = geometry.ecef_to_geodetic(ecef)
         enu[sel] = frame.to_enu(ecef)
-    placed = accepted.with_columns(
-        pl.Series("lat_deg", lat, nan_to_null=True),
-        pl.Series("lon_deg", lon, nan_to_null=True),
-        pl.Series("height_m", np.where(ok, height, np.nan), nan_to_null=True),
-        pl.Series("east_m", enu[:, 0], nan_to_null=True),
-        pl.Series("north_m", enu[:, 1], nan_to_null=True),
-        pl.Series("up_m", enu[:, 2], nan_to_null=True),
+    values = {"lat_deg": lat, "lon_deg": lon, "height_m": np.where(ok, height, np.nan),
+              "east_m": enu[:, 0], "north_m": enu[:, 1], "up_m": enu[:, 2]}
+    return values, reachable
+
+
+def place(accepted: pl.DataFrame, sites: list[Site], frame: geometry.Frame) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Add positions; plots whose range cannot reach their altitude are returned as rejects.
+
+    A plot without altitude (primary only) is kept with NULL positions: without a
+    height its elevation, and so its position, is unknown.
+    """
+    if accepted.height == 0:
+        return accepted, pl.DataFrame()
+    values, reachable = positions(
+        accepted["radar"].to_numpy(), accepted["range_m"].to_numpy(), accepted["azimuth_deg"].to_numpy(),
+        accepted["altitude_ft"].to_numpy(allow_copy=True), sites, frame,
     )
+    placed = accepted.with_columns(pl.Series(c, values[c], nan_to_null=True) for c in POSITION_COLUMNS)
     rejects = placed.filter(~pl.Series(reachable)).select(
         "location",
         pl.lit("range shorter than the height difference between site and reported altitude").alias("reason"),
         pl.struct(["radar", "range_m", "azimuth_deg", "altitude_ft"]).struct.json_encode().alias("raw"),
     )
     return placed.filter(pl.Series(reachable)), rejects
+
+
+def _network_frame(warehouse: Warehouse, sites: list[Site], in_force: list[Site], config: Config) -> geometry.Frame:
+    """The network frame: ``grid.origin_*`` when set, else the tangent plane at the mean of the
+    sites of the first ingest, as their records now say (a corrected site moves it, and with it
+    every plot's network-frame position, as if it had been right the first time)."""
+    if not math.isnan(config.grid.origin_lat_deg):
+        return warehouse.set_network_frame(geometry.Frame(config.grid.origin_lat_deg, config.grid.origin_lon_deg, 0.0))
+    first = warehouse.network_radars()
+    if first is None and warehouse.network_path.exists():  # fixed before the radars were recorded
+        return warehouse.network_frame()
+    ids = first if first is not None else [s.id for s in sites]
+    by_id = {s.id: s for s in in_force}
+    basis = [by_id[i] for i in ids if i in by_id]
+    frame = geometry.network_frame([s.lat_deg for s in basis], [s.lon_deg for s in basis])
+    if first is not None and frame == warehouse.network_frame():
+        return frame
+    return warehouse.set_network_frame(frame, ids, replace=True)
+
+
+def replace_positions(plots: pa.Table, sites: list[Site], frame: geometry.Frame) -> pa.Table:
+    """Stored plots with their positions derived again from ``sites`` (after a site record
+    changed): the measured columns are kept; a plot its new site cannot reach keeps no position."""
+    if plots.num_rows == 0:
+        return plots
+    alt = plots.column("altitude_ft").to_numpy(zero_copy_only=False).astype(float)
+    values, reachable = positions(
+        np.asarray(plots.column("radar").to_pylist(), dtype=object), plots.column("range_m").to_numpy(),
+        plots.column("azimuth_deg").to_numpy(), alt, sites, frame,
+    )
+    for c in POSITION_COLUMNS:
+        v = np.where(reachable, values[c], np.nan)
+        plots = plots.set_column(plots.column_names.index(c), c, pa.array(v, pa.float64(), mask=np.isnan(v)))
+    return plots
+
+
+def replace_stale_positions(warehouse: Warehouse, sites: list[Site], frame: geometry.Frame,
+                            before: dict[str, str]) -> dict[str, int]:
+    """Re-derive the positions of every plot of a radar whose site position changed since its
+    plots were placed (``warehouse`` placement state; ``before``, the positions in force before
+    this ingest, for a warehouse without that state); returns {radar: plots re-placed}.
+
+    Each part file is replaced whole; the state is written after the last, so a run killed
+    half-way does it all again on the next ingest (placing is a function of the measured
+    values and the site)."""
+    placed_with = warehouse.read_state("placement").get("placed_with")
+    legacy = placed_with is None
+    placed_with = dict(placed_with or {})
+    now = {s.id: f"{s.position_key} in {frame.lat_deg!r} {frame.lon_deg!r}" for s in sites}
+    done = {}
+    for radar, key in now.items():
+        old = placed_with.get(radar, before.get(radar) if not legacy else None)
+        parts = warehouse.plot_parts(radar)
+        if old == key or not parts:
+            placed_with[radar] = key
+            continue
+        n = 0
+        for part in parts:
+            checkpoint("replace-before-part")
+            table = replace_positions(warehouse.read_plot_part(part), sites, frame)
+            warehouse.rewrite_plot_part(part, table)
+            n += table.num_rows
+        done[radar] = n
+        placed_with[radar] = key
+    warehouse.write_state("placement", {"placed_with": placed_with})
+    return done
 
 
 def ingest(
@@ -343,17 +418,18 @@ def ingest(
     files, skipped = rawlogs.discover(paths, exclude=warehouse.root)
     result = IngestResult(skipped=[str(p) for p in skipped])
     with warehouse.lock("ingest"):
+        old_frame = warehouse.network_frame() if warehouse.network_path.exists() else None
+        before = {s.id: f"{s.position_key} in {old_frame.lat_deg!r} {old_frame.lon_deg!r}" for s in warehouse.read_sites()
+                  } if old_frame else {}
         result.changed_sites = warehouse.record_sites(sites)
         all_sites = warehouse.read_sites()
-        if math.isnan(config.grid.origin_lat_deg):
-            frame = geometry.network_frame([s.lat_deg for s in sites], [s.lon_deg for s in sites])
-        else:
-            frame = geometry.Frame(config.grid.origin_lat_deg, config.grid.origin_lon_deg, 0.0)
-        frame = warehouse.set_network_frame(frame)
+        frame = _network_frame(warehouse, sites, all_sites, config)
+        result.replaced = replace_stale_positions(warehouse, all_sites, frame, before)
         manifest = warehouse.read_manifest()
         done = set(manifest.column("source_sha256").to_pylist())
+        numbers = dict(zip(manifest.column("source_sha256").to_pylist(), manifest.column("file_number").to_pylist()))
         next_number = max(manifest.column("file_number").to_pylist() + [0]) + 1
-        todo = []
+        todo, again = [], []
         for path in files:
             try:
                 raw_file = rawlogs.describe(path)
@@ -362,7 +438,10 @@ def ingest(
                 next_number += 1
                 continue
             if raw_file.sha256 in done:
-                result.files.append(FileResult(str(path), "already ingested"))
+                if raw_file.sha256 in numbers:
+                    again.append(raw_file)
+                else:
+                    result.files.append(FileResult(str(path), "already ingested"))
                 continue
             done.add(raw_file.sha256)
             todo.append((raw_file, next_number))
@@ -385,6 +464,7 @@ def ingest(
                 )
                 result.files.append(file_result)
                 bytes_done += raw_file.size_bytes
+            result.files.extend(_take_in_resolved(again, numbers, all_sites, frame, config.ingest, warehouse, chunks))
         if progress:
             progress("", total_bytes, total_bytes)
     return result
@@ -414,6 +494,76 @@ class _FileJob:
     ingest: IngestConfig
     warehouse: Warehouse
     chunks: object
+
+
+def _take_in_resolved(files: list[rawlogs.RawFile], numbers: dict[str, int], sites: list[Site], frame,
+                      ing: IngestConfig, warehouse: Warehouse, chunks) -> list[FileResult]:
+    """Files ingested before and given again: the rows they had rejected only for a radar the
+    sites file did not know, and that it knows now, are read again and taken in (once), each
+    file's as one commit (a manifest entry of its own, with the file's number, so the plots get
+    the ids a first ingest would have given them); the rejects say how they were resolved."""
+    known = {s.id for s in sites}
+    codes = {(s.sac, s.sic) for s in sites if s.sac is not None and s.sic is not None}
+    todo = warehouse.resolvable_rejects([f.sha256 for f in files], known, codes)
+    out = []
+    for raw_file in files:
+        locations = todo.get(raw_file.sha256)
+        if not locations:
+            out.append(FileResult(str(raw_file.path), "already ingested"))
+            continue
+        stamp = utcnow()
+        pseudo = rawlogs.RawFile(raw_file.path, hashlib.sha256(f"{raw_file.sha256} resolved {stamp.isoformat()}".encode()).hexdigest(),
+                                 raw_file.size_bytes, raw_file.kind)
+        job = _FileJob(raw_file, numbers[raw_file.sha256], sites, frame, ing, warehouse, chunks)
+        result = _retake(job, pseudo, locations)
+        if result.status == "unreadable":
+            out.append(result)
+            continue
+        if result.n_accepted:
+            _drop_duplicates(warehouse, pseudo, result)
+        ids = warehouse.ingested_plot_ids(pseudo)
+        unit = raw_file.location_unit
+        resolved = pa.table({
+            "source_sha256": [raw_file.sha256] * len(ids),
+            "location": [f"{unit} {i & 0xFFFFFFFF}" for i in ids],
+            "resolution": [f"accepted as plot {i} on {stamp:%Y-%m-%d %H:%M:%S}Z: its radar is in the sites file now" for i in ids],
+            "resolved_by": [pseudo.sha256] * len(ids),
+        })
+        warehouse.write_resolved(pseudo, resolved)
+        checkpoint("resolve-before-commit")
+        warehouse.commit_files([_manifest_row(pseudo, job.number, result.n_read, result.n_accepted, result.n_rejected)])
+        result.status = "already ingested; rejects taken in"
+        result.message = f"{result.n_accepted:,} of {result.n_read:,} rows rejected before for an unknown radar"
+        out.append(result)
+    return out
+
+
+def _retake(job: _FileJob, pseudo: rawlogs.RawFile, locations: set[str]) -> FileResult:
+    """Read the job's file again, validate and place the rows at ``locations`` only, and write them
+    as the not yet visible parts of ``pseudo``."""
+    raw_file, warehouse = job.raw_file, job.warehouse
+    warehouse.remove_ingested(pseudo)
+    result = FileResult(str(raw_file.path), "ingested")
+    wanted = pl.Series(sorted(locations), dtype=pl.Utf8)
+    k = 0
+    try:
+        for batch in rawlogs.iter_batches(raw_file, job.sites, job.ingest, job.ingest.batch_bytes):
+            text = batch.text.filter(pl.col("location").is_in(wanted))
+            if text.height == 0:
+                continue
+            placed, rejects = _validate_and_place(text, job.sites, job.frame, job.ingest)
+            placed, repeated = _split_repeats(placed)
+            plots = _plots_table(placed, job.number, pseudo)
+            warehouse.write_ingested(pseudo, plots, None, part=k)
+            k += 1
+            result.n_read += text.height
+            result.n_accepted += plots.num_rows
+            result.n_rejected += rejects.height + repeated.height
+    except rawlogs.RawLogError as exc:
+        warehouse.remove_ingested(pseudo)
+        return FileResult(str(raw_file.path), "unreadable", message=str(exc))
+    result.n_batches = k
+    return result
 
 
 def _convert(job: _FileJob) -> FileResult:

@@ -83,6 +83,18 @@ REJECTS = _t(
     ("raw", pa.string(), "the row's values as JSON"),
     ("source_sha256", pa.string(), "content hash of the input file"),
 )
+# the rejects view adds `resolved`: NULL, or how a later ingest took the row in (table resolved)
+
+RESOLVED = _t(
+    "resolved",
+    "one row per rejected row taken in later",
+    "Rejects taken in by a later ingest of the same file (their radar was added to the sites file); "
+    "the rejects view shows them in its column `resolved`.",
+    ("source_sha256", pa.string(), "content hash of the file the reject is of"),
+    ("location", pa.string(), "the reject's location"),
+    ("resolution", pa.string(), "what happened: 'accepted as plot N on <time>: radar R is in the sites file now'"),
+    ("resolved_by", pa.string(), "the manifest entry (source_sha256) that committed the plots taken in"),
+)
 
 MANIFEST = _t(
     "manifest",
@@ -449,7 +461,7 @@ VERSIONS = _t(
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
-        PLOTS, REJECTS, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS,
+        PLOTS, REJECTS, RESOLVED, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS,
         ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
         RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, VERSIONS,

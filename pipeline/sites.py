@@ -43,6 +43,11 @@ class Site:
         """The site's local East-North-Up frame."""
         return Frame(self.lat_deg, self.lon_deg, self.alt_m)
 
+    @property
+    def position_key(self) -> str:
+        """What a plot's position is derived from, as text: the site's latitude, longitude, height."""
+        return f"{self.lat_deg!r} {self.lon_deg!r} {self.alt_m!r}"
+
     def to_dict(self) -> dict:
         """The site's fields as a dict."""
         return asdict(self)

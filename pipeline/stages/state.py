@@ -1,7 +1,7 @@
 """The stages' cache: rebuild them only when what they are built from changed.
 
-What they are built from is the ingested files (the input fingerprint), every stage's
-parameters and the time window; its hash is kept in the warehouse's ``stages`` state
+What they are built from is the ingested files (the input fingerprint), the site positions
+their plots were placed with, every stage's parameters and the time window; its hash is kept in the warehouse's ``stages`` state
 file (``stages/_state.json``) with the last build's statistics.
 """
 
@@ -20,7 +20,9 @@ def stage_state(warehouse: Warehouse, config: Config, window=None) -> str:
     """What the stages were built from: the ingested files, the stage parameters and the time window."""
     params = {s.name: s.parameters(config) for s in STAGES}
     span = None if window is None else [window[0].isoformat(), window[1].isoformat()]
-    text = json.dumps({"input": warehouse.input_fingerprint(), "params": params, "window": span}, sort_keys=True)
+    placement = warehouse.read_state("placement").get("placed_with")  # the site positions the plots were placed with
+    text = json.dumps({"input": warehouse.input_fingerprint(), "params": params, "window": span, "placement": placement},
+                      sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 

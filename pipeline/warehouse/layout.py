@@ -4,9 +4,11 @@ The layout under the root (the rest of the package writes only through these pat
 
     network.json                          the network reference point (set once)
     sites/sites.parquet                   site records (a changed site is a new record)
+    placement.json                        the site position each radar's plots were placed with
     manifest.parquet                      ingested files by content hash (the ingest commit record)
     plots/day=D/radar=R/part-<sha>.parquet
     rejects/part-<sha>.parquet
+    resolved/part-<sha>.parquet           rejects taken in by a later ingest (visible with <sha>'s manifest row)
     service/part-<sha>.parquet            ASTERIX CAT034 service messages
     stages/<stage>/...                    stage tables, each replaced whole by a rename
     stages/_state.json                    what the stages were last built from
@@ -41,7 +43,8 @@ import pyarrow.parquet as pq
 DUCKDB_MEMORY_LIMIT = "2GB"  # default per connection (warehouse.duckdb_memory_limit); beyond it queries spill to disk
 
 # JSON state files (read and replaced whole) and JSON-lines run records (appended), by name
-STATE_FILES = {"stages": Path("stages") / "_state.json", "nightly": Path("nightly_state.json")}
+STATE_FILES = {"stages": Path("stages") / "_state.json", "nightly": Path("nightly_state.json"),
+               "placement": Path("placement.json")}
 RECORD_FILES = {"nightly": Path("nightly.jsonl")}
 
 
@@ -137,6 +140,11 @@ class Layout:
     def rejects_dir(self) -> Path:
         """Folder of the rejects parts."""
         return self.root / "rejects"
+
+    @property
+    def resolved_dir(self) -> Path:
+        """Folder of the records of rejects taken in later (table resolved)."""
+        return self.root / "resolved"
 
     @property
     def service_dir(self) -> Path:

@@ -36,15 +36,26 @@ class Manifest:
         data = json.loads(self.network_path.read_text())
         return Frame(data["lat_deg"], data["lon_deg"], 0.0)
 
-    def set_network_frame(self, frame: Frame) -> Frame:
-        """Store the network reference point once; later calls return the stored one."""
+    def set_network_frame(self, frame: Frame, radars: list[str] | None = None, replace: bool = False) -> Frame:
+        """Store the network reference point once (``radars``: the sites it is the mean of); later
+        calls return the stored one, unless ``replace`` (those sites' records were corrected)."""
         path = self.network_path
-        if path.exists():
+        if path.exists() and not replace:
             return self.network_frame()
+        record = {"lat_deg": frame.lat_deg, "lon_deg": frame.lon_deg}
+        if radars is not None:
+            record["radars"] = list(radars)
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"lat_deg": frame.lat_deg, "lon_deg": frame.lon_deg}))
+        tmp.write_text(json.dumps(record))
         os.replace(tmp, path)
         return frame
+
+    def network_radars(self) -> list[str] | None:
+        """The radars whose sites' mean is the network reference point; None when it was fixed
+        otherwise (``grid.origin_*``, or a warehouse from before the record)."""
+        if not self.network_path.exists():
+            return None
+        return json.loads(self.network_path.read_text()).get("radars")
 
     def read_sites(self) -> list[Site]:
         """The site record in force (the newest) for every radar."""
@@ -127,6 +138,46 @@ class Manifest:
         if adsb is not None and adsb.num_rows:
             write_table_atomic(schemas.check(adsb, schemas.ADSB_REPORTS), self.adsb_dir / name)
 
+    def plot_parts(self, radar: str) -> list[Path]:
+        """Every plot part file of a radar, committed or not."""
+        return sorted(self.plots_dir.glob(f"day=*/radar={radar}/*.parquet"))
+
+    def read_plot_part(self, path: Path) -> pa.Table:
+        """One plot part file."""
+        return read_snapshot(path)
+
+    def rewrite_plot_part(self, path: Path, table: pa.Table) -> None:
+        """Replace one plot part file whole (positions derived again): readers see it old or new."""
+        write_table_atomic(schemas.check(table, schemas.PLOTS), path)
+
+    def ingested_plot_ids(self, raw_file) -> list[int]:
+        """The plot ids in the not yet committed parts of ``raw_file``."""
+        return sorted(i for p in self._ingested_parts(raw_file) for i in pq.read_table(p, columns=["plot_id"]).column(0).to_pylist())
+
+    def write_resolved(self, raw_file, table: pa.Table) -> None:
+        """Record rejects taken in by ``raw_file`` (a re-ingest), invisible until it is committed."""
+        if table.num_rows:
+            write_table_atomic(schemas.check(table, schemas.RESOLVED), self.resolved_dir / f"part-{raw_file.sha256[:16]}-00000.parquet")
+
+    def resolvable_rejects(self, hashes: list[str], known_radars: set[str], known_codes: set[tuple[int, int]]) -> dict[str, set[str]]:
+        """Of the committed files ``hashes``, the rejects not yet resolved whose only reason is a
+        radar the sites file did not know and now knows: {source_sha256: {location}}."""
+        if not hashes or not any(self.rejects_dir.glob("*.parquet")):
+            return {}
+        from pipeline.warehouse.views import RADAR_REASON, CODE_REASON  # one place for the two reasons' forms
+        with self.connection() as con:
+            rows = con.execute(
+                "SELECT source_sha256, location, regexp_extract(reason, ?, 1), regexp_extract(reason, ?, 1), "
+                "regexp_extract(reason, ?, 2) FROM rejects WHERE resolved IS NULL AND source_sha256 IN (SELECT unnest(?)) "
+                "AND (regexp_full_match(reason, ?) OR regexp_full_match(reason, ?))",
+                [RADAR_REASON, CODE_REASON, CODE_REASON, hashes, RADAR_REASON, CODE_REASON],
+            ).fetchall()
+        found: dict[str, set[str]] = {}
+        for sha, location, radar, sac, sic in rows:
+            if (radar and radar in known_radars) or (sac and (int(sac), int(sic)) in known_codes):
+                found.setdefault(sha, set()).add(location)
+        return found
+
     def _ingested_parts(self, raw_file) -> list[Path]:
         pattern = f"part-{raw_file.sha256[:16]}-*.parquet"
         return sorted(self.plots_dir.glob(f"day=*/radar=*/{pattern}"))
@@ -187,5 +238,6 @@ class Manifest:
         """Remove every part of a not yet committed file (a killed run's leftovers, or to rewrite it)."""
         pattern = f"part-{raw_file.sha256[:16]}*.parquet"
         for path in [*self.plots_dir.glob(f"day=*/radar=*/{pattern}"), *self.rejects_dir.glob(pattern),
+                     *self.resolved_dir.glob(pattern),
                      *self.service_dir.glob(pattern), *self.adsb_dir.glob(pattern)]:
             path.unlink(missing_ok=True)

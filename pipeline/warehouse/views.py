@@ -20,6 +20,12 @@ from pipeline import schemas
 from pipeline.warehouse.layout import sql_str
 
 
+# the reasons of rows rejected for a radar the sites file did not know (ingest, formats.asterix_input),
+# as regular expressions: a later ingest takes such rows in once the radar is known
+RADAR_REASON = r"unknown radar '([A-Za-z0-9][A-Za-z0-9_-]*)'"
+CODE_REASON = r"SAC/SIC (\d+)/(\d+) matches no site in the sites file"
+
+
 def stage_names() -> list[str]:
     """Every stage table, SQL stages and the estimators' own, as ``pipeline.schemas`` names them."""
     return [t.name for t in schemas.TABLES.values() if t.stage]
@@ -99,8 +105,9 @@ class Views:
             )
         else:
             out.append(f"CREATE VIEW plots AS {empty_select(schemas.PLOTS)}")
-        for spec, folder in ((schemas.REJECTS, self.rejects_dir), (schemas.SERVICE_MESSAGES, self.service_dir),
-                             (schemas.ADSB_REPORTS, self.adsb_dir)):
+        out.append(self._resolved_view())
+        out.append(self._rejects_view())
+        for spec, folder in ((schemas.SERVICE_MESSAGES, self.service_dir), (schemas.ADSB_REPORTS, self.adsb_dir)):
             if any(folder.glob("*.parquet")) and self.manifest_path.exists():
                 glob = sql_str(str(folder / "*.parquet"))
                 out.append(
@@ -116,6 +123,24 @@ class Views:
             else f"CREATE VIEW sites AS {empty_select(schemas.SITES)}"
         )
         return out
+
+    def _resolved_view(self) -> str:
+        """resolved: rejects taken in by a later, committed ingest."""
+        if any(self.resolved_dir.glob("*.parquet")):
+            glob = sql_str(str(self.resolved_dir / "*.parquet"))
+            return (f"CREATE VIEW resolved AS SELECT * FROM read_parquet('{glob}') "
+                    "WHERE resolved_by IN (SELECT source_sha256 FROM _manifest_snapshot)")
+        return f"CREATE VIEW resolved AS {empty_select(schemas.RESOLVED)}"
+
+    def _rejects_view(self) -> str:
+        """rejects of committed files, with ``resolved`` (NULL, or how a later ingest took the row in)."""
+        if any(self.rejects_dir.glob("*.parquet")) and self.manifest_path.exists():
+            glob = sql_str(str(self.rejects_dir / "*.parquet"))
+            cols = ", ".join(f"r.{n}" for n in schemas.REJECTS.names)
+            return (f"CREATE VIEW rejects AS SELECT {cols}, v.resolution AS resolved FROM read_parquet('{glob}') r "
+                    "LEFT JOIN resolved v ON v.source_sha256 = r.source_sha256 AND v.location = r.location "
+                    "WHERE r.source_sha256 IN (SELECT source_sha256 FROM _manifest_snapshot)")
+        return f"CREATE VIEW rejects AS SELECT *, NULL::VARCHAR AS resolved FROM ({empty_select(schemas.REJECTS)})"
 
     def _corrected_view(self) -> str:
         """corrected_plots: every corrected version."""
