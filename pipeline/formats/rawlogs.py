@@ -341,13 +341,18 @@ def _last_line_end(data: bytes) -> int:
 
 
 def _blank(frame: pl.DataFrame) -> pl.Series:
-    """Rows whose every field is empty or spaces: what a blank line parses to."""
+    """Rows whose every field is empty or spaces: what a blank line parses to (the fields after
+    the first are null: checked first, on the null masks alone)."""
     cols = [c for c in frame.columns if c != "location"]
     if not cols:
         return pl.Series([False] * frame.height)
-    return frame.select(
-        pl.all_horizontal([pl.col(c).str.strip_chars().fill_null("") == "" for c in cols]).alias("b")
-    )["b"]
+    first = pl.col(cols[0]).is_null() | (pl.col(cols[0]).str.strip_chars() == "")
+    if len(cols) == 1:
+        return frame.select(first.alias("b"))["b"]
+    rest = frame.select(pl.all_horizontal([pl.col(c).is_null() for c in cols[1:]]).alias("b"))["b"]
+    if not rest.any():
+        return rest
+    return frame.select((pl.Series(rest) & first).alias("b"))["b"]
 
 
 def _parse_csv(data: bytes, raw: RawFile, first_line: int) -> Batch:

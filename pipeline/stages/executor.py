@@ -1,12 +1,15 @@
-"""Build SQL stages: COPY each stage's SELECT into a staging folder, swap it in, define its view.
+"""Build SQL stages: COPY each stage's SELECT into a staging folder, move it into a new
+generation of the stage tables, define its view; publish the generation at the end.
 
 One DuckDB connection over the warehouse for the whole run, under the warehouse lock, so
-that every stage reads the tables its inputs just made. A killed run leaves the stages it
-had not swapped in as they were.
+that every stage reads the tables its inputs just made. Readers see the generation in
+force until the run publishes the new one, all its tables at once: never new ``tracks``
+beside old ``encounter_plots``. A killed run leaves the previous generation visible.
 """
 
 from __future__ import annotations
 
+import shutil
 import time
 from datetime import datetime
 
@@ -34,12 +37,19 @@ def execute_stages(warehouse: Warehouse, stages: tuple[Stage, ...], config: Conf
     with warehouse.lock("stages"), warehouse.connection() as con:
         if window is not None:
             restrict_plots(con, *window)
-        for stage in stages:
-            if progress:
-                progress(stage.name)
-            start = time.perf_counter()
-            rows = build_stage(warehouse, con, stage, config)
-            stats[stage.name] = {"rows": rows, "seconds": time.perf_counter() - start}
+        generation = warehouse.new_stage_generation()
+        try:
+            for stage in stages:
+                if progress:
+                    progress(stage.name)
+                start = time.perf_counter()
+                rows = build_stage(warehouse, con, stage, config, generation)
+                stats[stage.name] = {"rows": rows, "seconds": time.perf_counter() - start}
+            checkpoint("stages-before-publish")
+        except BaseException:
+            shutil.rmtree(warehouse.root / "stages" / generation, ignore_errors=True)
+            raise
+        warehouse.publish_stage_generation(generation)
     return stats
 
 
@@ -55,8 +65,9 @@ def restrict_plots(con, start: datetime, end: datetime) -> None:
     )
 
 
-def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config) -> int:
-    """Build one stage over connection ``con``, swap it in and redefine its view; returns its rows."""
+def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config, generation: str | None = None) -> int:
+    """Build one stage over connection ``con``, swap it into ``generation`` (default: the one in
+    force) and redefine its view; returns its rows."""
     for key, value in stage.parameters(config).items():
         con.execute(f"SET VARIABLE {key} = {value!r}")
     options = "FORMAT parquet"
@@ -69,6 +80,6 @@ def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config) -> int:
         query = stage.sql().strip().rstrip(";")
         con.execute(f"COPY ({query}) TO '{sql_str(str(target))}' ({options})")
         checkpoint(f"stage-{stage.name}-before-swap")
-        warehouse.replace_stage(stage.name, built)
-    con.execute(warehouse.stage_view(stage.name))
+        warehouse.replace_stage(stage.name, built, generation)
+    con.execute(warehouse.stage_view(stage.name, generation))
     return con.execute(f"SELECT count(*) FROM {stage.name}").fetchone()[0]

@@ -10,7 +10,8 @@ The layout under the root (the rest of the package writes only through these pat
     rejects/part-<sha>.parquet
     resolved/part-<sha>.parquet           rejects taken in by a later ingest (visible with <sha>'s manifest row)
     service/part-<sha>.parquet            ASTERIX CAT034 service messages
-    stages/<stage>/...                    stage tables, each replaced whole by a rename
+    stages/<generation>/<stage>/...       stage tables, one generation of all of them built aside
+    stages/_generation.json               the generation in force: replaced whole, so all stage tables change at once
     stages/_state.json                    what the stages were last built from
     bias/radar_bias/version=N/part-0.parquet
     bias/bias_field/version=N/part-0.parquet
@@ -176,9 +177,21 @@ class Layout:
         """The catalog of published versions."""
         return self.root / "bias" / "versions.parquet"
 
-    def stage_dir(self, name: str) -> Path:
-        """Folder of stage table ``name``."""
-        return self.root / "stages" / name
+    @property
+    def stage_generation_path(self) -> Path:
+        """The pointer to the stage generation in force (JSON)."""
+        return self.root / "stages" / "_generation.json"
+
+    def stage_generation(self) -> str | None:
+        """The stage generation in force (a folder under ``stages/``); None in a warehouse whose
+        stages were never built, or were built before generations (``stages/<name>/``)."""
+        path = self.stage_generation_path
+        return json.loads(path.read_text())["generation"] if path.exists() else None
+
+    def stage_dir(self, name: str, generation: str | None = None) -> Path:
+        """Folder of stage table ``name`` in ``generation`` (default: the one in force)."""
+        generation = generation or self.stage_generation()
+        return self.root / "stages" / generation / name if generation else self.root / "stages" / name
 
     def version_dir(self, table: str, version: int) -> Path:
         """Folder of one version of bias table ``table`` (radar_bias, bias_field)."""

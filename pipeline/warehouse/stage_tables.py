@@ -8,6 +8,7 @@ this module only stores them. Every stage table is named in ``pipeline.schemas``
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import uuid
@@ -18,6 +19,11 @@ import pyarrow as pa
 
 from pipeline import schemas
 from pipeline.warehouse.layout import WarehouseError, write_parquet
+
+
+def stage_names() -> list[str]:
+    """Every stage table, as ``pipeline.schemas`` names them."""
+    return [t.name for t in schemas.TABLES.values() if t.stage]
 
 
 def stage_spec(name: str) -> schemas.Table:
@@ -35,9 +41,37 @@ class StageTables:
         """Whether stage table ``name`` was ever built."""
         return self.stage_dir(name).exists()
 
-    def replace_stage(self, name: str, built: Path) -> None:
-        """Swap a freshly built stage folder in place of the old one."""
-        target = self.stage_dir(name)
+    def new_stage_generation(self) -> str:
+        """A new, empty stage generation (a folder under ``stages/``), not visible until
+        ``publish_stage_generation``; the tables of the generation in force are linked into it
+        (hard links: no copy), to be replaced one by one as the new ones are built."""
+        generation = f"g-{uuid.uuid4().hex[:12]}"
+        target = self.root / "stages" / generation
+        target.mkdir(parents=True)
+        for name in stage_names():
+            current = self.stage_dir(name)
+            if current.exists():
+                shutil.copytree(current, target / name, copy_function=os.link)
+        return generation
+
+    def publish_stage_generation(self, generation: str) -> None:
+        """Make ``generation`` the one in force, all its tables at once (one rename of the pointer);
+        the one it replaces is kept for readers still on it, older ones and the folders of
+        generations never published (a killed run) are removed."""
+        previous = self.stage_generation()
+        path = self.stage_generation_path
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+        tmp.write_text(json.dumps({"generation": generation}))
+        os.replace(tmp, path)
+        keep = {generation, previous}
+        for folder in (self.root / "stages").iterdir():
+            if folder.is_dir() and (folder.name.startswith("g-") and folder.name not in keep or folder.name in stage_names()):
+                shutil.rmtree(folder, ignore_errors=True)
+
+    def replace_stage(self, name: str, built: Path, generation: str | None = None) -> None:
+        """Swap a freshly built stage folder in place of the old one (of ``generation``, default
+        the one in force)."""
+        target = self.stage_dir(name, generation)
         target.parent.mkdir(parents=True, exist_ok=True)
         old = target.with_name(f".{name}.old.{uuid.uuid4().hex}")
         if target.exists():

@@ -76,20 +76,23 @@ class Views:
 
     def view_statements(self, listed_versions: list[int]) -> list[str]:
         """The views, over the snapshots _manifest_snapshot and _catalog_snapshot registered by connect()."""
+        generation = self.stage_generation()  # read once: every stage view of one generation
         return [
             *self._ingest_views(),
-            *(self.stage_view(name) for name in stage_names()),
+            *(self.stage_view(name, generation) for name in stage_names()),
             self._corrected_view(),
             *self._version_views(listed_versions),
         ]
 
-    def stage_view(self, name: str) -> str:
-        """The view of stage table ``name``: its files as built, or an empty table of its schema."""
+    def stage_view(self, name: str, generation: str | None = None) -> str:
+        """The view of stage table ``name`` (of ``generation``, default the one in force): its
+        files as built, or an empty table of its schema."""
         spec = schemas.TABLES[name]
-        files = list(self.stage_dir(name).rglob("*.parquet")) if self.stage_dir(name).exists() else []
+        folder = self.stage_dir(name, generation)
+        files = list(folder.rglob("*.parquet")) if folder.exists() else []
         if not files:
             return f"CREATE OR REPLACE VIEW {name} AS {empty_select(spec)}"
-        glob = sql_str(str(self.stage_dir(name) / "**" / "*.parquet"))
+        glob = sql_str(str(folder / "**" / "*.parquet"))
         return f"CREATE OR REPLACE VIEW {name} AS SELECT {', '.join(spec.names)} FROM read_parquet('{glob}', hive_partitioning = false)"
 
     def _ingest_views(self) -> list[str]:
