@@ -2,9 +2,35 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import sys
+
+
+def _interrupted_early(signum, frame):  # pragma: no cover - a signal while the modules load: nothing done yet
+    sys.stderr.write(f"radar-bias: interrupted ({'SIGTERM' if signum == signal.SIGTERM else 'Ctrl-C'}): "
+                     "nothing of this run is visible\n")
+    os._exit(128 + signum)
+
+
+def _spawned_worker() -> bool:
+    """Whether this process is a worker that multiprocessing spawned (a Dask worker of this program)."""
+    import multiprocessing
+
+    return __name__ == "__mp_main__" or bool(getattr(multiprocessing.current_process(), "_inheriting", False)) \
+        or multiprocessing.parent_process() is not None
+
+
+if _spawned_worker():  # a Dask worker process spawned by this program: a Ctrl-C is the driver's
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+elif __name__ == "__main__" or os.path.basename(sys.argv[0]) == "radar-bias":  # the program, not an import
+    signal.signal(signal.SIGINT, _interrupted_early)
+    signal.signal(signal.SIGTERM, _interrupted_early)
+
 import functools
 import logging
-import sys
+import shutil
+import threading
 from pathlib import Path
 
 import click
@@ -35,26 +61,83 @@ def _fail(message: str) -> None:
     sys.exit(1)
 
 
+INTERRUPTED = {"signal": None}  # the first SIGINT / SIGTERM this process received
+INTERRUPT_NOTE = {"text": "nothing of this run is visible"}  # what an interrupt leaves, as the command knows it
+
+
+def _on_signal(signum, frame):
+    """SIGINT or SIGTERM: remember which, silence the log (the teardown of a Dask cluster or a
+    DuckDB query being stopped would print pages), and unwind from here as KeyboardInterrupt.
+    Later signals are ignored, so that the cleanup on the way out finishes."""
+    if INTERRUPTED["signal"] is not None:
+        return
+    INTERRUPTED["signal"] = signum
+    logging.disable(logging.CRITICAL)
+    raise KeyboardInterrupt
+
+
+def _interrupted() -> None:
+    """One line, then exit 130 (SIGINT) or 143 (SIGTERM)."""
+    signum = INTERRUPTED["signal"] or signal.SIGINT
+    name = "SIGTERM" if signum == signal.SIGTERM else "Ctrl-C"
+    console.print(f"radar-bias: interrupted ({name}): {INTERRUPT_NOTE['text']}", highlight=False, soft_wrap=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    sys.exit(128 + int(signum))
+
+
+def _remove_own_tmp(config) -> None:
+    """This process's DuckDB spill folder under the warehouse's _tmp/ (and _tmp/ itself when empty)."""
+    from pipeline.warehouse.layout import spill_dir
+
+    try:
+        root = Path(config.warehouse.path).resolve()
+    except (OSError, AttributeError):
+        return
+    shutil.rmtree(spill_dir(root), ignore_errors=True)
+    try:
+        (root / "_tmp").rmdir()
+    except OSError:
+        pass
+
+
 def command(fn):
-    """Load the configuration, set up logging, turn failures into a one-line reason and exit code 1."""
+    """Load the configuration, set up logging, turn failures into a one-line reason and exit code 1;
+    SIGINT and SIGTERM into one line and exit 130 / 143, this run's temporary files removed."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         ctx = click.get_current_context()
         obj = ctx.find_object(dict) or {}
+        handlers = None
+        if threading.current_thread() is threading.main_thread():
+            handlers = signal.signal(signal.SIGINT, _on_signal), signal.signal(signal.SIGTERM, _on_signal)
+        config = None
         try:
-            config = load_config(obj.get("config"))
-            warehouse = kwargs.pop("warehouse", None)
-            if warehouse is not None:
-                config = config.override(warehouse__path=warehouse)
-            return fn(config, *args, **kwargs)
-        except USER_ERRORS as exc:
-            text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)  # KeyError quotes its text
-            _fail(text.strip().splitlines()[0] if text.strip() else type(exc).__name__)
-        except Exception as exc:  # an unexpected failure: one line, and the traceback with --debug
-            if obj.get("debug"):
+            try:
+                config = load_config(obj.get("config"))
+                warehouse = kwargs.pop("warehouse", None)
+                if warehouse is not None:
+                    config = config.override(warehouse__path=warehouse)
+                return fn(config, *args, **kwargs)
+            finally:
+                if config is not None:
+                    _remove_own_tmp(config)
+        except SystemExit:
+            raise
+        except BaseException as exc:
+            if INTERRUPTED["signal"] is not None or isinstance(exc, KeyboardInterrupt):
+                _interrupted()
+            if isinstance(exc, USER_ERRORS):
+                text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)  # KeyError quotes its text
+                _fail(text.strip().splitlines()[0] if text.strip() else type(exc).__name__)
+            if not isinstance(exc, Exception) or obj.get("debug"):  # an unexpected failure: one line, the traceback with --debug
                 raise
             _fail(f"{type(exc).__name__}: {exc} (run with --debug for the traceback)")
+        finally:
+            if handlers is not None and INTERRUPTED["signal"] is None:  # as they were (a test calling commands in-process)
+                signal.signal(signal.SIGINT, handlers[0])
+                signal.signal(signal.SIGTERM, handlers[1])
 
     return wrapper
 
@@ -161,6 +244,8 @@ def ingest(config: Config, paths, sites_file, asterix_date):
     """
     from pipeline.run import run_ingest
 
+    INTERRUPT_NOTE["text"] = ("each file is committed whole or not at all: those done before it stay, "
+                              "the rest of this run is not visible; run the same command again to go on")
     if asterix_date:
         config = config.override(ingest__asterix_date=asterix_date.date().isoformat())
 
@@ -412,6 +497,9 @@ def run() -> None:
     try:
         main()
         code = 0
+    except KeyboardInterrupt:  # before or after a command's own handling (parsing, imports)
+        console.print(f"radar-bias: interrupted: {INTERRUPT_NOTE['text']}", highlight=False)
+        code = 128 + int(INTERRUPTED["signal"] or signal.SIGINT)
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
         if not isinstance(exc.code, (int, type(None))):

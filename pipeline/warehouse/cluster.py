@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import signal
 from pathlib import Path
 from typing import Any, Callable
 
@@ -20,6 +22,18 @@ from pipeline.config import Config
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.faults import checkpoint
 from pipeline.warehouse import Warehouse, WarehouseError
+
+
+@contextlib.contextmanager
+def _sigint_held():
+    """SIGINT blocked (held pending, not lost) while the block runs: the threads and worker
+    processes started meanwhile inherit the mask, so a Ctrl-C at the terminal reaches only the
+    driver (one line, not a traceback per worker); it is delivered when the block ends."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 @contextlib.contextmanager
@@ -39,20 +53,28 @@ def dask_client(config: Config, scheduler: str | None = None):
         finally:
             client.close()
         return
-    cluster = LocalCluster(
-        n_workers=config.dask.n_workers,
-        threads_per_worker=config.dask.threads_per_worker,
-        processes=True,
-        memory_limit=config.dask.memory_limit,
-        dashboard_address=":0",
-        silence_logs=logging.ERROR,
-    )
-    client = Client(cluster)
-    try:
-        yield client
-    finally:
-        client.close()
-        cluster.close()
+    # multiprocessing's resource tracker, started with the workers, warns at its exit about the
+    # semaphores of workers that a closing cluster terminated (after a Ctrl-C): not the user's concern
+    os.environ.setdefault("PYTHONWARNINGS", "ignore:resource_tracker:UserWarning")
+    client = None
+    with contextlib.ExitStack() as held:
+        held.enter_context(_sigint_held())
+        cluster = LocalCluster(
+            n_workers=config.dask.n_workers,
+            threads_per_worker=config.dask.threads_per_worker,
+            processes=True,
+            memory_limit=config.dask.memory_limit,
+            dashboard_address=":0",
+            silence_logs=logging.ERROR,
+        )
+        try:
+            held.close()  # a Ctrl-C during the start-up arrives here, with the cluster to close
+            client = Client(cluster)
+            yield client
+        finally:
+            if client is not None:
+                client.close()
+            cluster.close()
 
 
 def _run_part(paths: tuple[str | None, ...], fn: Callable[..., list], args: tuple) -> list:

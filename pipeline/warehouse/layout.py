@@ -20,7 +20,7 @@ The layout under the root (the rest of the package writes only through these pat
     runs/<time>-<command>-<pid>.json      a record of every ingest, estimate and correct
     nightly.jsonl, nightly_state.json     the nightly job's run records and resume state
     .lock, .nightly.lock                  the warehouse lock and the nightly job's lock
-    _tmp/                                 staging folders and DuckDB's spill files
+    _tmp/                                 staging folders and DuckDB's spill files (duckdb-<pid>/, removed when the command ends)
 
 Writes are all-or-nothing: a file is replaced by ``os.replace`` of a complete file,
 a folder by a rename of a complete folder.
@@ -47,6 +47,11 @@ DUCKDB_MEMORY_LIMIT = "2GB"  # default per connection (warehouse.duckdb_memory_l
 STATE_FILES = {"stages": Path("stages") / "_state.json", "nightly": Path("nightly_state.json"),
                "placement": Path("placement.json")}
 RECORD_FILES = {"nightly": Path("nightly.jsonl")}
+
+
+def spill_dir(root: Path) -> Path:
+    """This process's DuckDB spill folder under a warehouse ``root`` (removed when a command ends)."""
+    return Path(root) / "_tmp" / f"duckdb-{os.getpid()}"
 
 
 class WarehouseError(RuntimeError):
@@ -266,7 +271,7 @@ class Layout:
     def _duckdb(self, memory_limit: str) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB in UTC whose memory is bounded: beyond the limit it spills to _tmp/duckdb."""
         con = duckdb.connect(":memory:")
-        spill = self.root / "_tmp" / "duckdb"
+        spill = spill_dir(self.root)
         spill.mkdir(parents=True, exist_ok=True)
         con.execute("SET TimeZone = 'UTC'")
         con.execute(f"SET memory_limit = '{memory_limit}'")
