@@ -343,38 +343,83 @@ def print_radar_bias(frame: pl.DataFrame, truth: dict | None = None) -> None:
 READ_ONLY_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
 
 
+SQL_BATCH_ROWS = 20_000  # rows fetched and written at a time by `sql --format csv|json`
+
+
 @main.command()
 @click.argument("query")
 @click.option("--format", "fmt", type=click.Choice(["table", "csv", "json"]), default="table", show_default=True)
 @click.option("--max-rows", type=int, default=100, show_default=True, help="Rows shown by --format table.")
+@click.option("--limit", type=click.IntRange(min=0), default=None, help="At most N rows of the result.")
 @warehouse_option
 @command
-def sql(config: Config, query, fmt, max_rows):
+def sql(config: Config, query, fmt, max_rows, limit):
     """Run read-only DuckDB SQL over the warehouse views.
 
-    Views: plots, rejects, manifest, sites, tracks, track_plots, grid, encounters,
+    csv and json are streamed: written 20,000 rows at a time as DuckDB makes them, so output
+    starts at once and memory stays bounded (DuckDB's own limit, warehouse.duckdb_memory_limit,
+    beyond which a sort or join spills to disk, plus one batch). In csv, nested values (lists,
+    structs) are written as JSON text. json is one array of row objects, one row to a line.
+
+    Views: plots, rejects, resolved, manifest, sites, tracks, track_plots, grid, encounters,
     encounter_plots, epochs, segments, segment_plots, tuples, cell_sets, segment_pairs,
     cross_track_sets, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
     """
     statements = duckdb.extract_statements(query)
     if not statements:
-        raise ValueError("no SQL statement given")
+        raise WarehouseError("no SQL statement given")
     refused = [s.type.name for s in statements if s.type not in READ_ONLY_STATEMENTS]
     if refused:
         raise WarehouseError(f"radar-bias sql is read-only: {', '.join(refused)} statements are not allowed")
     warehouse = Warehouse.from_config(config)
     with warehouse.connection(read_only_sql=True) as con:
-        result = None
-        for statement in statements:
-            result = con.sql(statement.query)
-        frame = result.pl() if result is not None else pl.DataFrame()
-    if fmt == "csv":
-        sys.stdout.write(frame.write_csv())
-    elif fmt == "json":
-        sys.stdout.write(frame.write_json() + "\n")
-    else:
-        with pl.Config(tbl_rows=max_rows, tbl_cols=-1, fmt_str_lengths=80, tbl_width_chars=200):
-            print(frame)
+        for statement in statements[:-1]:
+            con.sql(statement.query)
+        relation = con.sql(statements[-1].query)
+        if relation is None:  # EXPLAIN and the like without a result
+            return
+        if fmt == "table":
+            shown = relation.limit(max_rows + 1 if limit is None else min(limit, max_rows + 1)).pl()
+            with pl.Config(tbl_rows=max_rows, tbl_cols=-1, fmt_str_lengths=80, tbl_width_chars=60_000,
+                           fmt_float="full"):
+                print(shown.head(max_rows))
+            if shown.height > max_rows:
+                console.print(f"(more than {max_rows:,} rows: --max-rows N shows more, --format csv or json writes them all)")
+            return
+        if limit is not None:
+            relation = relation.limit(limit)
+        write_result(relation, fmt, sys.stdout)
+
+
+def write_result(relation, fmt: str, stream) -> int:
+    """Write a DuckDB relation to ``stream`` as csv or json, ``SQL_BATCH_ROWS`` rows at a time
+    (nested values as JSON text in csv); returns the rows written."""
+    nested = [name for name, kind in zip(relation.columns, relation.types) if str(kind).endswith("]") or
+              str(kind).upper().startswith(("STRUCT", "MAP", "UNION"))]
+    if fmt == "csv" and nested:
+        relation = relation.project(", ".join(
+            f'to_json("{c}")::VARCHAR AS "{c}"' if c in nested else f'"{c}"' for c in relation.columns))
+    reader = (relation.to_arrow_reader if hasattr(relation, "to_arrow_reader") else relation.fetch_arrow_reader)(SQL_BATCH_ROWS)
+    n, first = 0, True
+    if fmt == "json":
+        stream.write("[")
+    for batch in reader:
+        frame = pl.from_arrow(batch)
+        if not isinstance(frame, pl.DataFrame) or frame.height == 0:
+            continue
+        if fmt == "csv":
+            stream.write(frame.write_csv(include_header=first))
+        else:
+            lines = frame.write_ndjson().rstrip("\n").replace("\n", ",\n")
+            stream.write(("\n" if first else ",\n") + lines)
+        first = False
+        n += frame.height
+        stream.flush()
+    if fmt == "csv" and first:  # no rows: the header alone
+        stream.write(",".join(relation.columns) + "\n")
+    if fmt == "json":
+        stream.write("\n]\n" if not first else "]\n")
+    return n
 
 
 @main.command()
