@@ -53,7 +53,19 @@ from pipeline.formats.rawlogs import RawLogError  # noqa: E402
 from pipeline.sites import SitesError  # noqa: E402
 from pipeline.warehouse import Warehouse, WarehouseError  # noqa: E402
 
-USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, duckdb.Error, KeyError)
+class InputError(ValueError):
+    """A file or option given on the command line that cannot be used; the message says why."""
+
+
+USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, InputError, duckdb.Error, KeyError)
+
+
+def _os_error_line(exc: OSError) -> str:
+    """A permission or file-system error as one line that names the file and what to check."""
+    where = f" {exc.filename}" if exc.filename else ""
+    if isinstance(exc, PermissionError):
+        return f"permission denied:{where} (is the warehouse read-only, or owned by another user?)"
+    return f"{exc.strerror or exc}:{where}"
 
 
 def _fail(message: str) -> None:
@@ -131,6 +143,8 @@ def command(fn):
             if isinstance(exc, USER_ERRORS):
                 text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)  # KeyError quotes its text
                 _fail(text.strip().splitlines()[0] if text.strip() else type(exc).__name__)
+            if isinstance(exc, OSError) and not obj.get("debug"):
+                _fail(_os_error_line(exc))
             if not isinstance(exc, Exception) or obj.get("debug"):  # an unexpected failure: one line, the traceback with --debug
                 raise
             _fail(f"{type(exc).__name__}: {exc} (run with --debug for the traceback)")
@@ -158,8 +172,8 @@ class EstimatorChoice(click.Choice):
         pass
 
 
-warehouse_option = click.option(
-    "--warehouse", type=click.Path(file_okay=False), default=None, help="Warehouse root (default: warehouse.path in the configuration, ./warehouse)."
+warehouse_option = click.option(  # checked by Warehouse.open: one line, not a usage error
+    "--warehouse", type=str, default=None, help="Warehouse root (default: warehouse.path in the configuration, ./warehouse)."
 )
 
 
@@ -248,7 +262,12 @@ def ingest(config: Config, paths, sites_file, asterix_date):
                               "the rest of this run is not visible; run the same command again to go on")
     if asterix_date:
         config = config.override(ingest__asterix_date=asterix_date.date().isoformat())
+    from pipeline.sites import load_sites
 
+    load_sites(sites_file)  # a wrong sites file or path is an error before anything is created
+    for given in paths:
+        if not Path(given).exists():
+            raise RawLogError(f"{given} does not exist")
     warehouse = Warehouse.from_config(config, create=True)
     with _progress() as bar:
         task = bar.add_task("ingest", total=1)
@@ -306,6 +325,9 @@ def estimate(config: Config, algorithm, terms, variant, scheduler):
     from pipeline.run import run_estimate
 
     warehouse = Warehouse.from_config(config)
+    if warehouse.read_manifest().num_rows == 0:
+        raise WarehouseError(f"warehouse {warehouse.root} holds no plots: run `radar-bias ingest LOGS --radars SITES.toml "
+                             f"--warehouse {warehouse.root}` first")
     with _progress() as bar:
         task = bar.add_task(f"{algorithm} estimate", total=None)
 
@@ -456,6 +478,15 @@ def report(config: Config, version, out_dir, truth_path):
     """Write report.html (self-contained, with pictures) and report.json (its figures) for a version."""
     from pipeline.run import run_report
 
+    if truth_path is not None:
+        import json
+
+        try:
+            truth = json.loads(Path(truth_path).read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"--truth {truth_path} is not a simulation's truth.json: not JSON ({exc})") from None
+        if not isinstance(truth, dict) or "radars" not in truth:
+            raise InputError(f"--truth {truth_path} is not a simulation's truth.json: it has no \"radars\"")
     warehouse = Warehouse.from_config(config)
     with console.status(f"reporting on version {version}"):
         html_path, json_path, figures = run_report(warehouse, config, version, out_dir, truth_path)
