@@ -46,7 +46,8 @@ def test_failed_publish_leaves_nothing(tiny_network):
     assert wh.read_catalog().num_rows == before_catalog
     after_dirs = sorted(p.name for p in (wh.root / "bias" / "radar_bias").glob("version=*")) if (wh.root / "bias").exists() else []
     assert after_dirs == before_dirs
-    assert [p.name for p in (wh.root / "_tmp").iterdir()] in ([], ["duckdb"])  # no staging folder left
+    assert [p.name for p in (wh.root / "_tmp").iterdir() if not p.name.startswith("duckdb-")] == []  # no staging folder left
+    # (duckdb-<pid>: a process's DuckDB spill folder, removed when its command ends)
 
 
 def test_readme_table_reference_is_generated_from_the_schemas():
