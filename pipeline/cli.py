@@ -2,9 +2,35 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import sys
+
+
+def _interrupted_early(signum, frame):  # pragma: no cover - a signal while the modules load: nothing done yet
+    sys.stderr.write(f"radar-bias: interrupted ({'SIGTERM' if signum == signal.SIGTERM else 'Ctrl-C'}): "
+                     "nothing of this run is visible\n")
+    os._exit(128 + signum)
+
+
+def _spawned_worker() -> bool:
+    """Whether this process is a worker that multiprocessing spawned (a Dask worker of this program)."""
+    import multiprocessing
+
+    return __name__ == "__mp_main__" or bool(getattr(multiprocessing.current_process(), "_inheriting", False)) \
+        or multiprocessing.parent_process() is not None
+
+
+if _spawned_worker():  # a Dask worker process spawned by this program: a Ctrl-C is the driver's
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+elif __name__ == "__main__" or os.path.basename(sys.argv[0]) == "radar-bias":  # the program, not an import
+    signal.signal(signal.SIGINT, _interrupted_early)
+    signal.signal(signal.SIGTERM, _interrupted_early)
+
 import functools
 import logging
-import sys
+import shutil
+import threading
 from pathlib import Path
 
 import click
@@ -28,7 +54,19 @@ from pipeline.met import MetError, read_met  # noqa: E402
 from pipeline.sites import SitesError  # noqa: E402
 from pipeline.warehouse import Warehouse, WarehouseError  # noqa: E402
 
-USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, MetError, duckdb.Error, KeyError)
+class InputError(ValueError):
+    """A file or option given on the command line that cannot be used; the message says why."""
+
+
+USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, InputError, MetError, duckdb.Error, KeyError)
+
+
+def _os_error_line(exc: OSError) -> str:
+    """A permission or file-system error as one line that names the file and what to check."""
+    where = f" {exc.filename}" if exc.filename else ""
+    if isinstance(exc, PermissionError):
+        return f"permission denied:{where} (is the warehouse read-only, or owned by another user?)"
+    return f"{exc.strerror or exc}:{where}"
 
 
 def _fail(message: str) -> None:
@@ -36,26 +74,85 @@ def _fail(message: str) -> None:
     sys.exit(1)
 
 
+INTERRUPTED = {"signal": None}  # the first SIGINT / SIGTERM this process received
+INTERRUPT_NOTE = {"text": "nothing of this run is visible"}  # what an interrupt leaves, as the command knows it
+
+
+def _on_signal(signum, frame):
+    """SIGINT or SIGTERM: remember which, silence the log (the teardown of a Dask cluster or a
+    DuckDB query being stopped would print pages), and unwind from here as KeyboardInterrupt.
+    Later signals are ignored, so that the cleanup on the way out finishes."""
+    if INTERRUPTED["signal"] is not None:
+        return
+    INTERRUPTED["signal"] = signum
+    logging.disable(logging.CRITICAL)
+    raise KeyboardInterrupt
+
+
+def _interrupted() -> None:
+    """One line, then exit 130 (SIGINT) or 143 (SIGTERM)."""
+    signum = INTERRUPTED["signal"] or signal.SIGINT
+    name = "SIGTERM" if signum == signal.SIGTERM else "Ctrl-C"
+    console.print(f"radar-bias: interrupted ({name}): {INTERRUPT_NOTE['text']}", highlight=False, soft_wrap=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    sys.exit(128 + int(signum))
+
+
+def _remove_own_tmp(config) -> None:
+    """This process's DuckDB spill folder under the warehouse's _tmp/ (and _tmp/ itself when empty)."""
+    from pipeline.warehouse.layout import spill_dir
+
+    try:
+        root = Path(config.warehouse.path).resolve()
+    except (OSError, AttributeError):
+        return
+    shutil.rmtree(spill_dir(root), ignore_errors=True)
+    try:
+        (root / "_tmp").rmdir()
+    except OSError:
+        pass
+
+
 def command(fn):
-    """Load the configuration, set up logging, turn failures into a one-line reason and exit code 1."""
+    """Load the configuration, set up logging, turn failures into a one-line reason and exit code 1;
+    SIGINT and SIGTERM into one line and exit 130 / 143, this run's temporary files removed."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         ctx = click.get_current_context()
         obj = ctx.find_object(dict) or {}
+        handlers = None
+        if threading.current_thread() is threading.main_thread():
+            handlers = signal.signal(signal.SIGINT, _on_signal), signal.signal(signal.SIGTERM, _on_signal)
+        config = None
         try:
-            config = load_config(obj.get("config"))
-            warehouse = kwargs.pop("warehouse", None)
-            if warehouse is not None:
-                config = config.override(warehouse__path=warehouse)
-            return fn(config, *args, **kwargs)
-        except USER_ERRORS as exc:
-            text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)  # KeyError quotes its text
-            _fail(text.strip().splitlines()[0] if text.strip() else type(exc).__name__)
-        except Exception as exc:  # an unexpected failure: one line, and the traceback with --debug
-            if obj.get("debug"):
+            try:
+                config = load_config(obj.get("config"))
+                warehouse = kwargs.pop("warehouse", None)
+                if warehouse is not None:
+                    config = config.override(warehouse__path=warehouse)
+                return fn(config, *args, **kwargs)
+            finally:
+                if config is not None:
+                    _remove_own_tmp(config)
+        except SystemExit:
+            raise
+        except BaseException as exc:
+            if INTERRUPTED["signal"] is not None or isinstance(exc, KeyboardInterrupt):
+                _interrupted()
+            if isinstance(exc, USER_ERRORS):
+                text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)  # KeyError quotes its text
+                _fail(text.strip().splitlines()[0] if text.strip() else type(exc).__name__)
+            if isinstance(exc, OSError) and not obj.get("debug"):
+                _fail(_os_error_line(exc))
+            if not isinstance(exc, Exception) or obj.get("debug"):  # an unexpected failure: one line, the traceback with --debug
                 raise
             _fail(f"{type(exc).__name__}: {exc} (run with --debug for the traceback)")
+        finally:
+            if handlers is not None and INTERRUPTED["signal"] is None:  # as they were (a test calling commands in-process)
+                signal.signal(signal.SIGINT, handlers[0])
+                signal.signal(signal.SIGTERM, handlers[1])
 
     return wrapper
 
@@ -76,8 +173,8 @@ class EstimatorChoice(click.Choice):
         pass
 
 
-warehouse_option = click.option(
-    "--warehouse", type=click.Path(file_okay=False), default=None, help="Warehouse root (default: warehouse.path in the configuration, ./warehouse)."
+warehouse_option = click.option(  # checked by Warehouse.open: one line, not a usage error
+    "--warehouse", type=str, default=None, help="Warehouse root (default: warehouse.path in the configuration, ./warehouse)."
 )
 
 
@@ -162,9 +259,16 @@ def ingest(config: Config, paths, sites_file, asterix_date):
     """
     from pipeline.run import run_ingest
 
+    INTERRUPT_NOTE["text"] = ("each file is committed whole or not at all: those done before it stay, "
+                              "the rest of this run is not visible; run the same command again to go on")
     if asterix_date:
         config = config.override(ingest__asterix_date=asterix_date.date().isoformat())
+    from pipeline.sites import load_sites
 
+    load_sites(sites_file)  # a wrong sites file or path is an error before anything is created
+    for given in paths:
+        if not Path(given).exists():
+            raise RawLogError(f"{given} does not exist")
     warehouse = Warehouse.from_config(config, create=True)
     with _progress() as bar:
         task = bar.add_task("ingest", total=1)
@@ -193,8 +297,15 @@ def ingest(config: Config, paths, sites_file, asterix_date):
             out.print(f"[yellow]warning[/]: {Path(f.source).name}: {note}")
     for s in result.skipped:
         out.print(f"skipped (not .csv, .csv.gz, .parquet, .ast, .raw, .pcap or .pcapng, or inside the warehouse): {s}")
+    if result.n_blank:
+        out.print(f"blank lines skipped: {result.n_blank:,}")
+    if result.n_unplaced:
+        out.print(f"plots accepted without a position (no altitude_ft: primary-only, or no altitude column; "
+                  f"they take no part in the estimates): {result.n_unplaced:,}")
     if result.changed_sites:
         out.print(f"site records added or changed: {', '.join(result.changed_sites)}")
+    for radar, n in result.replaced.items():
+        out.print(f"site of {radar} moved: {n:,} plots placed again from the new site record (stages rebuilt)")
     if stats:
         out.print("stages: " + ", ".join(f"{k} {v['rows']:,} rows ({v['seconds']:.2f} s)" for k, v in stats.items()))
     out.print(f"warehouse: {warehouse.root}")
@@ -224,6 +335,9 @@ def estimate(config: Config, algorithm, terms, variant, scheduler, met):
         out.print(f"weather table: {table.n:,} observations used, {table.rejects.height:,} left out"
                   + "".join(f"\n  line {r['line']}: {r['reason']}" for r in table.rejects.head(5).iter_rows(named=True)))
     warehouse = Warehouse.from_config(config)
+    if warehouse.read_manifest().num_rows == 0:
+        raise WarehouseError(f"warehouse {warehouse.root} holds no plots: run `radar-bias ingest LOGS --radars SITES.toml "
+                             f"--warehouse {warehouse.root}` first")
     with _progress() as bar:
         task = bar.add_task(f"{algorithm} estimate", total=None)
 
@@ -261,38 +375,83 @@ def print_radar_bias(frame: pl.DataFrame, truth: dict | None = None) -> None:
 READ_ONLY_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
 
 
+SQL_BATCH_ROWS = 20_000  # rows fetched and written at a time by `sql --format csv|json`
+
+
 @main.command()
 @click.argument("query")
 @click.option("--format", "fmt", type=click.Choice(["table", "csv", "json"]), default="table", show_default=True)
 @click.option("--max-rows", type=int, default=100, show_default=True, help="Rows shown by --format table.")
+@click.option("--limit", type=click.IntRange(min=0), default=None, help="At most N rows of the result.")
 @warehouse_option
 @command
-def sql(config: Config, query, fmt, max_rows):
+def sql(config: Config, query, fmt, max_rows, limit):
     """Run read-only DuckDB SQL over the warehouse views.
 
-    Views: plots, rejects, manifest, sites, tracks, track_plots, grid, encounters,
+    csv and json are streamed: written 20,000 rows at a time as DuckDB makes them, so output
+    starts at once and memory stays bounded (DuckDB's own limit, warehouse.duckdb_memory_limit,
+    beyond which a sort or join spills to disk, plus one batch). In csv, nested values (lists,
+    structs) are written as JSON text. json is one array of row objects, one row to a line.
+
+    Views: plots, rejects, resolved, manifest, sites, tracks, track_plots, grid, encounters,
     encounter_plots, epochs, segments, segment_plots, tuples, cell_sets, segment_pairs,
     cross_track_sets, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
     """
     statements = duckdb.extract_statements(query)
     if not statements:
-        raise ValueError("no SQL statement given")
+        raise WarehouseError("no SQL statement given")
     refused = [s.type.name for s in statements if s.type not in READ_ONLY_STATEMENTS]
     if refused:
         raise WarehouseError(f"radar-bias sql is read-only: {', '.join(refused)} statements are not allowed")
     warehouse = Warehouse.from_config(config)
     with warehouse.connection(read_only_sql=True) as con:
-        result = None
-        for statement in statements:
-            result = con.sql(statement.query)
-        frame = result.pl() if result is not None else pl.DataFrame()
-    if fmt == "csv":
-        sys.stdout.write(frame.write_csv())
-    elif fmt == "json":
-        sys.stdout.write(frame.write_json() + "\n")
-    else:
-        with pl.Config(tbl_rows=max_rows, tbl_cols=-1, fmt_str_lengths=80, tbl_width_chars=200):
-            print(frame)
+        for statement in statements[:-1]:
+            con.sql(statement.query)
+        relation = con.sql(statements[-1].query)
+        if relation is None:  # EXPLAIN and the like without a result
+            return
+        if fmt == "table":
+            shown = relation.limit(max_rows + 1 if limit is None else min(limit, max_rows + 1)).pl()
+            with pl.Config(tbl_rows=max_rows, tbl_cols=-1, fmt_str_lengths=80, tbl_width_chars=60_000,
+                           fmt_float="full"):
+                print(shown.head(max_rows))
+            if shown.height > max_rows:
+                console.print(f"(more than {max_rows:,} rows: --max-rows N shows more, --format csv or json writes them all)")
+            return
+        if limit is not None:
+            relation = relation.limit(limit)
+        write_result(relation, fmt, sys.stdout)
+
+
+def write_result(relation, fmt: str, stream) -> int:
+    """Write a DuckDB relation to ``stream`` as csv or json, ``SQL_BATCH_ROWS`` rows at a time
+    (nested values as JSON text in csv); returns the rows written."""
+    nested = [name for name, kind in zip(relation.columns, relation.types) if str(kind).endswith("]") or
+              str(kind).upper().startswith(("STRUCT", "MAP", "UNION"))]
+    if fmt == "csv" and nested:
+        relation = relation.project(", ".join(
+            f'to_json("{c}")::VARCHAR AS "{c}"' if c in nested else f'"{c}"' for c in relation.columns))
+    reader = (relation.to_arrow_reader if hasattr(relation, "to_arrow_reader") else relation.fetch_arrow_reader)(SQL_BATCH_ROWS)
+    n, first = 0, True
+    if fmt == "json":
+        stream.write("[")
+    for batch in reader:
+        frame = pl.from_arrow(batch)
+        if not isinstance(frame, pl.DataFrame) or frame.height == 0:
+            continue
+        if fmt == "csv":
+            stream.write(frame.write_csv(include_header=first))
+        else:
+            lines = frame.write_ndjson().rstrip("\n").replace("\n", ",\n")
+            stream.write(("\n" if first else ",\n") + lines)
+        first = False
+        n += frame.height
+        stream.flush()
+    if fmt == "csv" and first:  # no rows: the header alone
+        stream.write(",".join(relation.columns) + "\n")
+    if fmt == "json":
+        stream.write("\n]\n" if not first else "]\n")
+    return n
 
 
 @main.command()
@@ -329,6 +488,15 @@ def report(config: Config, version, out_dir, truth_path):
     """Write report.html (self-contained, with pictures) and report.json (its figures) for a version."""
     from pipeline.run import run_report
 
+    if truth_path is not None:
+        import json
+
+        try:
+            truth = json.loads(Path(truth_path).read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"--truth {truth_path} is not a simulation's truth.json: not JSON ({exc})") from None
+        if not isinstance(truth, dict) or "radars" not in truth:
+            raise InputError(f"--truth {truth_path} is not a simulation's truth.json: it has no \"radars\"")
     warehouse = Warehouse.from_config(config)
     with console.status(f"reporting on version {version}"):
         html_path, json_path, figures = run_report(warehouse, config, version, out_dir, truth_path)
@@ -415,6 +583,9 @@ def run() -> None:
     try:
         main()
         code = 0
+    except KeyboardInterrupt:  # before or after a command's own handling (parsing, imports)
+        console.print(f"radar-bias: interrupted: {INTERRUPT_NOTE['text']}", highlight=False)
+        code = 128 + int(INTERRUPTED["signal"] or signal.SIGINT)
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
         if not isinstance(exc.code, (int, type(None))):

@@ -4,11 +4,14 @@ The layout under the root (the rest of the package writes only through these pat
 
     network.json                          the network reference point (set once)
     sites/sites.parquet                   site records (a changed site is a new record)
+    placement.json                        the site position each radar's plots were placed with
     manifest.parquet                      ingested files by content hash (the ingest commit record)
     plots/day=D/radar=R/part-<sha>.parquet
     rejects/part-<sha>.parquet
+    resolved/part-<sha>.parquet           rejects taken in by a later ingest (visible with <sha>'s manifest row)
     service/part-<sha>.parquet            ASTERIX CAT034 service messages
-    stages/<stage>/...                    stage tables, each replaced whole by a rename
+    stages/<generation>/<stage>/...       stage tables, one generation of all of them built aside
+    stages/_generation.json               the generation in force: replaced whole, so all stage tables change at once
     stages/_state.json                    what the stages were last built from
     bias/radar_bias/version=N/part-0.parquet
     bias/bias_field/version=N/part-0.parquet
@@ -17,7 +20,7 @@ The layout under the root (the rest of the package writes only through these pat
     runs/<time>-<command>-<pid>.json      a record of every ingest, estimate and correct
     nightly.jsonl, nightly_state.json     the nightly job's run records and resume state
     .lock, .nightly.lock                  the warehouse lock and the nightly job's lock
-    _tmp/                                 staging folders and DuckDB's spill files
+    _tmp/                                 staging folders and DuckDB's spill files (duckdb-<pid>/, removed when the command ends)
 
 Writes are all-or-nothing: a file is replaced by ``os.replace`` of a complete file,
 a folder by a rename of a complete folder.
@@ -41,8 +44,14 @@ import pyarrow.parquet as pq
 DUCKDB_MEMORY_LIMIT = "2GB"  # default per connection (warehouse.duckdb_memory_limit); beyond it queries spill to disk
 
 # JSON state files (read and replaced whole) and JSON-lines run records (appended), by name
-STATE_FILES = {"stages": Path("stages") / "_state.json", "nightly": Path("nightly_state.json")}
+STATE_FILES = {"stages": Path("stages") / "_state.json", "nightly": Path("nightly_state.json"),
+               "placement": Path("placement.json")}
 RECORD_FILES = {"nightly": Path("nightly.jsonl")}
+
+
+def spill_dir(root: Path) -> Path:
+    """This process's DuckDB spill folder under a warehouse ``root`` (removed when a command ends)."""
+    return Path(root) / "_tmp" / f"duckdb-{os.getpid()}"
 
 
 class WarehouseError(RuntimeError):
@@ -139,6 +148,11 @@ class Layout:
         return self.root / "rejects"
 
     @property
+    def resolved_dir(self) -> Path:
+        """Folder of the records of rejects taken in later (table resolved)."""
+        return self.root / "resolved"
+
+    @property
     def service_dir(self) -> Path:
         """Folder of the ASTERIX CAT034 service message parts."""
         return self.root / "service"
@@ -168,9 +182,21 @@ class Layout:
         """The catalog of published versions."""
         return self.root / "bias" / "versions.parquet"
 
-    def stage_dir(self, name: str) -> Path:
-        """Folder of stage table ``name``."""
-        return self.root / "stages" / name
+    @property
+    def stage_generation_path(self) -> Path:
+        """The pointer to the stage generation in force (JSON)."""
+        return self.root / "stages" / "_generation.json"
+
+    def stage_generation(self) -> str | None:
+        """The stage generation in force (a folder under ``stages/``); None in a warehouse whose
+        stages were never built, or were built before generations (``stages/<name>/``)."""
+        path = self.stage_generation_path
+        return json.loads(path.read_text())["generation"] if path.exists() else None
+
+    def stage_dir(self, name: str, generation: str | None = None) -> Path:
+        """Folder of stage table ``name`` in ``generation`` (default: the one in force)."""
+        generation = generation or self.stage_generation()
+        return self.root / "stages" / generation / name if generation else self.root / "stages" / name
 
     def version_dir(self, table: str, version: int) -> Path:
         """Folder of one version of bias table ``table`` (radar_bias, bias_field)."""
@@ -245,7 +271,7 @@ class Layout:
     def _duckdb(self, memory_limit: str) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB in UTC whose memory is bounded: beyond the limit it spills to _tmp/duckdb."""
         con = duckdb.connect(":memory:")
-        spill = self.root / "_tmp" / "duckdb"
+        spill = spill_dir(self.root)
         spill.mkdir(parents=True, exist_ok=True)
         con.execute("SET TimeZone = 'UTC'")
         con.execute(f"SET memory_limit = '{memory_limit}'")
