@@ -115,8 +115,9 @@ def _progress() -> Progress:
               help="UTC start of the simulated traffic (default 2026-03-01).")
 @click.option("--format", "fmt", type=click.Choice(["csv", "asterix", "pcap"]), default="csv", show_default=True,
               help="Raw logs as CSV.gz per radar, ASTERIX CAT048+CAT034 per radar (.ast), or one dual-LAN pcap.")
+@click.option("--adsb", is_flag=True, help="The aircraft's ADS-B reports too, as CAT021: in the capture, or logs/adsb_<date>.ast.")
 @command
-def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt):
+def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt, adsb):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
     SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network, pressure, pressure-tiny.
@@ -126,7 +127,7 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
 
     if scenario not in SCENARIOS:
         raise KeyError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
-    spec = scenario_by_name(scenario, hours, flights)
+    spec = scenario_by_name(scenario, hours, flights, adsb)
     if start is not None:
         import dataclasses
         from datetime import timezone
@@ -135,7 +136,8 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
     with console.status(f"simulating {spec.name}: {spec.description}"):
         sim = run_simulation(spec, seed)
         files = write_simulation(sim, out_dir, fmt)
-    out.print(f"simulated {sim.plots.height:,} plots of {len(spec.radars)} radars over {spec.hours:g} h (seed {seed})")
+    out.print(f"simulated {sim.plots.height:,} plots of {len(spec.radars)} radars over {spec.hours:g} h (seed {seed})"
+              + (f" and {sim.adsb.height:,} ADS-B reports" if sim.adsb is not None else ""))
     out.print(f"logs:  {files['logs']}\nsites: {files['sites']}\ntruth: {files['truth']}")
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import polars as pl
 
 from pipeline.formats import asterix, captures
+from pipeline.simulation.adsb import cat021_blocks
 from pipeline.simulation.simulate import Simulation
 from pipeline.sites import sites_to_toml
 
@@ -62,7 +63,9 @@ def asterix_blocks(part: pl.DataFrame, site) -> list[tuple[float, bytes]]:
 
 def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
     """The raw logs: per radar logs/<radar>.csv.gz or logs/<radar>_<date>.ast (CAT048 and
-    CAT034), or one dual-LAN capture of the whole network logs/network_<date>.pcap."""
+    CAT034), or one dual-LAN capture of the whole network logs/network_<date>.pcap. A simulation
+    with ADS-B adds its ground station's CAT021 blocks: in the capture, or as
+    logs/adsb_<date>.ast beside the CSV or .ast logs."""
     logs.mkdir(parents=True, exist_ok=True)
     sites = {r.site.id: r.site for r in sim.scenario.radars}
     day = sim.scenario.start.date().isoformat()
@@ -77,6 +80,12 @@ def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
             (logs / f"{radar}_{day}.ast").write_bytes(b"".join(b for _, b in blocks))
         else:
             captured += blocks
+    if sim.adsb is not None and sim.adsb.height:
+        adsb = cat021_blocks(sim.adsb, sim.scenario.adsb)
+        if fmt == "pcap":
+            captured += adsb
+        else:
+            (logs / f"adsb_{day}.ast").write_bytes(b"".join(b for _, b in adsb))
     if fmt == "pcap":
         captured.sort(key=lambda tb: tb[0])
         latency = 0.05  # sent a little after the block's first plot
@@ -88,7 +97,8 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
     """Files: logs/ (see ``write_logs``), sites.toml, truth.json, and (``truth_tables``)
     truth_plots.parquet and trajectories.parquet.
 
-    truth.json holds the radars' true errors and the weather: ``altitude_reference`` ("geometric":
+    With ADS-B, adsb_truth.parquet holds each report as written with its truth (``simulation/adsb.py``).
+    truth.json holds the radars' true errors, the ADS-B settings (``adsb``, null without) and the weather: ``altitude_reference`` ("geometric":
     the reports are the true heights; "pressure": pressure altitudes) and ``weather`` (the
     ``Weather`` fields, null when geometric). truth_plots.parquet holds each plot's truth, among it
     ``true_height_m`` (ellipsoidal) and ``true_height_offset_m`` (true height minus the pressure
@@ -108,9 +118,12 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
         "altitude_reference": "geometric" if sim.scenario.weather is None else "pressure",
         "weather": None if sim.scenario.weather is None else dataclasses.asdict(sim.scenario.weather),
         "n_plots": sim.plots.height,
+        "adsb": None if sim.scenario.adsb is None else dataclasses.asdict(sim.scenario.adsb),
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=2))
     if truth_tables:
         sim.plots.write_parquet(out / "truth_plots.parquet")
         sim.trajectories.write_parquet(out / "trajectories.parquet")
+        if sim.adsb is not None:
+            sim.adsb.write_parquet(out / "adsb_truth.parquet")
     return {"logs": out / "logs", "sites": out / "sites.toml", "truth": out / "truth.json"}

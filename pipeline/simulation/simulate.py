@@ -20,6 +20,7 @@ import numpy as np
 import polars as pl
 
 from pipeline import geometry
+from pipeline.simulation.adsb import AdsbTruth, adsb_reports
 from pipeline.simulation.atmosphere import Weather
 from pipeline.sites import Site
 
@@ -80,6 +81,7 @@ class Scenario:
     one_way_headings_deg: tuple[float, ...] = field(default=())  # corridors; empty = any heading
     flight_s: tuple[int, int] = (1800, 5400)  # time each flight spends in the area, uniform
     weather: Weather | None = None  # None: reports are geometric (the true height)
+    adsb: AdsbTruth | None = None  # the aircraft's ADS-B reports too (simulation/adsb.py); None: none
 
 
 def _site(i, rid, lat, lon, alt, rot, sr, sa):
@@ -220,6 +222,7 @@ class Simulation:
     plots: pl.DataFrame  # contract raw-log columns + truth columns (true_*)
     trajectories: pl.DataFrame
     frame: geometry.Frame
+    adsb: pl.DataFrame | None = None  # ADS-B reports with their truth (simulation/adsb.py), when the scenario has them
 
 
 def reported_altitude_m(scenario: Scenario, height_m, east_m, north_m, t_s) -> np.ndarray:
@@ -302,7 +305,14 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
             "v_north_mps": traj["v_north_mps"],
         }
     )
-    return Simulation(scenario, seed, plots, trajectories, frame)
+    adsb = None
+    if scenario.adsb is not None:  # its own generator: the radar plots are those of the scenario without ADS-B
+        def pressure(height_m, east_m, north_m, t_s):
+            return reported_altitude_m(scenario, height_m, east_m, north_m, t_s)
+
+        adsb = adsb_reports(np.random.default_rng([seed, 21]), scenario.adsb, frame, traj, addresses, mode_s,
+                            scenario.start.timestamp(), pressure, _hermite)
+    return Simulation(scenario, seed, plots, trajectories, frame, adsb)
 
 
 def _traffic(rng: np.random.Generator, scenario: Scenario) -> dict[str, np.ndarray]:
@@ -403,8 +413,9 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     )
 
 
-def scenario_by_name(name: str, hours: float | None = None, flights: int | None = None) -> Scenario:
-    """A named scenario, with its duration or number of flights overridden."""
+def scenario_by_name(name: str, hours: float | None = None, flights: int | None = None, adsb: bool = False) -> Scenario:
+    """A named scenario, with its duration or number of flights overridden, and (``adsb``) the
+    aircraft's ADS-B reports (``AdsbTruth()``'s defaults) if it has none."""
     if name not in SCENARIOS:
         raise KeyError(f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}")
     scenario = SCENARIOS[name]
@@ -412,6 +423,8 @@ def scenario_by_name(name: str, hours: float | None = None, flights: int | None 
         scenario = dataclasses.replace(scenario, hours=hours)
     if flights is not None:
         scenario = dataclasses.replace(scenario, n_flights=flights)
+    if adsb and scenario.adsb is None:
+        scenario = dataclasses.replace(scenario, adsb=AdsbTruth())
     return scenario
 
 
