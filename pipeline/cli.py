@@ -329,6 +329,58 @@ def report(config: Config, version, out_dir, truth_path):
     out.print(f"report: {html_path}\nfigures: {json_path}")
 
 
+@main.command("check-adsb")
+@click.option("--version", "version", type=int, required=True, help="The published version to check.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures to this JSON file.")
+@warehouse_option
+@command
+def check_adsb(config: Config, version, json_path):
+    """Check a version against the ADS-B reports (CAT021) in the warehouse, independently of the estimators.
+
+    Per radar: range and azimuth residuals (radar minus the time-aligned ADS-B position of the same
+    address) before and after correction, and the offsets with the ADS-B lag fitted beside them;
+    the fitted height offsets against ADS-B geometric height minus flight level. The quality filter
+    is [adsb_check] in the configuration. `report` shows the same section when ADS-B is present.
+    """
+    import json
+
+    from pipeline.products.adsb_check import check_version
+    from pipeline.run import _version
+
+    warehouse = Warehouse.from_config(config)
+    _version(warehouse, version)
+    with console.status(f"checking version {version} against ADS-B"):
+        figures = check_version(warehouse, config, version)
+    if figures is None:
+        raise WarehouseError("no ADS-B reports in the warehouse: ingest a recording with CAT021 "
+                             "(or simulate one with `radar-bias simulate ... --adsb`)")
+    out.print(f"{figures['n_plots_matched']:,} of {figures['n_plots_with_address']:,} plots with an address matched to "
+              f"{figures['n_usable_reports']:,} of {figures['n_reports']:,} ADS-B reports ({figures['n_aircraft']} aircraft)")
+    out.print(f"quality filter: {figures['quality_filter']}")
+    table = Table("radar", "plots", "range mean before m", "after", "range offset after m", "azimuth mean before deg",
+                  "after", "azimuth offset after deg", "ADS-B lag s", title=f"version {version} against ADS-B (radar minus ADS-B)",
+                  title_justify="left")
+    for r in figures["per_radar"]:
+        b, a = r["before"], r["after"] or {}
+        fit = a.get("offsets") or {}
+
+        def pm(key, spec):
+            return "-" if key not in fit else f"{fit[key]:{spec}} ± {fit[key.rsplit('_', 1)[0] + '_se_' + key.rsplit('_', 1)[1]]:{spec}}"
+
+        table.add_row(r["radar"], f"{b['range_m']['n']:,}", f"{b['range_m']['mean']:.1f}", f"{a['range_m']['mean']:.1f}",
+                      pm("range_offset_m", ".1f"), f"{b['azimuth_deg']['mean']:.4f}", f"{a['azimuth_deg']['mean']:.4f}",
+                      pm("azimuth_offset_deg", ".4f"), pm("time_offset_s", ".3f"))
+    out.print(table)
+    h = figures.get("height_check")
+    if h and h.get("n_encounters"):
+        out.print(f"height check, {h['n_encounters']} encounters: fitted offset minus ADS-B (geometric height minus flight "
+                  f"level) mean {h['mean_difference_m']:.1f} m, median |d| {h['median_abs_difference_m']:.1f} m, RMS "
+                  f"{h['rms_difference_m']:.1f} m = {h['rms_difference_sd']:.2f} of their sds")
+    if json_path:
+        Path(json_path).write_text(json.dumps(figures, indent=1, default=str))
+        out.print(f"figures: {json_path}")
+
+
 @main.command()
 @click.option("--archive", type=click.Path(exists=True, file_okay=False), required=True, help="Folder of raw logs (searched recursively).")
 @click.option("--radars", "sites_file", type=click.Path(), required=True, help="Sites TOML.")

@@ -144,6 +144,17 @@ class HeightsConfig:
 
 
 @dataclass(frozen=True)
+class AdsbCheckConfig:
+    """[adsb_check]: the ADS-B quality filter and the time alignment of the independent check."""
+    min_nacp: int
+    min_nic: int
+    min_sil: int
+    min_nucp: int
+    max_gap_s: float
+    outlier_sd: float
+
+
+@dataclass(frozen=True)
 class GaugeConfig:
     """[gauge]: what fixes what radar data cannot see (mean over radars, or a reference radar)."""
     kind: str
@@ -174,6 +185,7 @@ class Config:
     heights: HeightsConfig
     gauge: GaugeConfig
     dask: DaskConfig
+    adsb_check: AdsbCheckConfig
 
     def override(self, **dotted: Any) -> "Config":
         """A copy with ``section__key=value`` replaced (None values are ignored)."""

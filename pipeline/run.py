@@ -253,6 +253,10 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
             "n_encounters": offsets.height, "mean_offset_m": float(offsets["offset_m"].mean()),
             "spread_m": float(offsets["offset_m"].std() or 0.0), "median_sd_m": float(offsets["offset_sd_m"].median()),
         }
+    from pipeline.products.adsb_check import check_version  # the independent check, when ADS-B is there
+
+    if (adsb := check_version(warehouse, config, version)) is not None:
+        figures["adsb_check"] = adsb
     sites_enu = {s.id: tuple(frame.to_enu(s.frame.origin_ecef)[:2]) for s in sites}
     html_text = render(figures, field_maps(field, sites_enu, cell_size), distance_histogram(
         before["distance_m"].to_numpy(), after["distance_m"].to_numpy()),

@@ -19,6 +19,7 @@ import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 
 from pipeline.grid import cell_centres, parse_cells  # noqa: E402
+from pipeline.products.adsb_check import adsb_html  # noqa: E402
 
 
 def _png(fig) -> str:
@@ -163,6 +164,7 @@ th {{ background: #eef; }} figure {{ display: inline-block; margin: 0.5em; }} im
 <h3>Observability and data warnings</h3><ul>{warnings}</ul>
 {truth}
 {heights}
+{adsb_html(figures.get("adsb_check"))}
 <h2>Bias field per radar</h2>
 <p>Arrows: the horizontal shift (measured minus true position) at each supported cell centre; red triangle: the radar.</p>
 {images}
