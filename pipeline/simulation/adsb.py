@@ -89,7 +89,8 @@ def adsb_reports(rng: np.random.Generator, settings: AdsbTruth, frame: geometry.
     the altitude aircraft report; ``hermite`` the simulator's interpolation between 1 s samples.
     Returns one row per report, sorted by time: time_s (time of applicability, Unix s), address,
     lat_deg, lon_deg, geometric_height_ft, flight_level, nacp, nic, sil, ground, and the truth
-    (flight, true_height_m, true_height_offset_m: true height minus pressure altitude, before the steps)."""
+    (flight; true_time_s, the instant of the position; true_east_m, true_north_m in the network frame;
+    true_height_m; true_height_offset_m: true height minus pressure altitude, before the steps)."""
     flights = np.unique(traj["flight"])
     equipped = mode_s[flights] & (rng.random(flights.size) < settings.equipped_fraction)
     degraded = rng.random(flights.size) < settings.degraded_fraction
@@ -136,6 +137,8 @@ def adsb_reports(rng: np.random.Generator, settings: AdsbTruth, frame: geometry.
         "ground": np.zeros(nacp.size, bool),
         "flight": cols["flight"].astype(np.int64),
         "true_time_s": epoch_s + cols["t_pos"],
+        "true_east_m": cols["east_m"],
+        "true_north_m": cols["north_m"],
         "true_height_m": cols["height_m"],
         "true_height_offset_m": cols["height_m"] - report,
     })
