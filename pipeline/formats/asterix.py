@@ -460,45 +460,68 @@ def encode_cat021(sac: int, sic: int, tod_s, lat_deg, lon_deg, address, fl=None,
                   nacp=None, nic=None, sil=None, ground=None, edition: str = "2") -> bytes:
     """CAT021 records, one data block, with I021/010, /040, the time, position, /080, /090 and
     (per record where given, not NaN) /140 and /145. Edition "2" (time I021/071, position
-    I021/131) or "0.26" (I021/030, I021/130 in 2 x 4 bytes)."""
+    I021/131) or "0.26" (I021/030, I021/130 in 2 x 4 bytes). Vectorised: records of the same
+    items are laid out together, then put in their places."""
     n = len(tod_s)
 
     def opt(values, default):
         return np.full(n, default) if values is None else np.asarray(values)
 
     fl, gh = opt(fl, np.nan).astype(float), opt(geometric_height_ft, np.nan).astype(float)
-    nacp, nic, sil, ground = opt(nacp, 9), opt(nic, 8), opt(sil, 3), opt(ground, 0)
-    records = []
-    for i in range(n):
-        tod = (int(round(float(tod_s[i]) * 128)) % (86400 * 128)).to_bytes(3, "big")
-        if edition == "2":
-            lat = (int(round(lat_deg[i] / 180 * 2**30)) & 0xFFFFFFFF).to_bytes(4, "big")
-            lon = (int(round(lon_deg[i] / 180 * 2**30)) & 0xFFFFFFFF).to_bytes(4, "big")
-            items = {1: bytes((sac, sic)), 2: bytes((0x01, 0x40 if ground[i] else 0)), 5: tod, 7: lat + lon,
-                     11: int(address[i]).to_bytes(3, "big"),
-                     17: bytes((((int(nic[i]) & 15) << 1) | 1, ((int(sil[i]) & 3) << 5) | ((int(nacp[i]) & 15) << 1)))}
-            if np.isfinite(gh[i]):
-                items[16] = (int(round(gh[i] / 6.25)) & 0xFFFF).to_bytes(2, "big")
-            if np.isfinite(fl[i]):
-                items[21] = (int(round(fl[i] * 4)) & 0xFFFF).to_bytes(2, "big")
-        else:
-            lat = (int(round(lat_deg[i] / 180 * 2**25)) & 0xFFFFFFFF).to_bytes(4, "big")
-            lon = (int(round(lon_deg[i] / 180 * 2**25)) & 0xFFFFFFFF).to_bytes(4, "big")
-            items = {1: bytes((sac, sic)), 2: bytes((0x40 if ground[i] else 0, 0)), 3: tod, 4: lat + lon,
-                     5: int(address[i]).to_bytes(3, "big"), 7: bytes((0, int(nic[i]) & 15))}
-            if np.isfinite(gh[i]):
-                items[6] = (int(round(gh[i] / 6.25)) & 0xFFFF).to_bytes(2, "big")
-            if np.isfinite(fl[i]):
-                items[10] = (int(round(fl[i] * 4)) & 0xFFFF).to_bytes(2, "big")
-        top = max(items)
-        octets = bytearray((top + 6) // 7)
-        for frn in items:
+    nacp, nic, sil, ground = (opt(v, d).astype(np.int64) for v, d in ((nacp, 9), (nic, 8), (sil, 3), (ground, 0)))
+    tod = np.rint(np.asarray(tod_s, float) * 128).astype(np.int64) % (86400 * 128)
+    address = np.asarray(address, np.int64)
+    lat_deg, lon_deg = np.asarray(lat_deg, float), np.asarray(lon_deg, float)
+    gbs = np.where(ground != 0, 0x40, 0)
+    has_gh, has_fl = np.isfinite(gh), np.isfinite(fl)
+    ght = np.rint(np.where(has_gh, gh, 0.0) / 6.25).astype(np.int64)
+    flt = np.rint(np.where(has_fl, fl, 0.0) * 4).astype(np.int64)
+    always = np.ones(n, bool)
+    if edition == "2":
+        scale = 2**30 / 180
+        items = [(1, always, _be(np.full(n, sac * 256 + sic), 2)), (2, always, _be(0x0100 | gbs, 2)), (5, always, _be(tod, 3)),
+                 (7, always, np.hstack([_be(np.rint(lat_deg * scale).astype(np.int64), 4), _be(np.rint(lon_deg * scale).astype(np.int64), 4)])),
+                 (11, always, _be(address, 3)), (16, has_gh, _be(ght, 2)),
+                 (17, always, _be((((nic & 15) << 1 | 1) << 8) | ((sil & 3) << 5) | ((nacp & 15) << 1), 2)),
+                 (21, has_fl, _be(flt, 2))]
+    else:
+        scale = 2**25 / 180
+        items = [(1, always, _be(np.full(n, sac * 256 + sic), 2)), (2, always, _be(gbs << 8, 2)), (3, always, _be(tod, 3)),
+                 (4, always, np.hstack([_be(np.rint(lat_deg * scale).astype(np.int64), 4), _be(np.rint(lon_deg * scale).astype(np.int64), 4)])),
+                 (5, always, _be(address, 3)), (6, has_gh, _be(ght, 2)), (7, always, _be(nic & 15, 2)), (10, has_fl, _be(flt, 2))]
+    return bytes((21,)) + _lay_out(items, n)
+
+
+def _be(values: np.ndarray, width: int) -> np.ndarray:
+    """(n, width) big-endian bytes of integers (two's complement for negatives)."""
+    shifts = 8 * np.arange(width - 1, -1, -1)
+    return ((np.asarray(values, np.int64)[:, None] >> shifts) & 0xFF).astype(np.uint8)
+
+
+def _lay_out(items: list[tuple[int, np.ndarray, np.ndarray]], n: int) -> bytes:
+    """A block's length field and records from items (FRN, present per record, (n, width) bytes):
+    each record its FSPEC then its present items in FRN order."""
+    present = np.stack([p for _, p, _ in items], 1)
+    patterns, which = np.unique(present, axis=0, return_inverse=True)
+    which = which.ravel()
+    lengths = np.zeros(n, np.int64)
+    laid = []
+    for k, pattern in enumerate(patterns):
+        rows = np.flatnonzero(which == k)
+        frns = [frn for (frn, _, _), on in zip(items, pattern) if on]
+        octets = np.zeros((max(frns) + 6) // 7, np.uint8)
+        for frn in frns:
             octets[(frn - 1) // 7] |= 0x80 >> ((frn - 1) % 7)
-        for k in range(len(octets) - 1):
-            octets[k] |= 1
-        records.append(bytes(octets) + b"".join(items[f] for f in sorted(items)))
-    body = b"".join(records)
-    return bytes((21,)) + (len(body) + 3).to_bytes(2, "big") + body
+        octets[:-1] |= 1
+        matrix = np.hstack([np.broadcast_to(octets, (rows.size, octets.size))]
+                           + [b[rows] for (_, _, b), on in zip(items, pattern) if on])
+        lengths[rows] = matrix.shape[1]
+        laid.append((rows, matrix))
+    starts = np.r_[0, np.cumsum(lengths)[:-1]]
+    body = np.zeros(int(lengths.sum()), np.uint8)
+    for rows, matrix in laid:
+        body[starts[rows][:, None] + np.arange(matrix.shape[1])] = matrix
+    return (body.size + 3).to_bytes(2, "big") + body.tobytes()
 
 
 # --- encoder (for simulated data and tests) -----------------------------------------------------------

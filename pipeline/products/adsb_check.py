@@ -18,11 +18,12 @@ No estimator reads ADS-B (radar-only is the point); this is where it is used, an
   residuals further than ``outlier_sd`` robust sds (1.4826 MAD) from the median left out and
   counted; the mean's standard error comes from the spread of the aircraft's own means (ADS-B
   errors are correlated along a flight, so plots are not independent).
-- **Height check**: per encounter of the version's ``height_offsets``, the usable reports of its
-  aircraft within its time span that carry both I021/140 and I021/145 give the observed offset
-  ``geometric height - 100 ft x flight level`` (metres); the fitted one is evaluated at each
-  report's flight level (``offset + slope (h - h_ref) / 1000``). Their difference per encounter,
-  in metres and in the encounter's own sd.
+- **Height check**: per encounter of the version's ``height_offsets``, at each of its plots the
+  ADS-B offset of its aircraft, ``geometric height - 100 ft x flight level`` (metres, I021/140 and
+  I021/145, interpolated between the usable reports that carry both), against the fitted one at
+  the plot's reported altitude (``offset + slope (h - h_ref) / 1000``): the same sampling as the
+  fit, since the true offset varies along a flight (QNH over the area). Their mean difference per
+  encounter, in metres and in the encounter's own sd.
 
 The maths take and return frames; ``check_version`` at the end is the one function that reads
 the warehouse.
@@ -72,13 +73,14 @@ def usable_reports(reports: pl.DataFrame, quality: QualityFilter) -> pl.DataFram
     return kept.with_columns(pl.Series("x_m", ecef[:, 0]), pl.Series("y_m", ecef[:, 1]), pl.Series("z_m", ecef[:, 2]))
 
 
-def aligned(plots: pl.DataFrame, usable: pl.DataFrame, max_gap_s: float) -> pl.DataFrame:
-    """plots (row, address, time_s, ...) with the ADS-B position of the same address at time_s
-    (adsb_x_m, adsb_y_m, adsb_z_m), interpolated between the usable reports just before and after;
-    plots without such a pair at most ``max_gap_s`` apart are left out. Also the ADS-B velocity
-    between the two (adsb_vx_mps, adsb_vy_mps, adsb_vz_mps; NaN where they share a time)."""
-    right = usable.select("address", pl.col("time_s").alias("t_adsb"), "x_m", "y_m", "z_m").sort("address", "t_adsb")
-    left = plots.filter(pl.col("address").is_not_null()).sort("address", "time_s")
+def interpolated(left: pl.DataFrame, reports: pl.DataFrame, columns: tuple[str, ...], max_gap_s: float) -> pl.DataFrame:
+    """``left`` (row, address, time_s, ...) with ``columns`` of ``reports`` (address, time_s, ...) of
+    the same address interpolated linearly to time_s between the report just before and just after
+    it, and ``adsb_span_s`` (their distance in time); rows without such a pair at most ``max_gap_s``
+    apart are left out. Each interpolated column keeps its name; ``<column>_rate`` is its change per
+    second between the two reports (NaN where they share a time)."""
+    right = reports.select("address", pl.col("time_s").alias("t_adsb"), *columns).sort("address", "t_adsb")
+    left = left.filter(pl.col("address").is_not_null()).sort("address", "time_s")
     # both sides sorted by (address, time): in time within each address, as the join needs (polars
     # cannot check that with groups and warns)
     with warnings.catch_warnings():
@@ -86,19 +88,29 @@ def aligned(plots: pl.DataFrame, usable: pl.DataFrame, max_gap_s: float) -> pl.D
         before = left.join_asof(right, left_on="time_s", right_on="t_adsb", by="address", strategy="backward")
         after = left.select("row", "address", "time_s").join_asof(right, left_on="time_s", right_on="t_adsb",
                                                                  by="address", strategy="forward")
-    a = after.select("row", *(pl.col(c).alias(c + "_1") for c in ("t_adsb", "x_m", "y_m", "z_m")))
-    both = before.join(a, on="row").filter(
+    later = after.select("row", *(pl.col(c).alias(c + "_1") for c in ("t_adsb", *columns)))
+    both = before.join(later, on="row").filter(
         pl.col("t_adsb").is_not_null() & pl.col("t_adsb_1").is_not_null() & (pl.col("t_adsb_1") - pl.col("t_adsb") <= max_gap_s))
-    span = both["t_adsb_1"] - both["t_adsb"]
-    w = ((both["time_s"] - both["t_adsb"]) / span).fill_nan(0.0).to_numpy()  # 0 where the two reports are one
-    w = np.where(span.to_numpy() > 0, w, 0.0)
-    cols = {f"adsb_{c}": both[c].to_numpy() * (1 - w) + both[c + "_1"].to_numpy() * w for c in ("x_m", "y_m", "z_m")}
-    dt = span.to_numpy()
+    span = (both["t_adsb_1"] - both["t_adsb"]).to_numpy()
     with np.errstate(divide="ignore", invalid="ignore"):
-        cols |= {f"adsb_v{c[0]}_mps": np.where(dt > 0, (both[c + "_1"].to_numpy() - both[c].to_numpy()) / dt, np.nan)
-                 for c in ("x_m", "y_m", "z_m")}
-    return both.drop("t_adsb", "x_m", "y_m", "z_m", "t_adsb_1", "x_m_1", "y_m_1", "z_m_1").with_columns(
-        *(pl.Series(k, v) for k, v in cols.items()))
+        w = np.where(span > 0, (both["time_s"].to_numpy() - both["t_adsb"].to_numpy()) / span, 0.0)
+        values = {}
+        for c in columns:
+            v0, v1 = both[c].to_numpy(), both[c + "_1"].to_numpy()
+            values[c] = v0 * (1 - w) + v1 * w
+            values[c + "_rate"] = np.where(span > 0, (v1 - v0) / span, np.nan)
+    return both.drop("t_adsb", "t_adsb_1", *columns, *(c + "_1" for c in columns)).with_columns(
+        pl.Series("adsb_span_s", span), *(pl.Series(k, v) for k, v in values.items()))
+
+
+def aligned(plots: pl.DataFrame, usable: pl.DataFrame, max_gap_s: float) -> pl.DataFrame:
+    """plots (row, address, time_s, ...) with the ADS-B position of the same address at time_s
+    (adsb_x_m, adsb_y_m, adsb_z_m: ECEF), interpolated between the usable reports just before and
+    after (``interpolated``), and the ADS-B velocity between the two (adsb_vx_mps, adsb_vy_mps,
+    adsb_vz_mps; NaN where they share a time)."""
+    got = interpolated(plots, usable, ("x_m", "y_m", "z_m"), max_gap_s)
+    return got.rename({"x_m": "adsb_x_m", "y_m": "adsb_y_m", "z_m": "adsb_z_m", "x_m_rate": "adsb_vx_mps",
+                       "y_m_rate": "adsb_vy_mps", "z_m_rate": "adsb_vz_mps"})
 
 
 def residuals(matched: pl.DataFrame, sites: list[Site]) -> pl.DataFrame:
@@ -130,7 +142,7 @@ def _stats(values: np.ndarray, aircraft: np.ndarray, outlier_sd: float) -> dict:
         return {"n": 0}
     keep, _ = _inliers(values, outlier_sd)
     v, who = values[keep], aircraft[keep]
-    means = pl.DataFrame({"a": who, "v": v}).group_by("a").agg(pl.col("v").mean())["v"].to_numpy()
+    means = pl.DataFrame({"a": who, "v": v}).group_by("a", maintain_order=True).agg(pl.col("v").mean())["v"].to_numpy()
     se = float(np.std(means, ddof=1) / np.sqrt(means.size)) if means.size > 1 else math.nan
     return {"n": int(v.size), "n_outliers": int((~keep).sum()), "n_aircraft": int(means.size), "mean": float(v.mean()),
             "mean_se": se, "median": float(np.median(v)), "sd": float(v.std(ddof=1)) if v.size > 1 else math.nan,
@@ -192,26 +204,27 @@ def residual_summary(res: pl.DataFrame, outlier_sd: float) -> list[dict]:
     return out
 
 
-def height_check(usable: pl.DataFrame, offsets: pl.DataFrame, encounters: pl.DataFrame) -> pl.DataFrame:
-    """Per encounter of ``offsets`` (height_offsets rows) whose aircraft (``encounters``: encounter_id,
-    aircraft_key "S:<address>") has usable reports with geometric height and flight level within its
-    time span: n_reports, adsb_offset_m (mean geometric height minus flight level, m), fitted_offset_m
-    (the fitted offset at the same flight levels), difference_m (fitted minus ADS-B), offset_sd_m,
-    difference_sd (difference / offset_sd_m)."""
+def height_check(usable: pl.DataFrame, offsets: pl.DataFrame, encounter_plots: pl.DataFrame, encounters: pl.DataFrame,
+                 max_gap_s: float) -> pl.DataFrame:
+    """Per encounter of ``offsets`` (height_offsets rows) of a Mode S aircraft (``encounters``:
+    encounter_id, aircraft_key "S:<address>"): at each of its plots (``encounter_plots``:
+    encounter_id, time_s, height_m the reported altitude), the ADS-B offset of the same address
+    (geometric height minus 100 ft x flight level, m, interpolated between its usable reports that
+    carry both) against the fitted one (``offset + slope (h - h_ref) / 1000``), so that both are
+    sampled as the fit was. Columns: n_plots, adsb_offset_m, fitted_offset_m (means over the
+    plots), difference_m (fitted minus ADS-B), offset_sd_m, difference_sd (difference / offset_sd_m)."""
     keys = (encounters.filter(pl.col("aircraft_key").str.starts_with("S:"))
             .select("encounter_id", pl.col("aircraft_key").str.slice(2).alias("address")).unique())
-    enc = offsets.join(keys, on="encounter_id").select(
-        "encounter_id", "address", pl.col("time_from").dt.epoch("us").truediv(1e6).alias("t0"),
-        pl.col("time_to").dt.epoch("us").truediv(1e6).alias("t1"), "offset_m", "offset_sd_m",
-        pl.col("slope_m_per_km").fill_null(0.0), (pl.col("reported_altitude_ft") * geometry.FT_TO_M).alias("h_ref_m"))
+    fit = offsets.select("encounter_id", "offset_m", "offset_sd_m", pl.col("slope_m_per_km").fill_null(0.0),
+                         (pl.col("reported_altitude_ft") * geometry.FT_TO_M).alias("h_ref_m"))
+    plots = (encounter_plots.select("encounter_id", "time_s", "height_m").join(fit, on="encounter_id").join(keys, on="encounter_id")
+             .with_row_index("row"))
     reports = usable.filter(pl.col("geometric_height_ft").is_not_null() & pl.col("flight_level").is_not_null()).select(
-        "address", "time_s", (pl.col("flight_level") * 100.0 * geometry.FT_TO_M).alias("h_pressure_m"),
-        ((pl.col("geometric_height_ft") - pl.col("flight_level") * 100.0) * geometry.FT_TO_M).alias("observed_m"))
-    both = enc.join(reports, on="address").filter((pl.col("time_s") >= pl.col("t0")) & (pl.col("time_s") <= pl.col("t1")))
-    both = both.with_columns(
-        (pl.col("offset_m") + pl.col("slope_m_per_km") * (pl.col("h_pressure_m") - pl.col("h_ref_m")) / 1000.0).alias("fitted_m"))
+        "address", "time_s", ((pl.col("geometric_height_ft") - pl.col("flight_level") * 100.0) * geometry.FT_TO_M).alias("observed_m"))
+    both = interpolated(plots, reports, ("observed_m",), max_gap_s).with_columns(
+        (pl.col("offset_m") + pl.col("slope_m_per_km") * (pl.col("height_m") - pl.col("h_ref_m")) / 1000.0).alias("fitted_m"))
     per = both.group_by("encounter_id").agg(
-        pl.len().alias("n_reports"), pl.col("observed_m").mean().alias("adsb_offset_m"),
+        pl.len().alias("n_plots"), pl.col("observed_m").mean().alias("adsb_offset_m"),
         pl.col("fitted_m").mean().alias("fitted_offset_m"), pl.col("offset_sd_m").first())
     return per.with_columns((pl.col("fitted_offset_m") - pl.col("adsb_offset_m")).alias("difference_m")).with_columns(
         (pl.col("difference_m") / pl.col("offset_sd_m")).alias("difference_sd")).sort("encounter_id")
@@ -223,7 +236,7 @@ def height_summary(per_encounter: pl.DataFrame) -> dict:
         return {"n_encounters": 0}
     d = per_encounter["difference_m"].to_numpy()
     z = per_encounter["difference_sd"].to_numpy()
-    return {"n_encounters": per_encounter.height, "n_reports": int(per_encounter["n_reports"].sum()),
+    return {"n_encounters": per_encounter.height, "n_plots": int(per_encounter["n_plots"].sum()),
             "mean_adsb_offset_m": float(per_encounter["adsb_offset_m"].mean()),
             "mean_difference_m": float(d.mean()), "median_abs_difference_m": float(np.median(np.abs(d))),
             "rms_difference_m": float(np.sqrt(np.mean(d ** 2))), "rms_difference_sd": float(np.sqrt(np.mean(z ** 2))),
@@ -232,7 +245,7 @@ def height_summary(per_encounter: pl.DataFrame) -> dict:
 
 def check(plots: pl.DataFrame, corrected: pl.DataFrame, reports: pl.DataFrame, sites: list[Site], quality: QualityFilter,
           max_gap_s: float, outlier_sd: float, offsets: pl.DataFrame | None = None,
-          encounters: pl.DataFrame | None = None) -> dict:
+          encounter_plots: pl.DataFrame | None = None, encounters: pl.DataFrame | None = None) -> dict:
     """The whole check as a JSON-ready dict. plots: row, radar, address, time_s, range_m, azimuth_deg
     as measured; corrected: the same rows (row) corrected by the version (time_s, range_m,
     azimuth_deg); reports: adsb_reports rows (time as time_s)."""
@@ -248,7 +261,7 @@ def check(plots: pl.DataFrame, corrected: pl.DataFrame, reports: pl.DataFrame, s
            "n_plots_with_address": int(plots["address"].is_not_null().sum()), "n_plots_matched": res["before"].height,
            "per_radar": per_radar}
     if offsets is not None and offsets.height and encounters is not None:
-        per = height_check(usable, offsets, encounters)
+        per = height_check(usable, offsets, encounter_plots, encounters, max_gap_s)
         out["height_check"] = height_summary(per)
         out["height_check_per_encounter"] = per.to_dicts()
     return out
@@ -286,7 +299,7 @@ def adsb_html(figures: dict | None) -> str:
     h = figures.get("height_check")
     if h and h.get("n_encounters"):
         text += (f"<h3>Height check</h3><p>ADS-B geometric height minus flight level against the fitted height offsets: "
-                 f"{h['n_encounters']} encounters ({h['n_reports']:,} reports), mean ADS-B offset {h['mean_adsb_offset_m']:.0f} m; "
+                 f"{h['n_encounters']} encounters ({h['n_plots']:,} plots), mean ADS-B offset {h['mean_adsb_offset_m']:.0f} m; "
                  f"fitted minus ADS-B: mean {h['mean_difference_m']:.1f} m, median |difference| "
                  f"{h['median_abs_difference_m']:.1f} m, RMS {h['rms_difference_m']:.1f} m, RMS in the encounters' own sds "
                  f"{h['rms_difference_sd']:.2f} ({100 * h['within_2_sd']:.0f}% within 2 sd).</p>")
@@ -331,7 +344,9 @@ def check_version(warehouse, config, version: int) -> dict | None:
                                                                           "azimuth_deg")
     offsets = warehouse.query("SELECT * FROM height_offsets WHERE version = ?", params=[int(version)])
     encounters = warehouse.query("SELECT DISTINCT encounter_id, aircraft_key FROM encounters")
+    encounter_plots = warehouse.query("SELECT encounter_id, time_s, height_m FROM encounter_plots WHERE encounter_id IN "
+                                      "(SELECT encounter_id FROM height_offsets WHERE version = ?)", params=[int(version)])
     out = check(plots.select("row", "radar", "address", "time_s", "range_m", "azimuth_deg"), corrected, reports,
-                warehouse.read_sites(), quality, settings.max_gap_s, settings.outlier_sd, offsets, encounters)
+                warehouse.read_sites(), quality, settings.max_gap_s, settings.outlier_sd, offsets, encounter_plots, encounters)
     out["version"] = int(version)
     return out

@@ -10,7 +10,7 @@ import polars as pl
 import pytest
 
 from pipeline import geometry
-from pipeline.formats import asterix
+from pipeline.formats import asterix, captures
 from pipeline.simulation.adsb import EPU_M, R95_PER_SIGMA, AdsbTruth, gauss_markov, horizontal_sd_m
 from pipeline.simulation.files import write_simulation
 from pipeline.simulation.simulate import SCENARIOS, simulate
@@ -92,6 +92,16 @@ def test_written_as_cat021_and_read_back(small, tmp_path):
     np.testing.assert_array_equal(f["fl"], a["flight_level"])
     np.testing.assert_array_equal(f["geometric_height_ft"], a["geometric_height_ft"])
     assert f["nacp"].tolist() == a["nacp"].to_list() and f["nucp_nic"].tolist() == a["nic"].to_list()
+
+
+def test_in_the_capture_beside_the_radars(small, tmp_path):
+    sim, scenario = small
+    files = write_simulation(sim, tmp_path, "pcap", truth_tables=False)
+    data = (files["logs"] / "network_2026-03-01.pcap").read_bytes()
+    cap = captures.read_capture(data)
+    d = asterix.decode(data, cap.payloads())
+    assert not cap.rejects and not d.rejects
+    assert len(d.records[21]["offset"]) == 2 * sim.adsb.height and len(d.records[48]["offset"]) == 2 * sim.plots.height
 
 
 def test_the_radar_plots_do_not_change_with_adsb(small):
