@@ -3,6 +3,7 @@ a mixed capture keeps ADS-B apart from the radar plots; every record accounted f
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -75,13 +76,47 @@ def test_a_capture_with_radar_and_adsb_reports(tmp_path, config):
                     for t, a, la, fl in zip(TOD, ADDR, LAT, [350.0, 351.0, 352.0])]
 
 
+FIXTURES = Path(__file__).parent.parent / "fixtures" / "asterix"
+
+
+def _as_decoded_by_asterix_decoder(data: bytes, reference: Path) -> None:
+    """Our CAT021 fields equal asterix_decoder's decoding (dumped by jobs/cat021_reference.py), field
+    by field: absent items are None there, NaN / -1 here."""
+    expected = json.loads(reference.read_text())["records"]
+    d = asterix.decode(data)
+    f = asterix.cat021_fields(data, d)
+    assert not d.rejects and len(f["address"]) == len(expected)
+    assert np.diff(np.r_[d.records[21]["offset"], len(data) + 3]).tolist() == [r["length"] + 3 for r in expected]  # one record a block
+    for k, r in enumerate(expected):
+        for ours, theirs in (("sac", "sac"), ("sic", "sic"), ("address", "address"), ("nucp_nic", "nucp_nic"),
+                             ("nacp", "nacp"), ("sil", "sil"), ("ground", "ground")):
+            assert f[ours][k] == (-1 if r[theirs] is None else r[theirs]), (k, ours)
+        for ours in ("tod_s", "fl", "geometric_height_ft"):
+            assert (np.isnan(f[ours][k]) and r[ours] is None) or f[ours][k] == r[ours], (k, ours)
+        np.testing.assert_allclose([f["lat_deg"][k], f["lon_deg"][k]], [r["lat_deg"], r["lon_deg"]], rtol=0, atol=1e-12)
+
+
+def test_cat021_with_the_re_field_as_asterix_decoder_reads_it():
+    """Our own file to the layout of the real cat21_re.ast (two edition 2.x blocks, I021/130, /073,
+    /074, /210, /020, /016, /132, the compound /295 and the Reserved Expansion field), decoded by
+    asterix_decoder into tests/fixtures/asterix/cat021_re_layout_reference.json."""
+    data = (FIXTURES / "cat021_re_layout.ast").read_bytes()
+    assert data[3:10] == bytes([0xC5, 0x1D, 0x31, 0x01, 0x43, 0x23, 0x04])  # FSPEC: FRN 48 (RE) set
+    _as_decoded_by_asterix_decoder(data, FIXTURES / "cat021_re_layout_reference.json")
+    f = asterix.cat021_fields(data, asterix.decode(data))
+    assert f["edition"].tolist() == ["2", "2"] and f["ground"].tolist() == [0, 1]
+
+
 REAL = os.environ.get("RADAR_BIAS_CAT21_SAMPLE")  # install/sample_data/cat21_re.ast of CroatiaControlLtd/asterix
 
 
-@pytest.mark.skipif(not REAL, reason="the real cat21_re.ast is not in asterix_decoder's PyPI sdist: set RADAR_BIAS_CAT21_SAMPLE")
+@pytest.mark.skipif(not REAL, reason="the real cat21_re.ast is in no asterix_decoder release on PyPI (MANIFEST.in takes "
+                    "only *.raw and *.pcap from install/sample_data): set RADAR_BIAS_CAT21_SAMPLE to its path")
 def test_the_real_cat21_re_recording():
-    """Values as decoded by hand from the CAT021 2.x specification (the record carries an RE field)."""
+    """The real file against asterix_decoder's decoding of it (tests/fixtures/asterix/cat21_re_reference.json)
+    and the values decoded by hand from the CAT021 2.x specification (the records carry an RE field)."""
     data = Path(REAL).read_bytes()
+    _as_decoded_by_asterix_decoder(data, FIXTURES / "cat21_re_reference.json")
     d = asterix.decode(data)
     f = asterix.cat021_fields(data, d)
     assert not d.rejects and f["edition"].tolist() == ["2", "2"]
