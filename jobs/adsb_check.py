@@ -83,7 +83,7 @@ def main(argv=None) -> int:
                           "range offset after, m", "truth - estimate, m", "azimuth offset before, deg", "truth, deg",
                           "azimuth offset after, deg", "truth - estimate, deg", "ADS-B lag after, s",
                           title=f"{algorithm} (version {outcome.version}) against ADS-B: {figures['n_plots_matched']:,} of "
-                                f"{figures['n_plots_with_address']:,} plots matched, {figures['n_usable_reports']:,} of "
+                                f"{figures['n_plots_of_adsb_aircraft']:,} plots matched, {figures['n_usable_reports']:,} of "
                                 f"{figures['n_reports']:,} reports used; check {figures['check_seconds']:.1f} s",
                           title_justify="left")
             for r in figures["per_radar"]:

@@ -190,6 +190,8 @@ def ingest(config: Config, paths, sites_file, asterix_date):
     for f in result.files:
         if f.n_service:
             out.print(f"{Path(f.source).name}: {f.n_service:,} CAT034 service messages (table service_messages)")
+        if f.n_adsb:
+            out.print(f"{Path(f.source).name}: {f.n_adsb:,} CAT021 ADS-B reports (table adsb_reports; `check-adsb`)")
         for note in f.notes:
             out.print(f"[yellow]warning[/]: {Path(f.source).name}: {note}")
     for s in result.skipped:
@@ -354,7 +356,7 @@ def check_adsb(config: Config, version, json_path):
     if figures is None:
         raise WarehouseError("no ADS-B reports in the warehouse: ingest a recording with CAT021 "
                              "(or simulate one with `radar-bias simulate ... --adsb`)")
-    out.print(f"{figures['n_plots_matched']:,} of {figures['n_plots_with_address']:,} plots with an address matched to "
+    out.print(f"{figures['n_plots_matched']:,} of {figures['n_plots_of_adsb_aircraft']:,} plots of aircraft with ADS-B reports matched to "
               f"{figures['n_usable_reports']:,} of {figures['n_reports']:,} ADS-B reports ({figures['n_aircraft']} aircraft)")
     out.print(f"quality filter: {figures['quality_filter']}")
     table = Table("radar", "plots", "range mean before m", "after", "range offset after m", "azimuth mean before deg",

@@ -247,8 +247,10 @@ def check(plots: pl.DataFrame, corrected: pl.DataFrame, reports: pl.DataFrame, s
           max_gap_s: float, outlier_sd: float, offsets: pl.DataFrame | None = None,
           encounter_plots: pl.DataFrame | None = None, encounters: pl.DataFrame | None = None) -> dict:
     """The whole check as a JSON-ready dict. plots: row, radar, address, time_s, range_m, azimuth_deg
-    as measured; corrected: the same rows (row) corrected by the version (time_s, range_m,
-    azimuth_deg); reports: adsb_reports rows (time as time_s)."""
+    as measured (the plots of aircraft that have ADS-B reports); corrected: the same rows (row)
+    corrected by the version (time_s, range_m, azimuth_deg); reports: adsb_reports rows (time as
+    time_s); for the height check, the version's height_offsets rows, its encounter_plots
+    (encounter_id, time_s, height_m) and encounters (encounter_id, aircraft_key)."""
     usable = usable_reports(reports, quality)
     res = {}
     for when, frame in (("before", plots), ("after", corrected)):
@@ -258,7 +260,7 @@ def check(plots: pl.DataFrame, corrected: pl.DataFrame, reports: pl.DataFrame, s
     per_radar = [{"radar": rid, "before": before[rid], "after": after.get(rid)} for rid in sorted(before)]
     out = {"quality_filter": quality.describe(), "n_reports": reports.height, "n_usable_reports": usable.height,
            "n_aircraft": int(usable["address"].n_unique()), "max_gap_s": max_gap_s, "outlier_sd": outlier_sd,
-           "n_plots_with_address": int(plots["address"].is_not_null().sum()), "n_plots_matched": res["before"].height,
+           "n_plots_of_adsb_aircraft": int(plots["address"].is_not_null().sum()), "n_plots_matched": res["before"].height,
            "per_radar": per_radar}
     if offsets is not None and offsets.height and encounters is not None:
         per = height_check(usable, offsets, encounter_plots, encounters, max_gap_s)
@@ -288,7 +290,7 @@ def adsb_html(figures: dict | None) -> str:
              + "</tr>" + "".join(rows) + "</table>")
     text = (f"<h2>Independent check against ADS-B</h2><p>Radar plots of Mode S aircraft against the time-aligned ADS-B "
             f"positions of the same address (interpolated between reports at most {figures['max_gap_s']:g} s apart): "
-            f"{figures['n_plots_matched']:,} of {figures['n_plots_with_address']:,} plots with an address matched, "
+            f"{figures['n_plots_matched']:,} of {figures['n_plots_of_adsb_aircraft']:,} plots of aircraft with ADS-B reports matched, "
             f"{figures['n_usable_reports']:,} of {figures['n_reports']:,} reports used ({figures['n_aircraft']} aircraft). "
             f"Quality filter: {html.escape(figures['quality_filter'])}. Residual = radar minus ADS-B; residuals beyond "
             f"{figures['outlier_sd']:g} robust sds of the median left out. <i>Offset</i>: the constant part with a time "

@@ -85,7 +85,7 @@ def test_the_true_biases_leave_offsets_at_the_noise(network):
     sigma = {site.id: site.sigma_range_m for site in network["net"].warehouse.read_sites()}
     true = {r["radar"]: r for r in truth["radars"]}
     lag = sim.adsb.group_by("flight").agg((pl.col("time_s") - pl.col("true_time_s")).first())["time_s"].mean()
-    assert len(f["per_radar"]) == 3 and f["n_plots_matched"] > 0.8 * f["n_plots_with_address"]
+    assert len(f["per_radar"]) == 3 and f["n_plots_matched"] > 0.8 * f["n_plots_of_adsb_aircraft"]
     for r in f["per_radar"]:
         b, a, t = r["before"]["offsets"], r["after"]["offsets"], true[r["radar"]]
         assert b["n"] > 1000
