@@ -79,15 +79,16 @@ def interpolated(left: pl.DataFrame, reports: pl.DataFrame, columns: tuple[str, 
     it, and ``adsb_span_s`` (their distance in time); rows without such a pair at most ``max_gap_s``
     apart are left out. Each interpolated column keeps its name; ``<column>_rate`` is its change per
     second between the two reports (NaN where they share a time)."""
-    right = reports.select("address", pl.col("time_s").alias("t_adsb"), *columns).sort("address", "t_adsb")
-    left = left.filter(pl.col("address").is_not_null()).sort("address", "time_s")
+    key = pl.col("address").str.to_integer(base=16, strict=False).alias("_key")  # sorting integers, not text
+    right = reports.select(key, pl.col("time_s").alias("t_adsb"), *columns).drop_nulls("_key").sort("_key", "t_adsb")
+    left = left.filter(pl.col("address").is_not_null()).with_columns(key).drop_nulls("_key").sort("_key", "time_s")
     # both sides sorted by (address, time): in time within each address, as the join needs (polars
     # cannot check that with groups and warns)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", "Sortedness of columns cannot be checked")
-        before = left.join_asof(right, left_on="time_s", right_on="t_adsb", by="address", strategy="backward")
-        after = left.select("row", "address", "time_s").join_asof(right, left_on="time_s", right_on="t_adsb",
-                                                                 by="address", strategy="forward")
+        before = left.join_asof(right, left_on="time_s", right_on="t_adsb", by="_key", strategy="backward")
+        after = left.select("row", "_key", "time_s").join_asof(right, left_on="time_s", right_on="t_adsb",
+                                                              by="_key", strategy="forward")
     later = after.select("row", *(pl.col(c).alias(c + "_1") for c in ("t_adsb", *columns)))
     both = before.join(later, on="row").filter(
         pl.col("t_adsb").is_not_null() & pl.col("t_adsb_1").is_not_null() & (pl.col("t_adsb_1") - pl.col("t_adsb") <= max_gap_s))
@@ -99,7 +100,7 @@ def interpolated(left: pl.DataFrame, reports: pl.DataFrame, columns: tuple[str, 
             v0, v1 = both[c].to_numpy(), both[c + "_1"].to_numpy()
             values[c] = v0 * (1 - w) + v1 * w
             values[c + "_rate"] = np.where(span > 0, (v1 - v0) / span, np.nan)
-    return both.drop("t_adsb", "t_adsb_1", *columns, *(c + "_1" for c in columns)).with_columns(
+    return both.drop("_key", "t_adsb", "t_adsb_1", *columns, *(c + "_1" for c in columns)).with_columns(
         pl.Series("adsb_span_s", span), *(pl.Series(k, v) for k, v in values.items()))
 
 
@@ -179,12 +180,9 @@ def offset_fit(g: pl.DataFrame, outlier_sd: float) -> dict:
     bread = np.linalg.inv(x.T @ x)
     beta = bread @ x.T @ y
     e = y - x @ beta
-    groups = np.r_[who, who]
-    meat = np.zeros((3, 3))
-    for key in np.unique(groups):
-        sel = groups == key
-        s_g = x[sel].T @ e[sel]
-        meat += np.outer(s_g, s_g)
+    _, groups = np.unique(np.r_[who, who], return_inverse=True)
+    scores = np.stack([np.bincount(groups.ravel(), weights=x[:, j] * e) for j in range(3)], axis=1)  # X_g' e_g per aircraft
+    meat = scores.T @ scores
     se = np.sqrt(np.diag(bread @ meat @ bread))
     return {"n": int(m), "range_offset_m": float(beta[0]), "range_offset_se_m": float(se[0]),
             "azimuth_offset_deg": float(beta[1]), "azimuth_offset_se_deg": float(se[1]),
