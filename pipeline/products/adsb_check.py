@@ -170,7 +170,8 @@ def offset_fit(g: pl.DataFrame, outlier_sd: float) -> dict:
     keep_r, sd_r = _inliers(r, outlier_sd)
     keep_a, sd_a = _inliers(a, outlier_sd)
     keep = keep_r & keep_a
-    r, a, who = r[keep], a[keep], g["address"].to_numpy()[keep]
+    who = g["address"].str.to_integer(base=16, strict=False).fill_null(-1).to_numpy()
+    r, a, who = r[keep], a[keep], who[keep]
     rr, ar = g["range_rate_mps"].to_numpy()[keep], g["azimuth_rate_deg_s"].to_numpy()[keep]
     m = r.size
     sd_r, sd_a = max(sd_r, 1e-9), max(sd_a, 1e-12)
@@ -195,7 +196,7 @@ def residual_summary(res: pl.DataFrame, outlier_sd: float) -> list[dict]:
     out = []
     for rid in sorted(res["radar"].unique().to_list()):
         g = res.filter(pl.col("radar") == rid)
-        who = g["address"].to_numpy()
+        who = g["address"].str.to_integer(base=16, strict=False).fill_null(-1).to_numpy()  # aircraft as integers
         out.append({"radar": rid, "range_m": _stats(g["range_residual_m"].to_numpy(), who, outlier_sd),
                     "azimuth_deg": _stats(g["azimuth_residual_deg"].to_numpy(), who, outlier_sd),
                     "offsets": offset_fit(g, outlier_sd)})
