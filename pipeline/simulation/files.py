@@ -94,11 +94,11 @@ def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
 
 
 def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", truth_tables: bool = True) -> dict[str, Path]:
-    """Files: logs/ (see ``write_logs``), sites.toml, truth.json, and (``truth_tables``)
-    truth_plots.parquet and trajectories.parquet.
+    """Files: logs/ (see ``write_logs``), sites.toml, truth.json (with ``adsb``, the ADS-B settings,
+    null without), and (``truth_tables``) truth_plots.parquet, trajectories.parquet and, with
+    ADS-B, adsb_truth.parquet.
 
-    With ADS-B, adsb_truth.parquet holds each report as written with its truth (``simulation/adsb.py``).
-    truth.json holds the radars' true errors, the ADS-B settings (``adsb``, null without) and the weather: ``altitude_reference`` ("geometric":
+    truth.json holds the radars' true errors and the weather: ``altitude_reference`` ("geometric":
     the reports are the true heights; "pressure": pressure altitudes) and ``weather`` (the
     ``Weather`` fields, null when geometric). truth_plots.parquet holds each plot's truth, among it
     ``true_height_m`` (ellipsoidal) and ``true_height_offset_m`` (true height minus the pressure
@@ -106,6 +106,8 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
     out = Path(out_dir)
     write_logs(sim, out / "logs", fmt)
     (out / "sites.toml").write_text(sites_to_toml([r.site for r in sim.scenario.radars]))
+    if truth_tables and sim.adsb is not None:  # each ADS-B report as written, with its truth (simulation/adsb.py)
+        sim.adsb.write_parquet(out / "adsb_truth.parquet")
     truth = {
         "scenario": sim.scenario.name,
         "description": sim.scenario.description,
@@ -124,6 +126,4 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
     if truth_tables:
         sim.plots.write_parquet(out / "truth_plots.parquet")
         sim.trajectories.write_parquet(out / "trajectories.parquet")
-        if sim.adsb is not None:
-            sim.adsb.write_parquet(out / "adsb_truth.parquet")
     return {"logs": out / "logs", "sites": out / "sites.toml", "truth": out / "truth.json"}
