@@ -369,8 +369,11 @@ def check_adsb(config: Config, version, json_path):
         def pm(key, spec):
             return "-" if key not in fit else f"{fit[key]:{spec}} ± {fit[key.rsplit('_', 1)[0] + '_se_' + key.rsplit('_', 1)[1]]:{spec}}"
 
-        table.add_row(r["radar"], f"{b['range_m']['n']:,}", f"{b['range_m']['mean']:.1f}", f"{a['range_m']['mean']:.1f}",
-                      pm("range_offset_m", ".1f"), f"{b['azimuth_deg']['mean']:.4f}", f"{a['azimuth_deg']['mean']:.4f}",
+        def mean(stats, key, spec):
+            return "-" if "mean" not in stats.get(key, {}) else f"{stats[key]['mean']:{spec}}"
+
+        table.add_row(r["radar"], f"{b['range_m']['n']:,}", mean(b, "range_m", ".1f"), mean(a, "range_m", ".1f"),
+                      pm("range_offset_m", ".1f"), mean(b, "azimuth_deg", ".4f"), mean(a, "azimuth_deg", ".4f"),
                       pm("azimuth_offset_deg", ".4f"), pm("time_offset_s", ".3f"))
     out.print(table)
     h = figures.get("height_check")
