@@ -213,8 +213,9 @@ def _progress() -> Progress:
               help="UTC start of the simulated traffic (default 2026-03-01).")
 @click.option("--format", "fmt", type=click.Choice(["csv", "asterix", "pcap"]), default="csv", show_default=True,
               help="Raw logs as CSV.gz per radar, ASTERIX CAT048+CAT034 per radar (.ast), or one dual-LAN pcap.")
+@click.option("--adsb", is_flag=True, help="The aircraft's ADS-B reports too, as CAT021: in the capture, or logs/adsb_<date>.ast.")
 @command
-def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt):
+def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt, adsb):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
     SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network, pressure, pressure-tiny.
@@ -224,7 +225,7 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
 
     if scenario not in SCENARIOS:
         raise KeyError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
-    spec = scenario_by_name(scenario, hours, flights)
+    spec = scenario_by_name(scenario, hours, flights, adsb)
     if start is not None:
         import dataclasses
         from datetime import timezone
@@ -233,7 +234,8 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
     with console.status(f"simulating {spec.name}: {spec.description}"):
         sim = run_simulation(spec, seed)
         files = write_simulation(sim, out_dir, fmt)
-    out.print(f"simulated {sim.plots.height:,} plots of {len(spec.radars)} radars over {spec.hours:g} h (seed {seed})")
+    out.print(f"simulated {sim.plots.height:,} plots of {len(spec.radars)} radars over {spec.hours:g} h (seed {seed})"
+              + (f" and {sim.adsb.height:,} ADS-B reports" if sim.adsb is not None else ""))
     out.print(f"logs:  {files['logs']}\nsites: {files['sites']}\ntruth: {files['truth']}")
 
 
@@ -293,6 +295,8 @@ def ingest(config: Config, paths, sites_file, asterix_date):
     for f in result.files:
         if f.n_service:
             out.print(f"{Path(f.source).name}: {f.n_service:,} CAT034 service messages (table service_messages)")
+        if f.n_adsb:
+            out.print(f"{Path(f.source).name}: {f.n_adsb:,} CAT021 ADS-B reports (table adsb_reports; `check-adsb`)")
         for note in f.notes:
             out.print(f"[yellow]warning[/]: {Path(f.source).name}: {note}")
     for s in result.skipped:
@@ -503,6 +507,61 @@ def report(config: Config, version, out_dir, truth_path):
     out.print(f"consistency between radars: {figures['consistency_rms_before_m']:.1f} m before, "
               f"{figures['consistency_rms_after_m']:.1f} m after ({figures['consistency_improvement']:.1f}x)")
     out.print(f"report: {html_path}\nfigures: {json_path}")
+
+
+@main.command("check-adsb")
+@click.option("--version", "version", type=int, required=True, help="The published version to check.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the figures to this JSON file.")
+@warehouse_option
+@command
+def check_adsb(config: Config, version, json_path):
+    """Check a version against the ADS-B reports (CAT021) in the warehouse, independently of the estimators.
+
+    Per radar: range and azimuth residuals (radar minus the time-aligned ADS-B position of the same
+    address) before and after correction, and the offsets with the ADS-B lag fitted beside them;
+    the fitted height offsets against ADS-B geometric height minus flight level. The quality filter
+    is [adsb_check] in the configuration. `report` shows the same section when ADS-B is present.
+    """
+    import json
+
+    from pipeline.products.adsb_check import check_version
+    from pipeline.run import _version
+
+    warehouse = Warehouse.from_config(config)
+    _version(warehouse, version)
+    with console.status(f"checking version {version} against ADS-B"):
+        figures = check_version(warehouse, config, version)
+    if figures is None:
+        raise WarehouseError("no ADS-B reports in the warehouse: ingest a recording with CAT021 "
+                             "(or simulate one with `radar-bias simulate ... --adsb`)")
+    out.print(f"{figures['n_plots_matched']:,} of {figures['n_plots_of_adsb_aircraft']:,} plots of aircraft with ADS-B reports matched to "
+              f"{figures['n_usable_reports']:,} of {figures['n_reports']:,} ADS-B reports ({figures['n_aircraft']} aircraft)")
+    out.print(f"quality filter: {figures['quality_filter']}")
+    table = Table("radar", "plots", "range mean before m", "after", "range offset after m", "azimuth mean before deg",
+                  "after", "azimuth offset after deg", "ADS-B lag s", title=f"version {version} against ADS-B (radar minus ADS-B)",
+                  title_justify="left")
+    for r in figures["per_radar"]:
+        b, a = r["before"], r["after"] or {}
+        fit = a.get("offsets") or {}
+
+        def pm(key, spec):
+            return "-" if key not in fit else f"{fit[key]:{spec}} ± {fit[key.rsplit('_', 1)[0] + '_se_' + key.rsplit('_', 1)[1]]:{spec}}"
+
+        def mean(stats, key, spec):
+            return "-" if "mean" not in stats.get(key, {}) else f"{stats[key]['mean']:{spec}}"
+
+        table.add_row(r["radar"], f"{b['range_m']['n']:,}", mean(b, "range_m", ".1f"), mean(a, "range_m", ".1f"),
+                      pm("range_offset_m", ".1f"), mean(b, "azimuth_deg", ".4f"), mean(a, "azimuth_deg", ".4f"),
+                      pm("azimuth_offset_deg", ".4f"), pm("time_offset_s", ".3f"))
+    out.print(table)
+    h = figures.get("height_check")
+    if h and h.get("n_encounters"):
+        out.print(f"height check, {h['n_encounters']} encounters: fitted offset minus ADS-B (geometric height minus flight "
+                  f"level) mean {h['mean_difference_m']:.1f} m, median |d| {h['median_abs_difference_m']:.1f} m, RMS "
+                  f"{h['rms_difference_m']:.1f} m = {h['rms_difference_sd']:.2f} of their sds")
+    if json_path:
+        Path(json_path).write_text(json.dumps(figures, indent=1, default=str))
+        out.print(f"figures: {json_path}")
 
 
 @main.command()

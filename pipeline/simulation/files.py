@@ -12,6 +12,7 @@ import polars as pl
 
 from pipeline import geometry
 from pipeline.formats import asterix, captures
+from pipeline.simulation.adsb import cat021_blocks
 from pipeline.simulation.simulate import Simulation
 from pipeline.sites import sites_to_toml
 
@@ -63,7 +64,9 @@ def asterix_blocks(part: pl.DataFrame, site) -> list[tuple[float, bytes]]:
 
 def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
     """The raw logs: per radar logs/<radar>.csv.gz or logs/<radar>_<date>.ast (CAT048 and
-    CAT034), or one dual-LAN capture of the whole network logs/network_<date>.pcap."""
+    CAT034), or one dual-LAN capture of the whole network logs/network_<date>.pcap. A simulation
+    with ADS-B adds its ground station's CAT021 blocks: in the capture, or as
+    logs/adsb_<date>.ast beside the CSV or .ast logs."""
     logs.mkdir(parents=True, exist_ok=True)
     sites = {r.site.id: r.site for r in sim.scenario.radars}
     day = sim.scenario.start.date().isoformat()
@@ -78,6 +81,12 @@ def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
             (logs / f"{radar}_{day}.ast").write_bytes(b"".join(b for _, b in blocks))
         else:
             captured += blocks
+    if sim.adsb is not None and sim.adsb.height:
+        adsb = cat021_blocks(sim.adsb, sim.scenario.adsb)
+        if fmt == "pcap":
+            captured += adsb
+        else:
+            (logs / f"adsb_{day}.ast").write_bytes(b"".join(b for _, b in adsb))
     if fmt == "pcap":
         captured.sort(key=lambda tb: tb[0])
         latency = 0.05  # sent a little after the block's first plot
@@ -111,8 +120,9 @@ def weather_observations(sim: Simulation, spacing_km: float = 50.0, every_h: flo
 
 
 def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", truth_tables: bool = True) -> dict[str, Path]:
-    """Files: logs/ (see ``write_logs``), sites.toml, truth.json, and (``truth_tables``)
-    truth_plots.parquet and trajectories.parquet.
+    """Files: logs/ (see ``write_logs``), sites.toml, truth.json (with ``adsb``, the ADS-B settings,
+    null without), and (``truth_tables``) truth_plots.parquet, trajectories.parquet and, with
+    ADS-B, adsb_truth.parquet.
 
     truth.json holds the radars' true errors and the weather: ``altitude_reference`` ("geometric":
     the reports are the true heights; "pressure": pressure altitudes) and ``weather`` (the
@@ -123,6 +133,8 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
     out = Path(out_dir)
     write_logs(sim, out / "logs", fmt)
     (out / "sites.toml").write_text(sites_to_toml([r.site for r in sim.scenario.radars]))
+    if truth_tables and sim.adsb is not None:  # each ADS-B report as written, with its truth (simulation/adsb.py)
+        sim.adsb.write_parquet(out / "adsb_truth.parquet")
     truth = {
         "scenario": sim.scenario.name,
         "description": sim.scenario.description,
@@ -135,6 +147,7 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
         "altitude_reference": "geometric" if sim.scenario.weather is None else "pressure",
         "weather": None if sim.scenario.weather is None else dataclasses.asdict(sim.scenario.weather),
         "n_plots": sim.plots.height,
+        "adsb": None if sim.scenario.adsb is None else dataclasses.asdict(sim.scenario.adsb),
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=2))
     files = {"logs": out / "logs", "sites": out / "sites.toml", "truth": out / "truth.json"}
