@@ -207,30 +207,67 @@ def run_correct(warehouse: Warehouse, config: Config, version: int, progress=Non
     return path, stats
 
 
-def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str | Path | None = None,
-               truth_path: str | Path | None = None) -> tuple[Path, Path, dict]:
-    """report.html and report.json of a version: consistency before and after, biases, field maps, truth."""
-    from pipeline.products.consistency import fitted_heights, summary, synchronised_distances
+@dataclass
+class ReportBase:
+    """What every report over the same input shares: the encounter plots and epochs, the
+    geometry, each encounter's fitted heights and the synchronised distances before correction."""
+
+    plots: pl.DataFrame
+    epochs: pl.DataFrame
+    geom: object
+    frame: object
+    sites: list
+    heights: object
+    known: dict | None
+    before: pl.DataFrame
+    input_fingerprint: str
+
+
+def report_base(warehouse: Warehouse, config: Config) -> ReportBase:
+    """The shared part of the reports over the warehouse's current input (see ``ReportBase``)."""
     from pipeline.estimators.encounter_fit import height_fit_settings
     from pipeline.estimators.measurement import NetworkGeometry
-    from pipeline.products.report import distance_histogram, field_maps, height_offset_map, pair_bars, render
+    from pipeline.products.consistency import fitted_heights, synchronised_distances
 
-    row = _version(warehouse, version)
-    radar_bias, field = _version_tables(warehouse, version)
     sites, frame = warehouse.read_sites(), warehouse.network_frame()
     geom = NetworkGeometry.from_sites(sites, frame)
     with warehouse.connection() as con:
         plots = con.sql("SELECT * FROM encounter_plots ORDER BY encounter_id, time_s, plot_id").pl()
         epochs = con.sql("SELECT * FROM epochs ORDER BY encounter_id, epoch_s, radar").pl()
-    cell_size = config.grid.cell_size_m
     heights = height_fit_settings(config)
     known = fitted_heights(plots, geom, frame, heights)
-    before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, cell_size, heights, known)
-    after = synchronised_distances(corrected_frame(plots, warehouse, config, version), epochs, geom, frame,
-                                   config.nonparametric, cell_size, heights, known)
-    s_before, s_after = summary(before), summary(after)
+    before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, config.grid.cell_size_m, heights,
+                                    known)
+    return ReportBase(plots, epochs, geom, frame, sites, heights, known, before, warehouse.input_fingerprint())
+
+
+def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str | Path | None = None,
+               truth_path: str | Path | None = None, tolerances_path: str | Path | None = None,
+               base: ReportBase | None = None) -> tuple[Path, Path, dict]:
+    """report.html and report.json of a version (``pipeline.products.report``): the first screen
+    (biases with lights against the tolerances, consistency, warnings, changes), input, fit,
+    consistency per pair, radar and cell, the comparison with the previous version, truth,
+    heights, field maps. Written into ``out_dir`` (default: the version's folder, and then the
+    warehouse's report index is rewritten). ``base``: the shared part, from ``report_base``, when
+    several versions over the same input are reported."""
+    from pipeline.products import report_data
+    from pipeline.products.consistency import summary, synchronised_distances
+    from pipeline.products.report import ReportContext, build_report
+    from pipeline.products.report_health import load_tolerances
+    from pipeline.products.report_index import write_index
+
+    row = _version(warehouse, version)
+    tolerances = load_tolerances(tolerances_path)
+    radar_bias, field = _version_tables(warehouse, version)
+    if base is None or base.input_fingerprint != warehouse.input_fingerprint():
+        base = report_base(warehouse, config)
+    cell_size = config.grid.cell_size_m
+    after = synchronised_distances(corrected_frame(base.plots, warehouse, config, version), base.epochs, base.geom,
+                                   base.frame, config.nonparametric, cell_size, base.heights, base.known)
+    s_before, s_after = summary(base.before), summary(after)
+    version_row = {k: (v.isoformat() if hasattr(v, "isoformat") else v) for k, v in row.items() if k != "config_json"}
     figures = {
-        "version": {k: (v.isoformat() if hasattr(v, "isoformat") else v) for k, v in row.items() if k != "config_json"},
+        "version": version_row,
         "consistency_rms_before_m": s_before["rms_m"],
         "consistency_rms_after_m": s_after["rms_m"],
         "consistency_improvement": s_before["rms_m"] / s_after["rms_m"] if s_after["rms_m"] else float("nan"),
@@ -244,25 +281,55 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
         "smoothing_lambda": row.get("smoothing_lambda"),
         "lambda_method": row.get("lambda_method"),
     }
+    absolute = estimator_class(row["algorithm"]).absolute_constants
     if truth_path is not None:
-        figures["truth"] = _truth_comparison(json.loads(Path(truth_path).read_text()), radar_bias, field, sites, frame,
-                                             cell_size, warehouse, estimator_class(row["algorithm"]).absolute_constants)
+        figures["truth"] = _truth_comparison(json.loads(Path(truth_path).read_text()), radar_bias, field, base.sites,
+                                             base.frame, cell_size, warehouse, absolute)
     offsets = warehouse.query("SELECT * FROM height_offsets WHERE version = ?", params=[int(version)])
+    previous = None
+    prev_row = report_data.previous_version(warehouse.read_catalog().to_pylist(), version, row["algorithm"])
+    if prev_row is not None:
+        prev_bias, _ = _version_tables(warehouse, prev_row["version"])
+        prev_json = warehouse.version_dir("radar_bias", prev_row["version"]) / "report.json"
+        previous = {"version": prev_row, "radar_bias": prev_bias,
+                    "report": json.loads(prev_json.read_text()) if prev_json.exists() else None}
+    ctx = ReportContext(
+        version=version_row, radar_bias=radar_bias, bias_field=field, sites=base.sites, frame=base.frame,
+        cell_size_m=cell_size, tolerances=tolerances, before=base.before, after=after, summary_before=s_before,
+        summary_after=s_after, inputs=report_data.input_summary(warehouse, row.get("time_from"), row.get("time_to")),
+        absolute_constants=absolute, previous=previous, height_offsets=offsets if offsets.height else None,
+        truth=figures.get("truth"),
+        changes=report_data.optional_view(warehouse, report_data.CHANGES_VIEW, row["algorithm"]),
+        history=report_data.optional_view(warehouse, report_data.HISTORY_VIEW, row["algorithm"]),
+        warehouse=warehouse,
+    )
     if offsets.height:
         figures["height_offsets"] = {
             "n_encounters": offsets.height, "mean_offset_m": float(offsets["offset_m"].mean()),
             "spread_m": float(offsets["offset_m"].std() or 0.0), "median_sd_m": float(offsets["offset_sd_m"].median()),
         }
-    sites_enu = {s.id: tuple(frame.to_enu(s.frame.origin_ecef)[:2]) for s in sites}
-    html_text = render(figures, field_maps(field, sites_enu, cell_size), distance_histogram(
-        before["distance_m"].to_numpy(), after["distance_m"].to_numpy()),
-        pair_bars(s_before["per_pair"], s_after["per_pair"]), height_offset_map(offsets) if offsets.height else None)
+    html_text, figures = build_report(ctx, figures)
     out = Path(out_dir) if out_dir else warehouse.version_dir("radar_bias", version)
     out.mkdir(parents=True, exist_ok=True)
     html_path, json_path = out / "report.html", out / "report.json"
     html_path.write_text(html_text)
     json_path.write_text(json.dumps(figures, indent=1, default=str))
+    if out_dir is None:
+        write_index(warehouse)
     return html_path, json_path, figures
+
+
+def run_reports(warehouse: Warehouse, config: Config, versions, truth_path: str | Path | None = None,
+                progress=None) -> list[tuple[Path, Path, dict]]:
+    """A report for each of ``versions`` (into each version's folder; the index rewritten),
+    the part they share computed once."""
+    base = report_base(warehouse, config)
+    out = []
+    for k, version in enumerate(versions):
+        if progress:
+            progress(k, len(versions))
+        out.append(run_report(warehouse, config, version, truth_path=truth_path, base=base))
+    return out
 
 
 def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame, sites, frame, cell_size, warehouse,

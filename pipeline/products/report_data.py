@@ -1,0 +1,87 @@
+"""The report's reads from the warehouse: the input behind a version, the previous version of
+the same algorithm, and the optional tables other parts of the pipeline may add.
+
+Reads only (through ``Warehouse.query``); everything returned is a frame or a plain dict, and
+the report modules draw and format it.
+"""
+
+from __future__ import annotations
+
+import re
+from datetime import datetime
+
+import polars as pl
+
+#: views the report reads when they exist (added by the bias-history work): a detected-changes
+#: list on the first screen and a trend section
+CHANGES_VIEW, HISTORY_VIEW = "bias_changes", "bias_history"
+TIME_BIN_MINUTES = 10
+N_TOP_REASONS = 5
+DENSITY_SAMPLE = 30000
+
+
+def has_view(warehouse, name: str) -> bool:
+    """Whether the warehouse's connection defines a table or view ``name``."""
+    found = warehouse.query("SELECT count(*) AS n FROM information_schema.tables WHERE table_name = ?", params=[name])
+    return bool(found["n"][0])
+
+
+def optional_view(warehouse, name: str, algorithm: str | None = None) -> pl.DataFrame | None:
+    """The rows of view ``name`` (those of ``algorithm`` where it has an algorithm column), or
+    None where the warehouse has no such view."""
+    if not has_view(warehouse, name):
+        return None
+    columns = warehouse.query(f"SELECT * FROM {name} LIMIT 0").columns
+    if algorithm is not None and "algorithm" in columns:
+        return warehouse.query(f"SELECT * FROM {name} WHERE algorithm = ?", params=[algorithm])
+    return warehouse.query(f"SELECT * FROM {name}")
+
+
+def input_summary(warehouse, time_from: datetime | None, time_to: datetime | None) -> dict:
+    """The input behind a version: files (the manifest), plots read / accepted / rejected, the
+    top reject reasons, the time span and plots per radar in the version's window, plots per
+    radar per time bin, and a sample of plot positions for the coverage map."""
+    manifest = warehouse.query("SELECT * FROM manifest ORDER BY file_number")
+    reasons = warehouse.query(
+        "SELECT regexp_replace(reason, '[0-9.eE+-]{3,}', 'N', 'g') AS reason, count(*) AS n FROM rejects "
+        "GROUP BY 1 ORDER BY n DESC, reason LIMIT ?", params=[N_TOP_REASONS])
+    window, params = "", []
+    if time_from is not None and time_to is not None:
+        window, params = "WHERE time >= ? AND time <= ?", [time_from, time_to]
+    per_radar = warehouse.query(
+        f"SELECT radar, count(*) AS n_plots, min(time) AS time_from, max(time) AS time_to, "
+        f"count(altitude_ft) AS n_with_altitude FROM plots {window} GROUP BY radar ORDER BY radar", params=params)
+    over_time = warehouse.query(
+        f"SELECT radar, time_bucket(INTERVAL '{TIME_BIN_MINUTES} minutes', time) AS bin_start, count(*) AS n "
+        f"FROM plots {window} GROUP BY ALL ORDER BY radar, bin_start", params=params)
+    sample = warehouse.query(
+        f"SELECT lat_deg, lon_deg FROM plots {window} USING SAMPLE reservoir({DENSITY_SAMPLE} ROWS) REPEATABLE (1)",
+        params=params)
+    files = manifest.select("source", "size_bytes", "ingested_at", "n_read", "n_accepted", "n_rejected").to_dicts()
+    return {
+        "files": files,
+        "n_files": manifest.height,
+        "n_read": int(manifest["n_read"].sum()) if manifest.height else 0,
+        "n_accepted": int(manifest["n_accepted"].sum()) if manifest.height else 0,
+        "n_rejected": int(manifest["n_rejected"].sum()) if manifest.height else 0,
+        "top_reject_reasons": reasons.to_dicts(),
+        "per_radar": per_radar.to_dicts(),
+        "over_time": over_time,
+        "sample": sample,
+        "bin_minutes": TIME_BIN_MINUTES,
+    }
+
+
+def previous_version(catalog: list[dict], version: int, algorithm: str) -> dict | None:
+    """The catalog row of the newest version of ``algorithm`` published before ``version``."""
+    earlier = [r for r in catalog if r["algorithm"] == algorithm and r["version"] < version]
+    return max(earlier, key=lambda r: r["version"]) if earlier else None
+
+
+def down_weighted(warnings: list[str]) -> tuple[int, int] | None:
+    """(down-weighted, of) encounters from a version's warnings, or None when none was."""
+    for w in warnings:
+        m = re.search(r"(\d+) of (\d+) encounters down-weighted", w)
+        if m:
+            return int(m.group(1)), int(m.group(2))
+    return None
