@@ -308,23 +308,45 @@ def correct(config: Config, version):
 
 
 @main.command()
-@click.option("--version", "version", type=int, required=True, help="The published version to report on.")
+@click.option("--version", "version", type=int, default=None,
+              help="The published version to report on (any algorithm's). Required unless --index.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
-              help="Folder for report.html and report.json (default: the version's folder in the warehouse).")
+              help="Folder for report.html and report.json (default: the version's folder in the warehouse; "
+                   "the warehouse's report index is then rewritten).")
 @click.option("--truth", "truth_path", type=click.Path(exists=True, dir_okay=False), default=None,
               help="A simulation's truth.json: compare the estimate with it.")
+@click.option("--tolerances", "tolerances_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="A TOML over conf/report.toml: the traffic lights' bias limits, k_sd, their source, ACPs per turn.")
+@click.option("--index", "index_only", is_flag=True,
+              help="Only rewrite the index of the warehouse's reports (<warehouse>/reports/index.html).")
 @warehouse_option
 @command
-def report(config: Config, version, out_dir, truth_path):
-    """Write report.html (self-contained, with pictures) and report.json (its figures) for a version."""
+def report(config: Config, version, out_dir, truth_path, tolerances_path, index_only):
+    """Write report.html (self-contained, with pictures) and report.json (its figures) for a version.
+
+    The first screen answers "is my network healthy": per radar the biases with their sds and a
+    traffic light against the tolerances, the consistency between radars before and after
+    correction, warnings and detected changes. Then input, fit, consistency per radar pair,
+    radar and cell, the biases in m, deg, mdeg and ACP, the comparison with the previous version
+    of the same algorithm, heights and the bias field on maps.
+    """
+    from pipeline.products.report_index import write_index
     from pipeline.run import run_report
 
     warehouse = Warehouse.from_config(config)
+    if index_only:
+        out.print(f"report index: {write_index(warehouse)}")
+        return
+    if version is None:
+        raise click.UsageError("give --version N (see `radar-bias sql \"SELECT * FROM versions\"`), or --index")
     with console.status(f"reporting on version {version}"):
-        html_path, json_path, figures = run_report(warehouse, config, version, out_dir, truth_path)
-    out.print(f"consistency between radars: {figures['consistency_rms_before_m']:.1f} m before, "
+        html_path, json_path, figures = run_report(warehouse, config, version, out_dir, truth_path, tolerances_path)
+    health = figures["sections"]["health"]
+    out.print(f"{health['verdict']}; consistency between radars: {figures['consistency_rms_before_m']:.1f} m before, "
               f"{figures['consistency_rms_after_m']:.1f} m after ({figures['consistency_improvement']:.1f}x)")
     out.print(f"report: {html_path}\nfigures: {json_path}")
+    if out_dir is None:
+        out.print(f"report index: {warehouse.root / 'reports' / 'index.html'}")
 
 
 @main.command()
@@ -332,7 +354,7 @@ def report(config: Config, version, out_dir, truth_path):
 @click.option("--radars", "sites_file", type=click.Path(), required=True, help="Sites TOML.")
 @click.option("--window-days", type=int, default=3, show_default=True, help="Estimate over the last N days of plots.")
 @click.option("--algorithms", default="parametric,nonparametric", show_default=True,
-              help="Estimators to run, comma-separated; the report is of the first.")
+              help="Estimators to run, comma-separated; each version published gets a report.")
 @click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
 @click.option("--dry-run", is_flag=True, help="Print the plan (files, days, estimators) and change nothing.")
 @warehouse_option

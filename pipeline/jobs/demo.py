@@ -13,7 +13,7 @@ import polars as pl
 from pipeline.warehouse.cluster import WarehouseParts
 from pipeline.config import Config
 from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
-from pipeline.run import run_estimate, run_report, simulate_and_ingest
+from pipeline.run import run_estimate, run_reports, simulate_and_ingest
 from pipeline.simulation.simulate import SCENARIOS
 
 TRUTH_KEYS = {
@@ -93,11 +93,19 @@ def run_demo(config: Config, keep: str | None, variant: str, console, out) -> li
         err = relative_shift_error(field, truth[:, 0], truth[:, 1])
         fields.add_row(label, f"{err['n_cells']:,}", f"{err['rms_error_m']:.1f} m", f"{err['rms_true_m']:.1f} m", f"{100 * err['ratio']:.1f}%")
     out.print(fields)
-    html_path, _, figures = run_report(warehouse, config, outcome.version, truth_path=net.files["truth"])
+    t4 = time.perf_counter()
+    versions = [outcome.version, field_outcome.version, robust_outcome.version]
+    with console.status("writing a report for each version") as status:
+        reports = run_reports(warehouse, config, versions, truth_path=net.files["truth"],
+                              progress=lambda k, n: status.update(f"writing the report of version {versions[k]} ({k + 1}/{n})"))
+    figures = reports[0][2]
     out.print(
         f"consistency between radars, parametric correction: {figures['consistency_rms_before_m']:.0f} m before, "
-        f"{figures['consistency_rms_after_m']:.0f} m after; report: {html_path}"
+        f"{figures['consistency_rms_after_m']:.0f} m after ({time.perf_counter() - t4:.1f} s for {len(reports)} reports)"
     )
+    for version, (html_path, _, f) in zip(versions, reports):
+        out.print(f"report of version {version} ({f['version']['algorithm']}): {html_path}")
+    out.print(f"index of the reports: {warehouse.root / 'reports' / 'index.html'}")
     out.print(f"total {time.perf_counter() - t0:.1f} s; files and warehouse in {work}")
     out.print(f'try: radar-bias sql "SELECT * FROM radar_bias_latest" --warehouse {work / "warehouse"}')
     return rows

@@ -3,7 +3,8 @@
 One run: take the nightly lock (a second run exits at once, saying who holds it); find
 the archive's files not yet ingested (by content hash); ingest them; rebuild the SQL
 stages over the rolling window of days ending with the newest plot; run the configured
-estimators; write the report; append a run record to ``nightly.jsonl``.
+estimators; write a report of each version published (and the index of the reports);
+append a run record to ``nightly.jsonl``.
 
 Resume: every step is all-or-nothing (files by the manifest, stages by a folder swap,
 versions by the catalog), and ``nightly_state.json`` remembers the input fingerprint
@@ -21,7 +22,7 @@ from pathlib import Path
 from pipeline.formats import rawlogs
 from pipeline.config import Config
 from pipeline.faults import checkpoint
-from pipeline.run import run_estimate, run_report
+from pipeline.run import run_estimate, run_reports
 from pipeline.stages import run_stages
 from pipeline.sites import load_sites
 from pipeline.ingest import ingest
@@ -80,7 +81,8 @@ def run_nightly(
     window_days
         The stages and estimates cover this many days, ending with the newest plot's day.
     algorithms
-        The estimators to run; the report is of the first one's version.
+        The estimators to run; each version published gets its report (the run record's
+        ``report`` is the first one's), and the warehouse's report index is rewritten.
     dry_run
         Only say what would be done (``say`` prints each new file).
     """
@@ -132,9 +134,11 @@ def run_nightly(
                 versions[algorithm] = outcome.version
                 say(f"published version {outcome.version} ({algorithm})")
             t = time.perf_counter()
-            report_path, _, _ = run_report(warehouse, config, versions[algorithms[0]])
+            reports = run_reports(warehouse, config, list(versions.values()))
             timings["report_s"] = time.perf_counter() - t
-            record.update(versions=versions, report=str(report_path))
+            report_path = reports[0][0]
+            record.update(versions=versions, report=str(report_path), reports=[str(r[0]) for r in reports],
+                          report_index=str(warehouse.root / "reports" / "index.html"))
         except Exception as exc:  # recorded for the scheduler, then reported as a failure
             record.update(status="failed", error=f"{type(exc).__name__}: {exc}", timings=timings,
                           seconds=time.perf_counter() - t0)
@@ -145,7 +149,8 @@ def run_nightly(
         record.update(status="done", timings=timings, seconds=time.perf_counter() - t0)
         warehouse.append_record("nightly", record)
         return NightlyResult(EXIT_OK, f"ingested {len(new)} new file(s); published versions "
-                             f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; report {report_path}", record)
+                             f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; {len(versions)} report(s), the first {report_path}; "
+                             f"index {warehouse.root / 'reports' / 'index.html'}", record)
 
 
 def _days(raw: rawlogs.RawFile, sites, config: Config) -> list[str]:

@@ -506,7 +506,7 @@ def field_section(ctx: ReportContext) -> Section | None:
             "cell": g["cell"].to_list(), "center_lon_deg": g["center_lon_deg"].to_list(),
             "center_lat_deg": g["center_lat_deg"].to_list(), "shift_east_m": g["shift_east_m"].to_list(),
             "shift_north_m": g["shift_north_m"].to_list(), "colour_scale_m": [0.0, vmax],
-            "arrow_metres_per_inch": metres_per_inch}, caption=radar))
+            "arrow_metres_per_inch": metres_per_inch}))
     coast = maps.coastline_source()
     body = ("<p>Arrows: the horizontal shift (measured minus true position) at each supported cell centre, one colour "
             "scale and one arrow length for all radars (key above each map); red triangle: the radar. "

@@ -13,13 +13,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline import resource_dir
+from pipeline.config import ConfigError
 from pipeline.products.report_format import CONSTANTS, missing
 
 DEFAULT_FILE = resource_dir("conf") / "report.toml"
 GREEN, AMBER, RED, NONE = "green", "amber", "red", "none"
 
 
-class ReportSettingsError(ValueError):
+class ReportSettingsError(ConfigError):
     """A report settings file that cannot be used: the message says what to fix."""
 
 

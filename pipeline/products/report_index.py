@@ -13,10 +13,11 @@ import os
 import json
 from pathlib import Path
 
-from pipeline.products.report import CSS
+from pipeline.products.report import CSS as REPORT_CSS
 from pipeline.products.report_format import number, utc
 
 INDEX = Path("reports") / "index.html"
+CSS = REPORT_CSS + "table.index td { white-space: nowrap; text-align: left; }"
 
 
 def report_entries(root: Path) -> list[dict]:
@@ -56,7 +57,7 @@ def render_index(entries: list[dict], root: Path) -> str:
 <html lang="en"><head><meta charset="utf-8"><title>radar-bias reports</title><style>{CSS}</style></head><body>
 <h1>radar-bias reports</h1>
 <p>Warehouse {html.escape(str(root))}: {len(entries)} report(s), newest first.</p>
-<table><tr><th>report</th><th>algorithm</th><th>published</th><th>data</th><th>first screen</th>
+<table class="index"><tr><th>report</th><th>algorithm</th><th>published</th><th>data</th><th>first screen</th>
 <th>consistency before, m RMS</th><th>after, m RMS</th><th>warnings</th></tr>{body}</table>
 </body></html>
 """

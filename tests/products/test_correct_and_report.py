@@ -83,12 +83,30 @@ def test_report_is_self_contained_and_consistency_improves(tiny_network, paramet
     outside = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", text)
     assert not re.search(r"(?i)(https?:|//[a-z]|<link|<script|@import|url\(|src=\"(?!\"))", outside)
     images = re.findall(r'<img alt="[^"]*" src="([^"]*)"', text)
-    assert len(images) == 2 + 3 + 1  # pair bars, histogram, one field map per radar, the height offsets
-    for src in images:
+    for src in images:  # every picture decodes
         assert src.startswith("data:image/png;base64,")
         picture = matplotlib.image.imread(io.BytesIO(base64.b64decode(src.split(",", 1)[1])), format="png")
         assert picture.shape[0] > 100 and picture.shape[1] > 100
+    # every figure shown is in report.json under the id its picture carries, with the numbers drawn
+    shown = re.findall(r'<figure[^>]* data-figure="([^"]+)"><img ', text)
+    assert len(shown) == len(images) == len(set(shown))
     saved = json.loads(json_path.read_text())
+    assert set(shown) == set(saved["figures"])
+    assert all(saved["figures"][f]["data"] and saved["figures"][f]["title"] for f in shown)
+    assert {"plots_over_time", "coverage_map", "residual_rms_per_radar", "consistency_per_pair", "consistency_per_radar",
+            "distance_histogram", "consistency_per_cell_map", "height_offsets_map",
+            "field_map_KOLT", "field_map_BERZ", "field_map_SYSE"} <= set(shown)
+    # the per-cell map holds the per-cell consistency of report.json
+    cells = saved["figures"]["consistency_per_cell_map"]["data"]["before"]
+    assert cells["rms_m"] == [c["rms_m"] for c in saved["consistency_per_cell_before"]]
+    # first screen: KOLT's 120 m range bias (0.8 m sd) is beyond the 100 m limit; the lights are in the table
+    health = saved["sections"]["health"]
+    assert health["lights"]["KOLT"]["range_bias_m"] == "red" and health["lights"]["KOLT"]["time_bias_s"] == "none"
+    first = text[text.index('<section id="health"'):text.index('<section id="input"')]
+    assert re.search(r'<td class="red">1[12]\d\.\d \+- \d\.\d m</td>', first)
+    assert "time bias" not in first and "range gain" not in first.split("Tolerances")[0]  # not estimated: no column
+    assert saved["sections"]["input"]["n_read"] == saved["sections"]["input"]["n_accepted"] + saved["sections"]["input"]["n_rejected"]
+    assert not re.search(r"\d\d:\d\d:\d\d\.\d", re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", text))  # UTC to the second
     assert saved["consistency_rms_before_m"] == pytest.approx(figures["consistency_rms_before_m"])
     # constant biases of 40-120 m and 0.08-0.2 deg put the radars ~500 m apart; after the correction
     # what is left is the smoothing noise of the synchronised positions (~100 m)
@@ -102,8 +120,16 @@ def test_cli_correct_and_report(tiny_network, parametric_version, tmp_path):
     runner = CliRunner()
     result = runner.invoke(main, ["correct", "--version", str(parametric_version), "--warehouse", wh])
     assert result.exit_code == 0 and "corrected" in result.output, result.output
-    result = runner.invoke(main, ["report", "--version", str(parametric_version), "--warehouse", wh, "--out", str(tmp_path)])
+    lenient = tmp_path / "lenient.toml"
+    lenient.write_text("[tolerances]\nrange_bias_m = 1000.0\nazimuth_bias_deg = 1.0\n")
+    result = runner.invoke(main, ["report", "--version", str(parametric_version), "--warehouse", wh,
+                                  "--tolerances", str(lenient)])
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "report.html").exists() and (tmp_path / "report.json").exists()
+    assert "3 of 3 radars within tolerance" in result.output
+    folder = tiny_network["warehouse"].version_dir("radar_bias", parametric_version)
+    assert (folder / "report.html").exists() and (folder / "report.json").exists()
+    index = (tiny_network["warehouse"].root / "reports" / "index.html").read_text()
+    assert f'href="../bias/radar_bias/version={parametric_version}/report.html"' in index
+    assert "3 of 3 radars within tolerance" in index
     result = runner.invoke(main, ["report", "--version", "999", "--warehouse", wh])
     assert result.exit_code == 1 and "version 999 is not published" in result.output
