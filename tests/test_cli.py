@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -100,3 +102,9 @@ def test_console_script_and_demo():
     fields = {row[0].strip(): float(row[-1].strip(" %")) for row in rows if "_bias_" not in row[1]}
     assert set(fields) == {"nonparametric", "time-robust", "parametric (piecewise constant)"}
     assert fields["nonparametric"] < 15.0 and fields["time-robust"] < 15.0  # relative-shift error, % of the truth
+    # a report of each version published (parametric, nonparametric, time-robust), and their index
+    reports = re.findall(r"report of version (\d+) \(([a-z-]+)\): (\S+)", result.stdout.replace("\n", " "))
+    assert [(int(v), a) for v, a, _ in reports] == [(1, "parametric"), (2, "nonparametric"), (3, "time-robust")]
+    assert all(Path(p).exists() and (Path(p).parent / "report.json").exists() for _, _, p in reports)
+    index = Path(re.search(r"index of the reports: (\S+)", result.stdout).group(1)).read_text()
+    assert index.count('href="../bias/radar_bias/version=') == 3

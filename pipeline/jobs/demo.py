@@ -104,8 +104,8 @@ def run_demo(config: Config, keep: str | None, variant: str, console, out) -> li
         f"{figures['consistency_rms_after_m']:.0f} m after ({time.perf_counter() - t4:.1f} s for {len(reports)} reports)"
     )
     for version, (html_path, _, f) in zip(versions, reports):
-        out.print(f"report of version {version} ({f['version']['algorithm']}): {html_path}")
-    out.print(f"index of the reports: {warehouse.root / 'reports' / 'index.html'}")
+        out.print(f"report of version {version} ({f['version']['algorithm']}): {html_path}", soft_wrap=True)
+    out.print(f"index of the reports: {warehouse.root / 'reports' / 'index.html'}", soft_wrap=True)
     out.print(f"total {time.perf_counter() - t0:.1f} s; files and warehouse in {work}")
     out.print(f'try: radar-bias sql "SELECT * FROM radar_bias_latest" --warehouse {work / "warehouse"}')
     return rows

@@ -6,6 +6,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -82,6 +83,16 @@ def test_three_nights_then_nothing_new(days, tmp_path):
     assert len(records[1]["found"]) == 3 and records[1]["versions"] == {"parametric": 2}
     dry = nightly(archive, days[0]["sites"], wh, "--dry-run")
     assert dry.returncode == 0 and "nothing to do" in dry.stdout
+    # a report of each version published, each compared with the one before, all in the index
+    for version, record in zip((1, 2, 3), records):
+        folder = wh / "bias" / "radar_bias" / f"version={version}"
+        assert record["reports"] == [str(folder / "report.html")] and (folder / "report.html").exists()
+        report = json.loads((folder / "report.json").read_text())
+        comparison = report["sections"]["comparison"]
+        assert comparison.get("previous_version") == (version - 1 if version > 1 else None)
+    index = (wh / "reports" / "index.html").read_text()
+    links = [int(v) for v in re.findall(r'href="../bias/radar_bias/version=(\d+)/report.html"', index)]
+    assert links == [3, 2, 1]
 
 
 STAGE_NAMES = [stage.name for stage in STAGES]
