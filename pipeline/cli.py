@@ -338,7 +338,7 @@ def report(config: Config, version, out_dir, truth_path, tolerances_path, index_
         out.print(f"report index: {write_index(warehouse)}")
         return
     if version is None:
-        raise click.UsageError("give --version N (see `radar-bias sql \"SELECT * FROM versions\"`), or --index")
+        raise ConfigError("give --version N (see `radar-bias sql \"SELECT * FROM versions\"`), or --index")
     with console.status(f"reporting on version {version}"):
         html_path, json_path, figures = run_report(warehouse, config, version, out_dir, truth_path, tolerances_path)
     health = figures["sections"]["health"]

@@ -521,7 +521,7 @@ body { font-family: sans-serif; margin: 1.5em 2em; color: #222; max-width: 1200p
 table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
 td, th { border: 1px solid #bbb; padding: 3px 8px; text-align: right; }
 th { background: #eef; } td:first-child { text-align: left; }
-table.facts td { text-align: left; }
+table.facts td { text-align: left; } table.health td:nth-child(2) { text-align: center; }
 td.green { background: #d4f4d2; } td.amber { background: #fde9b8; } td.red { background: #f8c9c4; }
 p.verdict { font-size: 1.5em; font-weight: bold; padding: 0.3em 0.6em; border-left: 0.5em solid #999; }
 p.verdict.green { border-color: #3a9a3a; } p.verdict.amber { border-color: #e0a000; } p.verdict.red { border-color: #c0392b; }

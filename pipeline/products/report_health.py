@@ -48,10 +48,11 @@ def load_tolerances(path: str | Path | None = None) -> Tolerances:
             raise ReportSettingsError(f"cannot read the report settings {path}: {exc}") from exc
         for section, values in extra.items():
             if section not in data or not isinstance(values, dict):
-                raise ReportSettingsError(f"{path}: unknown section [{section}] (known: {', '.join(data)})")
+                raise ReportSettingsError(f"{path}: unknown section '{section}' (known: {', '.join(data)})")
             unknown = set(values) - set(data[section])
             if unknown:
-                raise ReportSettingsError(f"{path}: unknown key(s) {', '.join(sorted(unknown))} in [{section}]")
+                raise ReportSettingsError(f"{path}: unknown key(s) {', '.join(sorted(unknown))} in section '{section}' "
+                                          f"(known: {', '.join(data[section])})")
             data[section].update(values)
     t = data["tolerances"]
     limits = {col: float(t[col]) for col, _, _, _ in CONSTANTS}
