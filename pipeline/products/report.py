@@ -398,7 +398,9 @@ def comparison_section(ctx: ReportContext) -> Section:
                 f"(published {utc(pv.get('created_at'))}, data {utc(pv.get('time_from'))} to {utc(pv.get('time_to'))}).{consistency}</p>"
                 + table(table_rows, [("radar", "radar"), ("quantity", "constant"), ("previous", "previous"),
                                      ("current", "this version"), ("difference", "difference +- sd"),
-                                     ("z", "difference / sd")]))
+                                     ("z", "difference / sd")])
+                + "<p class=\"note\">The sd of a difference takes the two versions' data as independent; where their "
+                  "windows overlap (a rolling window) it overstates the sd, and a change stands out less than it is.</p>")
         for col, _, quantity, label in CONSTANTS:
             sel = [r for r in rows if r["quantity"] == col]
             if not sel:
@@ -408,18 +410,19 @@ def comparison_section(ctx: ReportContext) -> Section:
                                       [r["radar"] for r in sel], [scale * r["difference"] for r in sel],
                                       f"this version minus the previous, {unit} (bars: 1 sd)",
                                       errors=[scale * r["sd"] for r in sel]))
-    trend_html, trend_figs = _trend(ctx)
-    return Section("comparison", "Comparison with the previous version", body + trend_html, figures + trend_figs, data)
+    return Section("comparison", "Comparison with the previous version", body, figures, data)
 
 
-def _trend(ctx: ReportContext) -> tuple[str, list[Figure]]:
-    """Bias over time from the bias_history view (the bias-history work adds it), where it exists."""
+def trend_section(ctx: ReportContext) -> Section:
+    """Bias over time from the bias_history view (the bias-history work adds it), where it exists:
+    per constant one line per radar (x: the view's time_to, time_from, created_at or time column)."""
     h = ctx.history
+    title = "Trend"
     if h is None:
-        return ("<h3>Trend</h3><p class=\"note\">No bias history in this warehouse (no <code>bias_history</code> view).</p>", [])
+        return Section("trend", title, "<p class=\"note\">No bias history in this warehouse (no <code>bias_history</code> view).</p>")
     time_col = next((c for c in ("time_to", "time_from", "created_at", "time") if c in h.columns), None)
     if h.height == 0 or time_col is None or "radar" not in h.columns:
-        return "<h3>Trend</h3><p>no history yet</p>", []
+        return Section("trend", title, "<p>no history yet</p>")
     figs = []
     for col, sd_col, quantity, label in CONSTANTS:
         if col not in h.columns or h[col].null_count() == h.height:
@@ -431,7 +434,7 @@ def _trend(ctx: ReportContext) -> tuple[str, list[Figure]]:
             sd = [scale * x for x in g[sd_col].fill_null(0.0).to_list()] if sd_col in g.columns else None
             series[radar] = (g[time_col].to_list(), [scale * x for x in g[col].to_list()], sd)
         figs.append(trend_lines(f"trend_{col}", f"{label.capitalize()} over time", series, f"{label}, {unit}"))
-    return "<h3>Trend</h3>", figs
+    return Section("trend", title, f"<p>{h.height:,} rows of <code>bias_history</code>, by {time_col}.</p>", figs)
 
 
 def truth_section(ctx: ReportContext) -> Section | None:
@@ -544,7 +547,7 @@ def build_report(ctx: ReportContext, base: dict | None = None) -> tuple[str, dic
     """The report's HTML text and its JSON (``base`` and, per section, its data; every figure's
     numbers under ``figures`` by the id its picture carries in the HTML)."""
     sections = [first_screen(ctx), input_section(ctx), fit_section(ctx), consistency_section(ctx), biases_section(ctx),
-                comparison_section(ctx)]
+                comparison_section(ctx), trend_section(ctx)]
     sections += [s for hook in SECTION_HOOKS if (s := hook(ctx)) is not None]
     sections += [s for s in (truth_section(ctx), heights_section(ctx), field_section(ctx)) if s is not None]
     v = ctx.version

@@ -39,11 +39,11 @@ def optional_view(warehouse, name: str, algorithm: str | None = None) -> pl.Data
 
 def input_summary(warehouse, time_from: datetime | None, time_to: datetime | None) -> dict:
     """The input behind a version: files (the manifest), plots read / accepted / rejected, the
-    top reject reasons, the time span and plots per radar in the version's window, plots per
+    top reject reasons (numbers in a reason read as N, so that "duplicate of plot 123" counts as one), the time span and plots per radar in the version's window, plots per
     radar per time bin, and a sample of plot positions for the coverage map."""
     manifest = warehouse.query("SELECT * FROM manifest ORDER BY file_number")
     reasons = warehouse.query(
-        "SELECT regexp_replace(reason, '[0-9.eE+-]{3,}', 'N', 'g') AS reason, count(*) AS n FROM rejects "
+        "SELECT regexp_replace(reason, '[0-9]+', 'N', 'g') AS reason, count(*) AS n FROM rejects "
         "GROUP BY 1 ORDER BY n DESC, reason LIMIT ?", params=[N_TOP_REASONS])
     window, params = "", []
     if time_from is not None and time_to is not None:

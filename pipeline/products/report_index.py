@@ -17,7 +17,7 @@ from pipeline.products.report import CSS as REPORT_CSS
 from pipeline.products.report_format import number, utc
 
 INDEX = Path("reports") / "index.html"
-CSS = REPORT_CSS + "table.index td { white-space: nowrap; text-align: left; }"
+CSS = REPORT_CSS + "table.index td { white-space: nowrap; text-align: left; } table.index td.verdict { white-space: normal; }"
 
 
 def report_entries(root: Path) -> list[dict]:
@@ -49,8 +49,8 @@ def render_index(entries: list[dict], root: Path) -> str:
         rows.append(
             f"<tr><td><a href=\"{html.escape(e['href'])}\">version {e['version']}</a></td>"
             f"<td>{html.escape(str(e['algorithm']))}</td><td>{utc(e['created_at'])}</td>"
-            f"<td>{utc(e['time_from'])} to {utc(e['time_to'])}</td>"
-            f"<td class=\"{klass}\">{html.escape(str(e['verdict'] or '-'))}</td>"
+            f"<td>{utc(e['time_from'])} to<br>{utc(e['time_to'])}</td>"
+            f"<td class=\"{klass} verdict\">{html.escape(str(e['verdict'] or '-'))}</td>"
             f"<td>{number(e['before_m'], 'm')}</td><td>{number(e['after_m'], 'm')}</td><td>{e['n_warnings']}</td></tr>")
     body = "".join(rows) or '<tr><td colspan="8">no reports yet</td></tr>'
     return f"""<!DOCTYPE html>

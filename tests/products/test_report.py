@@ -110,4 +110,26 @@ def test_index_lists_newest_first_with_links(tmp_path):
                for v in (2, 1)]
     page = render_index(entries, tmp_path)
     assert page.index("version=2/report.html") < page.index("version=1/report.html")
-    assert "2026-03-02 01:00:00 UTC" in page and "100.0" in page and 'class="green"' in page
+    assert "2026-03-02 01:00:00 UTC" in page and "100.0" in page and 'class="green verdict"' in page
+
+
+def test_trend_and_changes_read_the_bias_history_views_where_they_exist():
+    """The hooks for the bias-history work: absent views say so; present ones are drawn and listed."""
+    from datetime import datetime, timedelta, timezone
+    from types import SimpleNamespace
+
+    from pipeline.products.report import _changes, trend_section
+
+    assert "No bias history" in trend_section(SimpleNamespace(history=None)).html
+    assert "No change detection" in _changes(SimpleNamespace(changes=None))[0]
+    t0 = datetime(2026, 3, 1, tzinfo=timezone.utc)
+    history = pl.DataFrame({"radar": ["A", "A", "B", "B"], "time_to": [t0, t0 + timedelta(days=1)] * 2,
+                            "range_bias_m": [10.0, 12.0, -5.0, -5.5], "range_bias_sd_m": [1.0] * 4,
+                            "azimuth_bias_deg": [0.01, 0.02, None, None]})
+    trend = trend_section(SimpleNamespace(history=history))
+    assert [f.id for f in trend.figures] == ["trend_range_bias_m", "trend_azimuth_bias_deg"]
+    assert trend.figures[0].data["A"]["y"] == [10.0, 12.0] and trend.figures[0].data["B"]["sd"] == [1.0, 1.0]
+    assert trend.figures[1].data["A"]["y"] == pytest.approx([10.0, 20.0]) and trend.figures[1].data["B"]["y"] == []
+    changes = pl.DataFrame({"radar": ["A"], "quantity": ["range_bias_m"], "detected_at": [t0], "step": [2.04]})
+    text, rows = _changes(SimpleNamespace(changes=changes))
+    assert "2026-03-01 00:00:00 UTC" in text and "2.04" in text and rows[0]["radar"] == "A"
