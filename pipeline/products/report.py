@@ -19,6 +19,7 @@ import html
 import json
 import math
 from dataclasses import dataclass, field
+from datetime import timedelta
 from typing import Callable
 
 import numpy as np
@@ -212,9 +213,15 @@ def input_section(ctx: ReportContext) -> Section:
                "from": utc(r["time_from"]), "to": utc(r["time_to"])} for r in inp["per_radar"]]
     figures = []
     counts = {}
-    for radar in sorted(set(inp["over_time"]["radar"].to_list())):
-        g = inp["over_time"].filter(pl.col("radar") == radar)
-        counts[radar] = (g["bin_start"].to_list(), g["n"].to_list())
+    over = inp["over_time"]
+    if over.height:  # every bin from the first to the last, empty ones as 0 (a gap must not look like data)
+        step = timedelta(minutes=inp["bin_minutes"])
+        first, last = over["bin_start"].min(), over["bin_start"].max()
+        bins = [first + k * step for k in range(int((last - first) / step) + 1)]
+        for radar in sorted(set(over["radar"].to_list())):
+            g = over.filter(pl.col("radar") == radar)
+            n = dict(zip(g["bin_start"].to_list(), g["n"].to_list()))
+            counts[radar] = (bins, [n.get(b, 0) for b in bins])
     if counts:
         figures.append(plots_over_time("plots_over_time", counts, inp["bin_minutes"]))
     figures.append(coverage_map(ctx))

@@ -45,14 +45,16 @@ def input_summary(warehouse, time_from: datetime | None, time_to: datetime | Non
     reasons = warehouse.query(
         "SELECT regexp_replace(reason, '[0-9]+', 'N', 'g') AS reason, count(*) AS n FROM rejects "
         "GROUP BY 1 ORDER BY n DESC, reason LIMIT ?", params=[N_TOP_REASONS])
-    window, params = "", []
+    window, params, bin_minutes = "", [], TIME_BIN_MINUTES
     if time_from is not None and time_to is not None:
         window, params = "WHERE time >= ? AND time <= ?", [time_from, time_to]
+        if (time_to - time_from).total_seconds() > 2 * 86400:
+            bin_minutes = 60  # a few hundred bins at most over a rolling window of days
     per_radar = warehouse.query(
         f"SELECT radar, count(*) AS n_plots, min(time) AS time_from, max(time) AS time_to, "
         f"count(altitude_ft) AS n_with_altitude FROM plots {window} GROUP BY radar ORDER BY radar", params=params)
     over_time = warehouse.query(
-        f"SELECT radar, time_bucket(INTERVAL '{TIME_BIN_MINUTES} minutes', time) AS bin_start, count(*) AS n "
+        f"SELECT radar, time_bucket(INTERVAL '{bin_minutes} minutes', time) AS bin_start, count(*) AS n "
         f"FROM plots {window} GROUP BY ALL ORDER BY radar, bin_start", params=params)
     sample = warehouse.query(
         f"SELECT lat_deg, lon_deg FROM plots {window} USING SAMPLE reservoir({DENSITY_SAMPLE} ROWS) REPEATABLE (1)",
@@ -68,7 +70,7 @@ def input_summary(warehouse, time_from: datetime | None, time_to: datetime | Non
         "per_radar": per_radar.to_dicts(),
         "over_time": over_time,
         "sample": sample,
-        "bin_minutes": TIME_BIN_MINUTES,
+        "bin_minutes": bin_minutes,
     }
 
 
