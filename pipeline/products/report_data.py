@@ -20,45 +20,47 @@ N_TOP_REASONS = 5
 DENSITY_SAMPLE = 30000
 
 
-def has_view(warehouse, name: str) -> bool:
-    """Whether the warehouse's connection defines a table or view ``name``."""
-    found = warehouse.query("SELECT count(*) AS n FROM information_schema.tables WHERE table_name = ?", params=[name])
-    return bool(found["n"][0])
+def has_view(con, name: str) -> bool:
+    """Whether the open connection ``con`` defines a table or view ``name``."""
+    return bool(con.execute("SELECT count(*) FROM information_schema.tables WHERE table_name = ?", [name]).fetchone()[0])
 
 
 def optional_view(warehouse, name: str, algorithm: str | None = None) -> pl.DataFrame | None:
     """The rows of view ``name`` (those of ``algorithm`` where it has an algorithm column), or
     None where the warehouse has no such view."""
-    if not has_view(warehouse, name):
-        return None
-    columns = warehouse.query(f"SELECT * FROM {name} LIMIT 0").columns
-    if algorithm is not None and "algorithm" in columns:
-        return warehouse.query(f"SELECT * FROM {name} WHERE algorithm = ?", params=[algorithm])
-    return warehouse.query(f"SELECT * FROM {name}")
+    with warehouse.connection() as con:
+        if not has_view(con, name):
+            return None
+        columns = con.sql(f"SELECT * FROM {name} LIMIT 0").columns
+        if algorithm is not None and "algorithm" in columns:
+            return con.sql(f"SELECT * FROM {name} WHERE algorithm = ?", params=[algorithm]).pl()
+        return con.sql(f"SELECT * FROM {name}").pl()
 
 
 def input_summary(warehouse, time_from: datetime | None, time_to: datetime | None) -> dict:
     """The input behind a version: files (the manifest), plots read / accepted / rejected, the
-    top reject reasons (numbers in a reason read as N, so that "duplicate of plot 123" counts as one), the time span and plots per radar in the version's window, plots per
-    radar per time bin, and a sample of plot positions for the coverage map."""
-    manifest = warehouse.query("SELECT * FROM manifest ORDER BY file_number")
-    reasons = warehouse.query(
-        "SELECT regexp_replace(reason, '[0-9]+', 'N', 'g') AS reason, count(*) AS n FROM rejects "
-        "GROUP BY 1 ORDER BY n DESC, reason LIMIT ?", params=[N_TOP_REASONS])
+    top reject reasons (numbers in a reason read as N: "duplicate of plot 123" counts as one),
+    the time span and plots per radar in the version's window, plots per radar per time bin,
+    and a sample of plot positions for the coverage map."""
     window, params, bin_minutes = "", [], TIME_BIN_MINUTES
     if time_from is not None and time_to is not None:
         window, params = "WHERE time >= ? AND time <= ?", [time_from, time_to]
         if (time_to - time_from).total_seconds() > 2 * 86400:
             bin_minutes = 60  # a few hundred bins at most over a rolling window of days
-    per_radar = warehouse.query(
-        f"SELECT radar, count(*) AS n_plots, min(time) AS time_from, max(time) AS time_to, "
-        f"count(altitude_ft) AS n_with_altitude FROM plots {window} GROUP BY radar ORDER BY radar", params=params)
-    over_time = warehouse.query(
-        f"SELECT radar, time_bucket(INTERVAL '{bin_minutes} minutes', time) AS bin_start, count(*) AS n "
-        f"FROM plots {window} GROUP BY ALL ORDER BY radar, bin_start", params=params)
-    sample = warehouse.query(
-        f"SELECT lat_deg, lon_deg FROM plots {window} USING SAMPLE reservoir({DENSITY_SAMPLE} ROWS) REPEATABLE (1)",
-        params=params)
+    with warehouse.connection() as con:  # one connection: each defines every view anew
+        manifest = con.sql("SELECT * FROM manifest ORDER BY file_number").pl()
+        reasons = con.sql(
+            "SELECT regexp_replace(reason, '[0-9]+', 'N', 'g') AS reason, count(*) AS n FROM rejects "
+            "GROUP BY 1 ORDER BY n DESC, reason LIMIT ?", params=[N_TOP_REASONS]).pl()
+        per_radar = con.sql(
+            f"SELECT radar, count(*) AS n_plots, min(time) AS time_from, max(time) AS time_to, "
+            f"count(altitude_ft) AS n_with_altitude FROM plots {window} GROUP BY radar ORDER BY radar", params=params).pl()
+        over_time = con.sql(
+            f"SELECT radar, time_bucket(INTERVAL '{bin_minutes} minutes', time) AS bin_start, count(*) AS n "
+            f"FROM plots {window} GROUP BY ALL ORDER BY radar, bin_start", params=params).pl()
+        sample = con.sql(
+            f"SELECT lat_deg, lon_deg FROM plots {window} USING SAMPLE reservoir({DENSITY_SAMPLE} ROWS) REPEATABLE (1)",
+            params=params).pl()
     files = manifest.select("source", "size_bytes", "ingested_at", "n_read", "n_accepted", "n_rejected").to_dicts()
     return {
         "files": files,
