@@ -72,8 +72,10 @@ class ReportContext:
     warehouse: object = None  # for SECTION_HOOKS that read more
 
 
-#: functions (ReportContext -> Section | None) whose sections follow the comparison with the
-#: previous version; other parts of the pipeline (e.g. ADS-B checks) append theirs here
+#: functions (ReportContext -> Section | None) whose sections follow the trend, in this order;
+#: another part of the pipeline (e.g. the ADS-B checks) lists its section function here (it reads
+#: what it needs through ``ctx.warehouse`` and returns None when it has nothing to show). Figure
+#: ids must be unique in a report: prefix them with the section's id.
 SECTION_HOOKS: list[Callable[[ReportContext], Section | None]] = []
 
 LIGHT_TEXT = {GREEN: "within", AMBER: "undecided", RED: "beyond", NONE: DASH}
