@@ -75,7 +75,16 @@ def test_correct_writes_a_dataset_and_leaves_the_plots(tiny_network, parametric_
     assert n_corr == (n_plots, n_plots) and stats["n_corrected"] == n_plots
 
 
-def test_report_is_self_contained_and_consistency_improves(tiny_network, parametric_version, tmp_path):
+def test_report_is_self_contained_and_consistency_improves(tiny_network, parametric_version, tmp_path, monkeypatch):
+    from pipeline.products import report
+    from pipeline.products.report_plots import value_bars
+
+    def plots_hook(ctx):  # a section another part of the pipeline adds (SECTION_HOOKS), reading the warehouse
+        n = ctx.warehouse.query("SELECT radar, count(*) AS n FROM plots GROUP BY radar ORDER BY radar")
+        return report.Section("hooked", "A hooked section", "<p>hooked</p>", [value_bars(
+            "hooked_plots", "Plots per radar", n["radar"].to_list(), n["n"].to_list(), "plots")], {"n": n.height})
+
+    monkeypatch.setattr(report, "SECTION_HOOKS", [plots_hook, lambda ctx: None])
     wh, cfg = tiny_network["warehouse"], tiny_network["config"]
     html_path, json_path, figures = run_report(wh, cfg, parametric_version, tmp_path, tiny_network["files"]["truth"])
     text = html_path.read_text()
@@ -95,7 +104,8 @@ def test_report_is_self_contained_and_consistency_improves(tiny_network, paramet
     assert all(saved["figures"][f]["data"] and saved["figures"][f]["title"] for f in shown)
     assert {"plots_over_time", "coverage_map", "residual_rms_per_radar", "consistency_per_pair", "consistency_per_radar",
             "distance_histogram", "consistency_per_cell_map", "height_offsets_map",
-            "field_map_KOLT", "field_map_BERZ", "field_map_SYSE"} <= set(shown)
+            "field_map_KOLT", "field_map_BERZ", "field_map_SYSE", "hooked_plots"} <= set(shown)
+    assert saved["sections"]["hooked"] == {"title": "A hooked section", "n": 3} and '<section id="hooked">' in text
     # the per-cell map holds the per-cell consistency of report.json
     cells = saved["figures"]["consistency_per_cell_map"]["data"]["before"]
     assert cells["rms_m"] == [c["rms_m"] for c in saved["consistency_per_cell_before"]]
