@@ -268,8 +268,8 @@ def check(plots: pl.DataFrame, corrected: pl.DataFrame, reports: pl.DataFrame, s
     return out
 
 
-def adsb_html(figures: dict | None) -> str:
-    """The report's ADS-B section (empty without ADS-B)."""
+def adsb_html(figures: dict | None, heading: bool = True) -> str:
+    """The report's ADS-B section (empty without ADS-B); ``heading``: with its own h2 title."""
     if not figures:
         return ""
     rows = []
@@ -287,7 +287,7 @@ def adsb_html(figures: dict | None) -> str:
              "<th colspan=5>azimuth residual, deg</th><th rowspan=2>ADS-B lag behind the radar's time stamps (after), s</th></tr>"
              "<tr>" + "<th>mean before</th><th>mean after</th><th>offset before</th><th>offset after</th><th>sd after</th>" * 2
              + "</tr>" + "".join(rows) + "</table>")
-    text = (f"<h2>Independent check against ADS-B</h2><p>Radar plots of Mode S aircraft against the time-aligned ADS-B "
+    text = ("<h2>Independent check against ADS-B</h2>" if heading else "") + (f"<p>Radar plots of Mode S aircraft against the time-aligned ADS-B "
             f"positions of the same address (interpolated between reports at most {figures['max_gap_s']:g} s apart): "
             f"{figures['n_plots_matched']:,} of {figures['n_plots_of_adsb_aircraft']:,} plots of aircraft with ADS-B reports matched, "
             f"{figures['n_usable_reports']:,} of {figures['n_reports']:,} reports used ({figures['n_aircraft']} aircraft). "
