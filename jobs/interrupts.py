@@ -64,7 +64,7 @@ def main() -> None:
         assert cli("ingest", *map(str, logs[:2]), "--radars", sites, "--warehouse", str(base)).returncode == 0
     commands = {
         "ingest": lambda wh: ["ingest", str(sim / "logs"), "--radars", sites, "--warehouse", str(wh)],
-        "estimate": lambda wh: ["estimate", "--algorithm", "parametric", "--warehouse", str(wh)],
+        "estimate": lambda wh: ["estimate", "--algorithm", "parametric", "--variant", "linearized", "--warehouse", str(wh)],
     }
     reference, duration = {}, {}
     for name, make in commands.items():  # uninterrupted runs: the state to reach and the time a run takes
@@ -84,35 +84,34 @@ def main() -> None:
     ok = 0
     for trial in range(1, args.trials + 1):
         name = rng.choice(sorted(commands))
-        at = rng.uniform(0.0, duration[name])
+        at = rng.uniform(0.0, 0.9 * duration[name])  # runs vary: beyond 0.9 many would have finished
         wh = work / f"trial-{trial}"
         shutil.rmtree(wh, ignore_errors=True)
-        shutil.copytree(base, wh)
+        shutil.copytree(base, wh, ignore=shutil.ignore_patterns("_tmp"))
         proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *commands[name](wh)], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True)
         time.sleep(at)
-        try:
+        ended_before = proc.poll() is not None
+        if not ended_before:
             os.killpg(proc.pid, signal.SIGINT)
-        except ProcessLookupError:
-            pass
         _, err = proc.communicate(timeout=600)
         lines = err.strip().splitlines()
+        tmp_left = (wh / "_tmp").exists() and any((wh / "_tmp").iterdir())  # before this script's own reads
         after = state(wh)
         if name == "estimate":  # nothing, or (finished before the signal) one whole version
             intact = after == before or (proc.returncode == 0 and after == reference[name])
         else:  # each file all or nothing; stages of one generation (the old, or the new after its files)
             intact = after["plots"] == after["committed"] and after["files"] in (before["files"], reference[name]["files"]) \
                 and (after["generation"] == before["generation"] or after["tracks"] == reference[name]["tracks"])
-        tmp_left = (wh / "_tmp").exists() and any((wh / "_tmp").iterdir())
         rerun = cli(*commands[name](wh))
         final = state(wh)
         expect = dict(reference[name], versions=after["versions"] + 1) if name == "estimate" else reference[name]
         same = {k: v for k, v in final.items() if k != "generation"} == {k: v for k, v in expect.items() if k != "generation"}
-        finished_first = proc.returncode == 0
+        finished_first = ended_before and proc.returncode == 0  # exit 0 after a signal would be a signal ignored
         good = (finished_first or (proc.returncode == 130 and len(lines) == 1)) and intact and not tmp_left \
             and rerun.returncode == 0 and same
         ok += good
-        print(f"| {trial} | {name} | {at:.1f} | {proc.returncode} | {len(lines)} | {lines[0] if lines else ''} | "
+        print(f"| {trial} | {name} | {at:.1f}{' (had ended)' if ended_before else ''} | {proc.returncode} | {len(lines)} | {lines[0] if lines else ''} | "
               f"{'intact' if intact else 'NOT INTACT ' + str(after)} | {'yes' if tmp_left else 'no'} | "
               f"{rerun.returncode} | {'yes' if same else 'NO ' + str(final)} |", flush=True)
         shutil.rmtree(wh, ignore_errors=True)

@@ -100,3 +100,23 @@ def test_console_script_and_demo():
     fields = {row[0].strip(): float(row[-1].strip(" %")) for row in rows if "_bias_" not in row[1]}
     assert set(fields) == {"nonparametric", "time-robust", "parametric (piecewise constant)"}
     assert fields["nonparametric"] < 15.0 and fields["time-robust"] < 15.0  # relative-shift error, % of the truth
+
+
+def test_user_mistakes_are_one_line_and_create_nothing(tmp_path):
+    """The low rows of issue 20: each a one-line error (exit 1) and nothing left behind."""
+    runner = CliRunner()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "truth.json").write_text("{")
+    cases = {
+        "holds no plots": ["estimate", "--algorithm", "parametric", "--warehouse", str(empty)],
+        "is not a directory": ["sql", "SELECT 1", "--warehouse", str(tmp_path / "afile")],
+        "does not exist": ["ingest", str(tmp_path), "--radars", str(tmp_path / "none.toml"), "--warehouse", str(tmp_path / "new")],
+        "not JSON": ["report", "--version", "1", "--truth", str(tmp_path / "truth.json"), "--warehouse", str(tmp_path / "new")],
+    }
+    for expected, args in cases.items():
+        result = runner.invoke(main, args)
+        assert result.exit_code == 1 and expected in result.output, (args, result.output)
+        assert len(result.output.strip().splitlines()) == 1, result.output
+    assert list(empty.iterdir()) == [] and not (tmp_path / "new").exists()

@@ -65,7 +65,7 @@ def dask_client(config: Config, scheduler: str | None = None):
             processes=True,
             memory_limit=config.dask.memory_limit,
             dashboard_address=":0",
-            silence_logs=logging.ERROR,
+            silence_logs=logging.CRITICAL,  # a task's error reaches the client; workers that lose the scheduler (a Ctrl-C) say nothing
         )
         try:
             held.close()  # a Ctrl-C during the start-up arrives here, with the cluster to close
