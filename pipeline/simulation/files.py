@@ -14,11 +14,13 @@ from pipeline.formats import asterix, captures
 from pipeline.simulation.simulate import Simulation
 from pipeline.sites import sites_to_toml
 
-RAW_COLUMNS = ["radar", "time", "range_m", "azimuth_deg", "altitude_ft", "address", "mode3a", "track_number"]
+RAW_COLUMNS = ["radar", "time", "range_m", "azimuth_deg", "altitude_ft", "address", "mode3a", "track_number", "sensor"]
+# I048/020 TYP of a simulated plot: PSR; SSR (Mode S roll-call with an address); combined
+_TYP = {"psr": (1, 1), "ssr": (2, 5), "combined": (3, 7)}
 
 
 def raw_log(plots: pl.DataFrame) -> pl.DataFrame:
-    """The contract's raw-log columns (section 2), time as ISO 8601 UTC."""
+    """The contract's raw-log columns (section 2) and the plot's ``sensor``, time as ISO 8601 UTC."""
     return plots.with_columns(
         pl.from_epoch((pl.col("time_s") * 1e6).round().cast(pl.Int64), time_unit="us")
         .dt.strftime("%Y-%m-%dT%H:%M:%S%.6fZ")
@@ -42,7 +44,10 @@ def asterix_blocks(part: pl.DataFrame, site) -> list[tuple[float, bytes]]:
     address = np.array([int(a, 16) if a is not None else -1 for a in address], np.int64)
     mode3a = np.array([int(m, 8) if m is not None else -1 for m in part["mode3a"].to_list()], np.int64)
     fl = part["altitude_ft"].to_numpy().astype(float) / 100.0
-    typ = np.where(address >= 0, 5, 2)
+    sensor = part["sensor"].to_numpy() if "sensor" in part.columns else np.full(t.size, "ssr")
+    typ = np.zeros(t.size, np.int64)
+    for name, (no_address, with_address) in _TYP.items():
+        typ[sensor == name] = np.where(address[sensor == name] >= 0, with_address, no_address)
     blocks, last_scan = [], None
     for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, t.size]):
         if scan[lo] != last_scan:

@@ -7,6 +7,14 @@ the radar's systematic errors (contract sign: measured = true + bias) and noise.
 The reported altitude is the true height, or, in a scenario with ``weather``, the
 pressure altitude the transponder reports on that day (``atmosphere.py``).
 
+Sensors (``RadarTruth.sensor``): an ``"ssr"`` radar sees transponders only (its plots carry
+altitude and identity); a ``"psr"`` (primary-only) radar sees every aircraft and reports slant
+range, azimuth, time and its own track numbers, nothing else; a ``"psr+ssr"`` radar (one turning
+antenna) makes ``combined`` plots of transponder aircraft (the SSR measurement, with the SSR
+biases) and, on a share ``psr_share`` of scans and for aircraft without a transponder, ``psr``
+plots with its own PSR biases (``psr_*``) and the PSR tracker's track numbers. Each plot says
+which sensor made it (``sensor``: ``psr``, ``ssr``, ``combined``).
+
 Pure: returns data frames and dataclasses; `simulation_files.py` writes them.
 """
 
@@ -42,20 +50,43 @@ class RadarTruth:
     azimuth_sine_deg: float = 0.0
     azimuth_sine_phase_deg: float = 0.0
     range_quadratic_m: float = 0.0
+    # which sensors: "ssr" (transponders only), "psr" (primary only: every aircraft, no altitude
+    # or identity), "psr+ssr" (both on one antenna; its PSR plots have the psr_* biases)
+    sensor: str = "ssr"
+    psr_range_bias_m: float = 0.0
+    psr_range_gain_ppm: float = 0.0
+    psr_azimuth_bias_deg: float = 0.0
+    psr_share: float = 0.3  # psr+ssr: share of a transponder aircraft's detections that are PSR-only plots
 
-    def range_error_m(self, true_range_m, ground_range_m):
-        """The radar's true range error at a true range and ground range."""
+    def __post_init__(self):
+        if self.sensor not in SENSORS:
+            raise ValueError(f"radar {self.site.id}: sensor {self.sensor!r} is not one of {', '.join(SENSORS)}")
+
+    def range_error_m(self, true_range_m, ground_range_m, psr=False):
+        """The radar's true range error at a true range and ground range (``psr``: of its PSR plots;
+        a primary-only radar's errors are its range_bias_m, range_gain_ppm, azimuth_bias_deg)."""
+        gain, bias = self.range_gain_ppm, self.range_bias_m
+        if self.sensor == "psr+ssr":
+            psr = np.asarray(psr, bool)
+            gain = np.where(psr, self.psr_range_gain_ppm, gain)
+            bias = np.where(psr, self.psr_range_bias_m, bias)
         return (
-            true_range_m * self.range_gain_ppm * 1e-6
-            + self.range_bias_m
+            true_range_m * gain * 1e-6
+            + bias
             + self.range_quadratic_m * (ground_range_m / self.max_range_m) ** 2
         )
 
-    def azimuth_error_deg(self, true_azimuth_deg):
-        """The radar's true azimuth error at a true azimuth."""
-        return self.azimuth_bias_deg + self.azimuth_sine_deg * np.sin(
+    def azimuth_error_deg(self, true_azimuth_deg, psr=False):
+        """The radar's true azimuth error at a true azimuth (``psr``: of its PSR plots)."""
+        bias = self.azimuth_bias_deg
+        if self.sensor == "psr+ssr":
+            bias = np.where(np.asarray(psr, bool), self.psr_azimuth_bias_deg, bias)
+        return bias + self.azimuth_sine_deg * np.sin(
             np.radians(true_azimuth_deg + self.azimuth_sine_phase_deg)
         )
+
+
+SENSORS = ("ssr", "psr", "psr+ssr")
 
 
 @dataclass(frozen=True)
@@ -76,6 +107,7 @@ class Scenario:
     area_half_size_m: float = 180_000.0
     speed_mps: tuple[float, float] = (100.0, 300.0)
     mode_s_fraction: float = 0.85
+    no_transponder_fraction: float = 0.0  # flights without a transponder: only primary radars see them
     outlier_fraction: float = 0.0
     one_way_headings_deg: tuple[float, ...] = field(default=())  # corridors; empty = any heading
     flight_s: tuple[int, int] = (1800, 5400)  # time each flight spends in the area, uniform
@@ -203,6 +235,30 @@ SCENARIOS: dict[str, Scenario] = {
             _CONSTANT, weather=_PRESSURE_WEATHER,
         ),
         Scenario(
+            "primary",
+            "as 'constant', KOLT a primary-only radar (no altitude, no identity; 120 m, 0.15 deg), "
+            "3% of the flights without a transponder",
+            _with(_CONSTANT, sensor=["psr", "ssr", "ssr"]), no_transponder_fraction=0.03,
+        ),
+        Scenario(
+            "primary-large",
+            "as 'primary', the primary radar's biases 1 km and 1 deg",
+            _with(_CONSTANT, sensor=["psr", "ssr", "ssr"], range_bias_m=[1000.0, -60.0, 40.0],
+                  azimuth_bias_deg=[1.0, -0.08, 0.2]), no_transponder_fraction=0.03,
+        ),
+        Scenario(
+            "primary-tiny",
+            "as 'primary', 1 hour: for tests",
+            _with(_CONSTANT, sensor=["psr", "ssr", "ssr"]), hours=1.0, n_flights=90, no_transponder_fraction=0.03,
+        ),
+        Scenario(
+            "psr-ssr",
+            "as 'constant', BERZ a PSR+SSR radar whose PSR biases differ from its SSR ones "
+            "(-25 m and -0.05 deg against -60 m and -0.08 deg), 3% of the flights without a transponder",
+            _with(_CONSTANT, sensor=["ssr", "psr+ssr", "ssr"], psr_range_bias_m=[0.0, -25.0, 0.0],
+                  psr_azimuth_bias_deg=[0.0, -0.05, 0.0]), no_transponder_fraction=0.03,
+        ),
+        Scenario(
             "pressure-tiny",
             "as 'pressure', 1 hour: for tests",
             _CONSTANT, hours=1.0, n_flights=90, weather=_PRESSURE_WEATHER,
@@ -287,7 +343,10 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
     mode_s = rng.random(scenario.n_flights) < scenario.mode_s_fraction
     addresses = np.array([f"{a:06X}" for a in rng.choice(2**24, scenario.n_flights, replace=False)])
     mode3a = np.array([f"{c:04o}" for c in rng.integers(0, 4096, scenario.n_flights)])
-    identity = (mode_s, addresses, mode3a)
+    # drawn only when asked for, so that the scenarios without it keep their random stream
+    transponder = (rng.random(scenario.n_flights) >= scenario.no_transponder_fraction
+                   if scenario.no_transponder_fraction > 0 else np.ones(scenario.n_flights, bool))
+    identity = (mode_s, addresses, mode3a, transponder)
     sample_ecef = geometry.horizontal_to_ecef(frame, traj["east_m"], traj["north_m"], traj["height_m"])
     tables = [_radar_plots(rng, scenario, radar, frame, traj, sample_ecef, identity) for radar in scenario.radars]
     plots = pl.concat(tables).sort("time_s")
@@ -358,29 +417,34 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     local = sframe.to_enu(ecef)
     ground = np.hypot(local[:, 0], local[:, 1])
     elevation = np.degrees(np.arcsin(local[:, 2] / true_range))
+    mode_s, addresses, mode3a, transponder = identity
     seen = (
         (true_range <= radar.max_range_m)
         & (elevation >= radar.min_elevation_deg)
         & (elevation <= radar.max_elevation_deg)
         & (rng.random(true_range.size) < radar.detection_probability)
     )
+    if radar.sensor == "ssr":  # a secondary radar sees transponders only
+        seen &= transponder[traj["flight"][i0]]
     n = int(seen.sum())
     true_range, true_az, ground, t_true = true_range[seen], true_az[seen], ground[seen], t_true[seen]
     flight = traj["flight"][i0][seen]
+    sensor = _plot_sensors(rng, radar, transponder[flight])
+    psr = sensor == "psr"
     height = pos["height_m"][seen]
     report = reported_altitude_m(scenario, height, pos["east_m"][seen], pos["north_m"][seen], t_true)
-    meas_range = true_range + radar.range_error_m(true_range, ground) + rng.normal(0, site.sigma_range_m, n)
-    meas_az = true_az + radar.azimuth_error_deg(true_az) + rng.normal(0, site.sigma_azimuth_deg, n)
+    meas_range = true_range + radar.range_error_m(true_range, ground, psr) + rng.normal(0, site.sigma_range_m, n)
+    meas_az = true_az + radar.azimuth_error_deg(true_az, psr) + rng.normal(0, site.sigma_azimuth_deg, n)
     outlier = rng.random(n) < scenario.outlier_fraction
     n_out = int(outlier.sum())
     meas_range[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(500, 3000, n_out)
     meas_az[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(0.5, 2.0, n_out)
     meas_range = np.maximum(meas_range, 1.0)
-    mode_s, addresses, mode3a = identity
-    fmode_s = mode_s[flight]
+    fmode_s = mode_s[flight] & ~psr
     step_ft = np.where(fmode_s, 25.0, 100.0)
-    altitude_ft = np.round(report / geometry.FT_TO_M / step_ft) * step_ft
-    track_number = (flight * 7 + sum(map(ord, site.id))) % 4096 + 1
+    altitude_ft = np.where(psr, np.nan, np.round(report / geometry.FT_TO_M / step_ft) * step_ft)
+    # a PSR plot's track is the PSR tracker's own: another number than the aircraft's SSR track
+    track_number = (flight * 7 + sum(map(ord, site.id)) + np.where(psr, 2048, 0)) % 4096 + 1
     epoch = scenario.start.timestamp()
     return pl.DataFrame(
         {
@@ -388,10 +452,11 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
             "time_s": epoch + t_true + radar.time_bias_s,
             "range_m": meas_range,
             "azimuth_deg": geometry.wrap_azimuth_deg(meas_az),
-            "altitude_ft": altitude_ft,
+            "altitude_ft": pl.Series(altitude_ft, nan_to_null=True),
             "address": pl.Series(addresses[flight], dtype=pl.Utf8).set(pl.Series(~fmode_s), None),
-            "mode3a": mode3a[flight],
+            "mode3a": pl.Series(mode3a[flight], dtype=pl.Utf8).set(pl.Series(psr), None),
             "track_number": track_number.astype(np.int64),
+            "sensor": sensor,
             "flight": flight.astype(np.int64),
             "true_time_s": epoch + t_true,
             "true_range_m": true_range,
@@ -401,6 +466,18 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
             "outlier": outlier,
         }
     )
+
+
+def _plot_sensors(rng: np.random.Generator, radar: RadarTruth, transponder: np.ndarray) -> np.ndarray:
+    """Which sensor made each of a radar's plots (``psr``, ``ssr``, ``combined``), given whether each
+    plot's aircraft carries a transponder."""
+    n = transponder.size
+    if radar.sensor == "ssr":
+        return np.full(n, "ssr")
+    if radar.sensor == "psr":
+        return np.full(n, "psr")
+    psr_only = ~transponder | (rng.random(n) < radar.psr_share)
+    return np.where(psr_only, "psr", "combined")
 
 
 def scenario_by_name(name: str, hours: float | None = None, flights: int | None = None) -> Scenario:

@@ -33,7 +33,9 @@ def test_golden_input_is_still_simulated_bit_for_bit():
     scenario = dataclasses.replace(base, name="golden", radars=radars, hours=0.5, n_flights=30)
     assert scenario.weather is None
     sim = simulate(scenario, 11)
-    assert_frame_equal(raw_log(sim.plots), pl.read_parquet(GOLDEN_INPUT / "plots.parquet"), check_exact=True)
+    golden = pl.read_parquet(GOLDEN_INPUT / "plots.parquet")  # pinned before the sensor column (all SSR)
+    assert_frame_equal(raw_log(sim.plots).select(golden.columns), golden, check_exact=True)
+    assert (sim.plots["sensor"] == "ssr").all()
     assert (sim.plots["true_height_offset_m"] == 0.0).all()
 
 
