@@ -444,6 +444,9 @@ VERSIONS = _t(
      "(sqrt of chi-square per degree of freedom; 1 when the model fits)"),
     ("sd_inflation", pa.float64(),
      "factor the published sds were multiplied by because the model does not fit (1: not inflated)"),
+    ("plot_account", pa.string(),
+     "per radar, JSON {radar: {plots, used, encounter_left_out, no_partner, ambiguous_link, no_position}}: "
+     "every tracked plot once, used or under the reason it took no part (the sum is plots)"),
 )
 
 TABLES: dict[str, Table] = {

@@ -20,6 +20,7 @@ from typing import Any, Callable, ClassVar, Protocol
 
 import polars as pl
 
+from pipeline.estimators import plot_account
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.geometry import Frame
 
@@ -80,12 +81,15 @@ USED_SPAN_SQL = """
 
 @dataclass(frozen=True)
 class DataUsed:
-    """What an estimate rests on: ``counts`` (radar, n_tracks, n_plots) and the time span of its plots."""
+    """What an estimate rests on: ``counts`` (radar, n_tracks, n_plots), the time span of its plots,
+    and ``account``: per radar its plots, those used and those that took no part, by reason
+    (``plot_account``)."""
 
     counts: pl.DataFrame
     time_from: datetime | None
     time_to: datetime | None
     n_plots: int
+    account: pl.DataFrame | None = None
 
     @classmethod
     def of(cls, source: PartSource, encounter_ids: list[str]) -> "DataUsed":
@@ -93,7 +97,10 @@ class DataUsed:
         used = pl.DataFrame({"encounter_id": encounter_ids}, schema={"encounter_id": pl.Utf8})
         counts = source.query(USED_COUNTS_SQL, used_encounters=used)
         span = source.query(USED_SPAN_SQL, used_encounters=used).row(0)
-        return cls(counts, _utc(span[0]), _utc(span[1]), int(span[2]))
+        has_primary = source.query(
+            "SELECT count(*) AS n FROM duckdb_views() WHERE view_name = 'primary_plots'").item() > 0
+        account = source.query(plot_account.account_sql(has_primary), used_encounters=used)
+        return cls(counts, _utc(span[0]), _utc(span[1]), int(span[2]), account)
 
 
 def _utc(seconds: float | None) -> datetime | None:
@@ -143,6 +150,7 @@ class Estimator:
         """Learn from ``source``; then record what the estimate rests on (``data_used_``)."""
         self._fit(source)
         self.data_used_ = DataUsed.of(source, list(self.used_encounters_))
+        self.warnings_ = [*self.warnings_, *plot_account.left_out_warnings(self.data_used_.account)]
         return self
 
     def tables(self) -> EstimateTables:
@@ -154,6 +162,7 @@ class Estimator:
             "n_encounters": self.n_encounters_, "gauge": self.gauge_, "warnings": "\n".join(self.warnings_),
             "residual_sd": self.residual_sd_, "smoothing_lambda": None, "lambda_method": None,
             "residual_rms_by_radar": None, "encounter_spread": None, "sd_inflation": 1.0,
+            "plot_account": plot_account.account_json(used.account),
             **self._version_fields(),
         }
         return EstimateTables(self._radar_bias(used.counts), self._bias_field(), version, self._height_offsets())

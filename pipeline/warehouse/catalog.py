@@ -27,7 +27,11 @@ class Catalog:
         """The catalog as a snapshot: one row per published version (empty before the first)."""
         if not self.catalog_path.exists():
             return schemas.VERSIONS.schema.empty_table()
-        return read_snapshot(self.catalog_path)
+        catalog = read_snapshot(self.catalog_path)
+        for name in schemas.VERSIONS.names:  # a catalog written before a column was added: NULL there
+            if name not in catalog.column_names:
+                catalog = catalog.append_column(name, pa.nulls(catalog.num_rows, schemas.VERSIONS.schema.field(name).type))
+        return catalog.select(schemas.VERSIONS.names)
 
     def _next_version(self, catalog: pa.Table) -> int:
         """One more than any version listed or left on disk (by a publish killed before its catalog row)."""
