@@ -72,6 +72,17 @@ class EncountersConfig:
 
 
 @dataclass(frozen=True)
+class AssociationConfig:
+    """[association]: linking a primary radar's identity-less tracks to tracks with identity."""
+    gate_m: float
+    ambiguity_ratio: float
+    min_common_plots: int
+    search_range_m: float
+    search_azimuth_deg: float
+    iterations: int
+
+
+@dataclass(frozen=True)
 class SegmentsConfig:
     """[segments]: what counts as a straight segment."""
     max_turn_rate_deg_s: float
@@ -167,6 +178,7 @@ class Config:
     grid: GridConfig
     tracks: TracksConfig
     encounters: EncountersConfig
+    association: AssociationConfig
     segments: SegmentsConfig
     parametric: ParametricConfig
     nonparametric: NonparametricConfig

@@ -192,6 +192,39 @@ TRACK_PLOTS = _t(
     stage=True,
 )
 
+PRIMARY_PLOTS = _t(
+    "primary_plots",
+    "one row per plot of a track without identity (a radar's own track numbers only)",
+    "The association of plots without identity, from sql/primary_plots.sql and pipeline/association.py: "
+    "each identity-less track linked to the same aircraft's track of a radar with identity and altitude, "
+    "its plots given that track's height and placed, or the reason not.",
+    ("plot_id", pa.int64(), "plot"),
+    ("track_id", pa.string(), "its (identity-less) track"),
+    ("radar", pa.string(), "radar id"),
+    ("status", pa.string(), "'linked'; 'no partner' (no track agreed within the gate); 'ambiguous link' (two "
+                            "aircraft agreed, or two tracks claimed one aircraft); 'outside partner' (linked, but "
+                            "its time is not covered by the partner track); 'radar has SSR tracks' (a radar with "
+                            "identity tracks: its PSR plots are not linked)"),
+    ("partner_track_id", pa.string(), "the linked track (with identity)"),
+    ("address", pa.string(), "the partner's Mode S address"),
+    ("mode3a", pa.string(), "the partner's Mode 3/A code"),
+    ("link_cost_m", pa.float64(), "median distance between the track's plots and the partner, seen from the site, "
+                                  "after the bias below, metres"),
+    ("range_bias_m", pa.float64(), "the radar's range bias as the association estimated it (relative to the "
+                                   "reference radars' measured positions)"),
+    ("azimuth_bias_deg", pa.float64(), "its azimuth bias, likewise"),
+    ("time_s", pa.float64(), "plot time, seconds since the Unix epoch"),
+    ("range_m", pa.float64(), "measured slant range"),
+    ("azimuth_deg", pa.float64(), "measured azimuth"),
+    ("height_m", pa.float64(), "the partner's height (from its reported altitude) at the plot's time; NULL unless linked"),
+    ("lat_deg", pa.float64(), "the plot placed at that height"),
+    ("lon_deg", pa.float64(), "the plot placed at that height"),
+    ("east_m", pa.float64(), "network frame"),
+    ("north_m", pa.float64(), "network frame"),
+    ("up_m", pa.float64(), "network frame"),
+    stage=True,
+)
+
 GRID = _t(
     "grid",
     "one row per placed plot",
@@ -452,7 +485,7 @@ VERSIONS = _t(
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
-        PLOTS, REJECTS, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS,
+        PLOTS, REJECTS, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, PRIMARY_PLOTS, TRACK_PLOTS, GRID, ENCOUNTERS,
         ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
         RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, VERSIONS,

@@ -1,6 +1,6 @@
 -- encounters: one aircraft seen by two or more radars over a common time span.
 -- Grain: one row per track taking part in an encounter (encounter_id, track_id).
--- Inputs: tracks, track_plots.
+-- Inputs: tracks, track_plots, primary_plots.
 -- Parameters:
 --   min_overlap_s        two tracks of different radars pair up only if they overlap this long
 --   min_plots_per_radar  a track needs this many plots to take part
@@ -10,9 +10,12 @@
 --                        not bracket a plot (no separation is taken across a gap)
 -- Identity: Mode S tracks pair by address; Mode 3/A-only tracks by code, and then only if
 -- they are close in space, so two aircraft squawking one code far apart stay apart.
+-- An identity-less track linked by primary_plots takes its partner's identity.
 WITH eligible AS (
-    SELECT *
-    FROM tracks
+    SELECT t.* REPLACE (coalesce(t.address, l.address) AS address, coalesce(t.mode3a, l.mode3a) AS mode3a)
+    FROM tracks AS t
+    LEFT JOIN (SELECT DISTINCT track_id, address, mode3a FROM primary_plots WHERE status = 'linked') AS l
+        USING (track_id)
     WHERE n_plots >= getvariable('min_plots_per_radar')
 ),
 

@@ -1,9 +1,11 @@
 -- track_plots: the placed plots of every track; the one track -> plots join, which the later
 -- stages (encounters, encounter_plots, segments, segment_plots) read instead of repeating it.
 -- Grain: one row per plot with a position of a track (track_id, plot_id).
--- Inputs: tracks, plots.
+-- Inputs: tracks, plots, primary_plots.
 -- Parameters: none. A track's plots are those of its radar and aircraft key between its
 -- first and last plot: tracks of one key never overlap in time, so each plot has one track.
+-- The plots of an identity-less track linked by primary_plots come with the height and the
+-- position the link gave them.
 SELECT
     t.track_id,
     t.radar,
@@ -24,4 +26,12 @@ JOIN plots AS p
     AND p.aircraft_key = t.aircraft_key
     AND p.time BETWEEN t.time_start AND t.time_end
 WHERE p.east_m IS NOT NULL
-ORDER BY t.track_id, p.time, p.plot_id
+UNION ALL
+SELECT
+    t.track_id, t.radar, t.aircraft_key, l.plot_id, p.time, l.range_m, l.azimuth_deg, l.height_m,
+    l.lat_deg, l.lon_deg, l.east_m, l.north_m, l.up_m
+FROM primary_plots AS l
+JOIN tracks AS t USING (track_id)
+JOIN plots AS p USING (plot_id)
+WHERE l.status = 'linked' AND l.east_m IS NOT NULL
+ORDER BY track_id, time, plot_id

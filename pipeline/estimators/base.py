@@ -97,9 +97,7 @@ class DataUsed:
         used = pl.DataFrame({"encounter_id": encounter_ids}, schema={"encounter_id": pl.Utf8})
         counts = source.query(USED_COUNTS_SQL, used_encounters=used)
         span = source.query(USED_SPAN_SQL, used_encounters=used).row(0)
-        has_primary = source.query(
-            "SELECT count(*) AS n FROM duckdb_views() WHERE view_name = 'primary_plots'").item() > 0
-        account = source.query(plot_account.account_sql(has_primary), used_encounters=used)
+        account = source.query(plot_account.ACCOUNT_SQL, used_encounters=used)
         return cls(counts, _utc(span[0]), _utc(span[1]), int(span[2]), account)
 
 

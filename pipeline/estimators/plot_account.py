@@ -48,7 +48,12 @@ placed_by_radar AS (
     LEFT JOIN used_encounters AS u ON u.encounter_id = e.encounter_id
     GROUP BY p.radar
 ),
-unplaced AS ({unplaced})
+unplaced AS (  -- the identity-less plots the association could not link, by reason
+    SELECT radar,
+           count(*) FILTER (WHERE status = 'no partner') AS no_partner,
+           count(*) FILTER (WHERE status = 'ambiguous link') AS ambiguous_link
+    FROM primary_plots GROUP BY radar
+)
 SELECT
     t.radar,
     t.plots,
@@ -62,21 +67,6 @@ LEFT JOIN placed_by_radar AS p USING (radar)
 LEFT JOIN unplaced AS x USING (radar)
 ORDER BY t.radar
 """
-
-# the identity-less plots the association could not link, by reason
-_PRIMARY_UNPLACED = """
-    SELECT radar,
-           count(*) FILTER (WHERE status = 'no partner') AS no_partner,
-           count(*) FILTER (WHERE status = 'ambiguous link') AS ambiguous_link
-    FROM primary_plots GROUP BY radar
-"""
-_NO_PRIMARY = "SELECT NULL::VARCHAR AS radar, 0 AS no_partner, 0 AS ambiguous_link WHERE false"
-
-
-def account_sql(with_primary_plots: bool) -> str:
-    """The account query; ``with_primary_plots``: the warehouse has the association's table."""
-    return ACCOUNT_SQL.replace("{unplaced}", _PRIMARY_UNPLACED if with_primary_plots else _NO_PRIMARY)
-
 
 def account_json(account: pl.DataFrame) -> str:
     """The account as the version keeps it (``versions.plot_account``): JSON {radar: {plots, used, reasons...}}."""

@@ -67,7 +67,13 @@ def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config) -> int:
         else:
             target = built / "part-0.parquet"
         query = stage.sql().strip().rstrip(";")
+        if stage.transform is not None:  # a stage in two steps: its SELECT's rows through its Python step
+            made = stage.transform(con.sql(query).pl(), warehouse, config)
+            con.register("_stage_made", made.to_arrow())
+            query = "SELECT * FROM _stage_made"
         con.execute(f"COPY ({query}) TO '{sql_str(str(target))}' ({options})")
+        if stage.transform is not None:
+            con.unregister("_stage_made")
         checkpoint(f"stage-{stage.name}-before-swap")
         warehouse.replace_stage(stage.name, built)
     con.execute(warehouse.stage_view(stage.name))

@@ -17,6 +17,8 @@ from pipeline.config import Config
 from pipeline.stages.graph import StageOrderError, stage_order
 
 Parameters = Callable[[Config], dict[str, float | int]]
+# a stage's Python step: (its SELECT's rows, the warehouse, the configuration) -> the table it makes
+Transform = Callable[..., object]
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,8 @@ class Stage:
         The tables it reads, from its header.
     sql_path
         Its SQL file.
+    transform
+        For a stage made in two steps, the Python step its SELECT's rows go through (``TRANSFORMS``).
     """
 
     name: str
@@ -42,11 +46,14 @@ class Stage:
     partition_by: str | None = None
     inputs: tuple[str, ...] = ()
     sql_path: Path | None = None
+    transform: Transform | None = None
 
     def sql(self) -> str:
         """The stage's SELECT, as its file holds it."""
         return self.sql_path.read_text()
 
+
+_ASSOCIATION_KEYS = ("gate_m", "ambiguity_ratio", "min_common_plots", "search_range_m", "search_azimuth_deg", "iterations")
 
 # per stage: its parameters from the configuration, and the column it is partitioned by
 SETTINGS: dict[str, tuple[Parameters, str | None]] = {
@@ -81,6 +88,26 @@ SETTINGS: dict[str, tuple[Parameters, str | None]] = {
         None,
     ),
     "segment_plots": (lambda c: {"partitions": c.encounters.partitions}, "part"),
+    "primary_plots": (
+        lambda c: {"gap_limit_s": c.tracks.gap_limit_s, **{k: getattr(c.association, k) for k in _ASSOCIATION_KEYS}},
+        None,
+    ),
+}
+
+
+def _associate(rows, warehouse, config: Config):
+    """primary_plots' Python step: link the identity-less tracks (pipeline/association.py)."""
+    from pipeline.association import AssociationSettings, associate
+
+    a = config.association
+    settings = AssociationSettings(**{k: getattr(a, k) for k in _ASSOCIATION_KEYS}, gap_limit_s=config.tracks.gap_limit_s)
+    return associate(rows, warehouse.read_sites(), warehouse.network_frame(), settings)
+
+
+# stages made in two steps: their SELECT, then a Python step; its parameters (read by the Python
+# step, not by the SQL) are declared in the header like the others
+TRANSFORMS: dict[str, tuple[Transform, tuple[str, ...]]] = {
+    "primary_plots": (_associate, _ASSOCIATION_KEYS),
 }
 
 _VARIABLE = re.compile(r"getvariable\('([a-z_][a-z0-9_]*)'\)")
@@ -102,7 +129,8 @@ def load_stages(sql_dir: Path | None = None, settings: dict[str, tuple[Parameter
         if spec is None or not spec.stage:
             raise StageOrderError(f"{header.path}: no stage schema {header.name} in pipeline/schemas.py")
         parameters, partition_by = settings[header.name]
-        stage = Stage(header.name, parameters, partition_by, header.inputs, header.path)
+        transform = TRANSFORMS.get(header.name, (None, ()))[0]
+        stage = Stage(header.name, parameters, partition_by, header.inputs, header.path, transform)
         if config is not None:
             _check_parameters(stage, header.parameters, config)
         stages.append(stage)
@@ -114,7 +142,7 @@ def load_stages(sql_dir: Path | None = None, settings: dict[str, tuple[Parameter
 
 def _check_parameters(stage: Stage, declared: tuple[str, ...], config: Config) -> None:
     """The header's parameters, the SQL's variables and the registry's keys name the same values."""
-    used = set(_VARIABLE.findall(stage.sql()))
+    used = set(_VARIABLE.findall(stage.sql())) | set(TRANSFORMS.get(stage.name, (None, ()))[1])
     given = set(stage.parameters(config))
     if not set(declared) == used == given:
         raise StageOrderError(
