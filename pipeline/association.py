@@ -169,7 +169,7 @@ def _radar_links(sub: pl.DataFrame, refs: _References, site, s: AssociationSetti
     best_ref = np.full(n_sub, -1)
     best_cost = np.full(n_sub, np.nan)
     if not med_r:
-        return status, best_ref, best_cost, (0.0, 0.0), 0
+        return status, [[] for _ in range(n_sub)], best_cost, (0.0, 0.0)
     med_r, med_a = np.concatenate(med_r), np.concatenate(med_a)
     pair_s, pair_j = np.concatenate(pair_s), np.concatenate(pair_j)
     bias = _vote(med_r, med_a, s)
@@ -212,8 +212,13 @@ def _radar_links(sub: pl.DataFrame, refs: _References, site, s: AssociationSetti
         if key == previous and not moved:
             break
         previous = key
-    n_ambiguous_pairs = int(sum(status == AMBIGUOUS))
-    return status, best_ref, best_cost, bias, n_ambiguous_pairs
+    # every track of the linked aircraft that agreed within the gate, best first: heights from
+    # the next where the best does not cover a plot
+    partners = [[] for _ in range(n_sub)]
+    for p in sorted(pairs, key=lambda p: p.cost):
+        if status[p.subject] == LINKED and p.cost <= s.gate_m and refs.identity[p.ref] == refs.identity[best_ref[p.subject]]:
+            partners[p.subject].append(p.ref)
+    return status, partners, best_cost, bias
 
 
 def _assign(pairs, refs: _References, spans, n_sub, s: AssociationSettings):
@@ -281,31 +286,39 @@ def associate(plots: pl.DataFrame, sites, frame: geometry.Frame, settings: Assoc
         address, mode3a = partner.copy(), partner.copy()
         bias = (np.nan, np.nan)
         if not sub["radar_has_identity"].any() and refs.t.size:
-            tstatus, tref, tcost, bias, _ = _radar_links(sub, refs, site, settings)
+            tstatus, tpartners, tcost, bias = _radar_links(sub, refs, site, settings)
             track_of_plot = np.unique(sub["track_id"].to_numpy(), return_inverse=True)[1]
             # partition_by keeps first-seen order; the frame is sorted by track_id, so the two agree
             status = tstatus[track_of_plot].copy()
-            ref_of_plot = tref[track_of_plot]
             cols["link_cost_m"] = tcost[track_of_plot]
-            linked = ref_of_plot >= 0
-            if linked.any():
-                t = sub["time_s"].to_numpy()
-                ok, _, h = refs.at(np.where(linked, ref_of_plot, 0), t, settings.gap_limit_s)
-                place = linked & ok
-                status[linked & ~ok] = OUTSIDE
-                rng, az = sub["range_m"].to_numpy(), sub["azimuth_deg"].to_numpy()
-                reachable = rng > np.abs(h - site.alt_m) + 1.0
-                status[place & ~reachable] = OUTSIDE
-                place &= reachable
-                if place.any():
-                    ecef = geometry.plot_to_ecef(site.frame.origin_ecef, site.frame.rotation, rng[place], az[place], h[place])
-                    lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-                    enu = frame.to_enu(ecef)
-                    cols["height_m"][place], cols["lat_deg"][place], cols["lon_deg"][place] = h[place], lat, lon
-                    cols["east_m"][place], cols["north_m"][place], cols["up_m"][place] = enu[:, 0], enu[:, 1], enu[:, 2]
-                partner[linked] = refs.track_ids[ref_of_plot[linked]]
-                address[linked] = refs.address[ref_of_plot[linked]]
-                mode3a[linked] = refs.mode3a[ref_of_plot[linked]]
+            t, rng, az = sub["time_s"].to_numpy(), sub["range_m"].to_numpy(), sub["azimuth_deg"].to_numpy()
+            linked = status == LINKED
+            ref_of_plot = np.full(n, -1)
+            h = np.full(n, np.nan)
+            for rank in range(max((len(p) for p in tpartners), default=0)):
+                j = np.array([p[rank] if len(p) > rank else -1 for p in tpartners])[track_of_plot]
+                todo = linked & (ref_of_plot < 0) & (j >= 0)
+                if not todo.any():
+                    continue
+                ok, _, hj = refs.at(np.where(todo, j, 0), t, settings.gap_limit_s)
+                take = todo & ok
+                ref_of_plot[take], h[take] = j[take], hj[take]
+            status[linked & (ref_of_plot < 0)] = OUTSIDE
+            reachable = np.isfinite(h) & (rng > np.abs(np.nan_to_num(h) - site.alt_m) + 1.0)
+            status[linked & (ref_of_plot >= 0) & ~reachable] = OUTSIDE
+            place = linked & (ref_of_plot >= 0) & reachable
+            if place.any():
+                ecef = geometry.plot_to_ecef(site.frame.origin_ecef, site.frame.rotation, rng[place], az[place], h[place])
+                lat, lon, _ = geometry.ecef_to_geodetic(ecef)
+                enu = frame.to_enu(ecef)
+                cols["height_m"][place], cols["lat_deg"][place], cols["lon_deg"][place] = h[place], lat, lon
+                cols["east_m"][place], cols["north_m"][place], cols["up_m"][place] = enu[:, 0], enu[:, 1], enu[:, 2]
+            best = np.array([p[0] if p else -1 for p in tpartners])[track_of_plot]
+            named = np.where(ref_of_plot >= 0, ref_of_plot, best)
+            has = linked & (named >= 0)
+            partner[has] = refs.track_ids[named[has]]
+            address[has] = refs.address[named[has]]
+            mode3a[has] = refs.mode3a[named[has]]
         out.append(pl.DataFrame({
             "plot_id": sub["plot_id"], "track_id": sub["track_id"], "radar": sub["radar"],
             "status": pl.Series(status.astype(str)), "partner_track_id": pl.Series(partner, dtype=pl.Utf8),
