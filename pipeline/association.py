@@ -264,11 +264,11 @@ def associate(plots: pl.DataFrame, sites, frame: geometry.Frame, settings: Assoc
     """Link the identity-less tracks of ``plots`` and place their plots.
 
     ``plots`` holds rows of role ``subject`` (plots of identity-less tracks: track_id, radar,
-    plot_id, time_s, range_m, azimuth_deg, radar_has_identity) and ``reference`` (placed plots of
-    tracks with identity: also address, mode3a, height_m, east_m, north_m, up_m). Returns one row
-    per subject plot (``OUTPUT_SCHEMA``): its status (linked, no partner, ambiguous link, outside
-    partner: linked but its time not covered by the partner; radar has SSR tracks: a radar with
-    identity tracks of its own, whose PSR plots would need PSR terms), the partner and its
+    plot_id, time_s, range_m, azimuth_deg, radar_has_identity, is_psr) and ``reference`` (placed
+    plots of tracks with identity: also address, mode3a, height_m, east_m, north_m, up_m). Returns
+    one row per subject plot (``OUTPUT_SCHEMA``): its status (linked, no partner, ambiguous link,
+    outside partner: linked but its time not covered by the partner; radar has SSR tracks: a
+    radar with identity tracks of its own whose track is not of PSR plots), the partner and its
     identity, the link's cost, the radar's bias as the association estimated it, and for a
     linked plot its height and position."""
     subject = plots.filter(pl.col("role") == "subject").sort("radar", "track_id", "time_s", "plot_id")
@@ -277,56 +277,68 @@ def associate(plots: pl.DataFrame, sites, frame: geometry.Frame, settings: Assoc
     refs = _References(plots.filter(pl.col("role") == "reference"), frame)
     by_id = {site.id: site for site in sites}
     out = []
-    for (radar,), sub in subject.partition_by("radar", as_dict=True, maintain_order=True).items():
-        site = by_id[radar]
-        n = sub.height
-        cols = {c: np.full(n, np.nan) for c in ("link_cost_m", "height_m", "lat_deg", "lon_deg", "east_m", "north_m", "up_m")}
-        status = np.full(n, HAS_SSR, dtype=object)
-        partner = np.full(n, None, dtype=object)
-        address, mode3a = partner.copy(), partner.copy()
-        bias = (np.nan, np.nan)
-        if not sub["radar_has_identity"].any() and refs.t.size:
-            tstatus, tpartners, tcost, bias = _radar_links(sub, refs, site, settings)
-            track_of_plot = np.unique(sub["track_id"].to_numpy(), return_inverse=True)[1]
-            # partition_by keeps first-seen order; the frame is sorted by track_id, so the two agree
-            status = tstatus[track_of_plot].copy()
-            cols["link_cost_m"] = tcost[track_of_plot]
-            t, rng, az = sub["time_s"].to_numpy(), sub["range_m"].to_numpy(), sub["azimuth_deg"].to_numpy()
-            linked = status == LINKED
-            ref_of_plot = np.full(n, -1)
-            h = np.full(n, np.nan)
-            for rank in range(max((len(p) for p in tpartners), default=0)):
-                j = np.array([p[rank] if len(p) > rank else -1 for p in tpartners])[track_of_plot]
-                todo = linked & (ref_of_plot < 0) & (j >= 0)
-                if not todo.any():
-                    continue
-                ok, _, hj = refs.at(np.where(todo, j, 0), t, settings.gap_limit_s)
-                take = todo & ok
-                ref_of_plot[take], h[take] = j[take], hj[take]
-            status[linked & (ref_of_plot < 0)] = OUTSIDE
-            reachable = np.isfinite(h) & (rng > np.abs(np.nan_to_num(h) - site.alt_m) + 1.0)
-            status[linked & (ref_of_plot >= 0) & ~reachable] = OUTSIDE
-            place = linked & (ref_of_plot >= 0) & reachable
-            if place.any():
-                ecef = geometry.plot_to_ecef(site.frame.origin_ecef, site.frame.rotation, rng[place], az[place], h[place])
-                lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-                enu = frame.to_enu(ecef)
-                cols["height_m"][place], cols["lat_deg"][place], cols["lon_deg"][place] = h[place], lat, lon
-                cols["east_m"][place], cols["north_m"][place], cols["up_m"][place] = enu[:, 0], enu[:, 1], enu[:, 2]
-            best = np.array([p[0] if p else -1 for p in tpartners])[track_of_plot]
-            named = np.where(ref_of_plot >= 0, ref_of_plot, best)
-            has = linked & (named >= 0)
-            partner[has] = refs.track_ids[named[has]]
-            address[has] = refs.address[named[has]]
-            mode3a[has] = refs.mode3a[named[has]]
-        out.append(pl.DataFrame({
-            "plot_id": sub["plot_id"], "track_id": sub["track_id"], "radar": sub["radar"],
-            "status": pl.Series(status.astype(str)), "partner_track_id": pl.Series(partner, dtype=pl.Utf8),
-            "address": pl.Series(address, dtype=pl.Utf8), "mode3a": pl.Series(mode3a, dtype=pl.Utf8),
-            "link_cost_m": pl.Series(cols["link_cost_m"], nan_to_null=True),
-            "range_bias_m": pl.Series(np.full(n, bias[0]), nan_to_null=True),
-            "azimuth_bias_deg": pl.Series(np.full(n, bias[1]), nan_to_null=True),
-            "time_s": sub["time_s"], "range_m": sub["range_m"], "azimuth_deg": sub["azimuth_deg"],
-            **{c: pl.Series(cols[c], nan_to_null=True) for c in ("height_m", "lat_deg", "lon_deg", "east_m", "north_m", "up_m")},
-        }, schema=OUTPUT_SCHEMA))
-    return pl.concat(out)
+    for (radar,), whole in subject.partition_by("radar", as_dict=True, maintain_order=True).items():
+        # a radar with identity tracks of its own links only its tracks of PSR plots (its PSR sensor)
+        flags = whole.group_by("track_id").agg((~pl.col("radar_has_identity") | pl.col("is_psr")).all().alias("linkable"))
+        whole = whole.join(flags, on="track_id").sort("track_id", "time_s", "plot_id")
+        for linkable in (True, False):
+            sub = whole.filter(pl.col("linkable") == linkable)
+            if sub.height:
+                out.append(_radar_plots(sub, linkable and refs.t.size > 0, refs, by_id[radar], frame, settings))
+    return pl.concat(out).sort("plot_id")
+
+
+def _radar_plots(sub: pl.DataFrame, linkable: bool, refs: _References, site, frame: geometry.Frame,
+                 settings: AssociationSettings) -> pl.DataFrame:
+    """One radar's identity-less plots (sorted by track and time): linked and placed (``linkable``),
+    else all of status 'radar has SSR tracks'."""
+    n = sub.height
+    cols = {c: np.full(n, np.nan) for c in ("link_cost_m", "height_m", "lat_deg", "lon_deg", "east_m", "north_m", "up_m")}
+    status = np.full(n, HAS_SSR, dtype=object)
+    partner = np.full(n, None, dtype=object)
+    address, mode3a = partner.copy(), partner.copy()
+    bias = (np.nan, np.nan)
+    if linkable:
+        tstatus, tpartners, tcost, bias = _radar_links(sub, refs, site, settings)
+        track_of_plot = np.unique(sub["track_id"].to_numpy(), return_inverse=True)[1]
+        # partition_by keeps first-seen order; the frame is sorted by track_id, so the two agree
+        status = tstatus[track_of_plot].copy()
+        cols["link_cost_m"] = tcost[track_of_plot]
+        t, rng, az = sub["time_s"].to_numpy(), sub["range_m"].to_numpy(), sub["azimuth_deg"].to_numpy()
+        linked = status == LINKED
+        ref_of_plot = np.full(n, -1)
+        h = np.full(n, np.nan)
+        for rank in range(max((len(p) for p in tpartners), default=0)):
+            j = np.array([p[rank] if len(p) > rank else -1 for p in tpartners])[track_of_plot]
+            todo = linked & (ref_of_plot < 0) & (j >= 0)
+            if not todo.any():
+                continue
+            ok, _, hj = refs.at(np.where(todo, j, 0), t, settings.gap_limit_s)
+            take = todo & ok
+            ref_of_plot[take], h[take] = j[take], hj[take]
+        status[linked & (ref_of_plot < 0)] = OUTSIDE
+        reachable = np.isfinite(h) & (rng > np.abs(np.nan_to_num(h) - site.alt_m) + 1.0)
+        status[linked & (ref_of_plot >= 0) & ~reachable] = OUTSIDE
+        place = linked & (ref_of_plot >= 0) & reachable
+        if place.any():
+            ecef = geometry.plot_to_ecef(site.frame.origin_ecef, site.frame.rotation, rng[place], az[place], h[place])
+            lat, lon, _ = geometry.ecef_to_geodetic(ecef)
+            enu = frame.to_enu(ecef)
+            cols["height_m"][place], cols["lat_deg"][place], cols["lon_deg"][place] = h[place], lat, lon
+            cols["east_m"][place], cols["north_m"][place], cols["up_m"][place] = enu[:, 0], enu[:, 1], enu[:, 2]
+        best = np.array([p[0] if p else -1 for p in tpartners])[track_of_plot]
+        named = np.where(ref_of_plot >= 0, ref_of_plot, best)
+        has = linked & (named >= 0)
+        partner[has] = refs.track_ids[named[has]]
+        address[has] = refs.address[named[has]]
+        mode3a[has] = refs.mode3a[named[has]]
+    return pl.DataFrame({
+        "plot_id": sub["plot_id"], "track_id": sub["track_id"], "radar": sub["radar"],
+        "status": pl.Series(status.astype(str)), "partner_track_id": pl.Series(partner.tolist(), dtype=pl.Utf8),
+        "address": pl.Series(address.tolist(), dtype=pl.Utf8), "mode3a": pl.Series(mode3a.tolist(), dtype=pl.Utf8),
+        "link_cost_m": pl.Series(cols["link_cost_m"], nan_to_null=True),
+        "range_bias_m": pl.Series(np.full(n, bias[0]), nan_to_null=True),
+        "azimuth_bias_deg": pl.Series(np.full(n, bias[1]), nan_to_null=True),
+        "time_s": sub["time_s"], "range_m": sub["range_m"], "azimuth_deg": sub["azimuth_deg"],
+        **{c: pl.Series(cols[c], nan_to_null=True) for c in ("height_m", "lat_deg", "lon_deg", "east_m", "north_m", "up_m")},
+    }, schema=OUTPUT_SCHEMA)

@@ -113,6 +113,7 @@ class ParametricConfig:
     weak_direction_ratio: float
     warn_correlation: float
     misfit_inflate_above: float
+    combined_plots: str
 
 
 @dataclass(frozen=True)
@@ -281,6 +282,8 @@ def _check(config: Config) -> None:
     if unknown_heights:
         raise ConfigError(f'heights.terms: unknown {", ".join(sorted(unknown_heights))}; use "offset,slope", '
                           '"offset" or "" (the reports are true heights)')
+    if config.parametric.combined_plots not in ("ssr", "psr"):
+        raise ConfigError('parametric.combined_plots must be "ssr" or "psr"')
     if config.nonparametric.smoothing not in ("cubic", "polyline"):
         raise ConfigError('nonparametric.smoothing must be "cubic" or "polyline"')
     if config.nonparametric.lambda_method not in ("gcv", "discrepancy", "fixed"):

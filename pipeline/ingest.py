@@ -28,7 +28,9 @@ from pipeline.warehouse import Warehouse, utcnow
 log = logging.getLogger(__name__)
 
 REQUIRED = ("radar", "time", "range_m", "azimuth_deg")
-OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type", *schemas.PLOT_FLAGS)
+OPTIONAL = ("altitude_ft", "address", "mode3a", "track_number", "report_type", "sensor", *schemas.PLOT_FLAGS)
+# a CSV's `sensor` column, kept as the I048/020 TYP it stands for (report_type)
+SENSOR_REPORT_TYPES = {"psr": "PSR", "ssr": "SSR", "combined": "SSR+PSR"}
 MODE3A_CODES = ("validated", "extracted", "any")
 _BOOL_TEXT = {"1": True, "0": False, "true": True, "false": False}
 
@@ -127,6 +129,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[p
         pl.col("mode3a").str.strip_chars().alias("mode3a"),
         pl.col("track_number").str.strip_chars().cast(pl.Int64, strict=False).alias("track_number"),
         pl.col("report_type").str.strip_chars().alias("report_type"),
+        pl.col("sensor").str.strip_chars().str.to_lowercase().alias("sensor"),
         *[pl.col(c).str.strip_chars().str.to_lowercase().replace_strict(_BOOL_TEXT, default=None, return_dtype=pl.Boolean).alias(c)
           for c in schemas.PLOT_FLAGS],
     )
@@ -158,6 +161,7 @@ def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[p
         (given["address"] & ~pl.col("address").str.contains(r"^[0-9A-F]{6}$"), "address is not 6 hex digits"),
         (given["mode3a"] & ~pl.col("mode3a").str.contains(r"^[0-7]{4}$"), "mode3a is not 4 octal digits"),
         (given["track_number"] & pl.col("track_number").is_null(), "track_number is not an integer"),
+        (given["sensor"] & ~pl.col("sensor").is_in(list(SENSOR_REPORT_TYPES)), "sensor is not psr, ssr or combined"),
         *[(given[c] & pl.col(c).is_null(), f"{c} is not 0 or 1 (or true / false)") for c in schemas.PLOT_FLAGS],
     ]
     bad = typed.select(pl.any_horizontal([cond.fill_null(False) for cond, _ in checks]).alias("bad"))["bad"]
@@ -173,7 +177,9 @@ def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[p
         pl.when(given["address"]).then(pl.col("address")).alias("address"),
         pl.when(given["mode3a"] & mode3a_allowed(ing.mode3a_codes)).then(pl.col("mode3a")).alias("mode3a"),
         "track_number",
-        pl.when(given["report_type"]).then(pl.col("report_type")).alias("report_type"),
+        pl.when(given["report_type"]).then(pl.col("report_type"))
+        .when(given["sensor"]).then(pl.col("sensor").replace_strict(SENSOR_REPORT_TYPES, default=None))
+        .alias("report_type"),
         *schemas.PLOT_FLAGS,
     )
     return accepted, rejects

@@ -189,6 +189,7 @@ TRACK_PLOTS = _t(
     ("east_m", pa.float64(), "network frame"),
     ("north_m", pa.float64(), "network frame"),
     ("up_m", pa.float64(), "network frame"),
+    ("sensor", pa.string(), "which sensor made the plot: 'psr', 'ssr' or 'combined' (SSR + PSR), from plots.report_type; NULL when not given"),
     stage=True,
 )
 
@@ -269,6 +270,7 @@ ENCOUNTER_PLOTS = _t(
     ("north_m", pa.float64(), "network frame"),
     ("up_m", pa.float64(), "network frame"),
     ("cell", pa.string(), "grid cell"),
+    ("sensor", pa.string(), "which sensor made the plot: 'psr', 'ssr' or 'combined' (SSR + PSR), from plots.report_type; NULL when not given"),
     stage=True,
 )
 
@@ -405,7 +407,18 @@ RADAR_BIAS = _t(
     ("time_bias_sd_s", pa.float64(), "its standard deviation"),
     ("n_tracks", pa.int64(), "tracks of this radar used"),
     ("n_plots", pa.int64(), "plots of this radar used"),
+    ("psr_range_bias_m", pa.float64(), "parametric, a radar reporting PSR and SSR plots: the range bias of its PSR "
+                                       "plots (the columns above are then its SSR's; combined plots count as "
+                                       "parametric.combined_plots says); NULL otherwise"),
+    ("psr_range_bias_sd_m", pa.float64(), "its standard deviation"),
+    ("psr_range_gain_ppm", pa.float64(), "the range gain of its PSR plots; NULL where not estimated"),
+    ("psr_range_gain_sd_ppm", pa.float64(), "its standard deviation"),
+    ("psr_azimuth_bias_deg", pa.float64(), "the azimuth bias of its PSR plots"),
+    ("psr_azimuth_bias_sd_deg", pa.float64(), "its standard deviation"),
 )
+
+PSR_COLUMNS = ("psr_range_bias_m", "psr_range_bias_sd_m", "psr_range_gain_ppm", "psr_range_gain_sd_ppm",
+               "psr_azimuth_bias_deg", "psr_azimuth_bias_sd_deg")
 
 BIAS_FIELD = _t(
     "bias_field",

@@ -18,7 +18,8 @@ SELECT
     p.east_m,
     p.north_m,
     p.up_m,
-    g.cell
+    g.cell,
+    p.sensor
 FROM encounters AS e
 JOIN track_plots AS p ON p.track_id = e.track_id
 JOIN grid AS g USING (plot_id)

@@ -9,6 +9,8 @@
 --                the association's settings ([association]; read by pipeline/association.py)
 -- Two steps: this SELECT gathers the identity-less plots (role 'subject') and, for reference, the
 -- placed plots of the tracks with identity that overlap one of them in time (role 'reference');
+-- on a radar that has tracks with identity too, only tracks of PSR plots (TYP, or the sensor
+-- column) are linked: the parametric estimator gives its PSR plots constants of their own;
 -- pipeline/association.py links the tracks and places the linked plots. Without identity-less
 -- tracks the reference part is empty and the stage makes no rows.
 WITH subject_tracks AS (
@@ -26,13 +28,13 @@ reference_tracks AS (
         AND EXISTS (
             SELECT 1 FROM subject_tracks AS s
             WHERE s.radar <> t.radar AND s.time_start <= t.time_end AND s.time_end >= t.time_start
-                AND NOT s.radar_has_identity
         )
 )
 
 SELECT
     'subject' AS role, t.track_id, t.radar, t.radar_has_identity, NULL::VARCHAR AS address,
-    NULL::VARCHAR AS mode3a, p.plot_id, epoch_us(p.time) / 1e6 AS time_s, p.range_m, p.azimuth_deg,
+    NULL::VARCHAR AS mode3a, coalesce(p.report_type = 'PSR', false) AS is_psr, p.plot_id,
+    epoch_us(p.time) / 1e6 AS time_s, p.range_m, p.azimuth_deg,
     NULL::DOUBLE AS height_m, NULL::DOUBLE AS east_m, NULL::DOUBLE AS north_m, NULL::DOUBLE AS up_m
 FROM subject_tracks AS t
 JOIN plots AS p
@@ -40,7 +42,7 @@ JOIN plots AS p
 WHERE p.east_m IS NULL
 UNION ALL
 SELECT
-    'reference', t.track_id, t.radar, true, t.address, t.mode3a, p.plot_id, epoch_us(p.time) / 1e6,
+    'reference', t.track_id, t.radar, true, t.address, t.mode3a, false, p.plot_id, epoch_us(p.time) / 1e6,
     p.range_m, p.azimuth_deg, p.height_m, p.east_m, p.north_m, p.up_m
 FROM reference_tracks AS t
 JOIN plots AS p

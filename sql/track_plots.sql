@@ -5,7 +5,8 @@
 -- Parameters: none. A track's plots are those of its radar and aircraft key between its
 -- first and last plot: tracks of one key never overlap in time, so each plot has one track.
 -- The plots of an identity-less track linked by primary_plots come with the height and the
--- position the link gave them.
+-- position the link gave them. sensor: which sensor made the plot, from its I048/020 TYP (or
+-- a CSV's sensor column): 'psr', 'ssr' or 'combined' (SSR + PSR); NULL when not given.
 SELECT
     t.track_id,
     t.radar,
@@ -19,7 +20,9 @@ SELECT
     p.lon_deg,
     p.east_m,
     p.north_m,
-    p.up_m
+    p.up_m,
+    CASE WHEN p.report_type = 'PSR' THEN 'psr' WHEN p.report_type LIKE '%+PSR' THEN 'combined'
+         WHEN p.report_type IS NOT NULL THEN 'ssr' END AS sensor
 FROM tracks AS t
 JOIN plots AS p
     ON p.radar = t.radar
@@ -29,7 +32,9 @@ WHERE p.east_m IS NOT NULL
 UNION ALL
 SELECT
     t.track_id, t.radar, t.aircraft_key, l.plot_id, p.time, l.range_m, l.azimuth_deg, l.height_m,
-    l.lat_deg, l.lon_deg, l.east_m, l.north_m, l.up_m
+    l.lat_deg, l.lon_deg, l.east_m, l.north_m, l.up_m,
+    CASE WHEN p.report_type = 'PSR' THEN 'psr' WHEN p.report_type LIKE '%+PSR' THEN 'combined'
+         WHEN p.report_type IS NOT NULL THEN 'ssr' END
 FROM primary_plots AS l
 JOIN tracks AS t USING (track_id)
 JOIN plots AS p USING (plot_id)

@@ -20,6 +20,7 @@ from typing import Any, Callable, ClassVar, Protocol
 
 import polars as pl
 
+from pipeline import schemas
 from pipeline.estimators import plot_account
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.geometry import Frame
@@ -163,7 +164,10 @@ class Estimator:
             "plot_account": plot_account.account_json(used.account),
             **self._version_fields(),
         }
-        return EstimateTables(self._radar_bias(used.counts), self._bias_field(), version, self._height_offsets())
+        radar_bias = self._radar_bias(used.counts)
+        radar_bias = radar_bias.with_columns(  # the PSR constants: NULL unless the estimator gives them
+            pl.lit(None, pl.Float64).alias(c) for c in schemas.PSR_COLUMNS if c not in radar_bias.columns)
+        return EstimateTables(radar_bias, self._bias_field(), version, self._height_offsets())
 
     def _fit(self, source: PartSource) -> None:
         raise NotImplementedError

@@ -17,6 +17,7 @@ from pipeline.geometry import Frame, ecef_to_geodetic, height_slopes, horizontal
 from pipeline.sites import Site
 
 RAD_TO_DEG = 180.0 / np.pi
+PSR_SUFFIX = ":psr"  # the PSR sensor of a PSR + SSR radar, as a radar of its own (never a site id: ids have no ':')
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,7 @@ class NetworkGeometry:
     sigma_azimuth_deg: np.ndarray
     rotation_s: np.ndarray
     geometric_heights: np.ndarray  # bool per radar: its plots' altitudes are true heights (no height unknowns)
+    combined_as_psr: bool = False  # with PSR sensors (``with_psr``): combined plots count as PSR
 
     @classmethod
     def from_sites(cls, sites: list[Site], frame: Frame) -> "NetworkGeometry":
@@ -46,6 +48,32 @@ class NetworkGeometry:
             np.array([s.rotation_s for s in sites]),
             np.array([s.altitude_reference == "geometric" for s in sites]),
         )
+
+    def with_psr(self, radars, combined_as_psr: bool = False) -> "NetworkGeometry":
+        """The geometry with the PSR sensor of each of ``radars`` as a radar of its own,
+        ``<radar>:psr`` (the same site), so that its PSR plots get constants of their own."""
+        extra = [self.radars.index(r) for r in radars]
+        if not extra:
+            return self
+        pick = np.r_[np.arange(len(self.radars)), extra]
+        return NetworkGeometry(
+            self.radars + tuple(f"{r}{PSR_SUFFIX}" for r in radars), self.position[pick], self.rotation[pick],
+            self.sigma_range_m[pick], self.sigma_azimuth_deg[pick], self.rotation_s[pick],
+            self.geometric_heights[pick], combined_as_psr,
+        )
+
+    def plot_radars(self, radar_ids, sensors=None) -> np.ndarray:
+        """Radar indices of plots: a PSR plot (``sensors``: 'psr', or 'combined' when combined plots
+        count as PSR) of a radar with a PSR sensor of its own (``with_psr``) gets that sensor's index."""
+        idx = self.index(radar_ids)
+        if sensors is None or not any(r.endswith(PSR_SUFFIX) for r in self.radars):
+            return idx
+        psr_kinds = ("psr", "combined") if self.combined_as_psr else ("psr",)
+        lookup = {r[: -len(PSR_SUFFIX)]: i for i, r in enumerate(self.radars) if r.endswith(PSR_SUFFIX)}
+        for k, (radar, sensor) in enumerate(zip(radar_ids, sensors)):
+            if sensor in psr_kinds and radar in lookup:
+                idx[k] = lookup[radar]
+        return idx
 
     def index(self, radar_ids) -> np.ndarray:
         """Radar indices of radar ids."""

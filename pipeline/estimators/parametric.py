@@ -25,7 +25,7 @@ from pipeline.config import GaugeConfig, HeightsConfig, ParametricConfig
 from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, gauge_reference, register
 from pipeline.estimators.encounter_fit import TERMS, EncounterResult, FitSettings, fit_encounter
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
-from pipeline.estimators.measurement import NetworkGeometry, local_view
+from pipeline.estimators.measurement import PSR_SUFFIX, NetworkGeometry, local_view
 from pipeline.estimators.partitions import encounters_from_table
 from pipeline.grid import cell_centres, cell_id_expr, cell_index_exprs
 
@@ -72,6 +72,13 @@ ENCOUNTER_SPANS_SQL = """
 """
 
 # per encounter, radar and cell: the plots there and their mean height (the parametric field's weights)
+# radars with PSR plots and SSR plots in the encounters: their PSR sensor gets constants of its own
+PSR_RADARS_SQL = """
+    SELECT radar FROM encounter_plots GROUP BY radar
+    HAVING bool_or(coalesce(sensor IN ({psr}), false)) AND bool_or(NOT coalesce(sensor IN ({psr}), false))
+    ORDER BY radar
+"""
+
 CELL_COUNTS_SQL = """
     SELECT ep.encounter_id, ep.radar, ep.cell, any_value(g.cell_col) AS cell_col,
            any_value(g.cell_row) AS cell_row, count(*) AS n_plots, avg(ep.height_m) AS mean_height_m
@@ -98,6 +105,8 @@ class ParametricEstimator(Estimator):
     Attributes
     ----------
     bias_, sd_ : (n_radars, n_terms) estimates and standard deviations (NaN: radar not seen).
+    fit_geometry_ : the sites the fits used: each radar, and the PSR sensor of a radar with PSR and
+        SSR plots as a radar of its own (``<radar>:psr``; published as its ``psr_*`` columns).
     cov_ : their covariance, scaled by the residual variance.
     residual_sd_ : RMS of the normalised residuals (1 when the sigmas are right).
     own_estimates_ : each encounter's own estimate (for outlier tests and the field).
@@ -136,7 +145,10 @@ class ParametricEstimator(Estimator):
         self.terms = terms
         if self.variant not in VARIANTS:
             raise EstimationError(f"unknown variant {self.variant!r}: choose {' or '.join(VARIANTS)}")
-        geom = source.geometry
+        psr_kinds = ("psr", "combined") if self.config.combined_plots == "psr" else ("psr",)
+        kinds = ", ".join(f"'{k}'" for k in psr_kinds)
+        psr_radars = source.query(PSR_RADARS_SQL.replace("{psr}", kinds))["radar"].to_list()
+        geom = self.fit_geometry_ = source.geometry.with_psr(psr_radars, self.config.combined_plots == "psr")
         reference = gauge_reference(self.gauge, geom.radars)
         self.warnings_: list[str] = []
         self.rounds_ = 0
@@ -179,7 +191,7 @@ class ParametricEstimator(Estimator):
         cluster; encounters faster than the speed limit are dropped (with a warning on the first pass)."""
         t0 = time.perf_counter()
         settings = self._settings(reject=not first)
-        results = source.map_parts("encounter_plots", fit_part, source.geometry, source.frame, settings, b, first)
+        results = source.map_parts("encounter_plots", fit_part, self.fit_geometry_, source.frame, settings, b, first)
         self.timings_["fits_s"] += time.perf_counter() - t0
         self.evaluations_ += 1
         if not results:
@@ -341,16 +353,23 @@ class ParametricEstimator(Estimator):
         """radar_bias rows (version 0); ``counts``: radar, n_tracks, n_plots of the data used."""
         rows = []
         count_of = {r["radar"]: r for r in counts.to_dicts()}
-        for i, radar in enumerate(self.geometry_.radars):
-            if np.all(np.isnan(self.bias_[i])):
+        radars = self.geometry_.radars
+        for i, radar in enumerate(radars):
+            if np.all(np.isnan(self.bias_[i])) or radar.endswith(PSR_SUFFIX):
                 continue
             row = {"version": 0, "algorithm": self.name, "radar": radar}
+            psr = radars.index(radar + PSR_SUFFIX) if radar + PSR_SUFFIX in radars else None
             for term, (col, sd_col) in TERM_COLUMNS.items():
                 if term in self.terms:
                     j = self.terms.index(term)
                     row[col], row[sd_col] = float(self.bias_[i, j]), float(self.sd_[i, j])
                 else:
                     row[col], row[sd_col] = None, None
+                if term != "time":  # the PSR sensor's own constants (one antenna: one clock)
+                    estimated = psr is not None and term in self.terms and not np.isnan(self.bias_[psr, self.terms.index(term)])
+                    j = self.terms.index(term) if estimated else None
+                    row[f"psr_{col}"] = float(self.bias_[psr, j]) if estimated else None
+                    row[f"psr_{sd_col}"] = float(self.sd_[psr, j]) if estimated else None
             c = count_of.get(radar, {})
             row["n_tracks"] = int(c.get("n_tracks", 0))
             row["n_plots"] = int(c.get("n_plots", 0))

@@ -14,7 +14,7 @@ import pyarrow as pa
 
 from pipeline import geometry
 from pipeline.estimators.encounter_fit import EncounterData
-from pipeline.estimators.measurement import NetworkGeometry, plot_points
+from pipeline.estimators.measurement import PSR_SUFFIX, NetworkGeometry, plot_points
 
 
 def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometry.Frame) -> list[EncounterData]:
@@ -22,7 +22,10 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
     df = pl.from_arrow(table).sort(["encounter_id", "time_s", "plot_id"])
     if df.height == 0:
         return []
-    radar = df["radar"].replace_strict(list(geom.radars), list(range(len(geom.radars))), return_dtype=pl.Int64).to_numpy()
+    if "sensor" in df.columns and any(r.endswith(PSR_SUFFIX) for r in geom.radars):  # PSR sensors apart
+        radar = geom.plot_radars(df["radar"].to_list(), df["sensor"].to_list())
+    else:
+        radar = df["radar"].replace_strict(list(geom.radars), list(range(len(geom.radars))), return_dtype=pl.Int64).to_numpy()
     pts = plot_points(
         frame, radar, df["east_m"].to_numpy(), df["north_m"].to_numpy(), df["up_m"].to_numpy(),
         df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy(),

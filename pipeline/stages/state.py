@@ -17,8 +17,9 @@ from pipeline.warehouse import Warehouse
 
 
 def stage_state(warehouse: Warehouse, config: Config, window=None) -> str:
-    """What the stages were built from: the ingested files, the stage parameters and the time window."""
-    params = {s.name: s.parameters(config) for s in STAGES}
+    """What the stages were built from: the ingested files, the stage parameters and SQL, and the time window."""
+    # each stage's parameters and SQL: a stage file changed by an upgrade rebuilds the stages
+    params = {s.name: {**s.parameters(config), "_sql": hashlib.sha256(s.sql().encode()).hexdigest()} for s in STAGES}
     span = None if window is None else [window[0].isoformat(), window[1].isoformat()]
     text = json.dumps({"input": warehouse.input_fingerprint(), "params": params, "window": span}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()

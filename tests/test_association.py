@@ -1,0 +1,87 @@
+"""Plots without identity: a primary-only radar's tracks linked to the right aircraft, its plots
+placed and estimated with the others, and every estimate's account of what was left out."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import polars as pl
+import pytest
+
+from conftest import build_network
+from pipeline.run import run_estimate, run_stages
+from pipeline.simulation.simulate import SCENARIOS
+
+REASONS = ("used", "encounter_left_out", "no_partner", "ambiguous_link", "no_position")
+
+
+@pytest.fixture(scope="module")
+def primary_network(tmp_path_factory, config):
+    """3 radars, 40 minutes, KOLT primary-only (120 m, 0.15 deg), 3% of the flights without a transponder."""
+    scenario = dataclasses.replace(SCENARIOS["primary-tiny"], hours=2 / 3, n_flights=70)
+    return build_network(tmp_path_factory, "primary", scenario, 2, config)
+
+
+def _truth_flights(network) -> pl.DataFrame:
+    """plot_id -> simulated flight, by the plot's radar, time and range (unique in a simulation)."""
+    sim = network["sim"].plots.select("radar", (pl.col("time_s") * 1e6).round().cast(pl.Int64).alias("t_us"),
+                                      "range_m", "flight")
+    plots = network["warehouse"].query("SELECT plot_id, radar, epoch_us(time) AS t_us, range_m FROM plots")
+    joined = plots.join(sim, on=["radar", "t_us", "range_m"], how="inner")
+    assert joined.height == plots.height
+    return joined.select("plot_id", "flight")
+
+
+def test_primary_tracks_link_to_the_right_aircraft(primary_network):
+    """Most primary plots are linked, and every link is to the same simulated flight: the partner
+    track's plots are of the flight the primary plot is of (a wrong link would be a gross error)."""
+    wh = primary_network["warehouse"]
+    links = wh.query("SELECT plot_id, track_id, status, partner_track_id FROM primary_plots")
+    kolt_plots = wh.query("SELECT count(*) AS n FROM plots WHERE radar = 'KOLT'").item()
+    assert links.height == kolt_plots  # every primary plot has its row, and only those
+    linked = links.filter(pl.col("status") == "linked")
+    assert linked.height > 0.7 * links.height
+    flights = _truth_flights(primary_network)
+    partner_flight = (wh.query("SELECT track_id AS partner_track_id, plot_id FROM track_plots")
+                      .join(flights, on="plot_id").group_by("partner_track_id")
+                      .agg(pl.col("flight").mode().first().alias("partner_flight")))
+    check = linked.join(flights, on="plot_id").join(partner_flight, on="partner_track_id")
+    assert check.height == linked.height
+    assert (check["flight"] == check["partner_flight"]).all()
+    # the linked plots are placed: they reach the encounters, and from there every estimator
+    in_encounters = wh.query("SELECT count(*) AS n FROM encounter_plots WHERE radar = 'KOLT'").item()
+    assert in_encounters > 0.6 * links.height
+
+
+def test_the_primary_radar_is_estimated_and_every_plot_is_accounted_for(primary_network, dask_client):
+    """KOLT's constants from its linked plots: within 4 of their sds of the truth; the account
+    balances for every radar (plots = used + each reason), and no radar is left out."""
+    net = primary_network
+    out = run_estimate(net["warehouse"], net["config"], "parametric", client=dask_client)
+    truth = {r["radar"]: r for r in net["truth"]["radars"]}
+    kolt = out.radar_bias.filter(pl.col("radar") == "KOLT").row(0, named=True)
+    assert abs(kolt["range_bias_m"] - truth["KOLT"]["range_bias_m"]) < 4 * kolt["range_bias_sd_m"]
+    assert abs(kolt["azimuth_bias_deg"] - truth["KOLT"]["azimuth_bias_deg"]) < 4 * kolt["azimuth_bias_sd_deg"]
+    account = pl.read_json(bytes(out.fields["plot_account"], "utf8"))
+    tracked = net["warehouse"].query("SELECT radar, sum(n_plots) AS n FROM tracks GROUP BY radar")
+    for radar, n in tracked.iter_rows():
+        row = account[radar][0]
+        assert row["plots"] == n == sum(row[r] for r in REASONS)
+        assert row["used"] == out.radar_bias.filter(pl.col("radar") == radar)["n_plots"].item()
+    assert account["KOLT"][0]["no_partner"] > 0  # the flights without a transponder, at least
+    assert not [w for w in out.warnings if "no estimate" in w]
+
+
+def test_a_radar_left_out_is_a_warning_with_its_reasons(primary_network, dask_client):
+    """With a gate no pair can meet, nothing links: KOLT has plots and no estimate, which the
+    version's warnings say with its count and reasons."""
+    net = primary_network
+    config = net["config"].override(association__gate_m=0.001)
+    try:
+        out = run_estimate(net["warehouse"], config, "parametric", client=dask_client)
+    finally:
+        run_stages(net["warehouse"], net["config"])  # the module's other tests see the default links
+    assert "KOLT" not in out.radar_bias["radar"].to_list()
+    n = net["warehouse"].query("SELECT count(*) FROM plots WHERE radar = 'KOLT'").item()
+    expected = f"radar KOLT: {n:,} plots and no estimate; they took no part: {n:,} no partner"
+    assert expected in out.warnings
