@@ -1,10 +1,12 @@
 """Plots without identity: a primary-only radar's tracks linked to the right aircraft, its plots
-placed and estimated with the others, and every estimate's account of what was left out."""
+placed and estimated with the others; a PSR + SSR radar's PSR constants apart from its SSR ones;
+every estimate's account of what was left out."""
 
 from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import polars as pl
 import pytest
 
@@ -17,8 +19,12 @@ REASONS = ("used", "encounter_left_out", "no_partner", "ambiguous_link", "no_pos
 
 @pytest.fixture(scope="module")
 def primary_network(tmp_path_factory, config):
-    """3 radars, 40 minutes, KOLT primary-only (120 m, 0.15 deg), 3% of the flights without a transponder."""
-    scenario = dataclasses.replace(SCENARIOS["primary-tiny"], hours=2 / 3, n_flights=70)
+    """3 radars, 30 minutes: KOLT primary-only (120 m, 0.15 deg); BERZ PSR + SSR (SSR -60 m, -0.08
+    deg; PSR -25 m, -0.05 deg); 3% of the flights without a transponder."""
+    base = SCENARIOS["primary-tiny"]
+    radars = (base.radars[0], dataclasses.replace(base.radars[1], sensor="psr+ssr", psr_range_bias_m=-25.0,
+                                                  psr_azimuth_bias_deg=-0.05), base.radars[2])
+    scenario = dataclasses.replace(base, radars=radars, hours=0.5, n_flights=50)
     return build_network(tmp_path_factory, "primary", scenario, 2, config)
 
 
@@ -37,8 +43,8 @@ def test_primary_tracks_link_to_the_right_aircraft(primary_network):
     track's plots are of the flight the primary plot is of (a wrong link would be a gross error)."""
     wh = primary_network["warehouse"]
     links = wh.query("SELECT plot_id, track_id, status, partner_track_id FROM primary_plots")
-    kolt_plots = wh.query("SELECT count(*) AS n FROM plots WHERE radar = 'KOLT'").item()
-    assert links.height == kolt_plots  # every primary plot has its row, and only those
+    psr_plots = wh.query("SELECT count(*) AS n FROM plots WHERE report_type = 'PSR'").item()
+    assert links.height == psr_plots  # every plot without identity has its row, and only those
     linked = links.filter(pl.col("status") == "linked")
     assert linked.height > 0.7 * links.height
     flights = _truth_flights(primary_network)
@@ -49,19 +55,27 @@ def test_primary_tracks_link_to_the_right_aircraft(primary_network):
     assert check.height == linked.height
     assert (check["flight"] == check["partner_flight"]).all()
     # the linked plots are placed: they reach the encounters, and from there every estimator
-    in_encounters = wh.query("SELECT count(*) AS n FROM encounter_plots WHERE radar = 'KOLT'").item()
+    in_encounters = wh.query("SELECT count(*) AS n FROM encounter_plots WHERE sensor = 'psr'").item()
     assert in_encounters > 0.6 * links.height
 
 
 def test_the_primary_radar_is_estimated_and_every_plot_is_accounted_for(primary_network, dask_client):
-    """KOLT's constants from its linked plots: within 4 of their sds of the truth; the account
-    balances for every radar (plots = used + each reason), and no radar is left out."""
+    """KOLT's constants from its linked plots, and BERZ's PSR constants apart from its SSR ones:
+    within 4 of their sds of the truth; the account balances for every radar (plots = used + each
+    reason), and no radar is left out."""
     net = primary_network
-    out = run_estimate(net["warehouse"], net["config"], "parametric", client=dask_client)
+    out = run_estimate(net["warehouse"], net["config"], "parametric", variant="linearized", client=dask_client)
     truth = {r["radar"]: r for r in net["truth"]["radars"]}
     kolt = out.radar_bias.filter(pl.col("radar") == "KOLT").row(0, named=True)
     assert abs(kolt["range_bias_m"] - truth["KOLT"]["range_bias_m"]) < 4 * kolt["range_bias_sd_m"]
     assert abs(kolt["azimuth_bias_deg"] - truth["KOLT"]["azimuth_bias_deg"]) < 4 * kolt["azimuth_bias_sd_deg"]
+    assert kolt["psr_range_bias_m"] is None  # a primary-only radar: its constants are the columns above
+    berz = out.radar_bias.filter(pl.col("radar") == "BERZ").row(0, named=True)
+    for col, sd in (("range_bias_m", "range_bias_sd_m"), ("azimuth_bias_deg", "azimuth_bias_sd_deg")):
+        assert abs(berz[col] - truth["BERZ"][col]) < 4 * berz[sd]
+        assert abs(berz[f"psr_{col}"] - truth["BERZ"][f"psr_{col}"]) < 4 * berz[f"psr_{sd}"]
+    # the PSR and SSR biases differ by 35 m and 0.03 deg: told apart, not averaged
+    assert abs(berz["psr_range_bias_m"] - berz["range_bias_m"] - 35.0) < 4 * np.hypot(berz["range_bias_sd_m"], berz["psr_range_bias_sd_m"])
     account = pl.read_json(bytes(out.fields["plot_account"], "utf8"))
     tracked = net["warehouse"].query("SELECT radar, sum(n_plots) AS n FROM tracks GROUP BY radar")
     for radar, n in tracked.iter_rows():
@@ -78,10 +92,11 @@ def test_a_radar_left_out_is_a_warning_with_its_reasons(primary_network, dask_cl
     net = primary_network
     config = net["config"].override(association__gate_m=0.001)
     try:
-        out = run_estimate(net["warehouse"], config, "parametric", client=dask_client)
+        out = run_estimate(net["warehouse"], config, "parametric", variant="linearized", client=dask_client)
     finally:
         run_stages(net["warehouse"], net["config"])  # the module's other tests see the default links
     assert "KOLT" not in out.radar_bias["radar"].to_list()
     n = net["warehouse"].query("SELECT count(*) FROM plots WHERE radar = 'KOLT'").item()
     expected = f"radar KOLT: {n:,} plots and no estimate; they took no part: {n:,} no partner"
     assert expected in out.warnings
+    assert "BERZ" in out.radar_bias["radar"].to_list() and out.radar_bias["psr_range_bias_m"].is_null().all()

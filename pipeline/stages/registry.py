@@ -101,13 +101,15 @@ def _associate(rows, warehouse, config: Config):
 
     a = config.association
     settings = AssociationSettings(**{k: getattr(a, k) for k in _ASSOCIATION_KEYS}, gap_limit_s=config.tracks.gap_limit_s)
+    if not rows.height:  # no identity-less plots: nothing to link (and no sites needed)
+        return associate(rows, [], None, settings)
     return associate(rows, warehouse.read_sites(), warehouse.network_frame(), settings)
 
 
 # stages made in two steps: their SELECT, then a Python step; its parameters (read by the Python
 # step, not by the SQL) are declared in the header like the others
 TRANSFORMS: dict[str, tuple[Transform, tuple[str, ...]]] = {
-    "primary_plots": (_associate, _ASSOCIATION_KEYS),
+    "primary_plots": (_associate, (*_ASSOCIATION_KEYS, "gap_limit_s")),
 }
 
 _VARIABLE = re.compile(r"getvariable\('([a-z_][a-z0-9_]*)'\)")
