@@ -10,12 +10,19 @@
 --                        not bracket a plot (no separation is taken across a gap)
 -- Identity: Mode S tracks pair by address; Mode 3/A-only tracks by code, and then only if
 -- they are close in space, so two aircraft squawking one code far apart stay apart.
--- An identity-less track linked by primary_plots takes its partner's identity.
-WITH eligible AS (
-    SELECT t.* REPLACE (coalesce(t.address, l.address) AS address, coalesce(t.mode3a, l.mode3a) AS mode3a)
+-- An identity-less track linked by primary_plots takes its partner's identity; its pairs with its
+-- partner tracks (and, by address, the aircraft's other Mode S tracks) need no separation check:
+-- the link was gated after the association's bias estimate, and its measured positions carry
+-- the radar's bias, which may be kilometres.
+WITH links AS (
+    SELECT DISTINCT track_id, partner_track_id, address, mode3a FROM primary_plots WHERE status = 'linked'
+),
+
+eligible AS (
+    SELECT t.* REPLACE (coalesce(t.address, l.address) AS address, coalesce(t.mode3a, l.mode3a) AS mode3a),
+        l.track_id IS NOT NULL AS primary_linked
     FROM tracks AS t
-    LEFT JOIN (SELECT DISTINCT track_id, address, mode3a FROM primary_plots WHERE status = 'linked') AS l
-        USING (track_id)
+    LEFT JOIN (SELECT DISTINCT track_id, address, mode3a FROM links) AS l USING (track_id)
     WHERE n_plots >= getvariable('min_plots_per_radar')
 ),
 
@@ -24,7 +31,12 @@ candidate_pairs AS (
         a.track_id AS track_a,
         b.track_id AS track_b,
         greatest(a.time_start, b.time_start) AS overlap_start,
-        least(a.time_end, b.time_end) AS overlap_end
+        least(a.time_end, b.time_end) AS overlap_end,
+        (a.primary_linked AND (a.address IS NOT NULL
+                       OR EXISTS (SELECT 1 FROM links AS k WHERE k.track_id = a.track_id AND k.partner_track_id = b.track_id)))
+        OR (b.primary_linked AND (b.address IS NOT NULL
+                          OR EXISTS (SELECT 1 FROM links AS k WHERE k.track_id = b.track_id AND k.partner_track_id = a.track_id)))
+            AS vouched
     FROM eligible AS a
     JOIN eligible AS b
         ON a.radar < b.radar
@@ -88,10 +100,11 @@ separations AS (
 ),
 
 valid_pairs AS (
-    SELECT track_a, track_b, median(separation_m) AS median_separation_m
-    FROM separations
-    GROUP BY track_a, track_b
-    HAVING median(separation_m) <= getvariable('max_separation_m')
+    SELECT s.track_a, s.track_b, median(s.separation_m) AS median_separation_m
+    FROM separations AS s
+    JOIN candidate_pairs AS c ON c.track_a = s.track_a AND c.track_b = s.track_b
+    GROUP BY s.track_a, s.track_b
+    HAVING median(s.separation_m) <= getvariable('max_separation_m') OR bool_or(c.vouched)
 ),
 
 linked AS (

@@ -29,7 +29,8 @@ from pipeline.simulation.simulate import scenario_by_name
 from pipeline.warehouse.cluster import dask_client
 
 SCENARIOS = ("constant", "primary", "primary-large", "psr-ssr")
-BOUNDS = {"range_bias_m": ("range_bias_sd_m", 5.0), "azimuth_bias_deg": ("azimuth_bias_sd_deg", 0.005)}
+BOUNDS = {"range_bias_m": ("range_bias_sd_m", 5.0), "azimuth_bias_deg": ("azimuth_bias_sd_deg", 0.005),
+          "psr_range_bias_m": ("psr_range_bias_sd_m", 5.0), "psr_azimuth_bias_deg": ("psr_azimuth_bias_sd_deg", 0.005)}
 
 LINK_SQL = """
     SELECT radar, count(*) AS plots, count(*) FILTER (WHERE status = 'linked') AS linked,
@@ -51,7 +52,7 @@ def main() -> int:
     console = Console(width=160)
     table = Table("scenario", "radar", "constant", "truth", "estimate", "sd", "error", "error/sd", "ok")
     links = Table("scenario", "radar", "primary plots", "linked", "share", "tracks linked", "ambiguous tracks",
-                  "association's own bias")
+                  "association's own bias", "radar's plots used")
     failures = 0
     notes = []
     config = load_config()
@@ -67,16 +68,25 @@ def main() -> int:
             for row in out.radar_bias.iter_rows(named=True):
                 t = truth[row["radar"]]
                 for col, (sd_col, bound) in BOUNDS.items():
+                    if col.startswith("psr_") and t.sensor != "psr+ssr":
+                        continue
+                    if row[col] is None:  # a PSR + SSR radar whose PSR constants were not estimated
+                        failures += 1
+                        table.add_row(name, f"{row['radar']} ({t.sensor})", col, f"{getattr(t, col):g}", "none", "", "", "", "NO")
+                        continue
                     err, sd = row[col] - getattr(t, col), row[sd_col]
                     ok = abs(err) <= bound and abs(err) <= 4 * sd
                     failures += not ok
                     table.add_row(name, f"{row['radar']} ({t.sensor})", col, f"{getattr(t, col):g}", f"{row[col]:.4f}",
                                   f"{sd:.4f}", f"{err:+.4f}", f"{err / sd:+.2f}", "yes" if ok else "NO")
+            account = json.loads(out.fields["plot_account"])
             for r in net.warehouse.query(LINK_SQL).iter_rows(named=True):
+                used = account[r["radar"]]
                 links.add_row(name, r["radar"], f"{r['plots']:,}", f"{r['linked']:,}", f"{r['linked'] / r['plots']:.1%}",
                               f"{r['linked_tracks']} of {r['tracks']}", str(r["ambiguous_tracks"]),
                               "" if r["assoc_range_bias_m"] is None else
-                              f"{r['assoc_range_bias_m']:.1f} m, {r['assoc_azimuth_bias_deg']:.4f} deg")
+                              f"{r['assoc_range_bias_m']:.1f} m, {r['assoc_azimuth_bias_deg']:.4f} deg",
+                              f"{used['used']:,} of {used['plots']:,} ({used['used'] / used['plots']:.1%})")
             notes.append(f"{name}: {net.sim.plots.height:,} plots; simulate + ingest {t1 - t0:.1f} s, estimate {t2 - t1:.1f} s")
             notes.append(f"  plot account: {json.dumps(json.loads(out.fields['plot_account']))}")
             notes += [f"  warning: {w}" for w in out.warnings]
