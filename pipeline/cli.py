@@ -237,12 +237,18 @@ def print_radar_bias(frame: pl.DataFrame, truth: dict | None = None) -> None:
     def cell(row, col, sd_col, fmt):
         return "-" if row[col] is None else f"{row[col]:{fmt}} ± {row[sd_col]:{fmt}}"
 
+    psr = "psr_range_bias_m" in frame.columns and frame["psr_range_bias_m"].is_not_null().any()
+    if psr:  # a radar with PSR constants of its own
+        table.add_column("PSR range bias m")
+        table.add_column("PSR azimuth bias deg")
     for row in frame.iter_rows(named=True):
         table.add_row(
             row["radar"], cell(row, "range_bias_m", "range_bias_sd_m", ".2f"),
             cell(row, "range_gain_ppm", "range_gain_sd_ppm", ".1f"),
             cell(row, "azimuth_bias_deg", "azimuth_bias_sd_deg", ".4f"), cell(row, "time_bias_s", "time_bias_sd_s", ".3f"),
             f"{row['n_tracks']:,}", f"{row['n_plots']:,}",
+            *((cell(row, "psr_range_bias_m", "psr_range_bias_sd_m", ".2f"),
+               cell(row, "psr_azimuth_bias_deg", "psr_azimuth_bias_sd_deg", ".4f")) if psr else ()),
         )
     out.print(table)
 
