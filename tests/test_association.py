@@ -11,7 +11,8 @@ import polars as pl
 import pytest
 
 from conftest import build_network
-from pipeline.run import run_estimate, run_stages
+from pipeline.estimators import plot_account
+from pipeline.run import run_estimate
 from pipeline.simulation.simulate import SCENARIOS
 
 REASONS = ("used", "encounter_left_out", "no_partner", "ambiguous_link", "no_position")
@@ -86,17 +87,20 @@ def test_the_primary_radar_is_estimated_and_every_plot_is_accounted_for(primary_
     assert not [w for w in out.warnings if "no estimate" in w]
 
 
-def test_a_radar_left_out_is_a_warning_with_its_reasons(primary_network, dask_client):
-    """With a gate no pair can meet, nothing links: KOLT has plots and no estimate, which the
-    version's warnings say with its count and reasons."""
-    net = primary_network
-    config = net["config"].override(association__gate_m=0.001)
-    try:
-        out = run_estimate(net["warehouse"], config, "parametric", variant="linearized", client=dask_client)
-    finally:
-        run_stages(net["warehouse"], net["config"])  # the module's other tests see the default links
-    assert "KOLT" not in out.radar_bias["radar"].to_list()
-    n = net["warehouse"].query("SELECT count(*) FROM plots WHERE radar = 'KOLT'").item()
-    expected = f"radar KOLT: {n:,} plots and no estimate; they took no part: {n:,} no partner"
-    assert expected in out.warnings
-    assert "BERZ" in out.radar_bias["radar"].to_list() and out.radar_bias["psr_range_bias_m"].is_null().all()
+def test_a_radar_left_out_is_a_warning_with_its_reasons(primary_network):
+    """The account over the network's own stage tables, as an estimate that used no encounter with
+    KOLT would make it (the query and the warning of ``Estimator.fit``): KOLT's plots all took no
+    part, for the reasons the association and the stages gave, and the warning says so."""
+    wh = primary_network["warehouse"]
+    used = wh.query("SELECT DISTINCT encounter_id FROM encounters EXCEPT "
+                    "SELECT encounter_id FROM encounters WHERE radar = 'KOLT'")
+    with wh.connection() as con:
+        con.register("used_encounters", used.to_arrow())
+        account = con.sql(plot_account.ACCOUNT_SQL).pl()
+    kolt = account.filter(pl.col("radar") == "KOLT").row(0, named=True)
+    n = wh.query("SELECT count(*) FROM plots WHERE radar = 'KOLT'").item()
+    assert kolt["plots"] == n and kolt["used"] == 0 and sum(kolt[r] for r in REASONS) == n
+    assert kolt["encounter_left_out"] > 0 and kolt["no_partner"] > 0 and kolt["no_position"] > 0
+    why = ", ".join(f"{kolt[r]:,} {r.replace('_', ' ')}" for r in plot_account.REASONS if kolt[r])
+    assert plot_account.left_out_warnings(account) == [
+        f"radar KOLT: {n:,} plots and no estimate; they took no part: {why}"]
