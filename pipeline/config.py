@@ -72,6 +72,17 @@ class EncountersConfig:
 
 
 @dataclass(frozen=True)
+class AssociationConfig:
+    """[association]: linking a primary radar's identity-less tracks to tracks with identity."""
+    gate_m: float
+    ambiguity_ratio: float
+    min_common_plots: int
+    search_range_m: float
+    search_azimuth_deg: float
+    iterations: int
+
+
+@dataclass(frozen=True)
 class SegmentsConfig:
     """[segments]: what counts as a straight segment."""
     max_turn_rate_deg_s: float
@@ -102,6 +113,7 @@ class ParametricConfig:
     weak_direction_ratio: float
     warn_correlation: float
     misfit_inflate_above: float
+    combined_plots: str
 
 
 @dataclass(frozen=True)
@@ -181,6 +193,7 @@ class Config:
     grid: GridConfig
     tracks: TracksConfig
     encounters: EncountersConfig
+    association: AssociationConfig
     segments: SegmentsConfig
     parametric: ParametricConfig
     nonparametric: NonparametricConfig
@@ -286,6 +299,8 @@ def _check(config: Config) -> None:
                           '"offset" or "" (the reports are true heights)')
     if config.heights.met_length_km <= 0 or config.heights.met_hours <= 0:
         raise ConfigError("heights.met_length_km and heights.met_hours must be positive")
+    if config.parametric.combined_plots not in ("ssr", "psr"):
+        raise ConfigError('parametric.combined_plots must be "ssr" or "psr"')
     if config.nonparametric.smoothing not in ("cubic", "polyline"):
         raise ConfigError('nonparametric.smoothing must be "cubic" or "polyline"')
     if config.nonparametric.lambda_method not in ("gcv", "discrepancy", "fixed"):

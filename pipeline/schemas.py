@@ -201,6 +201,40 @@ TRACK_PLOTS = _t(
     ("east_m", pa.float64(), "network frame"),
     ("north_m", pa.float64(), "network frame"),
     ("up_m", pa.float64(), "network frame"),
+    ("sensor", pa.string(), "which sensor made the plot: 'psr', 'ssr' or 'combined' (SSR + PSR), from plots.report_type; NULL when not given"),
+    stage=True,
+)
+
+PRIMARY_PLOTS = _t(
+    "primary_plots",
+    "one row per plot of a track without identity (a radar's own track numbers only)",
+    "The association of plots without identity, from sql/primary_plots.sql and pipeline/association.py: "
+    "each identity-less track linked to the same aircraft's track of a radar with identity and altitude, "
+    "its plots given that track's height and placed, or the reason not.",
+    ("plot_id", pa.int64(), "plot"),
+    ("track_id", pa.string(), "its (identity-less) track"),
+    ("radar", pa.string(), "radar id"),
+    ("status", pa.string(), "'linked'; 'no partner' (no track agreed within the gate); 'ambiguous link' (two "
+                            "aircraft agreed, or two tracks claimed one aircraft); 'outside partner' (linked, but "
+                            "its time is not covered by the partner track); 'radar has SSR tracks' (a radar with "
+                            "identity tracks: its PSR plots are not linked)"),
+    ("partner_track_id", pa.string(), "the linked track (with identity)"),
+    ("address", pa.string(), "the partner's Mode S address"),
+    ("mode3a", pa.string(), "the partner's Mode 3/A code"),
+    ("link_cost_m", pa.float64(), "median distance between the track's plots and the partner, seen from the site, "
+                                  "after the bias below, metres"),
+    ("range_bias_m", pa.float64(), "the radar's range bias as the association estimated it (relative to the "
+                                   "reference radars' measured positions)"),
+    ("azimuth_bias_deg", pa.float64(), "its azimuth bias, likewise"),
+    ("time_s", pa.float64(), "plot time, seconds since the Unix epoch"),
+    ("range_m", pa.float64(), "measured slant range"),
+    ("azimuth_deg", pa.float64(), "measured azimuth"),
+    ("height_m", pa.float64(), "the partner's height (from its reported altitude) at the plot's time; NULL unless linked"),
+    ("lat_deg", pa.float64(), "the plot placed at that height"),
+    ("lon_deg", pa.float64(), "the plot placed at that height"),
+    ("east_m", pa.float64(), "network frame"),
+    ("north_m", pa.float64(), "network frame"),
+    ("up_m", pa.float64(), "network frame"),
     stage=True,
 )
 
@@ -248,6 +282,7 @@ ENCOUNTER_PLOTS = _t(
     ("north_m", pa.float64(), "network frame"),
     ("up_m", pa.float64(), "network frame"),
     ("cell", pa.string(), "grid cell"),
+    ("sensor", pa.string(), "which sensor made the plot: 'psr', 'ssr' or 'combined' (SSR + PSR), from plots.report_type; NULL when not given"),
     stage=True,
 )
 
@@ -384,7 +419,18 @@ RADAR_BIAS = _t(
     ("time_bias_sd_s", pa.float64(), "its standard deviation"),
     ("n_tracks", pa.int64(), "tracks of this radar used"),
     ("n_plots", pa.int64(), "plots of this radar used"),
+    ("psr_range_bias_m", pa.float64(), "parametric, a radar reporting PSR and SSR plots: the range bias of its PSR "
+                                       "plots (the columns above are then its SSR's; combined plots count as "
+                                       "parametric.combined_plots says); NULL otherwise"),
+    ("psr_range_bias_sd_m", pa.float64(), "its standard deviation"),
+    ("psr_range_gain_ppm", pa.float64(), "the range gain of its PSR plots; NULL where not estimated"),
+    ("psr_range_gain_sd_ppm", pa.float64(), "its standard deviation"),
+    ("psr_azimuth_bias_deg", pa.float64(), "the azimuth bias of its PSR plots"),
+    ("psr_azimuth_bias_sd_deg", pa.float64(), "its standard deviation"),
 )
+
+PSR_COLUMNS = ("psr_range_bias_m", "psr_range_bias_sd_m", "psr_range_gain_ppm", "psr_range_gain_sd_ppm",
+               "psr_azimuth_bias_deg", "psr_azimuth_bias_sd_deg")
 
 BIAS_FIELD = _t(
     "bias_field",
@@ -456,12 +502,15 @@ VERSIONS = _t(
      "(sqrt of chi-square per degree of freedom; 1 when the model fits)"),
     ("sd_inflation", pa.float64(),
      "factor the published sds were multiplied by because the model does not fit (1: not inflated)"),
+    ("plot_account", pa.string(),
+     "per radar, JSON {radar: {plots, used, encounter_left_out, no_partner, ambiguous_link, no_position}}: "
+     "every tracked plot once, used or under the reason it took no part (the sum is plots)"),
 )
 
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
-        PLOTS, REJECTS, RESOLVED, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS,
+        PLOTS, REJECTS, RESOLVED, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, PRIMARY_PLOTS, TRACK_PLOTS, GRID, ENCOUNTERS,
         ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
         RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, VERSIONS,

@@ -20,6 +20,8 @@ from typing import Any, Callable, ClassVar, Protocol
 
 import polars as pl
 
+from pipeline import schemas
+from pipeline.estimators import plot_account
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.geometry import Frame
 
@@ -80,12 +82,15 @@ USED_SPAN_SQL = """
 
 @dataclass(frozen=True)
 class DataUsed:
-    """What an estimate rests on: ``counts`` (radar, n_tracks, n_plots) and the time span of its plots."""
+    """What an estimate rests on: ``counts`` (radar, n_tracks, n_plots), the time span of its plots,
+    and ``account``: per radar its plots, those used and those that took no part, by reason
+    (``plot_account``)."""
 
     counts: pl.DataFrame
     time_from: datetime | None
     time_to: datetime | None
     n_plots: int
+    account: pl.DataFrame | None = None
 
     @classmethod
     def of(cls, source: PartSource, encounter_ids: list[str]) -> "DataUsed":
@@ -93,7 +98,8 @@ class DataUsed:
         used = pl.DataFrame({"encounter_id": encounter_ids}, schema={"encounter_id": pl.Utf8})
         counts = source.query(USED_COUNTS_SQL, used_encounters=used)
         span = source.query(USED_SPAN_SQL, used_encounters=used).row(0)
-        return cls(counts, _utc(span[0]), _utc(span[1]), int(span[2]))
+        account = source.query(plot_account.ACCOUNT_SQL, used_encounters=used)
+        return cls(counts, _utc(span[0]), _utc(span[1]), int(span[2]), account)
 
 
 def _utc(seconds: float | None) -> datetime | None:
@@ -143,6 +149,7 @@ class Estimator:
         """Learn from ``source``; then record what the estimate rests on (``data_used_``)."""
         self._fit(source)
         self.data_used_ = DataUsed.of(source, list(self.used_encounters_))
+        self.warnings_ = [*self.warnings_, *plot_account.left_out_warnings(self.data_used_.account)]
         return self
 
     def tables(self) -> EstimateTables:
@@ -154,9 +161,13 @@ class Estimator:
             "n_encounters": self.n_encounters_, "gauge": self.gauge_, "warnings": "\n".join(self.warnings_),
             "residual_sd": self.residual_sd_, "smoothing_lambda": None, "lambda_method": None,
             "residual_rms_by_radar": None, "encounter_spread": None, "sd_inflation": 1.0,
+            "plot_account": plot_account.account_json(used.account),
             **self._version_fields(),
         }
-        return EstimateTables(self._radar_bias(used.counts), self._bias_field(), version, self._height_offsets())
+        radar_bias = self._radar_bias(used.counts)
+        radar_bias = radar_bias.with_columns(  # the PSR constants: NULL unless the estimator gives them
+            pl.lit(None, pl.Float64).alias(c) for c in schemas.PSR_COLUMNS if c not in radar_bias.columns)
+        return EstimateTables(radar_bias, self._bias_field(), version, self._height_offsets())
 
     def _fit(self, source: PartSource) -> None:
         raise NotImplementedError
