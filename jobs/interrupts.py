@@ -69,6 +69,10 @@ def main() -> None:
     reference, duration = {}, {}
     for name, make in commands.items():  # uninterrupted runs: the state to reach and the time a run takes
         wh = work / f"ref-{name}"
+        if (wh / "duration.txt").exists():  # from an earlier run of this script in the same workdir
+            duration[name] = float((wh / "duration.txt").read_text())
+            reference[name] = state(wh)
+            continue
         shutil.rmtree(wh, ignore_errors=True)
         shutil.copytree(base, wh)
         t0 = time.perf_counter()
@@ -76,6 +80,7 @@ def main() -> None:
         duration[name] = time.perf_counter() - t0
         assert done.returncode == 0, done.stderr
         reference[name] = state(wh)
+        (wh / "duration.txt").write_text(str(duration[name]))
     before = state(base)
     rng = random.Random(args.seed)
     print(f"machine shared; uninterrupted: ingest {duration['ingest']:.1f} s, estimate {duration['estimate']:.1f} s")
@@ -84,7 +89,7 @@ def main() -> None:
     ok = 0
     for trial in range(1, args.trials + 1):
         name = rng.choice(sorted(commands))
-        at = rng.uniform(0.0, 0.9 * duration[name])  # runs vary: beyond 0.9 many would have finished
+        at = rng.uniform(0.0, 0.8 * duration[name])  # runs vary with the load: the duration follows the last whole runs
         wh = work / f"trial-{trial}"
         shutil.rmtree(wh, ignore_errors=True)
         shutil.copytree(base, wh, ignore=shutil.ignore_patterns("_tmp"))
@@ -92,6 +97,7 @@ def main() -> None:
                                 stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True)
         time.sleep(at)
         ended_before = proc.poll() is not None
+        finished_first = ended_before and proc.returncode == 0  # exit 0 after a signal would be a signal ignored
         if not ended_before:
             os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=600)
@@ -103,11 +109,13 @@ def main() -> None:
         else:  # each file all or nothing; stages of one generation (the old, or the new after its files)
             intact = after["plots"] == after["committed"] and after["files"] in (before["files"], reference[name]["files"]) \
                 and (after["generation"] == before["generation"] or after["tracks"] == reference[name]["tracks"])
+        t0 = time.perf_counter()
         rerun = cli(*commands[name](wh))
+        if name == "estimate" or ended_before:  # a whole run: how long one takes now (the load varies)
+            duration[name] = 0.5 * duration[name] + 0.5 * (time.perf_counter() - t0)
         final = state(wh)
         expect = dict(reference[name], versions=after["versions"] + 1) if name == "estimate" else reference[name]
         same = {k: v for k, v in final.items() if k != "generation"} == {k: v for k, v in expect.items() if k != "generation"}
-        finished_first = ended_before and proc.returncode == 0  # exit 0 after a signal would be a signal ignored
         good = (finished_first or (proc.returncode == 130 and len(lines) == 1)) and intact and not tmp_left \
             and rerun.returncode == 0 and same
         ok += good
