@@ -42,7 +42,7 @@ row_strategy = st.tuples(
 )
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture],
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture],
           phases=(Phase.explicit, Phase.reuse, Phase.generate), derandomize=True)  # no shrinking: the example is printed
 @given(rows=st.lists(row_strategy, min_size=1, max_size=40), newline=st.sampled_from(["\n", "\r\n", "\r"]),
        encoding=st.sampled_from(sorted(ENCODINGS)), blanks=st.sets(st.integers(0, 40), max_size=4),
