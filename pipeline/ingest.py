@@ -122,12 +122,26 @@ def parse_time(col: pl.Expr) -> pl.Expr:
 
 
 def _times(raw: pl.DataFrame) -> pl.Series:
-    """The time column parsed: the ISO parse alone when it reads every given value, else all three forms."""
+    """The time column parsed: the ISO parse alone when it reads every given value; else the
+    epoch and offset forms too, and the other ISO 8601 forms (``_iso_extended``, regular
+    expressions: the slow part) only for the values still unread."""
     naive = raw.select(_naive_time(pl.col("time")).alias("time"))["time"]
-    given = raw.select((pl.col("time").str.strip_chars().fill_null("") != "").sum()).item()
-    if naive.count() == given:
+    given = raw.select((pl.col("time").str.strip_chars().fill_null("") != "").alias("g"))["g"]
+    if naive.count() == int(given.sum()):
         return naive
-    return raw.select(parse_time(pl.col("time")).alias("time"))["time"]
+    text = pl.col("time").str.strip_chars()
+    epoch = text.cast(pl.Float64, strict=False)
+    quick = raw.select(pl.coalesce(
+        _naive_time(pl.col("time")),
+        pl.when(epoch.is_finite()).then(
+            pl.from_epoch((epoch * 1e6).round().cast(pl.Int64, strict=False), time_unit="us").dt.replace_time_zone("UTC")),
+        text.str.replace(" ", "T").str.to_datetime("%Y-%m-%dT%H:%M:%S%.f%:z", strict=False, time_unit="us", time_zone="UTC"),
+    ).alias("time"))["time"]
+    unread = given & quick.is_null()
+    if not unread.any():
+        return quick
+    rest = raw.filter(unread).select(parse_time(pl.col("time")).alias("time"))["time"]
+    return quick.scatter(unread.arg_true(), rest)
 
 
 def validate(raw: pl.DataFrame, sites: list[Site], ing: IngestConfig) -> tuple[pl.DataFrame, pl.DataFrame]:
