@@ -115,8 +115,13 @@ def _progress() -> Progress:
               help="UTC start of the simulated traffic (default 2026-03-01).")
 @click.option("--format", "fmt", type=click.Choice(["csv", "asterix", "pcap"]), default="csv", show_default=True,
               help="Raw logs as CSV.gz per radar, ASTERIX CAT048+CAT034 per radar (.ast), or one dual-LAN pcap.")
+@click.option("--step", "steps", multiple=True, metavar="RADAR,TERM,WHEN,SIZE",
+              help="A bias step: from WHEN (UTC, 2026-03-06T10:30:00) on, RADAR's TERM (range m, gain ppm, azimuth deg, "
+                   "time s) is SIZE larger. Repeatable.")
+@click.option("--drift", "drifts", multiple=True, metavar="RADAR|*,TERM,AMPLITUDE[,PEAK_HOUR]",
+              help="A daily cycle of AMPLITUDE in TERM of RADAR (* every radar), largest at PEAK_HOUR UTC (default 14). Repeatable.")
 @command
-def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt):
+def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt, steps, drifts):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
     SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network, pressure, pressure-tiny.
@@ -132,6 +137,17 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
         from datetime import timezone
 
         spec = dataclasses.replace(spec, start=start.replace(tzinfo=timezone.utc))
+    if steps or drifts:
+        from pipeline.simulation.simulate import parse_drift, parse_step, with_movements
+
+        by_radar_steps, by_radar_drifts = {}, {}
+        for text in steps:
+            rid, item = parse_step(text)
+            by_radar_steps.setdefault(rid, []).append(item)
+        for text in drifts:
+            rid, item = parse_drift(text)
+            by_radar_drifts.setdefault(rid, []).append(item)
+        spec = with_movements(spec, by_radar_steps, by_radar_drifts)
     with console.status(f"simulating {spec.name}: {spec.description}"):
         sim = run_simulation(spec, seed)
         files = write_simulation(sim, out_dir, fmt)

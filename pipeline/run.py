@@ -275,7 +275,7 @@ def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame
     by_site = {s.id: s for s in sites}
     radars = {}
     for r in truth["radars"]:
-        values = {k: v for k, v in r.items() if k != "radar" and k in RadarTruth.__dataclass_fields__}
+        values = {k: v for k, v in r.items() if k not in ("radar", "steps", "drifts") and k in RadarTruth.__dataclass_fields__}
         radars[r["radar"]] = RadarTruth(site=by_site[r["radar"]], **values)
     tau_mean = sum(r.time_bias_s for r in radars.values()) / len(radars)
     constants = []

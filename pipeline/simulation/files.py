@@ -84,6 +84,15 @@ def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
         (logs / f"network_{day}.pcap").write_bytes(pcap)
 
 
+def _radar_truth(radar) -> dict:
+    """A radar's true errors as JSON values: its constants, and its steps (``at`` in ISO 8601 UTC)
+    and drifts as lists of objects."""
+    out = {k: v for k, v in radar.__dict__.items() if k not in ("site", "steps", "drifts")}
+    out["steps"] = [{"term": s.term, "at": s.at.isoformat(), "size": s.size} for s in radar.steps]
+    out["drifts"] = [dataclasses.asdict(d) for d in radar.drifts]
+    return out | {"radar": radar.site.id}
+
+
 def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", truth_tables: bool = True) -> dict[str, Path]:
     """Files: logs/ (see ``write_logs``), sites.toml, truth.json, and (``truth_tables``)
     truth_plots.parquet and trajectories.parquet.
@@ -101,10 +110,7 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
         "description": sim.scenario.description,
         "seed": sim.seed,
         "network_frame": {"lat_deg": sim.frame.lat_deg, "lon_deg": sim.frame.lon_deg},
-        "radars": [
-            {k: v for k, v in r.__dict__.items() if k != "site"} | {"radar": r.site.id}
-            for r in sim.scenario.radars
-        ],
+        "radars": [_radar_truth(r) for r in sim.scenario.radars],
         "altitude_reference": "geometric" if sim.scenario.weather is None else "pressure",
         "weather": None if sim.scenario.weather is None else dataclasses.asdict(sim.scenario.weather),
         "n_plots": sim.plots.height,

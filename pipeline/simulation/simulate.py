@@ -24,6 +24,39 @@ from pipeline.simulation.atmosphere import Weather
 from pipeline.sites import Site
 
 
+BIAS_TERMS = ("range", "gain", "azimuth", "time")  # the constants a step or a drift can move
+
+
+@dataclass(frozen=True)
+class BiasStep:
+    """A step in one constant of one radar at an instant (a maintenance, a failed realignment):
+    from ``at`` on, the constant ``term`` is ``size`` larger (range m, gain ppm, azimuth deg, time s)."""
+
+    term: str
+    at: datetime
+    size: float
+
+    def offset(self, time_s):
+        """The step's contribution at absolute times ``time_s`` (s since the Unix epoch, true time)."""
+        return np.where(np.asarray(time_s) >= self.at.timestamp(), self.size, 0.0)
+
+
+@dataclass(frozen=True)
+class BiasDrift:
+    """A slow periodic drift of one constant (a daily thermal cycle): ``amplitude`` times
+    sin(2 pi (t - peak + period / 4) / period), largest at ``peak_utc_hour`` every day."""
+
+    term: str
+    amplitude: float
+    period_s: float = 86_400.0
+    peak_utc_hour: float = 14.0
+
+    def offset(self, time_s):
+        """The drift at absolute times ``time_s`` (s since the Unix epoch, true time)."""
+        phase = (np.asarray(time_s, dtype=float) - self.peak_utc_hour * 3600.0) / self.period_s
+        return self.amplitude * np.cos(2 * np.pi * phase)
+
+
 @dataclass(frozen=True)
 class RadarTruth:
     """One simulated radar: its site, its sensor limits and its true systematic errors."""
@@ -42,20 +75,36 @@ class RadarTruth:
     azimuth_sine_deg: float = 0.0
     azimuth_sine_phase_deg: float = 0.0
     range_quadratic_m: float = 0.0
+    # constants that move in time: steps at given instants and slow periodic drifts (added to the above)
+    steps: tuple[BiasStep, ...] = ()
+    drifts: tuple[BiasDrift, ...] = ()
 
-    def range_error_m(self, true_range_m, ground_range_m):
-        """The radar's true range error at a true range and ground range."""
+    def moving(self, term: str, time_s):
+        """What the steps and drifts add to constant ``term`` at absolute true times ``time_s``
+        (0.0, a scalar, when none moves it: the constant radar's arithmetic is unchanged)."""
+        parts = [m.offset(time_s) for m in (*self.steps, *self.drifts) if m.term == term]
+        return sum(parts[1:], parts[0]) if parts else 0.0
+
+    def range_error_m(self, true_range_m, ground_range_m, time_s=None):
+        """The radar's true range error at a true range and ground range (and true time, for the
+        steps and drifts; None: the constants alone)."""
+        moved = (0.0, 0.0) if time_s is None else (self.moving("gain", time_s), self.moving("range", time_s))
         return (
-            true_range_m * self.range_gain_ppm * 1e-6
-            + self.range_bias_m
+            true_range_m * (self.range_gain_ppm + moved[0]) * 1e-6
+            + (self.range_bias_m + moved[1])
             + self.range_quadratic_m * (ground_range_m / self.max_range_m) ** 2
         )
 
-    def azimuth_error_deg(self, true_azimuth_deg):
-        """The radar's true azimuth error at a true azimuth."""
-        return self.azimuth_bias_deg + self.azimuth_sine_deg * np.sin(
+    def azimuth_error_deg(self, true_azimuth_deg, time_s=None):
+        """The radar's true azimuth error at a true azimuth (and true time, as ``range_error_m``)."""
+        moved = 0.0 if time_s is None else self.moving("azimuth", time_s)
+        return (self.azimuth_bias_deg + moved) + self.azimuth_sine_deg * np.sin(
             np.radians(true_azimuth_deg + self.azimuth_sine_phase_deg)
         )
+
+    def time_error_s(self, true_time_s):
+        """The radar's time-stamp bias at absolute true times (the constant plus steps and drifts)."""
+        return self.time_bias_s + self.moving("time", true_time_s)
 
 
 @dataclass(frozen=True)
@@ -369,8 +418,11 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     flight = traj["flight"][i0][seen]
     height = pos["height_m"][seen]
     report = reported_altitude_m(scenario, height, pos["east_m"][seen], pos["north_m"][seen], t_true)
-    meas_range = true_range + radar.range_error_m(true_range, ground) + rng.normal(0, site.sigma_range_m, n)
-    meas_az = true_az + radar.azimuth_error_deg(true_az) + rng.normal(0, site.sigma_azimuth_deg, n)
+    epoch = scenario.start.timestamp()
+    moves = bool(radar.steps or radar.drifts)
+    t_abs = epoch + t_true if moves else None
+    meas_range = true_range + radar.range_error_m(true_range, ground, t_abs) + rng.normal(0, site.sigma_range_m, n)
+    meas_az = true_az + radar.azimuth_error_deg(true_az, t_abs) + rng.normal(0, site.sigma_azimuth_deg, n)
     outlier = rng.random(n) < scenario.outlier_fraction
     n_out = int(outlier.sum())
     meas_range[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(500, 3000, n_out)
@@ -381,11 +433,10 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     step_ft = np.where(fmode_s, 25.0, 100.0)
     altitude_ft = np.round(report / geometry.FT_TO_M / step_ft) * step_ft
     track_number = (flight * 7 + sum(map(ord, site.id))) % 4096 + 1
-    epoch = scenario.start.timestamp()
     return pl.DataFrame(
         {
             "radar": np.full(n, site.id),
-            "time_s": epoch + t_true + radar.time_bias_s,
+            "time_s": epoch + t_true + (radar.time_error_s(epoch + t_true) if moves else radar.time_bias_s),
             "range_m": meas_range,
             "azimuth_deg": geometry.wrap_azimuth_deg(meas_az),
             "altitude_ft": altitude_ft,
@@ -401,6 +452,56 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
             "outlier": outlier,
         }
     )
+
+
+def with_movements(scenario: Scenario, steps: dict[str, list[BiasStep]] | None = None,
+                   drifts: dict[str, list[BiasDrift]] | None = None) -> Scenario:
+    """The scenario with steps and drifts added to its radars' constants, by radar id
+    (``"*"``: every radar). An unknown radar or term is an error that names the choices."""
+    ids = [r.site.id for r in scenario.radars]
+    added: dict[str, dict[str, list]] = {rid: {"steps": [], "drifts": []} for rid in ids}
+    for kind, given in (("steps", steps or {}), ("drifts", drifts or {})):
+        for rid, items in given.items():
+            if rid != "*" and rid not in added:
+                raise KeyError(f"no radar {rid!r} in scenario {scenario.name}: choose one of {', '.join(ids)}")
+            for item in items:
+                if item.term not in BIAS_TERMS:
+                    raise KeyError(f"unknown term {item.term!r}: choose one of {', '.join(BIAS_TERMS)}")
+            for target in (ids if rid == "*" else [rid]):
+                added[target][kind] += list(items)
+    radars = tuple(
+        dataclasses.replace(r, steps=r.steps + tuple(added[r.site.id]["steps"]),
+                            drifts=r.drifts + tuple(added[r.site.id]["drifts"]))
+        for r in scenario.radars
+    )
+    return dataclasses.replace(scenario, radars=radars)
+
+
+def parse_step(text: str) -> tuple[str, BiasStep]:
+    """``RADAR,TERM,WHEN,SIZE`` (WHEN in ISO 8601, UTC unless it says otherwise) as (radar, step)."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 4:
+        raise KeyError(f"--step {text!r}: give RADAR,TERM,WHEN,SIZE (e.g. KOLT,azimuth,2026-03-06T10:30:00,0.08)")
+    try:
+        at = datetime.fromisoformat(parts[2].replace("Z", "+00:00"))
+        size = float(parts[3])
+    except ValueError as exc:
+        raise KeyError(f"--step {text!r}: {exc}") from None
+    at = at if at.tzinfo else at.replace(tzinfo=timezone.utc)
+    return parts[0], BiasStep(parts[1], at, size)
+
+
+def parse_drift(text: str) -> tuple[str, BiasDrift]:
+    """``RADAR,TERM,AMPLITUDE[,PEAK_HOUR]`` (RADAR ``*``: every radar) as (radar, drift)."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in (3, 4):
+        raise KeyError(f"--drift {text!r}: give RADAR,TERM,AMPLITUDE[,PEAK_HOUR] (e.g. *,azimuth,0.02)")
+    try:
+        numbers = [float(x) for x in parts[2:]]
+    except ValueError as exc:
+        raise KeyError(f"--drift {text!r}: {exc}") from None
+    drift = BiasDrift(parts[1], numbers[0]) if len(numbers) == 1 else BiasDrift(parts[1], numbers[0], peak_utc_hour=numbers[1])
+    return parts[0], drift
 
 
 def scenario_by_name(name: str, hours: float | None = None, flights: int | None = None) -> Scenario:
