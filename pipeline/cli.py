@@ -351,13 +351,15 @@ def report(config: Config, version, out_dir, truth_path):
               help="Estimators to run, comma-separated; the report is of the first.")
 @click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
 @click.option("--dry-run", is_flag=True, help="Print the plan (files, days, estimators) and change nothing.")
+@click.option("--no-report", is_flag=True, help="Do not write the report (the estimates and the change alarm only).")
 @warehouse_option
 @command
-def nightly(config: Config, archive, sites_file, window_days, algorithms, scheduler, dry_run):
+def nightly(config: Config, archive, sites_file, window_days, algorithms, scheduler, dry_run, no_report):
     """Incremental run over an archive: ingest what is new, estimate over a rolling window, report.
 
-    Exit status: 0 done, 2 nothing new (nothing published), 3 another run holds the lock,
-    1 failed. A run record is appended to <warehouse>/nightly.jsonl.
+    Exit status: 0 done, 4 done and a bias change found (rows in bias_changes; the run record's
+    "changes"), 2 nothing new (nothing published), 3 another run holds the lock, 1 failed. A run
+    record is appended to <warehouse>/nightly.jsonl.
     """
     from pipeline.jobs.nightly import run_nightly
 
@@ -368,8 +370,8 @@ def nightly(config: Config, archive, sites_file, window_days, algorithms, schedu
                               f"choose from {', '.join(ESTIMATORS)}")
     warehouse = Warehouse.from_config(config, create=True)
     result = run_nightly(archive, sites_file, warehouse, config, window_days=window_days, algorithms=names,
-                         scheduler=scheduler, dry_run=dry_run, say=out.print)
-    (out.print if result.exit_code in (0, 2) else console.print)(f"radar-bias nightly: {result.message}")
+                         scheduler=scheduler, dry_run=dry_run, say=out.print, report=not no_report)
+    (out.print if result.exit_code in (0, 2, 4) else console.print)(f"radar-bias nightly: {result.message}")
     sys.exit(result.exit_code)
 
 

@@ -159,6 +159,25 @@ class DaskConfig:
 
 
 @dataclass(frozen=True)
+class ChangesConfig:
+    """[changes]: the change alarm after each nightly parametric estimate (README, Biases over time)."""
+    false_alarm_rate: float
+    design_nights: int
+    min_encounters_each_side: int
+    drift_period_s: float
+    min_delta_range_m: float
+    min_delta_gain_ppm: float
+    min_delta_azimuth_deg: float
+    min_delta_time_s: float
+    same_change_s: float
+
+    def min_delta(self, term: str) -> float:
+        """The smallest step in ``term`` worth an alarm (0 for a term without a setting)."""
+        return {"range": self.min_delta_range_m, "gain": self.min_delta_gain_ppm,
+                "azimuth": self.min_delta_azimuth_deg, "time": self.min_delta_time_s}.get(term, 0.0)
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration (conf/radar-bias.toml, a user's file over it, command-line
     overrides), one frozen section per table."""
@@ -174,6 +193,7 @@ class Config:
     heights: HeightsConfig
     gauge: GaugeConfig
     dask: DaskConfig
+    changes: ChangesConfig
 
     def override(self, **dotted: Any) -> "Config":
         """A copy with ``section__key=value`` replaced (None values are ignored)."""

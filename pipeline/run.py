@@ -135,6 +135,38 @@ def run_estimate(
                            tables.bias_field, fields, estimator, timings)
 
 
+# per encounter and radar: the span of the radar's plots in it (when its own estimate applies)
+RADAR_SPANS_SQL = """
+    SELECT encounter_id, radar, min(time_s) AS start_s, max(time_s) AS end_s FROM encounter_plots GROUP BY ALL
+"""
+
+
+def run_change_alarm(warehouse: Warehouse, config: Config, outcome: EstimateOutcome) -> pl.DataFrame:
+    """The change alarm after an estimate (``pipeline.products.changes``): the steps within the
+    version's window not reported before, written as the version's ``bias_changes`` rows and
+    returned. Estimators without per-encounter estimates (the field ones) find none."""
+    from pipeline import schemas
+    from pipeline.products.changes import encounter_series, find_changes, is_known
+    from pipeline.warehouse.views import TERM_UNITS
+
+    found = []
+    if getattr(outcome.estimator, "own_estimates_", None) is not None:
+        series = encounter_series(outcome.estimator, warehouse.query(RADAR_SPANS_SQL))
+        n_series = len(outcome.estimator.geometry_.radars) * len(outcome.estimator.terms)
+        known = warehouse.query("SELECT * FROM bias_changes WHERE algorithm = ?", params=[outcome.estimator.name])
+        found = [c for c in find_changes(series, config.changes, n_series)
+                 if not is_known(c, known, config.changes.same_change_s)]
+    rows = [{**{k: v for k, v in c.items() if k != "change_time_s"}, "unit": TERM_UNITS.get(c["term"], ""),
+             "detected_in_version": outcome.version, "algorithm": outcome.estimator.name,
+             "change_time": c["change_time_s"]} for c in found]
+    frame = pl.DataFrame(rows, schema={n: pl.Float64 if n == "change_time" else pl.from_arrow(
+        schemas.BIAS_CHANGES.schema.empty_table()).schema[n] for n in schemas.BIAS_CHANGES.names})
+    frame = frame.with_columns(pl.from_epoch((pl.col("change_time") * 1e6).round().cast(pl.Int64), time_unit="us")
+                               .dt.replace_time_zone("UTC").alias("change_time")).select(schemas.BIAS_CHANGES.names)
+    warehouse.write_changes(outcome.version, frame.to_arrow())
+    return frame
+
+
 def _field_or_empty(frame: pl.DataFrame) -> pl.DataFrame:
     from pipeline import schemas
 

@@ -446,13 +446,56 @@ VERSIONS = _t(
      "factor the published sds were multiplied by because the model does not fit (1: not inflated)"),
 )
 
+BIAS_HISTORY = _t(
+    "bias_history",
+    "one row per radar, term and version (a view over radar_bias and versions)",
+    "Each radar's constants over the published versions, one term a row: `SELECT * FROM bias_history WHERE "
+    "radar = 'KOLT' AND term = 'azimuth' ORDER BY time_from` is its trend. Terms a version did not estimate "
+    "have no row.",
+    ("version", pa.int64(), "version"),
+    ("algorithm", pa.string(), "estimator"),
+    ("variant", pa.string(), "estimator variant"),
+    ("radar", pa.string(), "radar id"),
+    ("term", pa.string(), "range, gain, azimuth or time (as --terms names them)"),
+    ("unit", pa.string(), "m, ppm, deg or s"),
+    ("time_from", TS, "first plot time of the version's window"),
+    ("time_to", TS, "last plot time of the version's window"),
+    ("created_at", TS, "publication time of the version"),
+    ("estimate", pa.float64(), "the constant (radar_bias column of the term)"),
+    ("sd", pa.float64(), "its standard deviation"),
+    ("n_plots", pa.int64(), "plots of this radar the version used"),
+)
+
+BIAS_CHANGES = _t(
+    "bias_changes",
+    "one row per detected change (a step in one term of one radar), in the version that first found it",
+    "Changes found by the alarm after each parametric estimate (README, Biases over time): a step "
+    "within the version's window, located by a likelihood-ratio search over the encounters' own "
+    "estimates, significant beyond the threshold set by changes.false_alarm_rate and larger than "
+    "changes.min_delta_*. A change already reported by an earlier version is not reported again.",
+    ("radar", pa.string(), "radar id"),
+    ("term", pa.string(), "range, gain, azimuth or time"),
+    ("unit", pa.string(), "m, ppm, deg or s"),
+    ("detected_in_version", pa.int64(), "the version whose estimate found it"),
+    ("algorithm", pa.string(), "estimator of that version"),
+    ("change_time", TS, "best estimate of when the step happened (UTC)"),
+    ("change_time_sd_s", pa.float64(), "its standard deviation, seconds (from where the likelihood ratio drops by 1)"),
+    ("before", pa.float64(), "the constant before the step"),
+    ("after", pa.float64(), "the constant after the step"),
+    ("delta", pa.float64(), "after - before"),
+    ("delta_sd", pa.float64(), "its standard deviation"),
+    ("significance", pa.float64(), "|delta| / delta_sd at the best change time (the likelihood ratio's square root)"),
+    ("threshold", pa.float64(), "the significance a change had to exceed (from changes.false_alarm_rate)"),
+    ("n_encounters", pa.int64(), "encounters of this radar in the search"),
+)
+
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
         PLOTS, REJECTS, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, TRACK_PLOTS, GRID, ENCOUNTERS,
         ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
-        RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, VERSIONS,
+        RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, VERSIONS, BIAS_HISTORY, BIAS_CHANGES,
     )
 }
 

@@ -21,13 +21,13 @@ from pathlib import Path
 from pipeline.formats import rawlogs
 from pipeline.config import Config
 from pipeline.faults import checkpoint
-from pipeline.run import run_estimate, run_report
+from pipeline.run import run_change_alarm, run_estimate, run_report
 from pipeline.stages import run_stages
 from pipeline.sites import load_sites
 from pipeline.ingest import ingest
 from pipeline.warehouse import Warehouse, utcnow
 
-EXIT_OK, EXIT_FAILED, EXIT_NOTHING_NEW, EXIT_LOCKED = 0, 1, 2, 3
+EXIT_OK, EXIT_FAILED, EXIT_NOTHING_NEW, EXIT_LOCKED, EXIT_CHANGED = 0, 1, 2, 3, 4
 
 
 @dataclass
@@ -71,6 +71,7 @@ def plan(archive: str | Path, warehouse: Warehouse) -> tuple[list[rawlogs.RawFil
 def run_nightly(
     archive: str | Path, sites_file: str | Path, warehouse: Warehouse, config: Config, *, window_days: int,
     algorithms: tuple[str, ...], scheduler: str | None = None, dry_run: bool = False, client=None, say=print,
+    report: bool = True,
 ) -> NightlyResult:
     """One nightly run over ``archive`` (see the module docstring). A failed ingest, stage build,
     estimate or report is recorded in ``nightly.jsonl`` and returned as EXIT_FAILED, not raised.
@@ -83,6 +84,8 @@ def run_nightly(
         The estimators to run; the report is of the first one's version.
     dry_run
         Only say what would be done (``say`` prints each new file).
+    report
+        Write the report of the first algorithm's version (False: the record's report is None).
     """
     started = utcnow()
     t0 = time.perf_counter()
@@ -124,15 +127,21 @@ def run_nightly(
             run_stages(warehouse, config, window=window)
             timings["stages_s"] = time.perf_counter() - t
             checkpoint("nightly-after-stages")
-            versions = {}
+            versions, changes = {}, []
             for algorithm in algorithms:
                 t = time.perf_counter()
                 outcome = run_estimate(warehouse, config, algorithm, scheduler=scheduler, client=client, window=window)
                 timings[f"{algorithm}_s"] = time.perf_counter() - t
                 versions[algorithm] = outcome.version
                 say(f"published version {outcome.version} ({algorithm})")
+                found = run_change_alarm(warehouse, config, outcome)
+                changes += found.to_dicts()
+                for c in found.iter_rows(named=True):
+                    say(f"change: {c['radar']} {c['term']} {c['delta']:+.4g} {c['unit']} (sd {c['delta_sd']:.2g}) "
+                        f"at {c['change_time']:%Y-%m-%d %H:%M} UTC, found by version {c['detected_in_version']}")
+            record["changes"] = changes
             t = time.perf_counter()
-            report_path, _, _ = run_report(warehouse, config, versions[algorithms[0]])
+            report_path = run_report(warehouse, config, versions[algorithms[0]])[0] if report else None
             timings["report_s"] = time.perf_counter() - t
             record.update(versions=versions, report=str(report_path))
         except Exception as exc:  # recorded for the scheduler, then reported as a failure
@@ -144,8 +153,9 @@ def run_nightly(
                                 "at": utcnow().isoformat()})
         record.update(status="done", timings=timings, seconds=time.perf_counter() - t0)
         warehouse.append_record("nightly", record)
-        return NightlyResult(EXIT_OK, f"ingested {len(new)} new file(s); published versions "
-                             f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; report {report_path}", record)
+        found = f"; {len(changes)} bias change(s) found (bias_changes)" if changes else ""
+        return NightlyResult(EXIT_CHANGED if changes else EXIT_OK, f"ingested {len(new)} new file(s); published versions "
+                             f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; report {report_path}{found}", record)
 
 
 def _days(raw: rawlogs.RawFile, sites, config: Config) -> list[str]:

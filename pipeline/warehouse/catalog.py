@@ -66,6 +66,13 @@ class Catalog:
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 
+    def write_changes(self, version: int, table: pa.Table) -> Path:
+        """The bias_changes rows version ``version`` found (possibly none), as one file written
+        atomically after the version's publish (view ``bias_changes``)."""
+        path = self.changes_path(version)
+        write_table_atomic(schemas.check(table, schemas.BIAS_CHANGES), path)
+        return path
+
     # ---- corrected plots ---------------------------------------------------
     def write_corrected_part(self, staging: Path, name: str, table: pa.Table) -> None:
         """Write one part of a version's corrected plots into a staging folder (see ``swap_corrected``)."""

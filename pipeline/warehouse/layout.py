@@ -176,6 +176,10 @@ class Layout:
         """Folder of one version of bias table ``table`` (radar_bias, bias_field)."""
         return self.root / "bias" / table / f"version={version}"
 
+    def changes_path(self, version: int) -> Path:
+        """The bias_changes rows a version found (written after its publish)."""
+        return self.root / "bias" / "bias_changes" / f"version={version}" / "part-0.parquet"
+
     def corrected_path(self, version: int) -> Path:
         """Folder of a version's corrected plots."""
         return self.root / "corrected" / f"version={version}"

@@ -153,7 +153,35 @@ class Views:
             "stddev_samp(offset_m) AS spread_m, count(*) AS n_encounters, sum(n_plots)::BIGINT AS n_plots "
             "FROM height_offsets GROUP BY ALL"
         )
+        out.append(bias_history_view())
+        out.append(self._changes_view(listed))
         return out
+
+    def _changes_view(self, listed: list[int]) -> str:
+        """bias_changes: the changes found by the listed versions (one file each, written after the
+        version's publish; a version without a file found none or was published before the alarm)."""
+        paths = [p for p in (self.changes_path(v) for v in sorted(listed)) if p.exists()]
+        spec = schemas.BIAS_CHANGES
+        if not paths:
+            return f"CREATE VIEW bias_changes AS {empty_select(spec)}"
+        files = ", ".join(f"'{sql_str(str(p))}'" for p in paths)
+        return f"CREATE VIEW bias_changes AS SELECT {', '.join(spec.names)} FROM read_parquet([{files}], hive_partitioning = false)"
+
+
+TERM_UNITS = {"range": "m", "gain": "ppm", "azimuth": "deg", "time": "s"}
+
+
+def bias_history_view() -> str:
+    """bias_history: radar_bias unpivoted to one row per radar, term and version, with the window."""
+    from pipeline.estimators.base import TERM_COLUMNS
+
+    parts = [
+        f"SELECT rb.version, rb.algorithm, v.variant, rb.radar, '{term}' AS term, '{TERM_UNITS.get(term, '')}' AS unit, "
+        f"v.time_from, v.time_to, v.created_at, rb.{col} AS estimate, rb.{sd_col} AS sd, rb.n_plots "
+        f"FROM radar_bias rb JOIN versions v USING (version) WHERE rb.{col} IS NOT NULL"
+        for term, (col, sd_col) in TERM_COLUMNS.items()
+    ]
+    return "CREATE VIEW bias_history AS " + " UNION ALL ".join(parts)
 
 
 def empty_select(spec: schemas.Table) -> str:
