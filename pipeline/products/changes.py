@@ -83,8 +83,10 @@ def step_search(start_s, end_s, value, sd, period_s: float = 86_400.0, min_side:
     taus = np.arange(np.floor(t0.min() / resolution_s) * resolution_s, t1.max() + resolution_s, resolution_s)
     length = np.maximum(t1 - t0, 1e-9)
     U = np.clip((t1[None, :] - taus[:, None]) / length[None, :], 0.0, 1.0)  # (candidates, encounters)
+    # a candidate in a gap of the traffic is the same as the next: one candidate per distinct split
+    distinct = np.r_[True, np.any(U[1:] != U[:-1], axis=1)]
     sides = np.minimum((U < 0.5).sum(axis=1), (U > 0.5).sum(axis=1))
-    keep = sides >= min_side
+    keep = distinct & (sides >= min_side)
     if not keep.any():
         return None
     taus, U = taus[keep], U[keep]
