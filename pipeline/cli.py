@@ -24,10 +24,11 @@ log = logging.getLogger("radar-bias")
 # errors whose message is the whole story: printed as one line, no traceback
 from pipeline.estimators import ESTIMATORS, EstimationError  # noqa: E402
 from pipeline.formats.rawlogs import RawLogError  # noqa: E402
+from pipeline.products.export import ExportError  # noqa: E402
 from pipeline.sites import SitesError  # noqa: E402
 from pipeline.warehouse import Warehouse, WarehouseError  # noqa: E402
 
-USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, duckdb.Error, KeyError)
+USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, ExportError, duckdb.Error, KeyError)
 
 
 def _fail(message: str) -> None:
@@ -278,7 +279,8 @@ def sql(config: Config, query, fmt, max_rows):
 
     Views: plots, rejects, manifest, sites, tracks, track_plots, grid, encounters,
     encounter_plots, epochs, segments, segment_plots, tuples, cell_sets, segment_pairs,
-    cross_track_sets, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
+    cross_track_sets, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest,
+    bias_history (the constants over the versions), bias_changes (the change alarm's findings).
     """
     statements = duckdb.extract_statements(query)
     if not statements:
@@ -321,6 +323,33 @@ def correct(config: Config, version):
               f"({stats['n_plots'] - stats['n_corrected']:,} left as they were: no support); "
               f"{stats['n_without_altitude_left_out']:,} plots without altitude left out")
     out.print(f"written: {path}; query it as the view corrected_plots")
+
+
+@main.command()
+@click.option("--version", "version", type=int, required=True, help="The published version to export.")
+@click.option("--format", "fmt", type=click.Choice(["cat063", "json", "csv"]), required=True,
+              help="ASTERIX CAT063 (one record per radar with its SAC/SIC), or JSON / CSV for tracker configuration files.")
+@click.option("--out", "out_file", type=click.Path(dir_okay=False), required=True, help="The file to write.")
+@click.option("--sdps", default="0/0", show_default=True, help="CAT063: SAC/SIC of the sender (I063/010).")
+@warehouse_option
+@command
+def export(config: Config, version, fmt, out_file, sdps):
+    """Write a version's constants for a tracker: CAT063 sensor status records (I063/070 time-stamping
+    bias, /080 SSR range gain and bias, /081 SSR azimuth bias, /090-/091 PSR when estimated; the README
+    lists the scaling), JSON or CSV. Signs as the contract: a bias is measured minus true."""
+    from pipeline.run import run_export
+
+    try:
+        sdps_ids = tuple(int(x) for x in sdps.split("/"))
+        assert len(sdps_ids) == 2 and all(0 <= x <= 255 for x in sdps_ids)
+    except (ValueError, AssertionError):
+        raise WarehouseError(f"--sdps {sdps!r}: give SAC/SIC, two integers 0-255 (e.g. 25/200)") from None
+    warehouse = Warehouse.from_config(config)
+    done = run_export(warehouse, version, fmt, out_file, sdps_ids)
+    out.print(f"version {version}: {len(done['radars'])} radar(s) written as {fmt} to {done['path']}")
+    if done["left_out"]:
+        console.print(f"[yellow]warning:[/] left out (no sac/sic in the sites file): {', '.join(done['left_out'])}",
+                      highlight=False)
 
 
 @main.command()

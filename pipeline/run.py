@@ -239,6 +239,29 @@ def run_correct(warehouse: Warehouse, config: Config, version: int, progress=Non
     return path, stats
 
 
+def run_export(warehouse: Warehouse, version: int, fmt: str, out: str | Path, sdps: tuple[int, int] = (0, 0)) -> dict:
+    """Write a version's constants for a tracker (``pipeline.products.export``): CAT063, JSON or
+    CSV into ``out``; returns what was written (radars, radars left out for lack of SAC/SIC)."""
+    from pipeline.products.export import cat063_block, export_csv, export_json
+
+    row = _version(warehouse, version)
+    radar_bias, _ = _version_tables(warehouse, version)
+    rows = radar_bias.sort("radar").to_dicts()
+    sites = {s.id: (s.sac, s.sic) if s.sac is not None and s.sic is not None else None for s in warehouse.read_sites()}
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if fmt == "cat063":
+        path.write_bytes(cat063_block(rows, sites, sdps, row["created_at"]))
+    elif fmt == "json":
+        path.write_text(export_json(row, rows, sites))
+    elif fmt == "csv":
+        path.write_text(export_csv(rows, sites))
+    else:
+        raise WarehouseError(f"unknown export format {fmt!r}: choose cat063, json or csv")
+    left_out = [r["radar"] for r in rows if not sites.get(r["radar"])] if fmt == "cat063" else []
+    return {"path": path, "radars": [r["radar"] for r in rows if r["radar"] not in left_out], "left_out": left_out}
+
+
 def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str | Path | None = None,
                truth_path: str | Path | None = None) -> tuple[Path, Path, dict]:
     """report.html and report.json of a version: consistency before and after, biases, field maps, truth."""

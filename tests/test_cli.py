@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from pipeline.cli import main
 
-COMMANDS = ["simulate", "ingest", "estimate", "sql", "correct", "report", "nightly", "demo", "benchmark", "tables"]
+COMMANDS = ["simulate", "ingest", "estimate", "sql", "correct", "report", "export", "nightly", "demo", "benchmark", "tables"]
 
 
 @pytest.mark.parametrize("name", COMMANDS)
