@@ -68,6 +68,7 @@ class EncountersConfig:
     min_overlap_s: float
     min_plots_per_radar: int
     max_separation_m: float
+    max_identity_separation_m: float
     partitions: int
 
 
@@ -91,6 +92,7 @@ class ParametricConfig:
     reject_sd: float
     max_rounds: int
     tolerance_sd: float
+    encounter_gate_rms: float
     trajectory_iterations: int
     prior_range_bias_m: float
     prior_azimuth_bias_deg: float

@@ -308,10 +308,19 @@ def run_report(warehouse: Warehouse, config: Config, version: int, out_dir: str 
             "n_encounters": offsets.height, "mean_offset_m": float(offsets["offset_m"].mean()),
             "spread_m": float(offsets["offset_m"].std() or 0.0), "median_sd_m": float(offsets["offset_sd_m"].median()),
         }
+    from pipeline.products import history as story
+
+    past = warehouse.query(
+        "SELECT * FROM bias_history WHERE algorithm = ? AND version <= ? AND time_to >= ?::TIMESTAMPTZ - INTERVAL (?) DAY",
+        params=[row["algorithm"], int(version), row["time_to"], story.HISTORY_DAYS])
+    changes = warehouse.query("SELECT * FROM bias_changes WHERE algorithm = ? AND detected_in_version <= ?",
+                              params=[row["algorithm"], int(version)])
+    figures.update(story.history_figures(past, changes))
     sites_enu = {s.id: tuple(frame.to_enu(s.frame.origin_ecef)[:2]) for s in sites}
     html_text = render(figures, field_maps(field, sites_enu, cell_size), distance_histogram(
         before["distance_m"].to_numpy(), after["distance_m"].to_numpy()),
-        pair_bars(s_before["per_pair"], s_after["per_pair"]), height_offset_map(offsets) if offsets.height else None)
+        pair_bars(s_before["per_pair"], s_after["per_pair"]), height_offset_map(offsets) if offsets.height else None,
+        changes=story.changes_html(changes), trend=story.trend_html(story.trend_plots(past, changes)))
     out = Path(out_dir) if out_dir else warehouse.version_dir("radar_bias", version)
     out.mkdir(parents=True, exist_ok=True)
     html_path, json_path = out / "report.html", out / "report.json"

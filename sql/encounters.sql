@@ -6,6 +6,9 @@
 --   min_plots_per_radar  a track needs this many plots to take part
 --   max_separation_m     and the median distance between its plots and its partner's
 --                        (interpolated at the same instants) must not exceed this
+--   max_identity_separation_m  the same gate, looser, for tracks that share a Mode S address
+--                        (identity first: large biases must not break the pairs; the
+--                        parametric estimator gates what is left on its residuals)
 --   gap_limit_s          as tracks: a partner's plots further apart in time than this do
 --                        not bracket a plot (no separation is taken across a gap)
 -- Identity: Mode S tracks pair by address; Mode 3/A-only tracks by code, and then only if
@@ -20,6 +23,7 @@ candidate_pairs AS (
     SELECT
         a.track_id AS track_a,
         b.track_id AS track_b,
+        a.address IS NOT NULL AS by_address,
         greatest(a.time_start, b.time_start) AS overlap_start,
         least(a.time_end, b.time_end) AS overlap_end
     FROM eligible AS a
@@ -85,10 +89,12 @@ separations AS (
 ),
 
 valid_pairs AS (
-    SELECT track_a, track_b, median(separation_m) AS median_separation_m
-    FROM separations
-    GROUP BY track_a, track_b
-    HAVING median(separation_m) <= getvariable('max_separation_m')
+    SELECT s.track_a, s.track_b, median(s.separation_m) AS median_separation_m
+    FROM separations AS s
+    JOIN candidate_pairs AS c USING (track_a, track_b)
+    GROUP BY s.track_a, s.track_b, c.by_address
+    HAVING median(s.separation_m) <= CASE WHEN c.by_address THEN getvariable('max_identity_separation_m')
+                                          ELSE getvariable('max_separation_m') END
 ),
 
 linked AS (

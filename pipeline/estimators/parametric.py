@@ -145,15 +145,17 @@ class ParametricEstimator(Estimator):
         self.timings_ = {"fits_s": 0.0, "fusion_s": 0.0}
         max_rounds = 1 if self.variant == "linearized" else 1 + self.config.max_rounds
 
-        def fits(b: np.ndarray, first: bool) -> list[EncounterResult]:
-            return self._fits(source, b, first)
+        def fits(b: np.ndarray, first: bool, gate: bool = True) -> list[EncounterResult]:
+            return self._fits(source, b, first, gate)
 
         b = np.zeros(len(geom.radars) * len(terms))
+        self.gated_out_: list[str] = []
         results = fits(b, first=True)  # round 0: linearised at the measured positions
         fusion: Fusion | None = None
         b_eval = b
         for round_no in range(max_rounds):
             source.progress(round_no, max_rounds)
+            gated_before = list(self.gated_out_)
             if round_no == 1 and self.config.starts > 1:
                 b, results = self._best_start(b, fits)
             elif round_no > 0:
@@ -166,17 +168,22 @@ class ParametricEstimator(Estimator):
             sd = np.sqrt(np.maximum(np.diag(np.nan_to_num(fusion.cov)), 1e-300))
             change = float(np.max(np.abs(step[fusion.active]) / sd[fusion.active]))
             log.info("round %d: %d encounters, largest step %.3g sd", round_no, len(results), change)
-            if round_no > 0 and change < self.config.tolerance_sd:
-                break
+            if round_no > 0 and change < self.config.tolerance_sd and self.gated_out_ == gated_before:
+                break  # the biases and the set of encounters both stopped changing
+        if self.gated_out_:
+            self.warnings_.append(
+                f"{len(self.gated_out_)} encounter(s) left out: normalised residual RMS above "
+                f"{self.config.encounter_gate_rms:g} at the fitted biases (a wrong pairing, or a model that does not fit)")
         assert fusion is not None
         self._finish(geom, terms, b, b_eval, fusion, results)
         self.frame_, self.cell_size_m_ = source.frame, source.cell_size_m
         self.cell_counts_ = source.query(CELL_COUNTS_SQL)
         self.encounter_spans_ = source.query(ENCOUNTER_SPANS_SQL) if self.heights.term_tuple else None
 
-    def _fits(self, source: PartSource, b: np.ndarray, first: bool) -> list[EncounterResult]:
+    def _fits(self, source: PartSource, b: np.ndarray, first: bool, gate: bool = True) -> list[EncounterResult]:
         """One pass over all encounters at biases ``b`` (``first``: linearised, no rejection), on the
-        cluster; encounters faster than the speed limit are dropped (with a warning on the first pass)."""
+        cluster; encounters faster than the speed limit are dropped (with a warning on the first pass),
+        and after the first pass (``gate``) those that do not fit (``_gate``)."""
         t0 = time.perf_counter()
         settings = self._settings(reject=not first)
         results = source.map_parts("encounter_plots", fit_part, source.geometry, source.frame, settings, b, first)
@@ -193,8 +200,20 @@ class ParametricEstimator(Estimator):
                 f"{len(results) - len(kept)} encounter(s) dropped: fitted speed above "
                 f"{self.config.max_speed_mps:g} m/s (split or mislabelled tracks)"
             )
+        if gate and not first:
+            kept = self._gate(kept)
         if not kept:
             raise EstimationError("every encounter was dropped as physically impossible (speed limit)")
+        return kept
+
+    def _gate(self, results: list[EncounterResult]) -> list[EncounterResult]:
+        """Pairing by identity, gated on the residuals at the current biases: the encounters whose
+        normalised residual RMS is at most ``encounter_gate_rms`` (``gated_out_``: the others)."""
+        limit = self.config.encounter_gate_rms
+        kept = [r for r in results if r.n_residuals == 0 or np.sqrt(r.rss / r.n_residuals) <= limit]
+        self.gated_out_ = sorted({r.encounter_id for r in results} - {r.encounter_id for r in kept})
+        if not kept:
+            raise EstimationError(f"every encounter fits worse than parametric.encounter_gate_rms = {limit:g}")
         return kept
 
     def _fuse(self, results: list[EncounterResult], b: np.ndarray, n_radars: int, reference: int | None) -> Fusion:
@@ -219,7 +238,7 @@ class ParametricEstimator(Estimator):
         candidates = [seed, np.zeros_like(seed), -seed][: self.config.starts]
         best = None
         for k, start in enumerate(candidates):
-            results = fits(start, first=False)
+            results = fits(start, first=False, gate=False)  # the starts compared on the same encounters
             cost = sum(r.cost for r in results)
             per_residual = cost / max(1, sum(r.n_residuals for r in results))
             log.info("start %d: robust cost %.6g (%.3g per residual)", k, cost, per_residual)
@@ -228,7 +247,7 @@ class ParametricEstimator(Estimator):
             if k == 0 and per_residual <= self.config.start_accept_cost:
                 break  # the seed fits to the noise: no other start can do much better
         self.start_ = best[1]
-        return best[2], best[3]
+        return best[2], self._gate(best[3])
 
     def _finish(self, geom, terms, b, b_eval, fusion: Fusion, results: list[EncounterResult]) -> None:
         nt = len(terms)

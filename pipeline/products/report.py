@@ -105,8 +105,10 @@ def _table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
     return f"<table><tr>{head}</tr>{''.join(body)}</table>"
 
 
-def render(figures: dict, maps: list[tuple[str, str]], histogram: str, bars: str, offsets_map: str | None = None) -> str:
-    """The self-contained report.html from the figures and the pictures."""
+def render(figures: dict, maps: list[tuple[str, str]], histogram: str, bars: str, offsets_map: str | None = None,
+           changes: str = "", trend: str = "") -> str:
+    """The self-contained report.html from the figures and the pictures; ``changes`` and ``trend``:
+    HTML sections of products/history.py (the detected changes come first)."""
     v = figures["version"]
     radar_cols = [("radar", "radar"), ("range_bias_m", "range bias m"), ("range_bias_sd_m", "sd"),
                   ("range_gain_ppm", "gain ppm"), ("range_gain_sd_ppm", "sd"), ("azimuth_bias_deg", "azimuth bias deg"),
@@ -144,12 +146,13 @@ def render(figures: dict, maps: list[tuple[str, str]], histogram: str, bars: str
 <style>
 body {{ font-family: sans-serif; margin: 2em; color: #222; max-width: 1100px; }}
 table {{ border-collapse: collapse; margin: 1em 0; }} td, th {{ border: 1px solid #bbb; padding: 3px 8px; text-align: right; }}
-th {{ background: #eef; }} figure {{ display: inline-block; margin: 0.5em; }} img {{ max-width: 520px; }}
+th {{ background: #eef; }} figure {{ display: inline-block; margin: 0.5em; }} img {{ max-width: 520px; }} img.wide {{ max-width: 1000px; }}
 .big {{ font-size: 1.3em; }}
 </style></head><body>
 <h1>radar-bias report: version {v['version']} ({html.escape(v['algorithm'])})</h1>
 <p>Published {html.escape(str(v['created_at']))}; data {html.escape(str(v['time_from']))} to {html.escape(str(v['time_to']))};
 {v['n_plots']:,} plots; gauge: {html.escape(str(v['gauge']))}.</p>
+{changes}
 {lam}
 <h2>Consistency between radars</h2>
 <p class="big">RMS distance between different radars' synchronised positions of the same aircraft:
@@ -161,6 +164,7 @@ th {{ background: #eef; }} figure {{ display: inline-block; margin: 0.5em; }} im
 <h2>Biases per radar</h2>
 {_table(figures['radar_bias'], radar_cols)}
 <h3>Observability and data warnings</h3><ul>{warnings}</ul>
+{trend}
 {truth}
 {heights}
 <h2>Bias field per radar</h2>

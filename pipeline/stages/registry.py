@@ -58,6 +58,7 @@ SETTINGS: dict[str, tuple[Parameters, str | None]] = {
             "min_overlap_s": c.encounters.min_overlap_s,
             "min_plots_per_radar": c.encounters.min_plots_per_radar,
             "max_separation_m": c.encounters.max_separation_m,
+            "max_identity_separation_m": c.encounters.max_identity_separation_m,
             "gap_limit_s": c.tracks.gap_limit_s,
         },
         None,
