@@ -208,9 +208,17 @@ class ParametricEstimator(Estimator):
 
     def _gate(self, results: list[EncounterResult]) -> list[EncounterResult]:
         """Pairing by identity, gated on the residuals at the current biases: the encounters whose
-        normalised residual RMS is at most ``encounter_gate_rms`` (``gated_out_``: the others)."""
+        normalised residual RMS is at most ``encounter_gate_rms`` and that lost at most a quarter of
+        their plots as gross outliers (a wrong aircraft's plots all are: ``reject_sd``); ``gated_out_``:
+        the others."""
         limit = self.config.encounter_gate_rms
-        kept = [r for r in results if r.n_residuals == 0 or np.sqrt(r.rss / r.n_residuals) <= limit]
+
+        def fits(r: EncounterResult) -> bool:
+            n_plots = sum(r.n_plots_by_radar.values())
+            rms = np.sqrt(r.rss / r.n_residuals) if r.n_residuals else 0.0
+            return rms <= limit and r.n_rejected <= 0.25 * n_plots
+
+        kept = [r for r in results if fits(r)]
         self.gated_out_ = sorted({r.encounter_id for r in results} - {r.encounter_id for r in kept})
         if not kept:
             raise EstimationError(f"every encounter fits worse than parametric.encounter_gate_rms = {limit:g}")
