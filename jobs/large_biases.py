@@ -40,7 +40,11 @@ def main() -> None:
         for k, (name, (scenario, gate)) in enumerate(runs.items()):
             config = load_config().override(encounters__max_separation_m=gate, encounters__max_identity_separation_m=gate)
             net = simulate_and_ingest(scenario, args.seed, Path(tmp) / str(k), config)
-            outcome = run_estimate(net.warehouse, net.config, "parametric", client=client)
+            try:
+                outcome = run_estimate(net.warehouse, net.config, "parametric", client=client)
+            except Exception as exc:  # the old gate may leave too little to fit: say so, go on
+                print(f"{name}: failed: {type(exc).__name__}: {exc}", flush=True)
+                continue
             enc = dict(net.warehouse.query("SELECT radar, count(DISTINCT encounter_id) FROM encounters GROUP BY 1").rows())
             truth = {r.site.id: r for r in scenario.radars}
             out[name] = {r["radar"]: {**r, "encounters": enc.get(r["radar"], 0),
@@ -53,7 +57,7 @@ def main() -> None:
     print("\n| run | radar | encounters (share of small) | plots used | range sd m (ratio) | azimuth sd deg (ratio) | range error m | azimuth error deg |")
     print("|---|---|---|---|---|---|---|---|")
     for name, rows in out.items():
-        for radar in sorted(r for r in rows if not r.startswith("_")):
+        for radar in sorted(r for r in rows if not r.startswith("_") and r in ref):
             r, s = rows[radar], ref[radar]
             print(f"| {name} | {radar} | {r['encounters']} ({r['encounters'] / s['encounters']:.2f}) | {r['n_plots']:,} | "
                   f"{r['range_bias_sd_m']:.2f} ({r['range_bias_sd_m'] / s['range_bias_sd_m']:.2f}) | "

@@ -215,7 +215,8 @@ class ParametricEstimator(Estimator):
 
         def fits(r: EncounterResult) -> bool:
             n_plots = sum(r.n_plots_by_radar.values())
-            rms = np.sqrt(r.rss / r.n_residuals) if r.n_residuals else 0.0
+            # rss is the quadratic model's minimum: it can fall below 0 far from the solution
+            rms = np.sqrt(max(r.rss, 0.0) / r.n_residuals) if r.n_residuals else 0.0
             return rms <= limit and r.n_rejected <= 0.25 * n_plots
 
         kept = [r for r in results if fits(r)]
