@@ -143,7 +143,10 @@ class ParametricEstimator(Estimator):
         self.evaluations_ = 0  # passes of fits over all encounters (rounds, plus extra starts)
         self.start_ = 0
         self.timings_ = {"fits_s": 0.0, "fusion_s": 0.0}
-        max_rounds = 1 if self.variant == "linearized" else 1 + self.config.max_rounds
+        # nonlinear: rounds to a first estimate with every encounter, then (if the residual gate
+        # leaves any out) rounds with the gate until the biases and the gated set stop changing
+        max_rounds = 1 if self.variant == "linearized" else 1 + 2 * self.config.max_rounds
+        gating = False
 
         def fits(b: np.ndarray, first: bool, gate: bool = True) -> list[EncounterResult]:
             return self._fits(source, b, first, gate)
@@ -159,7 +162,7 @@ class ParametricEstimator(Estimator):
             if round_no == 1 and self.config.starts > 1:
                 b, results = self._best_start(b, fits)
             elif round_no > 0:
-                results = fits(b, first=False)
+                results = fits(b, first=False, gate=gating)
             fusion = self._fuse(results, b, len(geom.radars), reference)
             b_eval = b
             step = np.nan_to_num(fusion.step)
@@ -168,7 +171,13 @@ class ParametricEstimator(Estimator):
             sd = np.sqrt(np.maximum(np.diag(np.nan_to_num(fusion.cov)), 1e-300))
             change = float(np.max(np.abs(step[fusion.active]) / sd[fusion.active]))
             log.info("round %d: %d encounters, largest step %.3g sd", round_no, len(results), change)
-            if round_no > 0 and change < self.config.tolerance_sd and self.gated_out_ == gated_before:
+            converged = round_no > 0 and change < self.config.tolerance_sd
+            if not gating and (converged or round_no == self.config.max_rounds):
+                self._gate(results)  # the first estimate: which encounters do not fit it
+                if not self.gated_out_:
+                    break  # every encounter fits: done, as without a gate
+                gating = True  # on, with the gated set
+            elif gating and converged and self.gated_out_ == gated_before:
                 break  # the biases and the set of encounters both stopped changing
         if self.gated_out_:
             self.warnings_.append(
@@ -202,6 +211,8 @@ class ParametricEstimator(Estimator):
             )
         if gate and not first:
             kept = self._gate(kept)
+        elif not first:
+            self.gated_out_ = []
         if not kept:
             raise EstimationError("every encounter was dropped as physically impossible (speed limit)")
         return kept
@@ -256,7 +267,7 @@ class ParametricEstimator(Estimator):
             if k == 0 and per_residual <= self.config.start_accept_cost:
                 break  # the seed fits to the noise: no other start can do much better
         self.start_ = best[1]
-        return best[2], self._gate(best[3])
+        return best[2], best[3]
 
     def _finish(self, geom, terms, b, b_eval, fusion: Fusion, results: list[EncounterResult]) -> None:
         nt = len(terms)
