@@ -51,6 +51,7 @@ log = logging.getLogger("radar-bias")
 from pipeline.estimators import ESTIMATORS, EstimationError  # noqa: E402
 from pipeline.formats.rawlogs import RawLogError  # noqa: E402
 from pipeline.met import MetError, read_met  # noqa: E402
+from pipeline.products.export import ExportError  # noqa: E402
 from pipeline.sites import SitesError  # noqa: E402
 from pipeline.warehouse import Warehouse, WarehouseError  # noqa: E402
 
@@ -58,7 +59,7 @@ class InputError(ValueError):
     """A file or option given on the command line that cannot be used; the message says why."""
 
 
-USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, InputError, MetError, duckdb.Error, KeyError)
+USER_ERRORS = (ConfigError, SitesError, RawLogError, WarehouseError, EstimationError, InputError, MetError, ExportError, duckdb.Error, KeyError)
 
 
 def _os_error_line(exc: OSError) -> str:
@@ -214,8 +215,13 @@ def _progress() -> Progress:
 @click.option("--format", "fmt", type=click.Choice(["csv", "asterix", "pcap"]), default="csv", show_default=True,
               help="Raw logs as CSV.gz per radar, ASTERIX CAT048+CAT034 per radar (.ast), or one dual-LAN pcap.")
 @click.option("--adsb", is_flag=True, help="The aircraft's ADS-B reports too, as CAT021: in the capture, or logs/adsb_<date>.ast.")
+@click.option("--step", "steps", multiple=True, metavar="RADAR,TERM,WHEN,SIZE",
+              help="A bias step: from WHEN (UTC, 2026-03-06T10:30:00) on, RADAR's TERM (range m, gain ppm, azimuth deg, "
+                   "time s) is SIZE larger. Repeatable.")
+@click.option("--drift", "drifts", multiple=True, metavar="RADAR|*,TERM,AMPLITUDE[,PEAK_HOUR]",
+              help="A daily cycle of AMPLITUDE in TERM of RADAR (* every radar), largest at PEAK_HOUR UTC (default 14). Repeatable.")
 @command
-def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt, adsb):
+def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt, adsb, steps, drifts):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
     SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network, pressure, pressure-tiny, primary, primary-large, primary-tiny, psr-ssr.
@@ -231,6 +237,17 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
         from datetime import timezone
 
         spec = dataclasses.replace(spec, start=start.replace(tzinfo=timezone.utc))
+    if steps or drifts:
+        from pipeline.simulation.simulate import parse_drift, parse_step, with_movements
+
+        by_radar_steps, by_radar_drifts = {}, {}
+        for text in steps:
+            rid, item = parse_step(text)
+            by_radar_steps.setdefault(rid, []).append(item)
+        for text in drifts:
+            rid, item = parse_drift(text)
+            by_radar_drifts.setdefault(rid, []).append(item)
+        spec = with_movements(spec, by_radar_steps, by_radar_drifts)
     with console.status(f"simulating {spec.name}: {spec.description}"):
         sim = run_simulation(spec, seed)
         files = write_simulation(sim, out_dir, fmt)
@@ -405,7 +422,8 @@ def sql(config: Config, query, fmt, max_rows, limit):
 
     Views: plots, rejects, resolved, manifest, sites, tracks, track_plots, grid, encounters,
     encounter_plots, epochs, segments, segment_plots, tuples, cell_sets, segment_pairs,
-    cross_track_sets, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest.
+    cross_track_sets, radar_bias, bias_field, versions, radar_bias_latest, bias_field_latest,
+    bias_history (the constants over the versions), bias_changes (the change alarm's findings).
     """
     statements = duckdb.extract_statements(query)
     if not statements:
@@ -484,6 +502,33 @@ def correct(config: Config, version):
               f"({stats['n_plots'] - stats['n_corrected']:,} left as they were: no support); "
               f"{stats['n_without_altitude_left_out']:,} plots without altitude left out")
     out.print(f"written: {path}; query it as the view corrected_plots")
+
+
+@main.command()
+@click.option("--version", "version", type=int, required=True, help="The published version to export.")
+@click.option("--format", "fmt", type=click.Choice(["cat063", "json", "csv"]), required=True,
+              help="ASTERIX CAT063 (one record per radar with its SAC/SIC), or JSON / CSV for tracker configuration files.")
+@click.option("--out", "out_file", type=click.Path(dir_okay=False), required=True, help="The file to write.")
+@click.option("--sdps", default="0/0", show_default=True, help="CAT063: SAC/SIC of the sender (I063/010).")
+@warehouse_option
+@command
+def export(config: Config, version, fmt, out_file, sdps):
+    """Write a version's constants for a tracker: CAT063 sensor status records (I063/070 time-stamping
+    bias, /080 SSR range gain and bias, /081 SSR azimuth bias, /090-/091 PSR when estimated; the README
+    lists the scaling), JSON or CSV. Signs as the contract: a bias is measured minus true."""
+    from pipeline.run import run_export
+
+    try:
+        sdps_ids = tuple(int(x) for x in sdps.split("/"))
+        assert len(sdps_ids) == 2 and all(0 <= x <= 255 for x in sdps_ids)
+    except (ValueError, AssertionError):
+        raise WarehouseError(f"--sdps {sdps!r}: give SAC/SIC, two integers 0-255 (e.g. 25/200)") from None
+    warehouse = Warehouse.from_config(config)
+    done = run_export(warehouse, version, fmt, out_file, sdps_ids)
+    out.print(f"version {version}: {len(done['radars'])} radar(s) written as {fmt} to {done['path']}")
+    if done["left_out"]:
+        console.print(f"[yellow]warning:[/] left out (no sac/sic in the sites file): {', '.join(done['left_out'])}",
+                      highlight=False)
 
 
 @main.command()
@@ -600,13 +645,15 @@ def check_adsb(config: Config, version, json_path):
               help="Estimators to run, comma-separated; each version published gets a report.")
 @click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
 @click.option("--dry-run", is_flag=True, help="Print the plan (files, days, estimators) and change nothing.")
+@click.option("--no-report", is_flag=True, help="Do not write the report (the estimates and the change alarm only).")
 @warehouse_option
 @command
-def nightly(config: Config, archive, sites_file, window_days, algorithms, scheduler, dry_run):
+def nightly(config: Config, archive, sites_file, window_days, algorithms, scheduler, dry_run, no_report):
     """Incremental run over an archive: ingest what is new, estimate over a rolling window, report.
 
-    Exit status: 0 done, 2 nothing new (nothing published), 3 another run holds the lock,
-    1 failed. A run record is appended to <warehouse>/nightly.jsonl.
+    Exit status: 0 done, 4 done and a bias change found (rows in bias_changes; the run record's
+    "changes"), 2 nothing new (nothing published), 3 another run holds the lock, 1 failed. A run
+    record is appended to <warehouse>/nightly.jsonl.
     """
     from pipeline.jobs.nightly import run_nightly
 
@@ -617,8 +664,8 @@ def nightly(config: Config, archive, sites_file, window_days, algorithms, schedu
                               f"choose from {', '.join(ESTIMATORS)}")
     warehouse = Warehouse.from_config(config, create=True)
     result = run_nightly(archive, sites_file, warehouse, config, window_days=window_days, algorithms=names,
-                         scheduler=scheduler, dry_run=dry_run, say=out.print)
-    (out.print if result.exit_code in (0, 2) else console.print)(f"radar-bias nightly: {result.message}")
+                         scheduler=scheduler, dry_run=dry_run, say=out.print, report=not no_report)
+    (out.print if result.exit_code in (0, 2, 4) else console.print)(f"radar-bias nightly: {result.message}")
     sys.exit(result.exit_code)
 
 

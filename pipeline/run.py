@@ -135,6 +135,38 @@ def run_estimate(
                            tables.bias_field, fields, estimator, timings)
 
 
+# per encounter and radar: the span of the radar's plots in it (when its own estimate applies)
+RADAR_SPANS_SQL = """
+    SELECT encounter_id, radar, min(time_s) AS start_s, max(time_s) AS end_s FROM encounter_plots GROUP BY ALL
+"""
+
+
+def run_change_alarm(warehouse: Warehouse, config: Config, outcome: EstimateOutcome) -> pl.DataFrame:
+    """The change alarm after an estimate (``pipeline.products.changes``): the steps within the
+    version's window not reported before, written as the version's ``bias_changes`` rows and
+    returned. Estimators without per-encounter estimates (the field ones) find none."""
+    from pipeline import schemas
+    from pipeline.products.changes import encounter_series, find_changes, is_known
+    from pipeline.warehouse.views import TERM_UNITS
+
+    found = []
+    if getattr(outcome.estimator, "own_estimates_", None) is not None:
+        series = encounter_series(outcome.estimator, warehouse.query(RADAR_SPANS_SQL))
+        n_series = len(outcome.estimator.geometry_.radars) * len(outcome.estimator.terms)
+        known = warehouse.query("SELECT * FROM bias_changes WHERE algorithm = ?", params=[outcome.estimator.name])
+        found = [c for c in find_changes(series, config.changes, n_series)
+                 if not is_known(c, known, config.changes.same_change_s)]
+    rows = [{**{k: v for k, v in c.items() if k != "change_time_s"}, "unit": TERM_UNITS.get(c["term"], ""),
+             "detected_in_version": outcome.version, "algorithm": outcome.estimator.name,
+             "change_time": c["change_time_s"]} for c in found]
+    frame = pl.DataFrame(rows, schema={n: pl.Float64 if n == "change_time" else pl.from_arrow(
+        schemas.BIAS_CHANGES.schema.empty_table()).schema[n] for n in schemas.BIAS_CHANGES.names})
+    frame = frame.with_columns(pl.from_epoch((pl.col("change_time") * 1e6).round().cast(pl.Int64), time_unit="us")
+                               .dt.replace_time_zone("UTC").alias("change_time")).select(schemas.BIAS_CHANGES.names)
+    warehouse.write_changes(outcome.version, frame.to_arrow())
+    return frame
+
+
 def _field_or_empty(frame: pl.DataFrame) -> pl.DataFrame:
     from pipeline import schemas
 
@@ -205,6 +237,29 @@ def run_correct(warehouse: Warehouse, config: Config, version: int, progress=Non
     stats = {"version": version, "n_plots": n_plots, "n_corrected": n_corrected, "n_without_altitude_left_out": int(unplaced)}
     warehouse.record_run("correct", config.to_json(), stats)
     return path, stats
+
+
+def run_export(warehouse: Warehouse, version: int, fmt: str, out: str | Path, sdps: tuple[int, int] = (0, 0)) -> dict:
+    """Write a version's constants for a tracker (``pipeline.products.export``): CAT063, JSON or
+    CSV into ``out``; returns what was written (radars, radars left out for lack of SAC/SIC)."""
+    from pipeline.products.export import cat063_block, export_csv, export_json
+
+    row = _version(warehouse, version)
+    radar_bias, _ = _version_tables(warehouse, version)
+    rows = radar_bias.sort("radar").to_dicts()
+    sites = {s.id: (s.sac, s.sic) if s.sac is not None and s.sic is not None else None for s in warehouse.read_sites()}
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if fmt == "cat063":
+        path.write_bytes(cat063_block(rows, sites, sdps, row["created_at"]))
+    elif fmt == "json":
+        path.write_text(export_json(row, rows, sites))
+    elif fmt == "csv":
+        path.write_text(export_csv(rows, sites))
+    else:
+        raise WarehouseError(f"unknown export format {fmt!r}: choose cat063, json or csv")
+    left_out = [r["radar"] for r in rows if not sites.get(r["radar"])] if fmt == "cat063" else []
+    return {"path": path, "radars": [r["radar"] for r in rows if r["radar"] not in left_out], "left_out": left_out}
 
 
 @dataclass
@@ -346,7 +401,7 @@ def _truth_comparison(truth: dict, radar_bias: pl.DataFrame, field: pl.DataFrame
     by_site = {s.id: s for s in sites}
     radars = {}
     for r in truth["radars"]:
-        values = {k: v for k, v in r.items() if k != "radar" and k in RadarTruth.__dataclass_fields__}
+        values = {k: v for k, v in r.items() if k not in ("radar", "steps", "drifts") and k in RadarTruth.__dataclass_fields__}
         radars[r["radar"]] = RadarTruth(site=by_site[r["radar"]], **values)
     tau_mean = sum(r.time_bias_s for r in radars.values()) / len(radars)
     constants = []

@@ -155,21 +155,26 @@ class ParametricEstimator(Estimator):
         self.evaluations_ = 0  # passes of fits over all encounters (rounds, plus extra starts)
         self.start_ = 0
         self.timings_ = {"fits_s": 0.0, "fusion_s": 0.0}
-        max_rounds = 1 if self.variant == "linearized" else 1 + self.config.max_rounds
+        # nonlinear: rounds to a first estimate with every encounter, then (if the residual gate
+        # leaves any out) rounds with the gate until the biases and the gated set stop changing
+        max_rounds = 1 if self.variant == "linearized" else 1 + 2 * self.config.max_rounds
+        gating = False
 
-        def fits(b: np.ndarray, first: bool) -> list[EncounterResult]:
-            return self._fits(source, b, first)
+        def fits(b: np.ndarray, first: bool, gate: bool = True) -> list[EncounterResult]:
+            return self._fits(source, b, first, gate)
 
         b = np.zeros(len(geom.radars) * len(terms))
+        self.gated_out_: list[str] = []
         results = fits(b, first=True)  # round 0: linearised at the measured positions
         fusion: Fusion | None = None
         b_eval = b
         for round_no in range(max_rounds):
             source.progress(round_no, max_rounds)
+            gated_before = list(self.gated_out_)
             if round_no == 1 and self.config.starts > 1:
                 b, results = self._best_start(b, fits)
             elif round_no > 0:
-                results = fits(b, first=False)
+                results = fits(b, first=False, gate=gating)
             fusion = self._fuse(results, b, len(geom.radars), reference)
             b_eval = b
             step = np.nan_to_num(fusion.step)
@@ -178,17 +183,28 @@ class ParametricEstimator(Estimator):
             sd = np.sqrt(np.maximum(np.diag(np.nan_to_num(fusion.cov)), 1e-300))
             change = float(np.max(np.abs(step[fusion.active]) / sd[fusion.active]))
             log.info("round %d: %d encounters, largest step %.3g sd", round_no, len(results), change)
-            if round_no > 0 and change < self.config.tolerance_sd:
-                break
+            converged = round_no > 0 and change < self.config.tolerance_sd
+            if not gating and (converged or round_no == self.config.max_rounds):
+                self._gate(results)  # the first estimate: which encounters do not fit it
+                if not self.gated_out_:
+                    break  # every encounter fits: done, as without a gate
+                gating = True  # on, with the gated set
+            elif gating and converged and self.gated_out_ == gated_before:
+                break  # the biases and the set of encounters both stopped changing
+        if self.gated_out_:
+            self.warnings_.append(
+                f"{len(self.gated_out_)} encounter(s) left out: normalised residual RMS above "
+                f"{self.config.encounter_gate_rms:g} at the fitted biases (a wrong pairing, or a model that does not fit)")
         assert fusion is not None
         self._finish(geom, terms, b, b_eval, fusion, results)
         self.frame_, self.cell_size_m_ = source.frame, source.cell_size_m
         self.cell_counts_ = source.query(CELL_COUNTS_SQL)
         self.encounter_spans_ = source.query(ENCOUNTER_SPANS_SQL) if self.heights.term_tuple else None
 
-    def _fits(self, source: PartSource, b: np.ndarray, first: bool) -> list[EncounterResult]:
+    def _fits(self, source: PartSource, b: np.ndarray, first: bool, gate: bool = True) -> list[EncounterResult]:
         """One pass over all encounters at biases ``b`` (``first``: linearised, no rejection), on the
-        cluster; encounters faster than the speed limit are dropped (with a warning on the first pass)."""
+        cluster; encounters faster than the speed limit are dropped (with a warning on the first pass),
+        and after the first pass (``gate``) those that do not fit (``_gate``)."""
         t0 = time.perf_counter()
         settings = self._settings(reject=not first)
         results = source.map_parts("encounter_plots", fit_part, self.fit_geometry_, source.frame, settings, b, first)
@@ -205,8 +221,31 @@ class ParametricEstimator(Estimator):
                 f"{len(results) - len(kept)} encounter(s) dropped: fitted speed above "
                 f"{self.config.max_speed_mps:g} m/s (split or mislabelled tracks)"
             )
+        if gate and not first:
+            kept = self._gate(kept)
+        elif not first:
+            self.gated_out_ = []
         if not kept:
             raise EstimationError("every encounter was dropped as physically impossible (speed limit)")
+        return kept
+
+    def _gate(self, results: list[EncounterResult]) -> list[EncounterResult]:
+        """Pairing by identity, gated on the residuals at the current biases: the encounters whose
+        normalised residual RMS is at most ``encounter_gate_rms`` and that lost at most a quarter of
+        their plots as gross outliers (a wrong aircraft's plots all are: ``reject_sd``); ``gated_out_``:
+        the others."""
+        limit = self.config.encounter_gate_rms
+
+        def fits(r: EncounterResult) -> bool:
+            n_plots = sum(r.n_plots_by_radar.values())
+            # rss is the quadratic model's minimum: it can fall below 0 far from the solution
+            rms = np.sqrt(max(r.rss, 0.0) / r.n_residuals) if r.n_residuals else 0.0
+            return rms <= limit and r.n_rejected <= 0.25 * n_plots
+
+        kept = [r for r in results if fits(r)]
+        self.gated_out_ = sorted({r.encounter_id for r in results} - {r.encounter_id for r in kept})
+        if not kept:
+            raise EstimationError(f"every encounter fits worse than parametric.encounter_gate_rms = {limit:g}")
         return kept
 
     def _fuse(self, results: list[EncounterResult], b: np.ndarray, n_radars: int, reference: int | None) -> Fusion:
@@ -231,7 +270,7 @@ class ParametricEstimator(Estimator):
         candidates = [seed, np.zeros_like(seed), -seed][: self.config.starts]
         best = None
         for k, start in enumerate(candidates):
-            results = fits(start, first=False)
+            results = fits(start, first=False, gate=False)  # the starts compared on the same encounters
             cost = sum(r.cost for r in results)
             per_residual = cost / max(1, sum(r.n_residuals for r in results))
             log.info("start %d: robust cost %.6g (%.3g per residual)", k, cost, per_residual)

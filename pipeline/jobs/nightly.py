@@ -22,13 +22,13 @@ from pathlib import Path
 from pipeline.formats import rawlogs
 from pipeline.config import Config
 from pipeline.faults import checkpoint
-from pipeline.run import run_estimate, run_reports
+from pipeline.run import run_change_alarm, run_estimate, run_reports
 from pipeline.stages import run_stages
 from pipeline.sites import load_sites
 from pipeline.ingest import ingest
 from pipeline.warehouse import Warehouse, utcnow
 
-EXIT_OK, EXIT_FAILED, EXIT_NOTHING_NEW, EXIT_LOCKED = 0, 1, 2, 3
+EXIT_OK, EXIT_FAILED, EXIT_NOTHING_NEW, EXIT_LOCKED, EXIT_CHANGED = 0, 1, 2, 3, 4
 
 
 @dataclass
@@ -72,6 +72,7 @@ def plan(archive: str | Path, warehouse: Warehouse) -> tuple[list[rawlogs.RawFil
 def run_nightly(
     archive: str | Path, sites_file: str | Path, warehouse: Warehouse, config: Config, *, window_days: int,
     algorithms: tuple[str, ...], scheduler: str | None = None, dry_run: bool = False, client=None, say=print,
+    report: bool = True,
 ) -> NightlyResult:
     """One nightly run over ``archive`` (see the module docstring). A failed ingest, stage build,
     estimate or report is recorded in ``nightly.jsonl`` and returned as EXIT_FAILED, not raised.
@@ -85,6 +86,8 @@ def run_nightly(
         ``report`` is the first one's), and the warehouse's report index is rewritten.
     dry_run
         Only say what would be done (``say`` prints each new file).
+    report
+        Write the reports (False, ``--no-report``: the record's report is None).
     """
     started = utcnow()
     t0 = time.perf_counter()
@@ -126,19 +129,26 @@ def run_nightly(
             run_stages(warehouse, config, window=window)
             timings["stages_s"] = time.perf_counter() - t
             checkpoint("nightly-after-stages")
-            versions = {}
+            versions, changes = {}, []
             for algorithm in algorithms:
                 t = time.perf_counter()
                 outcome = run_estimate(warehouse, config, algorithm, scheduler=scheduler, client=client, window=window)
                 timings[f"{algorithm}_s"] = time.perf_counter() - t
                 versions[algorithm] = outcome.version
                 say(f"published version {outcome.version} ({algorithm})")
+                found = run_change_alarm(warehouse, config, outcome)
+                changes += found.to_dicts()
+                for c in found.iter_rows(named=True):
+                    say(f"change: {c['radar']} {c['term']} {c['delta']:+.4g} {c['unit']} (sd {c['delta_sd']:.2g}) "
+                        f"at {c['change_time']:%Y-%m-%d %H:%M} UTC, found by version {c['detected_in_version']}")
+            record["changes"] = changes
             t = time.perf_counter()
-            reports = run_reports(warehouse, config, list(versions.values()))
+            reports = run_reports(warehouse, config, list(versions.values())) if report else []
             timings["report_s"] = time.perf_counter() - t
-            report_path = reports[0][0]
-            record.update(versions=versions, report=str(report_path), reports=[str(r[0]) for r in reports],
-                          report_index=str(warehouse.root / "reports" / "index.html"))
+            report_path = reports[0][0] if reports else None
+            record.update(versions=versions, report=None if report_path is None else str(report_path),
+                          reports=[str(r[0]) for r in reports],
+                          report_index=str(warehouse.root / "reports" / "index.html") if reports else None)
         except Exception as exc:  # recorded for the scheduler, then reported as a failure
             record.update(status="failed", error=f"{type(exc).__name__}: {exc}", timings=timings,
                           seconds=time.perf_counter() - t0)
@@ -148,9 +158,11 @@ def run_nightly(
                                 "at": utcnow().isoformat()})
         record.update(status="done", timings=timings, seconds=time.perf_counter() - t0)
         warehouse.append_record("nightly", record)
-        return NightlyResult(EXIT_OK, f"ingested {len(new)} new file(s); published versions "
-                             f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; {len(versions)} report(s), the first {report_path}; "
-                             f"index {warehouse.root / 'reports' / 'index.html'}", record)
+        found = f"; {len(changes)} bias change(s) found (bias_changes)" if changes else ""
+        said = (f"{len(reports)} report(s), the first {report_path}; index {warehouse.root / 'reports' / 'index.html'}"
+                if reports else "no report (--no-report)")
+        return NightlyResult(EXIT_CHANGED if changes else EXIT_OK, f"ingested {len(new)} new file(s); published versions "
+                             f"{', '.join(f'{v} ({a})' for a, v in versions.items())}; {said}{found}", record)
 
 
 def _days(raw: rawlogs.RawFile, sites, config: Config) -> list[str]:

@@ -28,12 +28,13 @@ import polars as pl
 from pipeline.geometry import ecef_to_geodetic
 from pipeline.grid import cell_centres
 from pipeline.products import report_maps as maps
+from pipeline.products import history as story
 from pipeline.products.adsb_check import adsb_html
 from pipeline.products.report_format import (CONSTANTS, DASH, azimuth_units, missing, number, plus_minus, table,
                                              utc)
 from pipeline.products.report_health import AMBER, GREEN, NONE, RED, Tolerances, radar_lights, worst
 from pipeline.products.report_plots import (Figure, before_after_bars, distance_histogram, plots_over_time, png,
-                                            trend_lines, value_bars)
+                                            value_bars)
 
 
 @dataclass
@@ -435,27 +436,22 @@ def comparison_section(ctx: ReportContext) -> Section:
 
 
 def trend_section(ctx: ReportContext) -> Section:
-    """Bias over time from the bias_history view (the bias-history work adds it), where it exists:
-    per constant one line per radar (x: the view's time_to, time_from, created_at or time column)."""
+    """Bias over time (``products.history``): the versions of this algorithm up to this one whose
+    window ends within ``history.HISTORY_DAYS`` days of its own, from the bias_history view, and
+    the changes bias_changes holds."""
     h = ctx.history
     title = "Trend"
     if h is None:
         return Section("trend", title, "<p class=\"note\">No bias history in this warehouse (no <code>bias_history</code> view).</p>")
-    time_col = next((c for c in ("time_to", "time_from", "created_at", "time") if c in h.columns), None)
-    if h.height == 0 or time_col is None or "radar" not in h.columns:
+    v = ctx.version
+    if h.height and v.get("time_to") is not None:
+        h = h.filter((pl.col("version") <= v["version"])
+                     & (pl.col("time_to") >= v["time_to"] - timedelta(days=story.HISTORY_DAYS)))
+    if h.height == 0:
         return Section("trend", title, "<p>no history yet</p>")
-    figs = []
-    for col, sd_col, quantity, label in CONSTANTS:
-        if col not in h.columns or h[col].null_count() == h.height:
-            continue
-        scale, unit = (1000.0, "mdeg") if quantity == "deg" else (1.0, quantity)
-        series = {}
-        for radar in sorted(h["radar"].unique().to_list()):
-            g = h.filter(pl.col("radar") == radar).sort(time_col).drop_nulls(col)
-            sd = [scale * x for x in g[sd_col].fill_null(0.0).to_list()] if sd_col in g.columns else None
-            series[radar] = (g[time_col].to_list(), [scale * x for x in g[col].to_list()], sd)
-        figs.append(trend_lines(f"trend_{col}", f"{label.capitalize()} over time", series, f"{label}, {unit}"))
-    return Section("trend", title, f"<p>{h.height:,} rows of <code>bias_history</code>, by {time_col}.</p>", figs)
+    figs = story.trend_figures(h, ctx.changes)
+    return Section("trend", title, f"<p>{h['version'].n_unique():,} version(s) of <code>bias_history</code> over the last "
+                                   f"{story.HISTORY_DAYS} days.</p>", figs)
 
 
 def truth_section(ctx: ReportContext) -> Section | None:

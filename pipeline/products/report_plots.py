@@ -125,22 +125,3 @@ def value_bars(fig_id: str, title: str, labels: list[str], values: list[float], 
     if errors is not None:
         data["sd"] = errors
     return Figure(fig_id, title, png(fig), data)
-
-
-def trend_lines(fig_id: str, title: str, series: dict[str, tuple[list, list, list | None]], ylabel: str) -> Figure:
-    """One line per radar over time (x: datetimes; y with optional 1-sd band)."""
-    fig, ax = plt.subplots(figsize=(6.6, 3.4))
-    for radar, (x, y, sd) in series.items():
-        line, = ax.plot(x, y, marker="o", markersize=3, label=radar)
-        if sd is not None:
-            lo = [a - b for a, b in zip(y, sd)]
-            hi = [a + b for a, b in zip(y, sd)]
-            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2)
-    ax.set_ylabel(ylabel)
-    ax.set_xlabel("time, UTC")
-    ax.set_title(title, fontsize=11)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
-    fig.autofmt_xdate()
-    data = {r: {"x": [t.isoformat() if hasattr(t, "isoformat") else t for t in x], "y": y, "sd": sd}
-            for r, (x, y, sd) in series.items()}
-    return Figure(fig_id, title, png(fig), data)

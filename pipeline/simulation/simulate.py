@@ -33,6 +33,39 @@ from pipeline.simulation.atmosphere import Weather
 from pipeline.sites import Site
 
 
+BIAS_TERMS = ("range", "gain", "azimuth", "time")  # the constants a step or a drift can move
+
+
+@dataclass(frozen=True)
+class BiasStep:
+    """A step in one constant of one radar at an instant (a maintenance, a failed realignment):
+    from ``at`` on, the constant ``term`` is ``size`` larger (range m, gain ppm, azimuth deg, time s)."""
+
+    term: str
+    at: datetime
+    size: float
+
+    def offset(self, time_s):
+        """The step's contribution at absolute times ``time_s`` (s since the Unix epoch, true time)."""
+        return np.where(np.asarray(time_s) >= self.at.timestamp(), self.size, 0.0)
+
+
+@dataclass(frozen=True)
+class BiasDrift:
+    """A slow periodic drift of one constant (a daily thermal cycle): ``amplitude`` times
+    sin(2 pi (t - peak + period / 4) / period), largest at ``peak_utc_hour`` every day."""
+
+    term: str
+    amplitude: float
+    period_s: float = 86_400.0
+    peak_utc_hour: float = 14.0
+
+    def offset(self, time_s):
+        """The drift at absolute times ``time_s`` (s since the Unix epoch, true time)."""
+        phase = (np.asarray(time_s, dtype=float) - self.peak_utc_hour * 3600.0) / self.period_s
+        return self.amplitude * np.cos(2 * np.pi * phase)
+
+
 @dataclass(frozen=True)
 class RadarTruth:
     """One simulated radar: its site, its sensor limits and its true systematic errors."""
@@ -58,33 +91,49 @@ class RadarTruth:
     psr_range_gain_ppm: float = 0.0
     psr_azimuth_bias_deg: float = 0.0
     psr_share: float = 0.3  # psr+ssr: share of a transponder aircraft's detections that are PSR-only plots
+    # constants that move in time: steps at given instants and slow periodic drifts (added to the above)
+    steps: tuple[BiasStep, ...] = ()
+    drifts: tuple[BiasDrift, ...] = ()
 
     def __post_init__(self):
         if self.sensor not in SENSORS:
             raise ValueError(f"radar {self.site.id}: sensor {self.sensor!r} is not one of {', '.join(SENSORS)}")
 
-    def range_error_m(self, true_range_m, ground_range_m, psr=False):
+    def moving(self, term: str, time_s):
+        """What the steps and drifts add to constant ``term`` at absolute true times ``time_s``
+        (0.0, a scalar, when none moves it: the constant radar's arithmetic is unchanged)."""
+        parts = [m.offset(time_s) for m in (*self.steps, *self.drifts) if m.term == term]
+        return sum(parts[1:], parts[0]) if parts else 0.0
+
+    def range_error_m(self, true_range_m, ground_range_m, psr=False, time_s=None):
         """The radar's true range error at a true range and ground range (``psr``: of its PSR plots;
-        a primary-only radar's errors are its range_bias_m, range_gain_ppm, azimuth_bias_deg)."""
+        a primary-only radar's errors are its range_bias_m, range_gain_ppm, azimuth_bias_deg; and
+        ``time_s``, true times, for the steps and drifts; None: the constants alone)."""
         gain, bias = self.range_gain_ppm, self.range_bias_m
         if self.sensor == "psr+ssr":
             psr = np.asarray(psr, bool)
             gain = np.where(psr, self.psr_range_gain_ppm, gain)
             bias = np.where(psr, self.psr_range_bias_m, bias)
+        moved = (0.0, 0.0) if time_s is None else (self.moving("gain", time_s), self.moving("range", time_s))
         return (
-            true_range_m * gain * 1e-6
-            + bias
+            true_range_m * (gain + moved[0]) * 1e-6
+            + (bias + moved[1])
             + self.range_quadratic_m * (ground_range_m / self.max_range_m) ** 2
         )
 
-    def azimuth_error_deg(self, true_azimuth_deg, psr=False):
-        """The radar's true azimuth error at a true azimuth (``psr``: of its PSR plots)."""
+    def azimuth_error_deg(self, true_azimuth_deg, psr=False, time_s=None):
+        """The radar's true azimuth error at a true azimuth (``psr``, ``time_s`` as ``range_error_m``)."""
         bias = self.azimuth_bias_deg
         if self.sensor == "psr+ssr":
             bias = np.where(np.asarray(psr, bool), self.psr_azimuth_bias_deg, bias)
-        return bias + self.azimuth_sine_deg * np.sin(
+        moved = 0.0 if time_s is None else self.moving("azimuth", time_s)
+        return (bias + moved) + self.azimuth_sine_deg * np.sin(
             np.radians(true_azimuth_deg + self.azimuth_sine_phase_deg)
         )
+
+    def time_error_s(self, true_time_s):
+        """The radar's time-stamp bias at absolute true times (the constant plus steps and drifts)."""
+        return self.time_bias_s + self.moving("time", true_time_s)
 
 
 SENSORS = ("ssr", "psr", "psr+ssr")
@@ -443,8 +492,11 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     psr = sensor == "psr"
     height = pos["height_m"][seen]
     report = reported_altitude_m(scenario, height, pos["east_m"][seen], pos["north_m"][seen], t_true)
-    meas_range = true_range + radar.range_error_m(true_range, ground, psr) + rng.normal(0, site.sigma_range_m, n)
-    meas_az = true_az + radar.azimuth_error_deg(true_az, psr) + rng.normal(0, site.sigma_azimuth_deg, n)
+    epoch = scenario.start.timestamp()
+    moves = bool(radar.steps or radar.drifts)
+    t_abs = epoch + t_true if moves else None
+    meas_range = true_range + radar.range_error_m(true_range, ground, psr, t_abs) + rng.normal(0, site.sigma_range_m, n)
+    meas_az = true_az + radar.azimuth_error_deg(true_az, psr, t_abs) + rng.normal(0, site.sigma_azimuth_deg, n)
     outlier = rng.random(n) < scenario.outlier_fraction
     n_out = int(outlier.sum())
     meas_range[outlier] += rng.choice([-1, 1], n_out) * rng.uniform(500, 3000, n_out)
@@ -455,11 +507,10 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     altitude_ft = np.where(psr, np.nan, np.round(report / geometry.FT_TO_M / step_ft) * step_ft)
     # a PSR plot's track is the PSR tracker's own: another number than the aircraft's SSR track
     track_number = (flight * 7 + sum(map(ord, site.id)) + np.where(psr, 2048, 0)) % 4096 + 1
-    epoch = scenario.start.timestamp()
     return pl.DataFrame(
         {
             "radar": np.full(n, site.id),
-            "time_s": epoch + t_true + radar.time_bias_s,
+            "time_s": epoch + t_true + (radar.time_error_s(epoch + t_true) if moves else radar.time_bias_s),
             "range_m": meas_range,
             "azimuth_deg": geometry.wrap_azimuth_deg(meas_az),
             "altitude_ft": pl.Series(altitude_ft, nan_to_null=True),
@@ -488,6 +539,56 @@ def _plot_sensors(rng: np.random.Generator, radar: RadarTruth, transponder: np.n
         return np.full(n, "psr")
     psr_only = ~transponder | (rng.random(n) < radar.psr_share)
     return np.where(psr_only, "psr", "combined")
+
+
+def with_movements(scenario: Scenario, steps: dict[str, list[BiasStep]] | None = None,
+                   drifts: dict[str, list[BiasDrift]] | None = None) -> Scenario:
+    """The scenario with steps and drifts added to its radars' constants, by radar id
+    (``"*"``: every radar). An unknown radar or term is an error that names the choices."""
+    ids = [r.site.id for r in scenario.radars]
+    added: dict[str, dict[str, list]] = {rid: {"steps": [], "drifts": []} for rid in ids}
+    for kind, given in (("steps", steps or {}), ("drifts", drifts or {})):
+        for rid, items in given.items():
+            if rid != "*" and rid not in added:
+                raise KeyError(f"no radar {rid!r} in scenario {scenario.name}: choose one of {', '.join(ids)}")
+            for item in items:
+                if item.term not in BIAS_TERMS:
+                    raise KeyError(f"unknown term {item.term!r}: choose one of {', '.join(BIAS_TERMS)}")
+            for target in (ids if rid == "*" else [rid]):
+                added[target][kind] += list(items)
+    radars = tuple(
+        dataclasses.replace(r, steps=r.steps + tuple(added[r.site.id]["steps"]),
+                            drifts=r.drifts + tuple(added[r.site.id]["drifts"]))
+        for r in scenario.radars
+    )
+    return dataclasses.replace(scenario, radars=radars)
+
+
+def parse_step(text: str) -> tuple[str, BiasStep]:
+    """``RADAR,TERM,WHEN,SIZE`` (WHEN in ISO 8601, UTC unless it says otherwise) as (radar, step)."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 4:
+        raise KeyError(f"--step {text!r}: give RADAR,TERM,WHEN,SIZE (e.g. KOLT,azimuth,2026-03-06T10:30:00,0.08)")
+    try:
+        at = datetime.fromisoformat(parts[2].replace("Z", "+00:00"))
+        size = float(parts[3])
+    except ValueError as exc:
+        raise KeyError(f"--step {text!r}: {exc}") from None
+    at = at if at.tzinfo else at.replace(tzinfo=timezone.utc)
+    return parts[0], BiasStep(parts[1], at, size)
+
+
+def parse_drift(text: str) -> tuple[str, BiasDrift]:
+    """``RADAR,TERM,AMPLITUDE[,PEAK_HOUR]`` (RADAR ``*``: every radar) as (radar, drift)."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in (3, 4):
+        raise KeyError(f"--drift {text!r}: give RADAR,TERM,AMPLITUDE[,PEAK_HOUR] (e.g. *,azimuth,0.02)")
+    try:
+        numbers = [float(x) for x in parts[2:]]
+    except ValueError as exc:
+        raise KeyError(f"--drift {text!r}: {exc}") from None
+    drift = BiasDrift(parts[1], numbers[0]) if len(numbers) == 1 else BiasDrift(parts[1], numbers[0], peak_utc_hour=numbers[1])
+    return parts[0], drift
 
 
 def scenario_by_name(name: str, hours: float | None = None, flights: int | None = None, adsb: bool = False) -> Scenario:

@@ -114,7 +114,10 @@ def test_index_lists_newest_first_with_links(tmp_path):
 
 
 def test_trend_and_changes_read_the_bias_history_views_where_they_exist():
-    """The hooks for the bias-history work: absent views say so; present ones are drawn and listed."""
+    """Absent views say so. Present ones (the shapes of the bias_history and bias_changes views):
+    a trend picture per term with a panel per radar, the versions up to the report's own within
+    the last 30 days, the change marked; the changes listed with their time to the second."""
+    import base64
     from datetime import datetime, timedelta, timezone
     from types import SimpleNamespace
 
@@ -122,14 +125,27 @@ def test_trend_and_changes_read_the_bias_history_views_where_they_exist():
 
     assert "No bias history" in trend_section(SimpleNamespace(history=None)).html
     assert "No change detection" in _changes(SimpleNamespace(changes=None))[0]
-    t0 = datetime(2026, 3, 1, tzinfo=timezone.utc)
-    history = pl.DataFrame({"radar": ["A", "A", "B", "B"], "time_to": [t0, t0 + timedelta(days=1)] * 2,
-                            "range_bias_m": [10.0, 12.0, -5.0, -5.5], "range_bias_sd_m": [1.0] * 4,
-                            "azimuth_bias_deg": [0.01, 0.02, None, None]})
-    trend = trend_section(SimpleNamespace(history=history))
-    assert [f.id for f in trend.figures] == ["trend_range_bias_m", "trend_azimuth_bias_deg"]
-    assert trend.figures[0].data["A"]["y"] == [10.0, 12.0] and trend.figures[0].data["B"]["sd"] == [1.0, 1.0]
-    assert trend.figures[1].data["A"]["y"] == pytest.approx([10.0, 20.0]) and trend.figures[1].data["B"]["y"] == []
-    changes = pl.DataFrame({"radar": ["A"], "quantity": ["range_bias_m"], "detected_at": [t0], "step": [2.04]})
+    t0 = datetime(2026, 3, 1, 8, 0, tzinfo=timezone.utc)
+    history = pl.DataFrame([
+        {"version": v, "algorithm": "parametric", "variant": "nonlinear", "radar": radar, "term": term, "unit": unit,
+         "time_from": t0 + timedelta(days=v - 1), "time_to": t0 + timedelta(days=v - 1, hours=1),
+         "estimate": base + (0.08 if (radar, term, v >= 6) == ("KOLT", "azimuth", True) else 0.0), "sd": sd}
+        for v in range(1, 11) for radar in ("KOLT", "BERZ")
+        for term, unit, base, sd in (("azimuth", "deg", 0.15, 0.001), ("range", "m", 120.0, 0.5))])
+    changes = pl.DataFrame([{"radar": "KOLT", "term": "azimuth", "unit": "deg", "detected_in_version": 6,
+                             "algorithm": "parametric", "change_time": t0 + timedelta(days=5, minutes=30),
+                             "change_time_sd_s": 60.0, "before": 0.15, "after": 0.23, "delta": 0.08, "delta_sd": 0.003,
+                             "significance": 26.0, "threshold": 5.8, "n_encounters": 240}])
+    version = {"version": 8, "time_to": t0 + timedelta(days=7, hours=1)}
+    trend = trend_section(SimpleNamespace(history=history, changes=changes, version=version))
+    assert [f.id for f in trend.figures] == ["trend_azimuth", "trend_range"]
+    kolt = trend.figures[0].data["by_radar"]["KOLT"]
+    assert kolt["version"] == list(range(1, 9)) and kolt["estimate"][-1] == pytest.approx(0.23)
+    assert kolt["changes"] == ["2026-03-06T08:30:00+00:00"] and trend.figures[0].data["by_radar"]["BERZ"]["changes"] == []
+    for f in trend.figures:
+        assert base64.b64decode(f.png.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+    late = {"version": 10, "time_to": t0 + timedelta(days=38)}  # windows ending 30 days before it: versions 9, 10
+    assert trend_section(SimpleNamespace(history=history, changes=changes, version=late)).figures[0].data[
+        "by_radar"]["KOLT"]["version"] == [9, 10]
     text, rows = _changes(SimpleNamespace(changes=changes))
-    assert "2026-03-01 00:00:00 UTC" in text and "2.04" in text and rows[0]["radar"] == "A"
+    assert "2026-03-06 08:30:00 UTC" in text and "KOLT" in text and rows[0]["delta"] == 0.08
