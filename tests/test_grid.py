@@ -19,6 +19,8 @@ def test_python_and_sql_make_the_same_cell_ids_and_parse_them_back():
     ids = pl.DataFrame({"cell_col": col, "cell_row": row}).select(cell_id_expr(size))["cell"]
     con = duckdb.connect()
     con.register("plots", pl.DataFrame({"plot_id": np.arange(500), "east_m": east, "north_m": north}).to_arrow())
+    con.register("primary_plots", pl.DataFrame(schema={"plot_id": pl.Int64, "east_m": pl.Float64, "north_m": pl.Float64,
+                                                       "status": pl.Utf8}).to_arrow())  # no linked primary plots
     con.execute(f"SET VARIABLE cell_size_m = {size}")
     sql = con.sql((resource_dir("sql") / "grid.sql").read_text()).pl().sort("plot_id")
     assert sql["cell"].to_list() == ids.to_list()

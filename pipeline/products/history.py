@@ -19,6 +19,7 @@ HISTORY_DAYS = 30  # the trend covers the versions whose window ends this many d
 def trend_figures(history: pl.DataFrame, changes: pl.DataFrame | None) -> list[Figure]:
     """One figure per term of ``history`` (rows of ``bias_history``), its numbers as the figure's data."""
     out = []
+    history = history.drop_nulls(["time_from", "time_to", "estimate"])  # a version without a window has no place in time
     if history.height == 0:
         return out
     changes = changes if changes is not None else pl.DataFrame()
@@ -31,7 +32,7 @@ def trend_figures(history: pl.DataFrame, changes: pl.DataFrame | None) -> list[F
         for ax, radar in zip(axes[:, 0], radars):
             rows = part.filter(pl.col("radar") == radar).sort("time_from")
             mid = [a + (b - a) / 2 for a, b in zip(rows["time_from"], rows["time_to"])]
-            est, sd = rows["estimate"].to_numpy() * scale, rows["sd"].to_numpy() * scale
+            est, sd = rows["estimate"].to_numpy() * scale, rows["sd"].fill_null(0.0).to_numpy() * scale
             ax.fill_between(mid, est - 2 * sd, est + 2 * sd, color="#9bd", alpha=0.6, label="+-2 sd")
             ax.plot(mid, est, "o-", color="#236", ms=3, label="estimate")
             mine = (changes.filter((pl.col("radar") == radar) & (pl.col("term") == term))

@@ -19,7 +19,7 @@ import html
 import json
 import math
 from dataclasses import dataclass, field
-from datetime import timedelta
+from datetime import datetime, timedelta
 from typing import Callable
 
 import numpy as np
@@ -444,9 +444,11 @@ def trend_section(ctx: ReportContext) -> Section:
     if h is None:
         return Section("trend", title, "<p class=\"note\">No bias history in this warehouse (no <code>bias_history</code> view).</p>")
     v = ctx.version
-    if h.height and v.get("time_to") is not None:
+    end = v.get("time_to")
+    if h.height and end is not None:
+        end = datetime.fromisoformat(end) if isinstance(end, str) else end
         h = h.filter((pl.col("version") <= v["version"])
-                     & (pl.col("time_to") >= v["time_to"] - timedelta(days=story.HISTORY_DAYS)))
+                     & (pl.col("time_to") >= end - timedelta(days=story.HISTORY_DAYS)))
     if h.height == 0:
         return Section("trend", title, "<p>no history yet</p>")
     figs = story.trend_figures(h, ctx.changes)

@@ -31,7 +31,8 @@ def optional_view(warehouse, name: str, algorithm: str | None = None) -> pl.Data
     with warehouse.connection() as con:
         if not has_view(con, name):
             return None
-        columns = con.sql(f"SELECT * FROM {name} LIMIT 0").columns
+        columns = {r[0] for r in con.execute(
+            "SELECT column_name FROM information_schema.columns WHERE table_name = ?", [name]).fetchall()}
         if algorithm is not None and "algorithm" in columns:
             return con.sql(f"SELECT * FROM {name} WHERE algorithm = ?", params=[algorithm]).pl()
         return con.sql(f"SELECT * FROM {name}").pl()

@@ -340,7 +340,7 @@ def test_simulated_asterix_matches_the_csv_ingest(tiny_network, tmp_path_factory
         for col in ("altitude_ft", "address", "mode3a"):
             assert a[col].to_list() == c[col].to_list(), col
         assert set(a["report_type"].unique()) == {"Mode S roll-call", "SSR"}
-        assert set(csv["report_type"].unique().to_list()) == {None}
+        assert set(csv["report_type"].unique().to_list()) == {"SSR"}  # the CSV's sensor column: ssr
 
 
 def test_raw_file_dates_from_option_or_name(tmp_path):
