@@ -99,22 +99,38 @@ STAGE_NAMES = [stage.name for stage in STAGES]
 
 
 @pytest.mark.parametrize(
-    "point",
-    ["ingest-after-batch", "ingest-before-commit", "nightly-after-ingest", *(f"stage-{s}-before-swap" for s in STAGE_NAMES),
-     "estimate-before-publish", "publish-before-catalog"],
+    "point", ["ingest-after-batch", "ingest-before-commit", "nightly-after-ingest", "estimate-before-publish",
+              "publish-before-catalog"],
 )
 def test_kill_minus_9_leaves_nothing_partial_and_the_next_run_completes(days, tmp_path, point):
     archive, wh = tmp_path / "archive", tmp_path / "wh"
     shutil.copytree(days[0]["logs"], archive / "day1")
-    killed = nightly(archive, days[0]["sites"], wh, kill_at=point)
+    killed = nightly(archive, days[0]["sites"], wh, "--no-report", kill_at=point)
     assert killed.returncode == -9, killed.stdout + killed.stderr
     if (wh / "manifest.parquet").exists():
         counts(wh)
-    resumed = nightly(archive, days[0]["sites"], wh)
+    resumed = nightly(archive, days[0]["sites"], wh, "--no-report")
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     n, versions = counts(wh)
     assert n == json.loads(days[0]["truth"].read_text())["n_plots"]
     assert versions == [1] or (point == "publish-before-catalog" and versions == [2])
+
+
+def test_killed_before_each_stage_swap_in_turn_then_the_next_run_completes(days, tmp_path):
+    """kill -9 before the swap of every SQL stage, one after the other on the same warehouse (each
+    run starting from what the kill before it left): after each kill the stage tables readers see
+    are whole and nothing is published; the run after the last kill completes with every plot."""
+    archive, wh = tmp_path / "archive", tmp_path / "wh"
+    shutil.copytree(days[0]["logs"], archive / "day1")
+    for stage in STAGE_NAMES:
+        killed = nightly(archive, days[0]["sites"], wh, "--no-report", kill_at=f"stage-{stage}-before-swap")
+        assert killed.returncode == -9, (stage, killed.stdout + killed.stderr)
+        n, versions = counts(wh)
+        assert n == json.loads(days[0]["truth"].read_text())["n_plots"] and versions == [], stage
+    resumed = nightly(archive, days[0]["sites"], wh, "--no-report")
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    n, versions = counts(wh)
+    assert n == json.loads(days[0]["truth"].read_text())["n_plots"] and versions == [1]
 
 
 def test_a_second_run_exits_at_once_while_the_first_holds_the_lock(days, tmp_path):
