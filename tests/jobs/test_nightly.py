@@ -161,7 +161,7 @@ def test_separate_scheduler_gives_the_same_tables(days, tmp_path):
         for name, extra in (("local", ()), ("remote", ("--scheduler", address))):
             archive, wh = tmp_path / name / "archive", tmp_path / name / "wh"
             shutil.copytree(days[0]["logs"], archive / "day1")
-            result = nightly(archive, days[0]["sites"], wh, *extra)
+            result = nightly(archive, days[0]["sites"], wh, "--no-report", *extra)  # the tables, not the report
             assert result.returncode == 0, result.stdout + result.stderr
             con = Warehouse.open(wh).connect()
             tables[name] = con.execute(
