@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow.parquet as pq
 
 from pipeline import geometry
 from pipeline.formats import asterix, captures
@@ -105,10 +106,10 @@ def weather_observations(sim: Simulation, spacing_km: float = 50.0, every_h: flo
     weather = sim.scenario.weather
     if weather is None:
         return None
-    tr = sim.trajectories
+    e_min, e_max, n_min, n_max = sim.traffic.bounds
     step = spacing_km * 1000.0
-    east = np.arange(tr["east_m"].min(), tr["east_m"].max() + step, step)
-    north = np.arange(tr["north_m"].min(), tr["north_m"].max() + step, step)
+    east = np.arange(e_min, e_max + step, step)
+    north = np.arange(n_min, n_max + step, step)
     ee, nn = (a.ravel() for a in np.meshgrid(east, north))
     lat, lon, _ = geometry.ecef_to_geodetic(geometry.horizontal_to_ecef(sim.frame, ee, nn, np.zeros_like(ee)))
     start = sim.scenario.start.timestamp()
@@ -122,6 +123,19 @@ def weather_observations(sim: Simulation, spacing_km: float = 50.0, every_h: flo
             "geoid_undulation_m": weather.geoid_at(ee, nn),
         }))
     return pl.concat(rows)
+
+
+def _write_trajectories(sim: Simulation, path: Path) -> None:
+    """trajectories.parquet, a chunk of flights at a time (a network-day's samples are gigabytes)."""
+    writer = None
+    try:
+        for chunk in sim.traffic.chunks():
+            table = sim.traffic.table(chunk).to_arrow()
+            writer = writer or pq.ParquetWriter(path, table.schema)
+            writer.write_table(table)
+    finally:
+        if writer is not None:
+            writer.close()
 
 
 def _radar_truth(radar) -> dict:
@@ -168,5 +182,5 @@ def write_simulation(sim: Simulation, out_dir: str | Path, fmt: str = "csv", tru
         files["weather"] = out / "weather.csv"
     if truth_tables:
         sim.plots.write_parquet(out / "truth_plots.parquet")
-        sim.trajectories.write_parquet(out / "trajectories.parquet")
+        _write_trajectories(sim, out / "trajectories.parquet")
     return files

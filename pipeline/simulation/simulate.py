@@ -321,11 +321,11 @@ SCENARIOS: dict[str, Scenario] = {
 @dataclass(frozen=True)
 class Simulation:
     """A simulation's result: plots (contract columns plus the truth, true_*), the flights' 1 s
-    trajectories, the network frame."""
+    trajectories (``traffic``, regenerated on demand), the network frame."""
     scenario: Scenario
     seed: int
     plots: pl.DataFrame  # contract raw-log columns + truth columns (true_*)
-    trajectories: pl.DataFrame
+    traffic: "Traffic"
     frame: geometry.Frame
     adsb: pl.DataFrame | None = None  # ADS-B reports with their truth (simulation/adsb.py), when the scenario has them
 
@@ -391,7 +391,7 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
     """Fly the scenario's traffic and let every radar measure it: plots with their truth, trajectories."""
     rng = np.random.default_rng(seed)
     frame = geometry.network_frame([r.site.lat_deg for r in scenario.radars], [r.site.lon_deg for r in scenario.radars])
-    traj = _traffic(rng, scenario)
+    traffic = Traffic.fly(rng, scenario)
     mode_s = rng.random(scenario.n_flights) < scenario.mode_s_fraction
     addresses = np.array([f"{a:06X}" for a in rng.choice(2**24, scenario.n_flights, replace=False)])
     mode3a = np.array([f"{c:04o}" for c in rng.integers(0, 4096, scenario.n_flights)])
@@ -399,77 +399,137 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
     transponder = (rng.random(scenario.n_flights) >= scenario.no_transponder_fraction
                    if scenario.no_transponder_fraction > 0 else np.ones(scenario.n_flights, bool))
     identity = (mode_s, addresses, mode3a, transponder)
-    sample_ecef = geometry.horizontal_to_ecef(frame, traj["east_m"], traj["north_m"], traj["height_m"])
-    tables = [_radar_plots(rng, scenario, radar, frame, traj, sample_ecef, identity) for radar in scenario.radars]
-    plots = pl.concat(tables).sort("time_s")
-    trajectories = pl.DataFrame(
-        {
-            "flight": traj["flight"].astype(np.int64),
-            "time_s": scenario.start.timestamp() + traj["t_s"],
-            "east_m": traj["east_m"],
-            "north_m": traj["north_m"],
-            "height_m": traj["height_m"],
-            "v_east_mps": traj["v_east_mps"],
-            "v_north_mps": traj["v_north_mps"],
-        }
-    )
+    tables = [_radar_plots(rng, scenario, radar, frame, traffic, identity) for radar in scenario.radars]
+    plots = pl.concat(tables)
+    del tables  # a network-day's plots are held once, then once sorted
+    plots = plots.sort("time_s")
     adsb = None
     if scenario.adsb is not None:  # its own generator: the radar plots are those of the scenario without ADS-B
         def pressure(height_m, east_m, north_m, t_s):
             return reported_altitude_m(scenario, height_m, east_m, north_m, t_s)
 
-        adsb = adsb_reports(np.random.default_rng([seed, 21]), scenario.adsb, frame, traj, addresses, mode_s,
-                            scenario.start.timestamp(), pressure, _hermite)
-    return Simulation(scenario, seed, plots, trajectories, frame, adsb)
+        adsb = adsb_reports(np.random.default_rng([seed, 21]), scenario.adsb, frame, traffic.samples(), addresses,
+                            mode_s, scenario.start.timestamp(), pressure, _hermite)
+    return Simulation(scenario, seed, plots, traffic, frame, adsb)
 
 
-def _traffic(rng: np.random.Generator, scenario: Scenario) -> dict[str, np.ndarray]:
-    """All flights at 1 s steps, concatenated: start times over the horizon, each inside it for at
-    least a minute (``_fly``'s columns plus t_s and flight)."""
-    horizon_s = scenario.hours * 3600.0
-    flights = []
-    for k in range(scenario.n_flights):
-        start = rng.uniform(-1800.0, horizon_s - 600.0)
-        duration = int(rng.uniform(*scenario.flight_s))
+@dataclass(frozen=True)
+class Traffic:
+    """All flights at 1 s steps (``_fly``'s columns plus t_s and flight), generated in chunks of
+    whole flights. A network-day is some 18M samples (1.3 GB), so each flight keeps only the
+    state of the random generator it was flown from and is flown again when a chunk is asked
+    for; scenarios of at most ``HELD_SAMPLES`` samples keep their one chunk."""
+
+    scenario: Scenario
+    flights: tuple  # per flight kept: (flight number, start s, duration s, random state)
+    n_samples: int
+    bounds: tuple[float, float, float, float]  # min/max east, min/max north (m) of every sample
+    held: tuple = ()  # the chunks, when the traffic is small enough to hold
+
+    HELD_SAMPLES = 4_000_000
+    CHUNK_SAMPLES = 2_000_000
+
+    @classmethod
+    def fly(cls, rng: np.random.Generator, scenario: Scenario) -> "Traffic":
+        """Start times over the horizon, each flight inside it for at least a minute; ``rng``
+        advances exactly as flying them all at once would."""
+        horizon_s = scenario.hours * 3600.0
+        flights, n, lo, hi = [], 0, np.full(2, np.inf), np.full(2, -np.inf)
+        for k in range(scenario.n_flights):
+            start = rng.uniform(-1800.0, horizon_s - 600.0)
+            duration = int(rng.uniform(*scenario.flight_s))
+            keep = cls._inside(start, duration, horizon_s)
+            if keep.sum() < 60:
+                continue
+            state = rng.bit_generator.state
+            path = _fly(rng, scenario, duration)
+            east, north = path["east_m"][keep], path["north_m"][keep]
+            lo = np.minimum(lo, [east.min(), north.min()])
+            hi = np.maximum(hi, [east.max(), north.max()])
+            flights.append((k, start, duration, state))
+            n += int(keep.sum())
+        traffic = cls(scenario, tuple(flights), n, (lo[0], hi[0], lo[1], hi[1]))
+        if n <= cls.HELD_SAMPLES:
+            traffic = dataclasses.replace(traffic, held=tuple(traffic._flown(n)))
+        return traffic
+
+    @staticmethod
+    def _inside(start: float, duration: int, horizon_s: float) -> np.ndarray:
         t = start + np.arange(duration, dtype=float)
-        keep = (t >= 0) & (t <= horizon_s)
-        if keep.sum() < 60:
-            continue
-        traj = {key: v[keep] for key, v in _fly(rng, scenario, duration).items()}
-        traj["t_s"] = t[keep]
-        traj["flight"] = np.full(keep.sum(), k)
-        flights.append(traj)
-    return {key: np.concatenate([f[key] for f in flights]) for key in flights[0]}
+        return (t >= 0) & (t <= horizon_s)
+
+    def _flown(self, chunk_samples: int | None = None):
+        chunk_samples = chunk_samples or self.CHUNK_SAMPLES
+        horizon_s = self.scenario.hours * 3600.0
+        rng = np.random.default_rng()
+        chunk, size = [], 0
+        for k, start, duration, state in self.flights:
+            rng.bit_generator.state = state
+            t = start + np.arange(duration, dtype=float)
+            keep = self._inside(start, duration, horizon_s)
+            path = {key: v[keep] for key, v in _fly(rng, self.scenario, duration).items()}
+            path["t_s"] = t[keep]
+            path["flight"] = np.full(keep.sum(), k)
+            chunk.append(path)
+            size += keep.sum()
+            if size >= chunk_samples:
+                yield {key: np.concatenate([f[key] for f in chunk]) for key in chunk[0]}
+                chunk, size = [], 0
+        if chunk:
+            yield {key: np.concatenate([f[key] for f in chunk]) for key in chunk[0]}
+
+    def chunks(self):
+        """The samples in chunks of whole flights, in flight order (dicts of equal-length arrays)."""
+        return iter(self.held) if self.held else self._flown()
+
+    def samples(self) -> dict[str, np.ndarray]:
+        """Every sample at once (for the small scenarios that need them whole, e.g. ADS-B)."""
+        parts = list(self.chunks())
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+    def table(self, chunk: dict[str, np.ndarray]) -> pl.DataFrame:
+        """A chunk as the trajectories table: flight, time_s (UTC epoch s), position and velocity."""
+        return pl.DataFrame({
+            "flight": chunk["flight"].astype(np.int64),
+            "time_s": self.scenario.start.timestamp() + chunk["t_s"],
+            **{key: chunk[key] for key in ("east_m", "north_m", "height_m", "v_east_mps", "v_north_mps")},
+        })
 
 
-def _beam_crossings(rng: np.random.Generator, site, traj: dict, sample_ecef: np.ndarray):
-    """Where the radar's beam sweeps over each flight: the 1 s sample before each crossing, the
-    fraction of the second to it, and the true position then (east_m, north_m, height_m)."""
-    enu = geometry.Frame(site.lat_deg, site.lon_deg, site.alt_m).to_enu(sample_ecef)
-    az = np.degrees(np.arctan2(enu[:, 0], enu[:, 1]))
-    # unwrapped over the whole array: within a flight the same as per flight, up to a
-    # multiple of 360 deg that shifts no beam crossing (crossings never span two flights)
-    az_unwrapped = np.degrees(np.unwrap(np.radians(az)))
+def _beam_crossings(rng: np.random.Generator, site, frame: geometry.Frame, traffic: Traffic):
+    """Where the radar's beam sweeps over each flight: the flight, the true time (s since the
+    start) and the true position then (east_m, north_m, height_m), from the 1 s samples around
+    each crossing."""
     phase0 = rng.uniform(0, 360)
-    beam = phase0 + 360.0 * traj["t_s"] / site.rotation_s
-    k = (beam - az_unwrapped) / 360.0
-    same_flight = traj["flight"][1:] == traj["flight"][:-1]
-    crossing = same_flight & (np.floor(k[1:]) != np.floor(k[:-1]))
-    i0 = np.nonzero(crossing)[0]
-    frac = (np.ceil(k[i0]) - k[i0]) / (k[i0 + 1] - k[i0])
-    pos = {}
-    for key, vkey in (("east_m", "v_east_mps"), ("north_m", "v_north_mps"), ("height_m", "v_up_mps")):
-        pos[key] = _hermite(traj[key][i0], traj[vkey][i0], traj[key][i0 + 1], traj[vkey][i0 + 1], frac)
-    return i0, frac, pos
+    radar_frame = geometry.Frame(site.lat_deg, site.lon_deg, site.alt_m)
+    parts = []
+    for traj in traffic.chunks():
+        enu = radar_frame.to_enu(geometry.horizontal_to_ecef(frame, traj["east_m"], traj["north_m"], traj["height_m"]))
+        az = np.degrees(np.arctan2(enu[:, 0], enu[:, 1]))
+        del enu
+        # unwrapped over the whole chunk: within a flight the same as per flight, up to a
+        # multiple of 360 deg that shifts no beam crossing (crossings never span two flights)
+        az_unwrapped = np.degrees(np.unwrap(np.radians(az)))
+        beam = phase0 + 360.0 * traj["t_s"] / site.rotation_s
+        k = (beam - az_unwrapped) / 360.0
+        same_flight = traj["flight"][1:] == traj["flight"][:-1]
+        crossing = same_flight & (np.floor(k[1:]) != np.floor(k[:-1]))
+        i0 = np.nonzero(crossing)[0]
+        frac = (np.ceil(k[i0]) - k[i0]) / (k[i0 + 1] - k[i0])
+        part = {"flight": traj["flight"][i0], "t_s": traj["t_s"][i0] + frac}
+        for key, vkey in (("east_m", "v_east_mps"), ("north_m", "v_north_mps"), ("height_m", "v_up_mps")):
+            part[key] = _hermite(traj[key][i0], traj[vkey][i0], traj[key][i0 + 1], traj[vkey][i0 + 1], frac)
+        parts.append(part)
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
-def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth, frame: geometry.Frame, traj: dict,
-                 sample_ecef: np.ndarray, identity: tuple) -> pl.DataFrame:
+def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth, frame: geometry.Frame,
+                 traffic: Traffic, identity: tuple) -> pl.DataFrame:
     """One radar's plots of the traffic: detections within its coverage, measured with its biases
     and noise (and the scenario's outliers), with the contract's columns and the truth."""
     site = radar.site
-    i0, frac, pos = _beam_crossings(rng, site, traj, sample_ecef)
-    t_true = traj["t_s"][i0] + frac
+    pos = _beam_crossings(rng, site, frame, traffic)
+    t_true = pos["t_s"]
     ecef = geometry.horizontal_to_ecef(frame, pos["east_m"], pos["north_m"], pos["height_m"])
     sframe = site.frame
     true_range, true_az, _ = geometry.ecef_to_plot(sframe.origin_ecef, sframe.rotation, ecef)
@@ -484,10 +544,10 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
         & (rng.random(true_range.size) < radar.detection_probability)
     )
     if radar.sensor == "ssr":  # a secondary radar sees transponders only
-        seen &= transponder[traj["flight"][i0]]
+        seen &= transponder[pos["flight"]]
     n = int(seen.sum())
     true_range, true_az, ground, t_true = true_range[seen], true_az[seen], ground[seen], t_true[seen]
-    flight = traj["flight"][i0][seen]
+    flight = pos["flight"][seen]
     sensor = _plot_sensors(rng, radar, transponder[flight])
     psr = sensor == "psr"
     height = pos["height_m"][seen]
