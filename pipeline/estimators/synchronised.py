@@ -56,19 +56,24 @@ def synchronised_positions(
             knot = max(cfg.polyline_knot_s, 2.0 * float(geom.rotation_s[radar_idx]))
             z, W = smooth_track(cfg.smoothing, enc.time_s[sel], enc.points.measured_xy[sel], info[sel], epochs_s,
                                 knot, cfg.sigma_acceleration_mps2)
-            rows.append(
-                pl.DataFrame(
-                    {
-                        "encounter_id": enc.encounter_id, "epoch_s": epochs_s, "radar": radar,
-                        "east_m": z[:, 0], "north_m": z[:, 1],
-                        "w_ee": W[:, 0, 0], "w_en": W[:, 0, 1], "w_nn": W[:, 1, 1],
-                        "height_m": np.interp(epochs_s, enc.time_s, enc.height_m),
-                    }
-                )
-            )
+            rows.append((enc.encounter_id, radar, epochs_s, z, W, np.interp(epochs_s, enc.time_s, enc.height_m)))
     if not rows:
         return []
-    t = pl.concat(rows)
+    # one frame of all the tracks' columns (a frame per track costs more than its smoothing)
+    n = [r[2].size for r in rows]
+    t = pl.DataFrame(
+        {
+            "encounter_id": pl.Series([r[0] for r in rows], dtype=pl.Utf8).gather(np.repeat(np.arange(len(rows)), n)),
+            "epoch_s": np.concatenate([r[2] for r in rows]),
+            "radar": pl.Series([r[1] for r in rows], dtype=pl.Utf8).gather(np.repeat(np.arange(len(rows)), n)),
+            "east_m": np.concatenate([r[3][:, 0] for r in rows]),
+            "north_m": np.concatenate([r[3][:, 1] for r in rows]),
+            "w_ee": np.concatenate([r[4][:, 0, 0] for r in rows]),
+            "w_en": np.concatenate([r[4][:, 0, 1] for r in rows]),
+            "w_nn": np.concatenate([r[4][:, 1, 1] for r in rows]),
+            "height_m": np.concatenate([r[5] for r in rows]),
+        }
+    )
     # the tuple's cell: the cell of the mean position of its radars' measurements
     means = t.group_by(["encounter_id", "epoch_s"]).agg(
         pl.col("east_m").mean().alias("_e"), pl.col("north_m").mean().alias("_n"), pl.len().alias("_k")

@@ -98,39 +98,34 @@ def test_three_nights_then_nothing_new(days, tmp_path):
 STAGE_NAMES = [stage.name for stage in STAGES]
 
 
-@pytest.mark.parametrize(
-    "point", ["ingest-after-batch", "ingest-before-commit", "nightly-after-ingest", "estimate-before-publish",
-              "publish-before-catalog"],
-)
-def test_kill_minus_9_leaves_nothing_partial_and_the_next_run_completes(days, tmp_path, point):
+# every kill point of a nightly run, in the order a run reaches them
+KILL_POINTS = ["ingest-after-batch", "ingest-before-commit", "nightly-after-ingest",
+               *[f"stage-{stage}-before-swap" for stage in STAGE_NAMES], "estimate-before-publish",
+               "publish-before-catalog"]
+
+
+def test_killed_at_each_point_in_turn_leaves_nothing_partial_then_the_next_run_completes(days, tmp_path):
+    """kill -9 at every kill point (ingest, each SQL stage's swap, estimate, publish), one after the
+    other on the same warehouse, each run starting from what the kill before it left: after each
+    kill no plot is duplicated or lost, the stage tables readers see are whole and nothing is
+    published; the run after the last kill completes with every plot and one version."""
     archive, wh = tmp_path / "archive", tmp_path / "wh"
     shutil.copytree(days[0]["logs"], archive / "day1")
-    killed = nightly(archive, days[0]["sites"], wh, "--no-report", kill_at=point)
-    assert killed.returncode == -9, killed.stdout + killed.stderr
-    if (wh / "manifest.parquet").exists():
-        counts(wh)
+    n_plots = json.loads(days[0]["truth"].read_text())["n_plots"]
+    for point in KILL_POINTS:
+        killed = nightly(archive, days[0]["sites"], wh, "--no-report", kill_at=point)
+        assert killed.returncode == -9, (point, killed.stdout + killed.stderr)
+        if (wh / "manifest.parquet").exists():
+            n, versions = counts(wh)
+            assert versions == [], point
+            if point.startswith("stage-") or point in ("nightly-after-ingest", "estimate-before-publish"):
+                assert n == n_plots, point  # the ingest was committed before this point
     resumed = nightly(archive, days[0]["sites"], wh, "--no-report")
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     n, versions = counts(wh)
-    assert n == json.loads(days[0]["truth"].read_text())["n_plots"]
-    assert versions == [1] or (point == "publish-before-catalog" and versions == [2])
-
-
-def test_killed_before_each_stage_swap_in_turn_then_the_next_run_completes(days, tmp_path):
-    """kill -9 before the swap of every SQL stage, one after the other on the same warehouse (each
-    run starting from what the kill before it left): after each kill the stage tables readers see
-    are whole and nothing is published; the run after the last kill completes with every plot."""
-    archive, wh = tmp_path / "archive", tmp_path / "wh"
-    shutil.copytree(days[0]["logs"], archive / "day1")
-    for stage in STAGE_NAMES:
-        killed = nightly(archive, days[0]["sites"], wh, "--no-report", kill_at=f"stage-{stage}-before-swap")
-        assert killed.returncode == -9, (stage, killed.stdout + killed.stderr)
-        n, versions = counts(wh)
-        assert n == json.loads(days[0]["truth"].read_text())["n_plots"] and versions == [], stage
-    resumed = nightly(archive, days[0]["sites"], wh, "--no-report")
-    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
-    n, versions = counts(wh)
-    assert n == json.loads(days[0]["truth"].read_text())["n_plots"] and versions == [1]
+    # the version killed between its folder rename and the catalog append left an orphan folder
+    # (README, "Known limits"): the version published next takes the next number
+    assert n == n_plots and versions == [2]
 
 
 def test_a_second_run_exits_at_once_while_the_first_holds_the_lock(days, tmp_path):
