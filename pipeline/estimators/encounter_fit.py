@@ -205,16 +205,36 @@ class EncounterModel:
         return w
 
     def initial_trajectory(self, b_local: np.ndarray) -> np.ndarray:
-        """Least-squares spline through the measured positions (the linearisation point)."""
+        """Least-squares spline through the positions corrected by the biases (the linearisation
+        point): with biases of a degree the measured positions lie kilometres (many sds) apart
+        between radars, and a robust fit started there would reject most plots as gross outliers."""
         d = self.data
         s = d.time_s - self.term_values(b_local, "time")
         base_idx, basis, _ = self.spline.basis(s)
+        xy = self.corrected_xy(b_local)
         sigma = np.hypot(self.sigma_r, np.radians(self.sigma_a) * np.linalg.norm(d.points.measured_xy, axis=1))
         jac = (np.eye(2)[None, :, None, :] * basis[:, None, :, None]).reshape(-1, 2, 8) / sigma[:, None, None]
         w = np.ones((d.n_plots, 2))
         ab = band_accumulate(self.nc, 2 * base_idx, jac, w) + self.penalty
-        rhs = scatter_rows(self.nc, 2 * base_idx, np.einsum("prc,pr->pc", jac, d.points.measured_xy / sigma[:, None]))
+        rhs = scatter_rows(self.nc, 2 * base_idx, np.einsum("prc,pr->pc", jac, xy / sigma[:, None]))
         return solveh_banded(ab, rhs, lower=False)
+
+    def corrected_xy(self, b_local: np.ndarray, iterations: int = 3) -> np.ndarray:
+        """Each plot's position with its radar's range, gain and azimuth biases taken out (Newton on
+        range and azimuth, as ``measurement.raised``); the measured positions when they are all 0."""
+        pts = self.data.points
+        r_b, a_b = self.term_values(b_local, "range"), self.term_values(b_local, "azimuth")
+        gain = 1.0 + self.term_values(b_local, "gain") * 1e-6
+        if not (np.any(r_b) or np.any(a_b) or np.any(gain != 1.0)):
+            return pts.measured_xy
+        rho0, az0, _, _ = predict(self.geom, pts, pts.measured_xy)
+        target_r, target_a = (rho0 - r_b) / gain, az0 - a_b
+        xy = pts.measured_xy.copy()
+        for _ in range(iterations):
+            rho, az, d_rho, d_az = predict(self.geom, pts, xy)
+            miss = np.stack([target_r - rho, wrap_difference_deg(target_a - az)], axis=1)
+            xy = xy + np.linalg.solve(np.stack([d_rho, d_az], axis=1), miss[:, :, None])[:, :, 0]
+        return xy
 
     def normal_equations(self, coef: np.ndarray, hpar: np.ndarray, b_local: np.ndarray, robust: bool = True,
                          with_bias: bool = True):
