@@ -174,6 +174,28 @@ class EstimatorChoice(click.Choice):
         pass
 
 
+def _time_blocks(ctx, param, value):
+    if value is None:
+        return None
+    from pipeline.estimators.time_blocks import parse_duration
+
+    try:
+        return parse_duration(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
+time_blocks_option = click.option(
+    "--time-blocks", "time_blocks", default=None, callback=_time_blocks, metavar="DURATION",
+    help="Parametric: also biases per time block of DURATION (1h, 30min, 900s; 0: off) with a random walk "
+         "between neighbours, published in radar_bias_blocks, and the change search in the joint fit "
+         "(default: parametric.time_block_s; README, 'Biases within the window').")
+
+
+def _with_time_blocks(config: Config, seconds: float | None) -> Config:
+    return config if seconds is None else config.override(parametric__time_block_s=float(seconds))
+
+
 warehouse_option = click.option(  # checked by Warehouse.open: one line, not a usage error
     "--warehouse", type=str, default=None, help="Warehouse root (default: warehouse.path in the configuration, ./warehouse)."
 )
@@ -344,12 +366,14 @@ def ingest(config: Config, paths, sites_file, asterix_date):
               help="Weather table (CSV/Parquet: time, lat_deg, lon_deg, qnh_hpa, temperature_deviation_k) "
                    "as the prior mean of the aircraft's height offsets (README, 'Weather prior'); "
                    "default: heights.met_file, else the standard atmosphere.")
+@time_blocks_option
 @warehouse_option
 @command
-def estimate(config: Config, algorithm, terms, variant, scheduler, met):
+def estimate(config: Config, algorithm, terms, variant, scheduler, met, time_blocks):
     """Estimate the radars' biases and publish a new version of the bias tables."""
     from pipeline.run import run_estimate
 
+    config = _with_time_blocks(config, time_blocks)
     if met is not None:
         config = config.override(heights__met_file=str(Path(met).resolve()))
         table = read_met(config.heights.met_file, config.heights.met_length_km, config.heights.met_hours)
@@ -646,9 +670,10 @@ def check_adsb(config: Config, version, json_path):
 @click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
 @click.option("--dry-run", is_flag=True, help="Print the plan (files, days, estimators) and change nothing.")
 @click.option("--no-report", is_flag=True, help="Do not write the report (the estimates and the change alarm only).")
+@time_blocks_option
 @warehouse_option
 @command
-def nightly(config: Config, archive, sites_file, window_days, algorithms, scheduler, dry_run, no_report):
+def nightly(config: Config, archive, sites_file, window_days, algorithms, scheduler, dry_run, no_report, time_blocks):
     """Incremental run over an archive: ingest what is new, estimate over a rolling window, report.
 
     Exit status: 0 done, 4 done and a bias change found (rows in bias_changes; the run record's
@@ -657,6 +682,7 @@ def nightly(config: Config, archive, sites_file, window_days, algorithms, schedu
     """
     from pipeline.jobs.nightly import run_nightly
 
+    config = _with_time_blocks(config, time_blocks)
     names = tuple(a.strip() for a in algorithms.split(",") if a.strip())
     unknown = [a for a in names if a not in ESTIMATORS]
     if not names or unknown:

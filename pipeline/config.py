@@ -116,6 +116,11 @@ class ParametricConfig:
     warn_correlation: float
     misfit_inflate_above: float
     combined_plots: str
+    time_block_s: float
+    block_walk_range_m: float
+    block_walk_gain_ppm: float
+    block_walk_azimuth_deg: float
+    block_walk_time_s: float
 
 
 @dataclass(frozen=True)

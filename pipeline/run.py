@@ -123,8 +123,9 @@ def run_estimate(
     }
     t0 = time.perf_counter()
     offsets = None if tables.height_offsets is None else tables.height_offsets.to_arrow()
+    blocks = None if tables.radar_bias_blocks is None else tables.radar_bias_blocks.to_arrow()
     version = warehouse.publish(tables.radar_bias.to_arrow(), _field_or_empty(tables.bias_field).to_arrow(), fields,
-                                offsets)
+                                offsets, blocks)
     timings = {"publish_s": time.perf_counter() - t0, **estimator.timings_}
     warehouse.record_run(
         "estimate", config.to_json(),
@@ -135,10 +136,6 @@ def run_estimate(
                            tables.bias_field, fields, estimator, timings)
 
 
-# per encounter and radar: the span of the radar's plots in it (when its own estimate applies)
-RADAR_SPANS_SQL = """
-    SELECT encounter_id, radar, min(time_s) AS start_s, max(time_s) AS end_s FROM encounter_plots GROUP BY ALL
-"""
 
 
 def run_change_alarm(warehouse: Warehouse, config: Config, outcome: EstimateOutcome) -> pl.DataFrame:
@@ -146,6 +143,7 @@ def run_change_alarm(warehouse: Warehouse, config: Config, outcome: EstimateOutc
     version's window not reported before, written as the version's ``bias_changes`` rows and
     returned. Estimators without per-encounter estimates (the field ones) find none."""
     from pipeline import schemas
+    from pipeline.estimators.parametric import RADAR_SPANS_SQL
     from pipeline.products.changes import encounter_series, find_changes, is_known
     from pipeline.warehouse.views import TERM_UNITS
 
@@ -154,7 +152,8 @@ def run_change_alarm(warehouse: Warehouse, config: Config, outcome: EstimateOutc
         series = encounter_series(outcome.estimator, warehouse.query(RADAR_SPANS_SQL))
         n_series = len(outcome.estimator.geometry_.radars) * len(outcome.estimator.terms)
         known = warehouse.query("SELECT * FROM bias_changes WHERE algorithm = ?", params=[outcome.estimator.name])
-        found = [c for c in find_changes(series, config.changes, n_series)
+        joint = getattr(outcome.estimator, "joint_steps_", None)  # with --time-blocks: the joint search
+        found = [c for c in find_changes(series, config.changes, n_series, joint)
                  if not is_known(c, known, config.changes.same_change_s)]
     rows = [{**{k: v for k, v in c.items() if k != "change_time_s"}, "unit": TERM_UNITS.get(c["term"], ""),
              "detected_in_version": outcome.version, "algorithm": outcome.estimator.name,

@@ -507,6 +507,25 @@ VERSIONS = _t(
      "every tracked plot once, used or under the reason it took no part (the sum is plots)"),
 )
 
+RADAR_BIAS_BLOCKS = _t(
+    "radar_bias_blocks",
+    "one row per radar, term and time block per version (parametric with --time-blocks; none without)",
+    "Each radar's constants per time block of the version's window (README, Biases within the window): "
+    "piecewise constant in time, neighbouring blocks tied by a random walk (parametric.block_walk_*), the "
+    "gauge in every block. Blocks where the radar has no plot are not listed. radar_bias keeps the "
+    "whole-window constants.",
+    ("version", pa.int64(), "version"),
+    ("algorithm", pa.string(), "estimator"),
+    ("radar", pa.string(), "radar id"),
+    ("term", pa.string(), "range, gain, azimuth or time (as --terms names them)"),
+    ("unit", pa.string(), "m, ppm, deg or s"),
+    ("time_from", TS, "start of the block (blocks of parametric.time_block_s, aligned to the epoch)"),
+    ("time_to", TS, "end of the block (exclusive)"),
+    ("estimate", pa.float64(), "the constant in the block"),
+    ("sd", pa.float64(), "its standard deviation"),
+    ("n_plots", pa.int64(), "plots of this radar in the block, in the encounters used"),
+)
+
 BIAS_HISTORY = _t(
     "bias_history",
     "one row per radar, term and version (a view over radar_bias and versions)",
@@ -556,7 +575,7 @@ TABLES: dict[str, Table] = {
         PLOTS, REJECTS, RESOLVED, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, PRIMARY_PLOTS, TRACK_PLOTS, GRID, ENCOUNTERS,
         ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
         SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
-        RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, VERSIONS, BIAS_HISTORY, BIAS_CHANGES,
+        RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, RADAR_BIAS_BLOCKS, VERSIONS, BIAS_HISTORY, BIAS_CHANGES,
     )
 }
 

@@ -115,6 +115,7 @@ class EstimateTables:
     bias_field: pl.DataFrame
     version: dict[str, Any] = field(default_factory=dict)
     height_offsets: pl.DataFrame | None = None  # per encounter, for estimators that fit heights
+    radar_bias_blocks: pl.DataFrame | None = None  # per radar, term and time block (parametric --time-blocks)
 
 
 class Estimator:
@@ -167,7 +168,7 @@ class Estimator:
         radar_bias = self._radar_bias(used.counts)
         radar_bias = radar_bias.with_columns(  # the PSR constants: NULL unless the estimator gives them
             pl.lit(None, pl.Float64).alias(c) for c in schemas.PSR_COLUMNS if c not in radar_bias.columns)
-        return EstimateTables(radar_bias, self._bias_field(), version, self._height_offsets())
+        return EstimateTables(radar_bias, self._bias_field(), version, self._height_offsets(), self._radar_bias_blocks())
 
     def _fit(self, source: PartSource) -> None:
         raise NotImplementedError
@@ -182,6 +183,9 @@ class Estimator:
         return {}
 
     def _height_offsets(self) -> pl.DataFrame | None:
+        return None
+
+    def _radar_bias_blocks(self) -> pl.DataFrame | None:
         return None
 
 

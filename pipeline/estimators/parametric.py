@@ -21,10 +21,11 @@ import polars as pl
 import pyarrow as pa
 
 from pipeline import geometry
-from pipeline.config import GaugeConfig, HeightsConfig, ParametricConfig
+from pipeline.config import ChangesConfig, GaugeConfig, HeightsConfig, ParametricConfig
 from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, gauge_reference, register
 from pipeline.estimators.encounter_fit import TERMS, EncounterResult, FitSettings, fit_encounter
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
+from pipeline.estimators.time_blocks import joint_step_search, own_spread2, solve_blocks
 from pipeline.estimators.measurement import PSR_SUFFIX, NetworkGeometry, local_view
 from pipeline.estimators.partitions import encounters_from_table
 from pipeline.grid import cell_centres, cell_id_expr, cell_index_exprs
@@ -79,6 +80,17 @@ PSR_RADARS_SQL = """
     ORDER BY radar
 """
 
+# per encounter, radar and time block: its plots there (--time-blocks)
+BLOCK_COUNTS_SQL = """
+    SELECT encounter_id, radar, floor(time_s / {block_s})::BIGINT AS block, count(*) AS n
+    FROM encounter_plots GROUP BY ALL ORDER BY ALL
+"""
+
+# per encounter and radar: the span of the radar's plots in it (when its own estimate applies)
+RADAR_SPANS_SQL = """
+    SELECT encounter_id, radar, min(time_s) AS start_s, max(time_s) AS end_s FROM encounter_plots GROUP BY ALL
+"""
+
 CELL_COUNTS_SQL = """
     SELECT ep.encounter_id, ep.radar, ep.cell, any_value(g.cell_col) AS cell_col,
            any_value(g.cell_row) AS cell_row, count(*) AS n_plots, avg(ep.height_m) AS mean_height_m
@@ -98,9 +110,10 @@ class ParametricEstimator(Estimator):
         azimuth always); ``--terms``.
     variant : ``nonlinear`` (robust Gauss-Newton rounds to the joint solution) or
         ``linearized`` (one closed-form round at the measured positions); ``--variant``.
-    config : the ``[parametric]`` configuration section (knots, priors, robust loss, rounds).
+    config : the ``[parametric]`` configuration section (knots, priors, robust loss, rounds, time blocks).
     heights : the ``[heights]`` section: each encounter's height unknowns and their priors.
     gauge : the ``[gauge]`` section (what fixes a time offset shared by all radars).
+    changes : the ``[changes]`` section: the step search's drift period and candidates (time blocks on).
 
     Attributes
     ----------
@@ -112,6 +125,8 @@ class ParametricEstimator(Estimator):
     own_estimates_ : each encounter's own estimate (for outlier tests and the field).
     encounter_weights_, used_encounters_, n_encounters_ : the robust weights and what was used.
     rounds_, evaluations_, start_ : Gauss-Newton rounds, passes over all encounters, chosen start.
+    blocks_ : with ``time_block_s`` above 0, the constants per time block (``time_blocks.Blocks``), else None.
+    joint_steps_ : then, per (radar, term), the best single step (``time_blocks.JointStep``), else None.
     warnings_, gauge_, timings_ : as every estimator.
     """
 
@@ -121,8 +136,10 @@ class ParametricEstimator(Estimator):
     absolute_constants = True
 
     def __init__(self, *, terms: tuple[str, ...] = ("range", "azimuth"), variant: str = "nonlinear",
-                 config: ParametricConfig, heights: HeightsConfig, gauge: GaugeConfig):
+                 config: ParametricConfig, heights: HeightsConfig, gauge: GaugeConfig,
+                 changes: ChangesConfig | None = None):
         self.terms = terms
+        self.changes_config = changes
         self.variant = variant
         self.config = config
         self.heights = heights
@@ -134,7 +151,7 @@ class ParametricEstimator(Estimator):
         if variant not in VARIANTS:
             raise EstimationError(f"unknown variant {variant!r}: choose {' or '.join(VARIANTS)}")
         return cls(terms=parse_terms(terms), variant=variant, config=config.parametric, heights=config.heights,
-                   gauge=config.gauge)
+                   gauge=config.gauge, changes=config.changes)
 
     def _settings(self, reject: bool) -> FitSettings:
         return FitSettings.from_config(self.config, self.heights, self.terms, reject)
@@ -191,15 +208,74 @@ class ParametricEstimator(Estimator):
                 gating = True  # on, with the gated set
             elif gating and converged and self.gated_out_ == gated_before:
                 break  # the biases and the set of encounters both stopped changing
+        if self.too_fast_:  # at the final biases (at the measured positions, large biases make more)
+            self.warnings_.append(
+                f"{self.too_fast_} encounter(s) dropped: fitted speed above "
+                f"{self.config.max_speed_mps:g} m/s (split or mislabelled tracks)"
+            )
         if self.gated_out_:
             self.warnings_.append(
                 f"{len(self.gated_out_)} encounter(s) left out: normalised residual RMS above "
                 f"{self.config.encounter_gate_rms:g} at the fitted biases (a wrong pairing, or a model that does not fit)")
         assert fusion is not None
         self._finish(geom, terms, b, b_eval, fusion, results)
+        self.blocks_ = self.joint_steps_ = None
+        if self.config.time_block_s > 0:
+            self._time_blocks(source, b, b_eval, fusion, results, reference)
         self.frame_, self.cell_size_m_ = source.frame, source.cell_size_m
         self.cell_counts_ = source.query(CELL_COUNTS_SQL)
         self.encounter_spans_ = source.query(ENCOUNTER_SPANS_SQL) if self.heights.term_tuple else None
+
+    def _time_blocks(self, source: PartSource, b, b_eval, fusion: Fusion, results: list[EncounterResult],
+                     reference: int | None) -> None:
+        """``--time-blocks``: the constants per time block with a random walk between neighbours
+        (``blocks_``), and per radar and term the likelihood-ratio search for one step in the joint
+        normal equations (``joint_steps_``: (radar, term) to ``JointStep``, the change alarm's input);
+        module ``time_blocks``. Every encounter the constants used counts at full weight (a step
+        makes encounters disagree with the whole-window constant: the robust weights would hide it)."""
+        t0 = time.perf_counter()
+        geom, terms, nt = self.fit_geometry_, self.terms, len(self.terms)
+        block_s = self.config.time_block_s
+        counts = source.query(BLOCK_COUNTS_SQL.replace("{block_s}", repr(float(block_s))))
+        order = {r.encounter_id: k for k, r in enumerate(results)}
+        counts = counts.filter(pl.col("encounter_id").is_in(list(order)))
+        first, last = int(counts["block"].min()), int(counts["block"].max())
+        per_enc = counts.group_by(["encounter_id", "block"]).agg(pl.col("n").sum())
+        totals = dict(per_enc.group_by("encounter_id").agg(pl.col("n").sum()).iter_rows())
+        shares: list[dict[int, float]] = [{} for _ in results]
+        for enc, block, n in per_enc.iter_rows():
+            shares[order[enc]][int(block)] = n / totals[enc]
+        plots = np.zeros((last - first + 1, b.size), np.int64)
+        for row in counts.group_by(["radar", "block"]).agg(pl.col("n").sum()).iter_rows(named=True):
+            if row["radar"] in geom.radars:
+                i = geom.radars.index(row["radar"])
+                plots[row["block"] - first, i * nt:(i + 1) * nt] += row["n"]
+        walk = {"range": self.config.block_walk_range_m, "gain": self.config.block_walk_gain_ppm,
+                "azimuth": self.config.block_walk_azimuth_deg, "time": self.config.block_walk_time_s}
+        walk_sd = np.array([walk[terms[p % nt]] for p in range(b.size)])
+        G = gauge_matrix(len(geom.radars), terms, fusion.active, self.gauge.kind, reference)
+        try:
+            self.blocks_ = solve_blocks(results, shares, b, b_eval, G, first, last - first + 1, block_s, walk_sd,
+                                        fusion.sigma2 * self.sd_inflation_**2, plots)
+        except ValueError as exc:
+            raise EstimationError(str(exc)) from None
+        # the step search: per radar and term, from that radar's span in each encounter
+        spans = source.query(RADAR_SPANS_SQL)
+        span_of = {(e, r): (a, z) for e, r, a, z in spans.iter_rows()}
+        own = {o.encounter_id: o for o in self.own_estimates_}
+        changes = self.changes_config
+        self.joint_steps_ = {}
+        for p in np.nonzero(fusion.active)[0] if changes is not None else []:
+            radar = geom.radars[p // nt]
+            if radar.endswith(PSR_SUFFIX):
+                continue
+            sp = np.array([span_of.get((r.encounter_id, radar), (np.nan, np.nan)) for r in results], float)
+            scale2 = own_spread2(results, own, int(p), sp, changes.drift_period_s)
+            fit = joint_step_search(results, b, b_eval, G, int(p), sp[:, 0], sp[:, 1], fusion.sigma2, scale2,
+                                    changes.drift_period_s, changes.min_encounters_each_side)
+            if fit is not None:
+                self.joint_steps_[(radar, terms[p % nt])] = fit
+        self.timings_["time_blocks_s"] = time.perf_counter() - t0
 
     def _fits(self, source: PartSource, b: np.ndarray, first: bool, gate: bool = True) -> list[EncounterResult]:
         """One pass over all encounters at biases ``b`` (``first``: linearised, no rejection), on the
@@ -216,11 +292,7 @@ class ParametricEstimator(Estimator):
                 "common span (run the stages after ingesting plots of two or more radars)"
             )
         kept = [r for r in results if r.max_speed_mps <= self.config.max_speed_mps]
-        if first and len(kept) < len(results):
-            self.warnings_.append(
-                f"{len(results) - len(kept)} encounter(s) dropped: fitted speed above "
-                f"{self.config.max_speed_mps:g} m/s (split or mislabelled tracks)"
-            )
+        self.too_fast_ = len(results) - len(kept)  # the warning says the last pass's (_fit)
         if gate and not first:
             kept = self._gate(kept)
         elif not first:
@@ -399,6 +471,33 @@ class ParametricEstimator(Estimator):
             "mean_lat_deg", "mean_lon_deg", "reported_altitude_ft", "offset_m", "offset_sd_m", "slope_m_per_km",
             "slope_sd_m_per_km", pl.col("n_plots").cast(pl.Int64),
         ).sort("encounter_id")
+
+    def _radar_bias_blocks(self) -> pl.DataFrame | None:
+        """radar_bias_blocks rows (version 0) with time blocks on: per radar (not a PSR sensor), term
+        and block where the radar has plots; None without blocks."""
+        blocks = getattr(self, "blocks_", None)
+        if blocks is None:
+            return None
+        from pipeline.warehouse.views import TERM_UNITS
+
+        geom, nt = self.fit_geometry_, len(self.terms)
+        rows = []
+        for j, start in enumerate(blocks.start_s):
+            for p in range(blocks.value.shape[1]):
+                radar = geom.radars[p // nt]
+                if radar.endswith(PSR_SUFFIX) or blocks.n_plots[j, p] == 0 or not np.isfinite(blocks.value[j, p]):
+                    continue
+                term = self.terms[p % nt]
+                rows.append({"radar": radar, "term": term, "unit": TERM_UNITS[term], "from_us": int(round(start * 1e6)),
+                             "to_us": int(round((start + blocks.block_s) * 1e6)), "estimate": float(blocks.value[j, p]),
+                             "sd": float(blocks.sd[j, p]), "n_plots": int(blocks.n_plots[j, p])})
+        if not rows:
+            return None
+        ts = lambda c: pl.from_epoch(pl.col(c), time_unit="us").dt.replace_time_zone("UTC")  # noqa: E731
+        return pl.DataFrame(rows).select(
+            pl.lit(0, pl.Int64).alias("version"), pl.lit(self.name).alias("algorithm"), "radar", "term", "unit",
+            ts("from_us").alias("time_from"), ts("to_us").alias("time_to"), "estimate", "sd",
+            pl.col("n_plots").cast(pl.Int64)).sort(["radar", "term", "time_from"])
 
     def _version_fields(self) -> dict:
         return {"variant": self.variant, "terms": ",".join(self.terms),

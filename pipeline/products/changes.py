@@ -140,17 +140,26 @@ def encounter_series(estimator, radar_spans: pl.DataFrame) -> pl.DataFrame:
         pl.col("sd").is_finite() & (pl.col("sd") > 0))
 
 
-def find_changes(series: pl.DataFrame, config: ChangesConfig, n_series_network: int | None = None) -> list[dict]:
+def find_changes(series: pl.DataFrame, config: ChangesConfig, n_series_network: int | None = None,
+                 fits: dict | None = None) -> list[dict]:
     """The significant steps in ``series`` (encounter_series' columns), one per radar and term at
     most: dicts with radar, term, change_time_s, change_time_sd_s, before, after, delta, delta_sd,
     significance, threshold, n_encounters. ``n_series_network``: radars x terms the false-alarm
-    rate is shared by (default: the series present)."""
-    groups = series.partition_by(["radar", "term"], as_dict=True, maintain_order=True)
-    n_series = n_series_network or len(groups)
+    rate is shared by (default: the series present). ``fits``: (radar, term) to the best step
+    already found (the parametric estimator's search in its joint normal equations, with time
+    blocks on: ``time_blocks.JointStep``, the same fields as ``StepFit``); then those are judged
+    instead of a search over ``series``, with the same threshold and smallest step."""
+    if fits is not None:
+        items = sorted(fits.items())
+        n_series = n_series_network or len(items)
+    else:
+        groups = series.partition_by(["radar", "term"], as_dict=True, maintain_order=True)
+        n_series = n_series_network or len(groups)
+        items = [(key, step_search(part["start_s"].to_numpy(), part["end_s"].to_numpy(), part["value"].to_numpy(),
+                                   part["sd"].to_numpy(), config.drift_period_s, config.min_encounters_each_side))
+                 for key, part in sorted(groups.items())]
     found = []
-    for (radar, term), part in sorted(groups.items()):
-        fit = step_search(part["start_s"].to_numpy(), part["end_s"].to_numpy(), part["value"].to_numpy(),
-                          part["sd"].to_numpy(), config.drift_period_s, config.min_encounters_each_side)
+    for (radar, term), fit in items:
         if fit is None:
             continue
         limit = threshold_z(config, n_series, fit.n_candidates)

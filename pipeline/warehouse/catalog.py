@@ -17,7 +17,7 @@ from pipeline import schemas
 from pipeline.faults import checkpoint
 from pipeline.warehouse.layout import read_snapshot, utcnow, write_parquet, write_table_atomic
 
-BIAS_TABLES = (schemas.RADAR_BIAS, schemas.BIAS_FIELD, schemas.HEIGHT_OFFSETS)  # the tables of a version
+BIAS_TABLES = (schemas.RADAR_BIAS, schemas.BIAS_FIELD, schemas.HEIGHT_OFFSETS, schemas.RADAR_BIAS_BLOCKS)  # of a version
 
 
 class Catalog:
@@ -42,16 +42,18 @@ class Catalog:
         return max(listed + on_disk + [0]) + 1
 
     def publish(self, radar_bias: pa.Table, bias_field: pa.Table, version_row: dict,
-                height_offsets: pa.Table | None = None) -> int:
+                height_offsets: pa.Table | None = None, radar_bias_blocks: pa.Table | None = None) -> int:
         """Publish a new immutable version; returns its number. All or nothing."""
         if height_offsets is None:
             height_offsets = schemas.HEIGHT_OFFSETS.schema.empty_table()
+        if radar_bias_blocks is None:
+            radar_bias_blocks = schemas.RADAR_BIAS_BLOCKS.schema.empty_table()
         staging = self.tmp_dir()
         try:
             with self.lock("publish"):
                 catalog = self.read_catalog()
                 version = self._next_version(catalog)
-                for table, spec in zip((radar_bias, bias_field, height_offsets), BIAS_TABLES):
+                for table, spec in zip((radar_bias, bias_field, height_offsets, radar_bias_blocks), BIAS_TABLES):
                     table = table.set_column(
                         table.column_names.index("version"), "version", pa.array([version] * table.num_rows, pa.int64())
                     )

@@ -154,11 +154,11 @@ class Views:
         return f"CREATE VIEW corrected_plots AS SELECT * FROM read_parquet([{files}], hive_partitioning = false)"
 
     def _version_views(self, listed: list[int]) -> list[str]:
-        """versions, radar_bias, bias_field and height_offsets (the listed versions only; a version
+        """versions, radar_bias, bias_field, height_offsets and radar_bias_blocks (the listed versions only; a version
         published before a table existed has no file of it), their *_latest views, and
         height_offsets_by_cell_hour."""
         out = ["CREATE VIEW versions AS SELECT * FROM _catalog_snapshot"]
-        names = ("radar_bias", "bias_field", "height_offsets")
+        names = ("radar_bias", "bias_field", "height_offsets", "radar_bias_blocks")
         for name in names:
             spec = schemas.TABLES[name]
             paths = [self.version_dir(name, v) / "part-0.parquet" for v in sorted(listed)]
