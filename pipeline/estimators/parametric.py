@@ -25,7 +25,7 @@ from pipeline.config import ChangesConfig, GaugeConfig, HeightsConfig, Parametri
 from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, gauge_reference, register
 from pipeline.estimators.encounter_fit import TERMS, EncounterResult, FitSettings, fit_encounter
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
-from pipeline.estimators.time_blocks import joint_step_search, own_spread2, solve_blocks
+from pipeline.estimators.time_blocks import own_spread2, search_steps, solve_blocks
 from pipeline.estimators.measurement import PSR_SUFFIX, NetworkGeometry, local_view
 from pipeline.estimators.partitions import encounters_from_table
 from pipeline.grid import cell_centres, cell_id_expr, cell_index_exprs
@@ -256,25 +256,31 @@ class ParametricEstimator(Estimator):
         G = gauge_matrix(len(geom.radars), terms, fusion.active, self.gauge.kind, reference)
         try:
             self.blocks_ = solve_blocks(results, shares, b, b_eval, G, first, last - first + 1, block_s, walk_sd,
-                                        fusion.sigma2 * self.sd_inflation_**2, plots)
+                                        fusion.sigma2, plots, self.config.misfit_inflate_above)
         except ValueError as exc:
             raise EstimationError(str(exc)) from None
-        # the step search: per radar and term, from that radar's span in each encounter
-        spans = source.query(RADAR_SPANS_SQL)
-        span_of = {(e, r): (a, z) for e, r, a, z in spans.iter_rows()}
-        own = {o.encounter_id: o for o in self.own_estimates_}
+        # the step search: per radar and term, from that radar's span in each encounter, greedily
         changes = self.changes_config
         self.joint_steps_ = {}
-        for p in np.nonzero(fusion.active)[0] if changes is not None else []:
-            radar = geom.radars[p // nt]
-            if radar.endswith(PSR_SUFFIX):
-                continue
-            sp = np.array([span_of.get((r.encounter_id, radar), (np.nan, np.nan)) for r in results], float)
-            scale2 = own_spread2(results, own, int(p), sp, changes.drift_period_s)
-            fit = joint_step_search(results, b, b_eval, G, int(p), sp[:, 0], sp[:, 1], fusion.sigma2, scale2,
-                                    changes.drift_period_s, changes.min_encounters_each_side)
-            if fit is not None:
-                self.joint_steps_[(radar, terms[p % nt])] = fit
+        if changes is not None:
+            from pipeline.products.changes import threshold_z
+
+            spans = source.query(RADAR_SPANS_SQL)
+            span_of = {(e, r): (a, z) for e, r, a, z in spans.iter_rows()}
+            own = {o.encounter_id: o for o in self.own_estimates_}
+            params = [int(p) for p in np.nonzero(fusion.active)[0] if not geom.radars[p // nt].endswith(PSR_SUFFIX)]
+            sp = {p: np.array([span_of.get((r.encounter_id, geom.radars[p // nt]), (np.nan, np.nan)) for r in results],
+                              float) for p in params}
+            scales2 = {p: own_spread2(results, own, p, sp[p], changes.drift_period_s) for p in params}
+            n_series = len(geom.radars) * nt
+
+            def significant(p: int, fit) -> bool:
+                return (fit.z > threshold_z(changes, n_series, fit.n_candidates)
+                        and abs(fit.delta) > changes.min_delta(terms[p % nt]))
+
+            steps = search_steps(results, b, b_eval, G, params, sp, fusion.sigma2, scales2, changes.drift_period_s,
+                                 changes.min_encounters_each_side, significant)
+            self.joint_steps_ = {(geom.radars[p // nt], terms[p % nt]): fit for p, fit in steps.items()}
         self.timings_["time_blocks_s"] = time.perf_counter() - t0
 
     def _fits(self, source: PartSource, b: np.ndarray, first: bool, gate: bool = True) -> list[EncounterResult]:
