@@ -96,10 +96,19 @@ def main() -> None:
     for kind, seed, radar, t0, _, est, sd, n, true in blocks_rows:
         print(f"| {kind} | {seed} | {radar} | {t0:%H:%M} | {est:+.4f} | {sd:.4f} | {true:+.4f} | "
               f"{(est - true) / sd:+.1f} | {n:,} |")
-    print("\n| run | seed | radar | azimuth, no blocks deg (sd) | with blocks | range, no blocks m | with blocks | azimuth error deg |")
-    print("|---|---|---|---|---|---|---|---|")
+    # the blocks' information-weighted mean per radar (azimuth), against the whole-window constant
+    wmean = {}
+    for kind, seed, radar, _, _, est, sd, _, _ in blocks_rows:
+        a, w = wmean.get((kind, seed, radar), (0.0, 0.0))
+        wmean[(kind, seed, radar)] = (a + est / sd**2, w + 1 / sd**2)
+    print("\n| run | seed | radar | azimuth, no blocks deg (sd) | radar_bias with blocks | blocks' weighted mean "
+          "(diff / sd) | range, no blocks m | with blocks | azimuth error deg |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for kind, seed, radar, a, sd, c, ra, rc, err in totals:
-        print(f"| {kind} | {seed} | {radar} | {a:+.5f} ({sd:.5f}) | {c:+.5f} | {ra:+.2f} | {rc:+.2f} | {err:+.5f} |")
+        s_, w_ = wmean.get((kind, seed, radar), (float("nan"), 1.0))
+        m = s_ / w_
+        print(f"| {kind} | {seed} | {radar} | {a:+.5f} ({sd:.5f}) | {c:+.5f} | {m:+.5f} ({(m - a) / sd:+.2f}) | "
+              f"{ra:+.2f} | {rc:+.2f} | {err:+.5f} |")
     print("\n| run | seed | radar | term | change_time | error | sd | delta | delta sd | z / threshold |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for kind, seed, radar, term, t, err, tsd, d, dsd, z, thr in alarms:

@@ -370,7 +370,10 @@ def ingest(config: Config, paths, sites_file, asterix_date):
 @warehouse_option
 @command
 def estimate(config: Config, algorithm, terms, variant, scheduler, met, time_blocks):
-    """Estimate the radars' biases and publish a new version of the bias tables."""
+    """Estimate the radars' biases and publish a new version of the bias tables.
+
+    Parametric: the change alarm then searches the version's window for a step (rows in
+    bias_changes, printed; the exit status stays 0, unlike nightly's 4)."""
     from pipeline.run import run_estimate
 
     config = _with_time_blocks(config, time_blocks)
@@ -398,6 +401,13 @@ def estimate(config: Config, algorithm, terms, variant, scheduler, met, time_blo
     print_radar_bias(outcome.radar_bias)
     for w in outcome.warnings:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    if getattr(outcome.estimator, "own_estimates_", None) is not None:  # the change alarm, as after a nightly
+        from pipeline.run import run_change_alarm
+
+        for c in run_change_alarm(warehouse, config, outcome).iter_rows(named=True):
+            console.print(f"[red]change:[/] {c['radar']} {c['term']} {c['delta']:+.4g} {c['unit']} (sd {c['delta_sd']:.2g}) "
+                          f"at {c['change_time']:%Y-%m-%d %H:%M} UTC (z {c['significance']:.1f}; bias_changes)",
+                          highlight=False)
 
 
 def print_radar_bias(frame: pl.DataFrame, truth: dict | None = None) -> None:

@@ -42,9 +42,18 @@ def test_ingest_estimate_sql_end_to_end(tmp_path):
     assert "total" in result.output and "stages:" in result.output
     again = runner.invoke(main, ["ingest", str(sim / "logs"), "--radars", str(sim / "sites.toml"), "--warehouse", str(wh)])
     assert again.output.count("already ingested") == 3
-    result = runner.invoke(main, ["estimate", "--algorithm", "parametric", "--variant", "linearized", "--warehouse", str(wh)])
+    bad = runner.invoke(main, ["estimate", "--algorithm", "parametric", "--time-blocks", "soon", "--warehouse", str(wh)])
+    assert bad.exit_code == 2 and "cannot read the duration 'soon'" in bad.output
+    result = runner.invoke(main, ["estimate", "--algorithm", "parametric", "--variant", "linearized", "--time-blocks", "30min",
+                                  "--warehouse", str(wh)])
     assert result.exit_code == 0, result.output
     assert "published version 1" in result.output
+    # the time blocks in SQL, every radar and term; the change alarm ran after the estimate (found none)
+    result = runner.invoke(main, ["sql", "SELECT DISTINCT radar, term FROM radar_bias_blocks ORDER BY ALL", "--format", "csv",
+                                  "--warehouse", str(wh)])
+    assert result.output.splitlines() == ["radar,term"] + [f"{r},{t}" for r in ("BERZ", "KOLT", "SYSE")
+                                                           for t in ("azimuth", "range")]
+    assert (wh / "bias" / "bias_changes" / "version=1" / "part-0.parquet").exists()
     result = runner.invoke(main, ["sql", "SELECT radar, algorithm, version FROM radar_bias_latest ORDER BY radar",
                                   "--format", "csv", "--warehouse", str(wh)])
     assert result.output.splitlines() == ["radar,algorithm,version", "BERZ,parametric,1", "KOLT,parametric,1", "SYSE,parametric,1"]
