@@ -551,7 +551,7 @@ BIAS_CHANGES = _t(
     "one row per detected change (a step in one term of one radar), in the version that first found it",
     "Changes found by the alarm after each parametric estimate (README, Biases over time): a step "
     "within the version's window, located by a likelihood-ratio search over the encounters' own "
-    "estimates, significant beyond the threshold set by changes.false_alarm_rate and larger than "
+    "estimates (with --time-blocks: in the estimator's joint normal equations), significant beyond the threshold set by changes.false_alarm_rate and larger than "
     "changes.min_delta_*. A change already reported by an earlier version is not reported again.",
     ("radar", pa.string(), "radar id"),
     ("term", pa.string(), "range, gain, azimuth or time"),
