@@ -40,6 +40,13 @@ def scenario(kind: str, hours: float, flights: int, step: float, drift: float):
     return base, None
 
 
+def drift_block_mean(amplitude: float, t0: float, t1: float, period_s: float = 86_400.0, peak_h: float = 14.0) -> float:
+    """The mean over [t0, t1] of the simulator's drift, amplitude * cos(2 pi (t - peak) / period)."""
+    k = 2 * np.pi / period_s
+    peak = peak_h * 3600.0
+    return float(amplitude * (np.sin(k * (t1 - peak)) - np.sin(k * (t0 - peak))) / (k * (t1 - t0)))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="1,2")
@@ -74,6 +81,8 @@ def main() -> None:
                 for r in rows.to_dicts():
                     true = truth[r["radar"]].azimuth_bias_deg
                     mid = r["time_from"] + (r["time_to"] - r["time_from"]) / 2
+                    if kind == "drift":
+                        true = true + drift_block_mean(args.drift, r["time_from"].timestamp(), r["time_to"].timestamp())
                     if kind == "step" and r["radar"] == "KOLT":
                         # the block's true mean: the step's share of the block
                         t0, t1 = r["time_from"].timestamp(), r["time_to"].timestamp()
