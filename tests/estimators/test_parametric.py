@@ -172,11 +172,29 @@ def test_several_starts_keep_the_best(tiny_network):
 
 def test_recovers_the_constants_within_their_sd(tiny_network, dask_client):
     """~35k plots: the Cramer-Rao bound for 250k plots is ~0.3 m and 0.0003 deg (issue 3), so here
-    ~2.7x that (sqrt(250k / 35k)): each sd must stay below twice that, each error within 4 sd."""
-    est = _fit(tiny_network, client=dask_client)
+    ~2.7x that (sqrt(250k / 35k)): each sd must stay below twice that, each error within 4 sd.
+
+    With time blocks of 30 min on (they come after the constants, which they leave as they are;
+    one fit for both, for the suite's time): every radar and term has blocks, their plots add up
+    to the radar's plots used, each block is within 4 sd of the (constant) truth, and the joint
+    search finds no step in this steady data."""
+    est = _fit(tiny_network, client=dask_client, parametric__time_block_s=1800.0)
     for radar in est.geometry_.radars:
         truth = truth_of(tiny_network, radar)
         for term, key, cap in (("range", "range_bias_m", 1.6), ("azimuth", "azimuth_bias_deg", 0.0016)):
             value, sd = _value(est, radar, term)
             assert 0 < sd < cap and abs(value - truth[key]) < 4 * sd, (radar, term, value, truth[key], sd)
     assert 0.9 < est.residual_sd_ < 1.15
+    tables = est.tables()
+    blocks = tables.radar_bias_blocks
+    assert set(blocks["term"]) == {"range", "azimuth"}
+    for r in tables.radar_bias.to_dicts():
+        mine = blocks.filter(blocks["radar"] == r["radar"])
+        assert mine.filter(mine["term"] == "azimuth")["n_plots"].sum() == r["n_plots"]
+        truth = truth_of(tiny_network, r["radar"])
+        for term, key in (("range", "range_bias_m"), ("azimuth", "azimuth_bias_deg")):
+            part = mine.filter(mine["term"] == term)
+            assert part.height >= 2
+            err = (part["estimate"].to_numpy() - truth[key]) / part["sd"].to_numpy()
+            assert np.all(np.abs(err) < 4), (r["radar"], term, err)
+    assert est.joint_steps_ and all(fit.z < 5.0 for fit in est.joint_steps_.values())

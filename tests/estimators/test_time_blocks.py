@@ -2,7 +2,8 @@
 encounters: each a reduced normal equation ``S_k``, ``g_k`` over two radars' azimuth constants
 whose value is the plot-weighted mean of the true (moving) constants over its span, plus noise
 drawn from ``S_k^-1``. The tolerances are the reported sds (4 of them) or exact where the data is
-noise-free. One run on a small simulated network checks the published table.
+noise-free. The blocks of a real fit: test_parametric (the constants' test, blocks on); the
+published table through SQL: test_cli (the end-to-end run).
 """
 
 from __future__ import annotations
@@ -117,28 +118,3 @@ def test_a_daily_drift_is_not_a_step():
     results, spans = _encounters(drift, seed=3)
     steps = _search(results, spans)
     assert max(s.z for s in steps.values()) < 5.0, {p: s.z for p, s in steps.items()}
-
-
-def test_published_blocks_on_a_small_network(tiny_network, dask_client):
-    """--time-blocks on the tiny network (1 h, constant biases, 30 min blocks): every radar and term
-    has its blocks in radar_bias_blocks, their plots add up to the radar's plots used, and each
-    block is within 4 sd of the truth; no step is found in steady data."""
-    from conftest import truth_of
-    from pipeline.run import run_estimate
-
-    cfg = tiny_network["config"].override(parametric__time_block_s=1800.0)
-    outcome = run_estimate(tiny_network["warehouse"], cfg, "parametric", client=dask_client)
-    rows = tiny_network["warehouse"].query("SELECT * FROM radar_bias_blocks WHERE version = ?",
-                                           params=[outcome.version])
-    assert set(rows["term"]) == {"range", "azimuth"}
-    for r in outcome.radar_bias.to_dicts():
-        mine = rows.filter(rows["radar"] == r["radar"])
-        assert mine.filter(mine["term"] == "azimuth")["n_plots"].sum() == r["n_plots"]
-        truth = truth_of(tiny_network, r["radar"])
-        for term, col in (("range", "range_bias_m"), ("azimuth", "azimuth_bias_deg")):
-            part = mine.filter(mine["term"] == term)
-            assert part.height >= 2
-            err = (part["estimate"].to_numpy() - truth[col]) / part["sd"].to_numpy()
-            assert np.all(np.abs(err) < 4), (r["radar"], term, err)
-    steps = outcome.estimator.joint_steps_
-    assert steps and all(fit.z < 5.0 for fit in steps.values()), {k: f.z for k, f in steps.items()}
