@@ -271,7 +271,8 @@ class ParametricEstimator(Estimator):
             params = [int(p) for p in np.nonzero(fusion.active)[0] if not geom.radars[p // nt].endswith(PSR_SUFFIX)]
             sp = {p: np.array([span_of.get((r.encounter_id, geom.radars[p // nt]), (np.nan, np.nan)) for r in results],
                               float) for p in params}
-            scales2 = {p: own_spread2(results, own, p, sp[p], changes.drift_period_s) for p in params}
+            scales2 = {p: own_spread2(results, own, p, sp[p], changes.drift_period_s, self.sd_inflation_)
+                       for p in params}
             n_series = len(geom.radars) * nt
 
             def significant(p: int, fit) -> bool:

@@ -326,11 +326,14 @@ def search_steps(results: list[EncounterResult], b: np.ndarray, b_eval: np.ndarr
     return {**best_of, **found}
 
 
-def own_spread2(results: list[EncounterResult], own: dict, param: int, spans: np.ndarray, period_s: float) -> float:
+def own_spread2(results: list[EncounterResult], own: dict, param: int, spans: np.ndarray, period_s: float,
+                inflation: float = 1.0) -> float:
     """The squared robust spread (MAD, in their own sds) of the encounters' own estimates of
     ``param`` about the null (a constant and the daily cycle, weighted least squares), never below
     1: a model that fits worse than its sds say does not alarm. ``own``: encounter id to
-    ``OwnEstimate``; ``spans`` (K, 2): the radar's span in each encounter."""
+    ``OwnEstimate``; ``spans`` (K, 2): the radar's span in each encounter; ``inflation``: the misfit
+    factor the own estimates' sds carry, divided out (as ``changes.encounter_series`` does: the
+    search's own scale is the guard)."""
     mids, values, sds = [], [], []
     for r, span in zip(results, spans):
         o = own.get(r.encounter_id)
@@ -339,7 +342,7 @@ def own_spread2(results: list[EncounterResult], own: dict, param: int, spans: np
         j = int(np.nonzero(o.params == param)[0][0])
         mids.append(0.5 * (span[0] + span[1]))
         values.append(o.value[j])
-        sds.append(np.sqrt(o.cov[j, j]))
+        sds.append(np.sqrt(o.cov[j, j]) / inflation)
     if len(values) < 4:
         return 1.0
     t, y, s = np.array(mids), np.array(values), np.array(sds)
