@@ -10,7 +10,7 @@ from rich.table import Table
 
 import polars as pl
 
-from pipeline.warehouse.cluster import WarehouseParts
+from pipeline.warehouse.cluster import WarehouseParts, dask_client
 from pipeline.config import Config
 from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
 from pipeline.run import run_estimate, run_reports, simulate_and_ingest
@@ -50,49 +50,51 @@ def run_demo(config: Config, keep: str | None, variant: str, console, out) -> li
         f"{stats['tracks']['rows']:,} tracks, {stats['encounters']['rows']:,} encounter tracks "
         f"({time.perf_counter() - t0:.1f} s)"
     )
-    t2 = time.perf_counter()
-    with console.status("3/4 estimating (parametric, on a local Dask cluster)") as status:
+    with dask_client(config) as client:  # one local Dask cluster for the three estimates
+        t2 = time.perf_counter()
+        with console.status("3/4 estimating (parametric, on a local Dask cluster)") as status:
 
-        def on_round(i, n):
-            status.update(f"3/4 estimating (parametric, {variant}): round {i + 1}")
+            def on_round(i, n):
+                status.update(f"3/4 estimating (parametric, {variant}): round {i + 1}")
 
-        outcome = run_estimate(warehouse, config, "parametric", ("range", "azimuth"), variant, progress=on_round)
-    console.print(f"3/4 published version {outcome.version} ({time.perf_counter() - t2:.1f} s)")
-    truth = {"radars": [{**r.__dict__, "radar": r.site.id} for r in scenario.radars]}
-    rows = comparison_rows(outcome.radar_bias, truth)
-    table = Table(
-        "radar", "constant", "estimate ± sd", "truth", "error", "error / sd",
-        title=f"parametric ({variant}) estimate beside the truth", title_justify="left",
-    )
-    for radar, key, value, sd, true, err, z in rows:
-        fmt, unit = TRUTH_KEYS[key][2], TRUTH_KEYS[key][3]
-        table.add_row(radar, key, f"{value:{fmt}} ± {sd:{fmt}}", f"{true:{fmt}}", f"{err:+{fmt}} {unit}", f"{z:+.2f}")
-    out.print(table)
-    for w in outcome.warnings:
-        out.print(f"warning: {w}")
-    t3 = time.perf_counter()
-    with console.status("4/4 estimating the bias field (nonparametric and time-robust)"):
-        field_outcome = run_estimate(warehouse, config, "nonparametric")
-        robust_outcome = run_estimate(warehouse, config, "time-robust")
-    console.print(
-        f"4/4 published versions {field_outcome.version} and {robust_outcome.version} ({time.perf_counter() - t3:.1f} s)"
-    )
-    radars = {r.site.id: r for r in scenario.radars}
-    source = WarehouseParts(warehouse, config)
-    heights = source.query(CELL_HEIGHTS_SQL)
-    fields = Table(
-        "field", "cells", "RMS error of relative shifts", "RMS of true relative shifts", "error / truth",
-        title="bias field beside the truth (relative shifts: what radar data can see)", title_justify="left",
-    )
-    for label, field in (
-        ("nonparametric", field_outcome.bias_field),
-        ("time-robust", robust_outcome.bias_field),
-        ("parametric (piecewise constant)", outcome.bias_field.filter(pl.col("n_samples") >= config.nonparametric.min_tuples)),
-    ):
-        truth = field_truth(field, radars, source.frame, source.cell_size_m, heights)
-        err = relative_shift_error(field, truth[:, 0], truth[:, 1])
-        fields.add_row(label, f"{err['n_cells']:,}", f"{err['rms_error_m']:.1f} m", f"{err['rms_true_m']:.1f} m", f"{100 * err['ratio']:.1f}%")
-    out.print(fields)
+            outcome = run_estimate(warehouse, config, "parametric", ("range", "azimuth"), variant, client=client,
+                                   progress=on_round)
+        console.print(f"3/4 published version {outcome.version} ({time.perf_counter() - t2:.1f} s)")
+        truth = {"radars": [{**r.__dict__, "radar": r.site.id} for r in scenario.radars]}
+        rows = comparison_rows(outcome.radar_bias, truth)
+        table = Table(
+            "radar", "constant", "estimate ± sd", "truth", "error", "error / sd",
+            title=f"parametric ({variant}) estimate beside the truth", title_justify="left",
+        )
+        for radar, key, value, sd, true, err, z in rows:
+            fmt, unit = TRUTH_KEYS[key][2], TRUTH_KEYS[key][3]
+            table.add_row(radar, key, f"{value:{fmt}} ± {sd:{fmt}}", f"{true:{fmt}}", f"{err:+{fmt}} {unit}", f"{z:+.2f}")
+        out.print(table)
+        for w in outcome.warnings:
+            out.print(f"warning: {w}")
+        t3 = time.perf_counter()
+        with console.status("4/4 estimating the bias field (nonparametric and time-robust)"):
+            field_outcome = run_estimate(warehouse, config, "nonparametric", client=client)
+            robust_outcome = run_estimate(warehouse, config, "time-robust", client=client)
+        console.print(
+            f"4/4 published versions {field_outcome.version} and {robust_outcome.version} ({time.perf_counter() - t3:.1f} s)"
+        )
+        radars = {r.site.id: r for r in scenario.radars}
+        source = WarehouseParts(warehouse, config)
+        heights = source.query(CELL_HEIGHTS_SQL)
+        fields = Table(
+            "field", "cells", "RMS error of relative shifts", "RMS of true relative shifts", "error / truth",
+            title="bias field beside the truth (relative shifts: what radar data can see)", title_justify="left",
+        )
+        for label, field in (
+            ("nonparametric", field_outcome.bias_field),
+            ("time-robust", robust_outcome.bias_field),
+            ("parametric (piecewise constant)", outcome.bias_field.filter(pl.col("n_samples") >= config.nonparametric.min_tuples)),
+        ):
+            truth = field_truth(field, radars, source.frame, source.cell_size_m, heights)
+            err = relative_shift_error(field, truth[:, 0], truth[:, 1])
+            fields.add_row(label, f"{err['n_cells']:,}", f"{err['rms_error_m']:.1f} m", f"{err['rms_true_m']:.1f} m", f"{100 * err['ratio']:.1f}%")
+        out.print(fields)
     t4 = time.perf_counter()
     versions = [outcome.version, field_outcome.version, robust_outcome.version]
     with console.status("writing a report for each version") as status:
