@@ -21,8 +21,10 @@ Pure: returns data frames and dataclasses; `simulation_files.py` writes them.
 from __future__ import annotations
 
 import dataclasses
+import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -399,7 +401,9 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
     transponder = (rng.random(scenario.n_flights) >= scenario.no_transponder_fraction
                    if scenario.no_transponder_fraction > 0 else np.ones(scenario.n_flights, bool))
     identity = (mode_s, addresses, mode3a, transponder)
-    tables = [_radar_plots(rng, scenario, radar, frame, traffic, identity) for radar in scenario.radars]
+    with tempfile.TemporaryDirectory(prefix="radar-bias-sim-") as folder:
+        ecef = _ChunkEcef(frame, None if traffic.held else Path(folder))
+        tables = [_radar_plots(rng, scenario, radar, traffic, ecef, identity) for radar in scenario.radars]
     plots = pl.concat(tables)
     del tables  # a network-day's plots are held once, then once sorted
     plots = plots.sort("time_s")
@@ -496,15 +500,37 @@ class Traffic:
         })
 
 
-def _beam_crossings(rng: np.random.Generator, site, frame: geometry.Frame, traffic: Traffic):
+class _ChunkEcef:
+    """Each traffic chunk's samples in ECEF, solved once for every radar (the iterative solve is
+    most of a simulation's time): held in memory with the traffic, else in files under ``folder``
+    (read back a chunk at a time, so that a network-day's 430 MB of them are never held)."""
+
+    def __init__(self, frame: geometry.Frame, folder: Path | None):
+        self.frame, self.folder, self.held = frame, folder, {}
+
+    def __call__(self, i: int, traj: dict[str, np.ndarray]) -> np.ndarray:
+        if i in self.held:
+            return self.held[i]
+        path = self.folder / f"chunk{i}.npy" if self.folder else None
+        if path is not None and path.exists():
+            return np.load(path)
+        ecef = geometry.horizontal_to_ecef(self.frame, traj["east_m"], traj["north_m"], traj["height_m"])
+        if path is None:
+            self.held[i] = ecef
+        else:
+            np.save(path, ecef)
+        return ecef
+
+
+def _beam_crossings(rng: np.random.Generator, site, traffic: Traffic, ecef_of: _ChunkEcef):
     """Where the radar's beam sweeps over each flight: the flight, the true time (s since the
     start) and the true position then (east_m, north_m, height_m), from the 1 s samples around
     each crossing."""
     phase0 = rng.uniform(0, 360)
     radar_frame = geometry.Frame(site.lat_deg, site.lon_deg, site.alt_m)
     parts = []
-    for traj in traffic.chunks():
-        enu = radar_frame.to_enu(geometry.horizontal_to_ecef(frame, traj["east_m"], traj["north_m"], traj["height_m"]))
+    for i, traj in enumerate(traffic.chunks()):
+        enu = radar_frame.to_enu(ecef_of(i, traj))
         az = np.degrees(np.arctan2(enu[:, 0], enu[:, 1]))
         del enu
         # unwrapped over the whole chunk: within a flight the same as per flight, up to a
@@ -523,12 +549,13 @@ def _beam_crossings(rng: np.random.Generator, site, frame: geometry.Frame, traff
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
-def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth, frame: geometry.Frame,
-                 traffic: Traffic, identity: tuple) -> pl.DataFrame:
+def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth, traffic: Traffic,
+                 ecef_of: _ChunkEcef, identity: tuple) -> pl.DataFrame:
     """One radar's plots of the traffic: detections within its coverage, measured with its biases
     and noise (and the scenario's outliers), with the contract's columns and the truth."""
     site = radar.site
-    pos = _beam_crossings(rng, site, frame, traffic)
+    pos = _beam_crossings(rng, site, traffic, ecef_of)
+    frame = ecef_of.frame
     t_true = pos["t_s"]
     ecef = geometry.horizontal_to_ecef(frame, pos["east_m"], pos["north_m"], pos["height_m"])
     sframe = site.frame
