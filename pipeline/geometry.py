@@ -61,6 +61,14 @@ def enu_rotation(lat_deg, lon_deg) -> np.ndarray:
     return np.stack([east, north, up], axis=-2)
 
 
+def enu_up(lat_deg, lon_deg) -> np.ndarray:
+    """The up row of ``enu_rotation`` alone (the local vertical in ECEF), shape (..., 3)."""
+    lat = np.radians(np.asarray(lat_deg, float))
+    lon = np.radians(np.asarray(lon_deg, float))
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    return np.stack([cp * cl, cp * sl, sp], axis=-1)
+
+
 def _apply(rotation: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     if rotation.ndim == 2:  # one frame for all vectors: a plain matrix product
         return vectors @ rotation.T
@@ -140,6 +148,17 @@ def plot_to_ecef(
     Raises ValueError where no elevation reaches the height (range shorter than the
     height difference).
     """
+    return plot_to_geodetic(site_ecef, site_rotation, range_m, azimuth_deg, height_m, iterations)[0]
+
+
+def plot_to_geodetic(
+    site_ecef, site_rotation, range_m, azimuth_deg, height_m, iterations: int = 8
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """As ``plot_to_ecef``, with the point's latitude and longitude (degrees): (ecef, lat, lon).
+
+    The same arithmetic as ever, done once: the azimuth's sine and cosine are taken once,
+    the Newton step needs only the up row of the local frame, and when the solve has
+    converged the last point (and its geodetic position) is the answer, not computed again."""
     range_m = np.asarray(range_m, float)
     height_m = np.asarray(height_m, float)
     site_ecef = np.asarray(site_ecef, float)
@@ -152,22 +171,24 @@ def plot_to_ecef(
     if np.any(np.abs(sin_e) > 1.0 + 1e-9):
         raise ValueError("a plot's range is shorter than its height difference from the site")
     elevation = np.arcsin(np.clip(sin_e, -1.0, 1.0))
+    az = np.radians(azimuth_deg)
+    sin_az, cos_az = np.sin(az), np.cos(az)
     for _ in range(iterations):
-        los = _apply_transposed(site_rotation, direction_enu(azimuth_deg, elevation))
+        ce, se = np.cos(elevation), np.sin(elevation)
+        los = _apply_transposed(site_rotation, np.stack([ce * sin_az, ce * cos_az, se], axis=-1))
         point = site_ecef + range_m[..., None] * los
         lat, lon, h = ecef_to_geodetic(point)
         error = h - height_m
         if np.all(np.abs(error) < 1e-5):
-            break
-        normal = enu_rotation(lat, lon)[..., 2, :]
-        az = np.radians(azimuth_deg)
-        d_los = np.stack(
-            [-np.sin(elevation) * np.sin(az), -np.sin(elevation) * np.cos(az), np.cos(elevation)], axis=-1
-        )
+            return point, lat, lon
+        normal = enu_up(lat, lon)
+        d_los = np.stack([-se * sin_az, -se * cos_az, ce], axis=-1)
         dh_de = range_m * np.einsum("...i,...i->...", normal, _apply_transposed(site_rotation, d_los))
         elevation = np.clip(elevation - error / dh_de, -np.pi / 2, np.pi / 2)
     los = _apply_transposed(site_rotation, direction_enu(azimuth_deg, elevation))
-    return site_ecef + range_m[..., None] * los
+    point = site_ecef + range_m[..., None] * los
+    lat, lon, _ = ecef_to_geodetic(point)
+    return point, lat, lon
 
 
 def ecef_to_plot(site_ecef, site_rotation, ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -115,7 +115,7 @@ def parse_time(col: pl.Expr) -> pl.Expr:
     text = col.str.strip_chars()
     epoch = text.cast(pl.Float64, strict=False)
     from_epoch = pl.when(epoch.is_finite()).then(
-        pl.from_epoch((epoch * 1e6).round().cast(pl.Int64, strict=False), time_unit="us").dt.replace_time_zone("UTC")
+        _epoch_time(epoch)
     )
     extended = _iso_extended(text)
     zoned = extended.str.to_datetime("%Y-%m-%dT%H:%M:%S%.f%:z", strict=False, time_unit="us", time_zone="UTC")
@@ -123,10 +123,34 @@ def parse_time(col: pl.Expr) -> pl.Expr:
     return pl.coalesce(_naive_time(col), from_epoch, zoned, naive)
 
 
+def _epoch_time(seconds: pl.Expr) -> pl.Expr:
+    """Seconds since the epoch (a float) -> UTC timestamp, to the microsecond."""
+    return pl.from_epoch((seconds * 1e6).round().cast(pl.Int64, strict=False), time_unit="us").dt.replace_time_zone("UTC")
+
+
+def _plain_times(text: pl.Series) -> pl.Series | None:
+    """The time column when every value has the one form exporters write (all ISO 8601
+    ``YYYY-MM-DDThh:mm:ss[.f]Z``, or all seconds since the epoch): one parse, the values
+    ``_times`` would give; None when any value needs more (spaces, other forms, empty)."""
+    if text.len() == 0 or text.null_count():
+        return None
+    first = text[0]
+    if "T" in first and first.endswith("Z"):
+        parsed = text.str.to_datetime("%Y-%m-%dT%H:%M:%S%.fZ", strict=False, time_unit="us", time_zone="UTC")
+        return parsed if parsed.null_count() == 0 else None
+    seconds = text.cast(pl.Float64, strict=False)
+    if seconds.null_count() or not seconds.is_finite().all():
+        return None
+    return pl.select(_epoch_time(pl.lit(seconds)).alias("time"))["time"]
+
+
 def _times(raw: pl.DataFrame) -> pl.Series:
     """The time column parsed: the ISO parse alone when it reads every given value; else the
     epoch and offset forms too, and the other ISO 8601 forms (``_iso_extended``, regular
     expressions: the slow part) only for the values still unread."""
+    plain = _plain_times(raw["time"])
+    if plain is not None:
+        return plain
     naive = raw.select(_naive_time(pl.col("time")).alias("time"))["time"]
     given = raw.select((pl.col("time").str.strip_chars().fill_null("") != "").alias("g"))["g"]
     if naive.count() == int(given.sum()):
@@ -136,7 +160,7 @@ def _times(raw: pl.DataFrame) -> pl.Series:
     quick = raw.select(pl.coalesce(
         _naive_time(pl.col("time")),
         pl.when(epoch.is_finite()).then(
-            pl.from_epoch((epoch * 1e6).round().cast(pl.Int64, strict=False), time_unit="us").dt.replace_time_zone("UTC")),
+            _epoch_time(epoch)),
         text.str.replace(" ", "T").str.to_datetime("%Y-%m-%dT%H:%M:%S%.f%:z", strict=False, time_unit="us", time_zone="UTC"),
     ).alias("time"))["time"]
     unread = given & quick.is_null()
@@ -328,8 +352,7 @@ def positions(radar: np.ndarray, rng: np.ndarray, az: np.ndarray, altitude_ft: n
         if not sel.any():
             continue
         site = by_id[radar_id].frame
-        ecef = geometry.plot_to_ecef(site.origin_ecef, site.rotation, rng[sel], az[sel], height[sel])
-        lat[sel], lon[sel], _ = geometry.ecef_to_geodetic(ecef)
+        ecef, lat[sel], lon[sel] = geometry.plot_to_geodetic(site.origin_ecef, site.rotation, rng[sel], az[sel], height[sel])
         enu[sel] = frame.to_enu(ecef)
     values = {"lat_deg": lat, "lon_deg": lon, "height_m": np.where(ok, height, np.nan),
               "east_m": enu[:, 0], "north_m": enu[:, 1], "up_m": enu[:, 2]}

@@ -6,7 +6,7 @@
 --   partitions  number of partitions; part = md5 of the encounter id modulo this
 SELECT
     e.encounter_id,
-    (md5_number(e.encounter_id) % getvariable('partitions'))::BIGINT AS part,
+    e.part,
     p.plot_id,
     p.radar,
     epoch_us(p.time) / 1e6 AS time_s,
@@ -20,7 +20,11 @@ SELECT
     p.up_m,
     g.cell,
     p.sensor
-FROM encounters AS e
+FROM (
+    -- the partition of each encounter, hashed once per track rather than once per plot
+    SELECT encounter_id, track_id, (md5_number(encounter_id) % getvariable('partitions'))::BIGINT AS part
+    FROM encounters
+) AS e
 JOIN track_plots AS p ON p.track_id = e.track_id
 JOIN grid AS g USING (plot_id)
 ORDER BY part, e.encounter_id, time_s, p.plot_id

@@ -8,19 +8,20 @@
 --   epoch_margin_s   an epoch must lie this far inside a track (smoothing is poor at its ends)
 --   partitions       as encounter_plots: part = md5 of the encounter id modulo this
 WITH spans AS (
-    SELECT encounter_id, min(epoch(time_start)) AS start_s, max(epoch(time_end)) AS end_s
+    SELECT encounter_id, min(epoch(time_start)) AS start_s, max(epoch(time_end)) AS end_s,
+        (md5_number(encounter_id) % getvariable('partitions'))::BIGINT AS part  -- hashed once per encounter
     FROM encounters
     GROUP BY encounter_id
 ),
 
 instants AS (
-    SELECT s.encounter_id, s.start_s + r.k * getvariable('epoch_spacing_s') AS epoch_s
+    SELECT s.encounter_id, s.part, s.start_s + r.k * getvariable('epoch_spacing_s') AS epoch_s
     FROM spans AS s,
         unnest(range(0, CAST(floor((s.end_s - s.start_s) / getvariable('epoch_spacing_s')) AS BIGINT) + 1)) AS r(k)
 ),
 
 covered AS (
-    SELECT DISTINCT i.encounter_id, i.epoch_s, e.radar
+    SELECT DISTINCT i.encounter_id, i.part, i.epoch_s, e.radar
     FROM instants AS i
     JOIN encounters AS e
         ON e.encounter_id = i.encounter_id
@@ -35,7 +36,7 @@ counted AS (
 
 SELECT
     encounter_id,
-    (md5_number(encounter_id) % getvariable('partitions'))::BIGINT AS part,
+    part,
     epoch_s,
     radar
 FROM counted

@@ -18,7 +18,7 @@ WITH placed AS (
 
 SELECT
     plot_id,
-    printf('%d_E%d_N%d', getvariable('cell_size_m')::BIGINT, cell_col, cell_row) AS cell,
+    concat(getvariable('cell_size_m')::BIGINT, '_E', cell_col, '_N', cell_row) AS cell,
     cell_col,
     cell_row
 FROM placed

@@ -6,7 +6,7 @@
 --   partitions  as encounter_plots: part = md5 of the encounter id modulo this
 SELECT
     e.encounter_id,
-    (md5_number(e.encounter_id) % getvariable('partitions'))::BIGINT AS part,
+    e.part,
     s.segment_id,
     s.radar,
     p.plot_id,
@@ -15,7 +15,11 @@ SELECT
     p.north_m,
     p.height_m
 FROM segments AS s
-JOIN encounters AS e USING (track_id)
+JOIN (
+    -- the partition of each encounter, hashed once per track rather than once per plot
+    SELECT encounter_id, track_id, (md5_number(encounter_id) % getvariable('partitions'))::BIGINT AS part
+    FROM encounters
+) AS e USING (track_id)
 JOIN track_plots AS p
     ON p.track_id = s.track_id
     AND p.time BETWEEN s.time_start AND s.time_end

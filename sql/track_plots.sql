@@ -7,6 +7,8 @@
 -- The plots of an identity-less track linked by primary_plots come with the height and the
 -- position the link gave them. sensor: which sensor made the plot, from its I048/020 TYP (or
 -- a CSV's sensor column): 'psr', 'ssr' or 'combined' (SSR + PSR); NULL when not given.
+-- Not sorted: every reader joins, groups or orders it itself (sorting a million wide rows
+-- was the stage's largest cost).
 SELECT
     t.track_id,
     t.radar,
@@ -39,4 +41,3 @@ FROM primary_plots AS l
 JOIN tracks AS t USING (track_id)
 JOIN plots AS p USING (plot_id)
 WHERE l.status = 'linked' AND l.east_m IS NOT NULL
-ORDER BY track_id, time, plot_id

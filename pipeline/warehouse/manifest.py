@@ -127,10 +127,9 @@ class Manifest:
         the batch number; ``remove_ingested`` clears a killed run's leftovers before a re-run."""
         name = f"part-{raw_file.sha256[:16]}-{part:05d}.parquet"
         if plots is not None and plots.num_rows:
-            frame = pl.from_arrow(plots).with_columns(pl.col("time").dt.date().alias("_day"))
-            for (day, radar), piece in frame.partition_by(["_day", "radar"], as_dict=True).items():
+            for (day, radar), piece in _by_day_and_radar(plots):
                 path = self.plots_dir / f"day={day.isoformat()}" / f"radar={radar}" / name
-                write_table_atomic(piece.drop("_day").to_arrow().cast(schemas.PLOTS.schema), path)
+                write_table_atomic(piece, path)
         if rejects is not None and rejects.num_rows:
             write_table_atomic(schemas.check(rejects, schemas.REJECTS), self.rejects_dir / name)
         if service is not None and service.num_rows:
@@ -197,18 +196,31 @@ class Manifest:
         parts = self._ingested_parts(raw_file)
         if not parts:
             return []
-        new = "read_parquet([" + ", ".join(f"'{sql_str(str(p))}'" for p in parts) + "], filename = true, hive_partitioning = false)"
-        found = self._duplicates_within(new, ", ".join(key)) if within_file else []
-        dirs = sorted({p.parent for p in parts})
-        committed = [q for d in dirs for q in d.glob("*.parquet") if not q.name.startswith(f"part-{raw_file.sha256[:16]}-")]
+        # equal keys have equal times, so only parts whose time ranges meet can share a plot
+        spans = {p: _time_span(p) for p in parts}
+        by_dir: dict[Path, list[Path]] = {}
+        for p in parts:
+            by_dir.setdefault(p.parent, []).append(p)
+        found = []
+        if within_file:
+            meeting = [p for d in by_dir.values() if _any_overlap([spans[p] for p in d]) for p in d]
+            if meeting:
+                found += self._duplicates_within(_read_parts(meeting, filename=True), ", ".join(key))
         manifest = self.read_manifest()
-        if committed and manifest.num_rows:
-            old = ", ".join(f"'{sql_str(str(q))}'" for q in committed)
+        old, new = [], []
+        if manifest.num_rows:
+            for d, mine in by_dir.items():
+                theirs = [(q, _time_span(q)) for q in d.glob("*.parquet") if not q.name.startswith(f"part-{raw_file.sha256[:16]}-")]
+                hits = {q for q, span in theirs if any(_overlap(span, spans[p]) for p in mine)}
+                if hits:
+                    old += sorted(hits)
+                    new += [p for p in mine if any(_overlap(spans[p], span) for q, span in theirs if q in hits)]
+        if old:
             on = " AND ".join(f"p.{k} = n.{k}" for k in key)
             found += self._query(
                 f"SELECT n.plot_id, min(p.plot_id), first(m.source ORDER BY p.plot_id), first(n.filename) "
-                f"FROM {new} n "
-                f"JOIN read_parquet([{old}], hive_partitioning = false) p ON {on} "
+                f"FROM {_read_parts(new, filename=True)} n "
+                f"JOIN {_read_parts(old)} p ON {on} "
                 f"JOIN _manifest m ON m.source_sha256 = p.source_sha256 GROUP BY n.plot_id",
                 _manifest=manifest.select(["source_sha256", "source"]),
             )
@@ -241,3 +253,51 @@ class Manifest:
                      *self.resolved_dir.glob(pattern),
                      *self.service_dir.glob(pattern), *self.adsb_dir.glob(pattern)]:
             path.unlink(missing_ok=True)
+
+
+def _by_day_and_radar(plots: pa.Table) -> list[tuple[tuple, pa.Table]]:
+    """Plots split by (UTC day, radar), each piece in the PLOTS schema and in the rows' order; a
+    batch of one radar and one day (the common case) is passed on whole, without a copy."""
+    frame = pl.from_arrow(plots.select(["time", "radar"]))
+    ends = frame.select(pl.col("time").min().dt.date().alias("a"), pl.col("time").max().dt.date().alias("b"),
+                        pl.col("radar").n_unique().alias("n"), pl.col("radar").first().alias("r"))
+    first_day, last_day, n_radars, radar = ends.row(0)
+    if first_day == last_day and n_radars == 1:
+        return [((first_day, radar), plots.cast(schemas.PLOTS.schema))]
+    frame = pl.from_arrow(plots).with_columns(pl.col("time").dt.date().alias("_day"))
+    return [(key, piece.drop("_day").to_arrow().cast(schemas.PLOTS.schema))
+            for key, piece in frame.partition_by(["_day", "radar"], as_dict=True).items()]
+
+
+def _read_parts(paths: list[Path], filename: bool = False) -> str:
+    """A DuckDB read_parquet expression over part files (with their names when ``filename``)."""
+    files = ", ".join(f"'{sql_str(str(p))}'" for p in paths)
+    return f"read_parquet([{files}], {'filename = true, ' if filename else ''}hive_partitioning = false)"
+
+
+def _time_span(path: Path) -> tuple[int, int] | None:
+    """(first, last) plot time of a part file, raw microseconds, from its footer's statistics
+    (no data read); None when they are missing (then it meets every other part)."""
+    meta = pq.read_metadata(path)
+    column = meta.schema.names.index("time")
+    lo = hi = None
+    for i in range(meta.num_row_groups):
+        stats = meta.row_group(i).column(column).statistics
+        if stats is None or not stats.has_min_max:
+            return None
+        lo = stats.min_raw if lo is None else min(lo, stats.min_raw)
+        hi = stats.max_raw if hi is None else max(hi, stats.max_raw)
+    return None if lo is None else (lo, hi)
+
+
+def _overlap(a: tuple[int, int] | None, b: tuple[int, int] | None) -> bool:
+    """Whether two time spans share an instant (an unknown span meets everything)."""
+    return a is None or b is None or (a[0] <= b[1] and b[0] <= a[1])
+
+
+def _any_overlap(spans: list) -> bool:
+    """Whether any two of the spans share an instant."""
+    if any(s is None for s in spans):
+        return len(spans) > 1
+    ordered = sorted(spans)
+    return any(b[0] <= a[1] for a, b in zip(ordered, ordered[1:]))
