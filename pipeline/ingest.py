@@ -19,6 +19,7 @@ from typing import Callable
 import numpy as np
 import polars as pl
 import pyarrow as pa
+from threadpoolctl import threadpool_limits
 
 from pipeline import geometry, schemas
 from pipeline.formats import rawlogs
@@ -460,7 +461,10 @@ def ingest(
     """
     files, skipped = rawlogs.discover(paths, exclude=warehouse.root)
     result = IngestResult(skipped=[str(p) for p in skipped])
-    with warehouse.lock("ingest"):
+    # BLAS on one thread: placing is (n, 3) x (3, 3) products, which a BLAS thread pool only
+    # slows down (its threads wait on each other: 20x the CPU time on a busy 2-core machine);
+    # the files and chunks are in parallel already. The products are the same bits.
+    with warehouse.lock("ingest"), threadpool_limits(limits=1, user_api="blas"):
         old_frame = warehouse.network_frame() if warehouse.network_path.exists() else None
         before = {s.id: f"{s.position_key} in {old_frame.lat_deg!r} {old_frame.lon_deg!r}" for s in warehouse.read_sites()
                   } if old_frame else {}
