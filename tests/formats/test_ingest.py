@@ -222,3 +222,47 @@ def test_duplicate_rows_within_and_across_files_are_rejected_with_the_original(t
     n, distinct = _sql(wh, "SELECT count(*) AS n, count(DISTINCT (radar, time, range_m, azimuth_deg)) AS d FROM plots").row(0)
     assert n == distinct == 5
     assert _sql(wh, "SELECT sum(n_read) AS r, sum(n_accepted) AS a, sum(n_rejected) AS j FROM manifest").row(0) == (7, 5, 2)
+
+
+def test_the_duplicate_check_reads_only_parts_whose_time_spans_meet(tmp_path, warehouse):
+    """A part whose time span misses every committed part of its day and radar cannot hold a
+    duplicate (equal keys have equal times): its footer's span says so; one that meets is
+    checked and its duplicate found."""
+    from pipeline.warehouse.manifest import _overlap, _time_span
+
+    wh, cfg = warehouse
+    _write(tmp_path / "a.csv", GOOD[:2])  # KOLT 00:00:18.876858 and 00:00:30.5
+    ingest([tmp_path / "a.csv"], SITES, wh, cfg)
+    later = "KOLT,2026-03-01T01:00:00Z,120000.5,45.25,32000,4ca1b2,0754,17"  # GOOD[0]'s values an hour on
+    _write(tmp_path / "c.csv", [later])
+    assert ingest([tmp_path / "c.csv"], SITES, wh, cfg).n_rejected == 0
+    _write(tmp_path / "d.csv", [GOOD[0], "KOLT,2026-03-01T00:10:00Z,100000,10,20000,,,"])
+    d = ingest([tmp_path / "d.csv"], SITES, wh, cfg)
+    assert (d.n_read, d.n_accepted, d.n_rejected) == (2, 1, 1)
+    parts = {p.name[5:21]: p for p in wh.plots_dir.glob("day=2026-03-01/radar=KOLT/*.parquet")}
+    spans = {name: _time_span(describe(tmp_path / name).sha256[:16] and parts[describe(tmp_path / name).sha256[:16]])
+             for name in ("a.csv", "c.csv", "d.csv")}
+    t0 = 1772323218876858  # 2026-03-01T00:00:18.876858Z in microseconds
+    assert spans["a.csv"] == (t0, t0 + 11_623_142) and spans["c.csv"] == (1772326800_000000,) * 2
+    assert not _overlap(spans["a.csv"], spans["c.csv"]) and _overlap(spans["a.csv"], (t0, t0 + 600_000_000))
+    reasons = _sql(wh, "SELECT reason FROM rejects").rows()
+    assert reasons == [(f"duplicate of plot {(1 << 32) + 2} from {tmp_path / 'a.csv'}",)]
+
+
+def test_times_in_the_exporters_forms_take_one_parse_and_read_as_the_general_parse():
+    """All ISO 8601 with Z, or all epoch seconds: the one-parse path gives the values of the
+    general one; any other value leaves the column to the general path."""
+    from pipeline.ingest import _plain_times, parse_time
+
+    iso = ["2026-03-01T00:00:18.876858Z", "2026-03-01T00:00:00Z", "2026-03-01T23:59:59.5Z", "2026-03-01T00:00:00.1234567Z"]
+    epoch = ["1772323200", "1772323230.5", "1772323200.0000015"]
+    for values in (iso, epoch):
+        text = pl.Series("time", values)
+        general = pl.DataFrame({"time": values}).select(parse_time(pl.col("time")))["time"]
+        assert _plain_times(text).to_list() == general.to_list()
+    for mixed in ([iso[0], epoch[0]], [epoch[0], iso[0]], [epoch[0], "nan"], [iso[0], None], [iso[0], "2026-03-01 00:00:00"]):
+        assert _plain_times(pl.Series("time", mixed)) is None
+    for spaced in ([iso[0], " 2026-03-01T00:00:00Z"], [iso[0], "2026-03-01T00:00:00Z "], ["1772323200 ", "1772323200"]):
+        fast = _plain_times(pl.Series("time", spaced))  # read by the one parse or left to the general one
+        general = pl.DataFrame({"time": spaced}).select(parse_time(pl.col("time")))["time"]
+        assert fast is None or fast.to_list() == general.to_list()
