@@ -162,6 +162,23 @@ def read_met(path: str | Path, length_km: float = 150.0, hours: float = 1.5) -> 
     return table
 
 
+def beyond_reach(met: MetTable, spans: pl.DataFrame) -> np.ndarray:
+    """Per encounter of ``spans`` (mean_time_s, mean_lat_deg, mean_lon_deg): whether every observation
+    lies beyond three scales, so that its height prior stays the standard atmosphere's."""
+    return np.array([met.at(t, lat, lon) is None for t, lat, lon in
+                     spans.select("mean_time_s", "mean_lat_deg", "mean_lon_deg").iter_rows()], dtype=bool)
+
+
+def reach_warning(met: MetTable, spans: pl.DataFrame) -> str | None:
+    """The version's line on the encounters of ``spans`` beyond the table's reach; None if none is."""
+    far = beyond_reach(met, spans)
+    if not far.any():
+        return None
+    return (f"{int(far.sum())} of {far.size} encounter(s) lay beyond the reach of {met.source} (farther than "
+            f"{3 * met.length_m / 1000:,.0f} km and {3 * met.time_scale_s / 3600:g} h from every observation): "
+            "their height priors are centred on the standard atmosphere")
+
+
 def prior_offsets_m(met: MetTable | None, time_s: np.ndarray, lat_deg: float, lon_deg: float,
                     pressure_altitude_m: np.ndarray) -> np.ndarray | None:
     """Per plot of one encounter (mean position ``lat_deg``, ``lon_deg``): the height offset the

@@ -112,6 +112,7 @@ def run_estimate(
         if client is None:
             client = stack.enter_context(dask_client(config, scheduler))
         estimator.fit(WarehouseParts(warehouse, config, client, progress))
+    _weather_reach(warehouse, config, estimator)
     checkpoint("estimate-before-publish")
     tables = estimator.tables()
     fields = {
@@ -133,6 +134,22 @@ def run_estimate(
     )
     return EstimateOutcome(version, tables.radar_bias.with_columns(pl.lit(version).alias("version")),
                            tables.bias_field, fields, estimator, timings)
+
+
+def _weather_reach(warehouse: Warehouse, config: Config, estimator: Estimator) -> None:
+    """With a weather table (``--met``), add to the version's warnings how many of the encounters it
+    used lay beyond the table's reach (``met.reach_warning``)."""
+    if not (config.heights.met_file and config.heights.term_tuple):
+        return
+    from pipeline.estimators.encounter_heights import ENCOUNTER_SPANS_SQL
+    from pipeline.met import read_met, reach_warning
+
+    met = read_met(config.heights.met_file, config.heights.met_length_km, config.heights.met_hours)
+    used = set(estimator.used_encounters_)
+    spans = warehouse.query(ENCOUNTER_SPANS_SQL).filter(pl.col("encounter_id").is_in(sorted(used)))
+    warning = reach_warning(met, spans)
+    if warning is not None:
+        estimator.warnings_.append(warning)
 
 
 # per encounter and radar: the span of the radar's plots in it (when its own estimate applies)

@@ -394,6 +394,21 @@ SEGMENT_PAIRS = _t(
     stage=True,
 )
 
+ENCOUNTER_HEIGHTS = _t(
+    "encounter_heights",
+    "one row per encounter and height-fit settings",
+    "The field estimators' height pass: each encounter's height unknowns from one linearised fit with its own "
+    "constants free, kept so that the next field estimate of the same plots and settings need not fit them again.",
+    ("encounter_id", pa.string(), "encounter"),
+    ("reference_m", pa.float64(), "mean reported height of its plots (the slope's origin), metres"),
+    ("values", pa.list_(pa.float64()), "the height unknowns, in heights.terms order (offset m, slope m per km)"),
+    ("cov", pa.list_(pa.float64()), "their covariance, row-major, in units of the site sigmas"),
+    ("n_plots", pa.int64(), "plots of the encounter when fitted"),
+    ("plots_checksum", pa.float64(), "sum of their times, ranges, azimuths and heights when fitted"),
+    ("settings_key", pa.string(), "hash of the fit settings and the weather table the heights were fitted with"),
+    stage=True,
+)
+
 CROSS_TRACK_SETS = Table(
     "cross_track_sets",
     "one row per grid cell",
@@ -453,7 +468,8 @@ BIAS_FIELD = _t(
 
 HEIGHT_OFFSETS = _t(
     "height_offsets",
-    "one row per encounter per version (estimators that fit heights: parametric)",
+    "one row per encounter per version (every estimator with height unknowns: parametric, fitted with the "
+    "global constants; nonparametric and time-robust, with each encounter's own constants free)",
     "Each encounter's fitted true height minus its reported (pressure) altitude: a meteorological "
     "by-product to hold against the day's QNH and temperature. View height_offsets_latest: the newest "
     "version of each algorithm; height_offsets_by_cell_hour: mean offset per cell and hour.",
@@ -555,7 +571,7 @@ TABLES: dict[str, Table] = {
     for t in (
         PLOTS, REJECTS, RESOLVED, SERVICE_MESSAGES, ADSB_REPORTS, MANIFEST, SITES, TRACKS, PRIMARY_PLOTS, TRACK_PLOTS, GRID, ENCOUNTERS,
         ENCOUNTER_PLOTS, EPOCHS, SEGMENTS, TUPLES, CELL_SETS,
-        SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS,
+        SEGMENT_PLOTS, SEGMENT_PAIRS, CROSS_TRACK_SETS, ENCOUNTER_HEIGHTS,
         RADAR_BIAS, BIAS_FIELD, HEIGHT_OFFSETS, VERSIONS, BIAS_HISTORY, BIAS_CHANGES,
     )
 }

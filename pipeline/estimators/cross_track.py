@@ -21,7 +21,8 @@ from pipeline.estimators.trajectory import Line, line_variance, restrict_line
 
 
 def pair_lines(
-    a: Line, b: Line, max_heading_deg: float, min_overlap_m: float, max_cross_m: float, piece_m: float
+    a: Line, b: Line, max_heading_deg: float, min_overlap_m: float, max_cross_m: float, piece_m: float,
+    cov_a: np.ndarray | None = None, cov_b: np.ndarray | None = None,
 ) -> list[dict]:
     """The cross- and along-track offsets of line b from line a, if they are one stretch of flight.
 
@@ -29,6 +30,12 @@ def pair_lines(
     ``min_overlap_m``), and both lines are refitted on each piece alone, so that each
     offset is measured locally, where both radars saw the aircraft: the bias field
     varies along a long segment, and each piece falls into its own grid cell.
+
+    ``cov_a``, ``cov_b``: each plot's position covariance (n, 2, 2, from the sites' sigmas), in
+    the lines' plot order. A piece's noise is then at least what they give across (and along)
+    its direction: a line refitted on a few plots estimates its own scatter with a couple of
+    degrees of freedom, and a scatter that happens to come out small would weigh its piece far
+    beyond its information.
     """
     if a.radar == b.radar:
         return []
@@ -42,18 +49,31 @@ def pair_lines(
     k = max(1, min(int((hi - lo) // min_overlap_m), int(np.ceil((hi - lo) / piece_m))))
     edges = np.linspace(lo, hi, k + 1)
     out = []
+    along_a, along_b = (a.xy - a.center) @ a.direction, (b.xy - a.center) @ a.direction
     for p_lo, p_hi in zip(edges[:-1], edges[1:]):
         pa = restrict_line(a, a.center, a.direction, p_lo, p_hi)
         pb = restrict_line(b, a.center, a.direction, p_lo, p_hi)
         if pa is not None and pb is not None:
-            piece = _offsets(pa, pb, max_cross_m)
+            # the plots restrict_line kept (the same selection)
+            ca = None if cov_a is None else cov_a[(along_a >= p_lo) & (along_a <= p_hi)]
+            cb = None if cov_b is None else cov_b[(along_b >= p_lo) & (along_b <= p_hi)]
+            piece = _offsets(pa, pb, max_cross_m, ca, cb)
             if piece is not None:
                 out.append(piece)
     return out
 
 
-def _offsets(a: Line, b: Line, max_cross_m: float) -> dict | None:
-    """Offsets of line b from line a at the middle of their common stretch."""
+def _noise_sd(empirical_sd: float, cov: np.ndarray | None, axis: np.ndarray) -> float:
+    """A line's scatter along ``axis``: its own, but at least the plots' mean variance along it."""
+    if cov is None or cov.shape[0] == 0:
+        return empirical_sd
+    return max(empirical_sd, float(np.sqrt(np.mean(np.einsum("i,pij,j->p", axis, cov, axis)))))
+
+
+def _offsets(a: Line, b: Line, max_cross_m: float, cov_a: np.ndarray | None = None,
+             cov_b: np.ndarray | None = None) -> dict | None:
+    """Offsets of line b from line a at the middle of their common stretch (``cov_a``, ``cov_b``:
+    the plots' position covariances, the floor of each line's noise)."""
     d = a.direction + b.direction
     d /= np.linalg.norm(d)
     normal = np.array([-d[1], d[0]])
@@ -70,7 +90,8 @@ def _offsets(a: Line, b: Line, max_cross_m: float) -> dict | None:
     cross = float(normal @ (p_b - p_a))
     if abs(cross) > max_cross_m:
         return None
-    cross_var = line_variance(a.cross_sd, a.n, a_mid, a.sum_along2) + line_variance(b.cross_sd, b.n, b_mid, b.sum_along2)
+    cross_var = (line_variance(_noise_sd(a.cross_sd, cov_a, normal), a.n, a_mid, a.sum_along2)
+                 + line_variance(_noise_sd(b.cross_sd, cov_b, normal), b.n, b_mid, b.sum_along2))
     out = {
         "normal": normal, "cross_m": cross, "cross_var_m2": cross_var, "direction": d, "middle": m,
         "speed_mps": 0.5 * (a.speed + b.speed), "height_m": 0.5 * (a.height + b.height),
@@ -82,9 +103,8 @@ def _offsets(a: Line, b: Line, max_cross_m: float) -> dict | None:
         pos_a = a.center + a.direction * (a.along_at_t_mean + a.speed * (t_star - a.t_mean))
         pos_b = b.center + b.direction * (b.along_at_t_mean + b.speed * (t_star - b.t_mean))
         out["along_m"] = float(d @ (pos_b - pos_a))
-        out["along_var_m2"] = line_variance(a.along_sd, a.n, t_star - a.t_mean, a.sum_t2) + line_variance(
-            b.along_sd, b.n, t_star - b.t_mean, b.sum_t2
-        )
+        out["along_var_m2"] = (line_variance(_noise_sd(a.along_sd, cov_a, d), a.n, t_star - a.t_mean, a.sum_t2)
+                               + line_variance(_noise_sd(b.along_sd, cov_b, d), b.n, t_star - b.t_mean, b.sum_t2))
     return out
 
 

@@ -23,7 +23,10 @@ from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig
 from pipeline.estimators.base import EstimationError, Estimator, PartSource, gauge_reference, register
 from pipeline.estimators.cell_sets import accumulate_cell, set_dimension
-from pipeline.estimators.encounter_fit import FitSettings, height_fit_settings
+from pipeline.estimators.encounter_fit import FitSettings
+from pipeline.estimators.encounter_heights import (
+    ENCOUNTER_SPANS_SQL, FittedHeights, encounter_heights, field_height_settings, height_offset_rows,
+)
 from pipeline.estimators.field_solve import CellSet, solve_field
 from pipeline.estimators.measurement import NetworkGeometry, local_view
 from pipeline.estimators.partitions import cell_sets_table
@@ -71,7 +74,7 @@ class NonparametricEstimator(Estimator):
     config : the ``[nonparametric]`` section (epochs, smoothing, cell groups, lambda choice, support).
     gauge : the ``[gauge]`` section (what fixes the shift shared by all radars of a cell).
     height_fit : how each encounter's height unknowns are fitted before its plots are smoothed
-        (None: the reported altitudes are taken as true heights).
+        (None: the reported altitudes are taken as true heights); ``encounter_heights``.
 
     Attributes
     ----------
@@ -79,6 +82,8 @@ class NonparametricEstimator(Estimator):
     solution_ : the stage-2 solution (shifts, sds, keys); ``lambda_``, ``lambda_method_``: the
         smoothing weight and how it was chosen.
     cell_rows_ : the uncertainty sets; ``n_tuples_``, ``n_encounters_``, ``used_encounters_``.
+    fitted_heights_ : each encounter's fitted heights by encounter id (None without height unknowns);
+        ``n_heights_fitted_``: how many of them this estimate fitted (the others were kept from the last).
     residual_sd_ : sqrt(misfit / expected misfit) of stage 2.
     warnings_, gauge_, timings_ : as every estimator.
     """
@@ -93,9 +98,8 @@ class NonparametricEstimator(Estimator):
     @classmethod
     def from_config(cls, config) -> "NonparametricEstimator":
         """From the ``[nonparametric]`` and ``[gauge]`` sections, and the ``[heights]`` unknowns fitted with
-        the ``[parametric]`` trajectory settings."""
-        return cls(config=config.nonparametric, gauge=config.gauge,
-                   height_fit=height_fit_settings(config, ("range", "gain", "azimuth")))
+        the ``[parametric]`` trajectory settings (``encounter_heights.field_height_settings``)."""
+        return cls(config=config.nonparametric, gauge=config.gauge, height_fit=field_height_settings(config))
 
     def _fit(self, source: PartSource) -> None:
         geom, frame, cfg = source.geometry, source.frame, self.config
@@ -104,8 +108,10 @@ class NonparametricEstimator(Estimator):
         reference = gauge_reference(self.gauge, geom.radars)
         t0 = time.perf_counter()
         source.progress(0, 3)
+        self._fit_heights(source)
+        known = None if self.fitted_heights_ is None else {k: f.values for k, f in self.fitted_heights_.items()}
         parts = source.map_parts(("encounter_plots", "epochs"), synchronised_positions, geom, frame, cfg, source.cell_size_m,
-                                 self.height_fit)
+                                 self.height_fit, known)
         if not parts:
             raise EstimationError(
                 "no encounters: the nonparametric estimator needs aircraft seen by at least two radars over a "
@@ -127,6 +133,21 @@ class NonparametricEstimator(Estimator):
         self.n_encounters_ = int(tuples["encounter_id"].n_unique())
         self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
+
+    def _fit_heights(self, source: PartSource) -> None:
+        """Each encounter's heights (``fitted_heights_``), fitted or taken from the last height pass of
+        the same plots and settings (``n_heights_fitted_``: how many were fitted now); ``timings_["heights_s"]``."""
+        t0 = time.perf_counter()
+        self.fitted_heights_, self.n_heights_fitted_ = encounter_heights(source, self.height_fit)
+        self.encounter_spans_ = None if self.fitted_heights_ is None else source.query(ENCOUNTER_SPANS_SQL)
+        self.timings_["heights_s"] = time.perf_counter() - t0
+
+    def _height_offsets(self) -> pl.DataFrame | None:
+        """Per used encounter: the heights its plots were placed at (own constants free), sds as the site sigmas."""
+        if self.fitted_heights_ is None:
+            return None
+        fitted: list[FittedHeights] = [self.fitted_heights_[e] for e in self.used_encounters_ if e in self.fitted_heights_]
+        return height_offset_rows(self.name, fitted, self.encounter_spans_, self.cell_size_m_)
 
     def _solve(self, source: PartSource, cell_rows: list[dict], reference: int | None):
         """Stage 2 over the cells' quadratics (cell_sets or cross_track_sets rows)."""

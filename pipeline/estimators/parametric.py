@@ -24,10 +24,12 @@ from pipeline import geometry
 from pipeline.config import GaugeConfig, HeightsConfig, ParametricConfig
 from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, gauge_reference, register
 from pipeline.estimators.encounter_fit import TERMS, EncounterResult, FitSettings, fit_encounter
+from pipeline.estimators.encounter_heights import ENCOUNTER_SPANS_SQL, FittedHeights, height_offset_rows
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
 from pipeline.estimators.measurement import PSR_SUFFIX, NetworkGeometry, local_view
 from pipeline.estimators.partitions import encounters_from_table
-from pipeline.grid import cell_centres, cell_id_expr, cell_index_exprs
+from pipeline.estimators.trajectory import HeightProfile
+from pipeline.grid import cell_centres
 
 log = logging.getLogger(__name__)
 
@@ -63,13 +65,6 @@ class OwnEstimate:
     cov: np.ndarray
     weight: float
 
-
-# per encounter: its span, mean position and reported height (the height_offsets rows)
-ENCOUNTER_SPANS_SQL = """
-    SELECT encounter_id, min(time_s) AS time_from_s, max(time_s) AS time_to_s, avg(lat_deg) AS mean_lat_deg,
-           avg(lon_deg) AS mean_lon_deg, avg(east_m) AS mean_east_m, avg(north_m) AS mean_north_m, count(*) AS n_plots
-    FROM encounter_plots GROUP BY encounter_id
-"""
 
 # per encounter, radar and cell: the plots there and their mean height (the parametric field's weights)
 # radars with PSR plots and SSR plots in the encounters: their PSR sensor gets constants of its own
@@ -374,31 +369,11 @@ class ParametricEstimator(Estimator):
         """Per used encounter: its fitted height unknowns (at the last round's biases) with their sds."""
         if self.encounter_spans_ is None:
             return None
-        terms = self.heights.term_tuple
-        rows = []
-        for r, w, height in zip(self.encounter_results_, self.encounter_weights_, self.encounter_heights_):
-            if w <= 0 or r.height.size == 0:
-                continue
-            sd = np.sqrt(np.diag(r.height_cov) * self.residual_sd_**2 * self.sd_inflation_**2)
-            value = dict(zip(terms, height))
-            sds = dict(zip(terms, sd))
-            rows.append({"encounter_id": r.encounter_id, "reported_altitude_ft": r.height_reference_m / geometry.FT_TO_M,
-                         "offset_m": value.get("offset"), "offset_sd_m": sds.get("offset"),
-                         "slope_m_per_km": value.get("slope"), "slope_sd_m_per_km": sds.get("slope")})
-        if not rows:
-            return None
-        spans = self.encounter_spans_
-        frame = pl.DataFrame(rows, schema_overrides={"slope_m_per_km": pl.Float64, "slope_sd_m_per_km": pl.Float64,
-                                                      "offset_m": pl.Float64, "offset_sd_m": pl.Float64})
-        frame = frame.join(spans, on="encounter_id", how="left").with_columns(
-            *cell_index_exprs(pl.col("mean_east_m"), pl.col("mean_north_m"), self.cell_size_m_))
-        ts = lambda c: pl.from_epoch((pl.col(c) * 1e6).round().cast(pl.Int64), time_unit="us").dt.replace_time_zone("UTC")  # noqa: E731
-        return frame.select(
-            pl.lit(0, pl.Int64).alias("version"), pl.lit(self.name).alias("algorithm"), "encounter_id",
-            ts("time_from_s").alias("time_from"), ts("time_to_s").alias("time_to"), cell_id_expr(self.cell_size_m_),
-            "mean_lat_deg", "mean_lon_deg", "reported_altitude_ft", "offset_m", "offset_sd_m", "slope_m_per_km",
-            "slope_sd_m_per_km", pl.col("n_plots").cast(pl.Int64),
-        ).sort("encounter_id")
+        fitted = [FittedHeights(r.encounter_id, HeightProfile.of(self.heights.term_tuple, np.array([r.height_reference_m])),
+                                height, r.height_cov * self.residual_sd_**2 * self.sd_inflation_**2)
+                  for r, w, height in zip(self.encounter_results_, self.encounter_weights_, self.encounter_heights_)
+                  if w > 0 and r.height.size]
+        return height_offset_rows(self.name, fitted, self.encounter_spans_, self.cell_size_m_)
 
     def _version_fields(self) -> dict:
         return {"variant": self.variant, "terms": ",".join(self.terms),

@@ -19,32 +19,35 @@ from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
 from pipeline.estimators.base import EstimationError, PartSource, gauge_reference, register
 from pipeline.estimators.cell_sets import set_dimension
 from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
-from pipeline.estimators.encounter_fit import FitSettings, at_fitted_heights, height_fit_settings
-from pipeline.estimators.measurement import NetworkGeometry, plot_points, raised
+from pipeline.estimators.encounter_fit import FitSettings
+from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
+from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
 from pipeline.estimators.nonparametric import NonparametricEstimator
-from pipeline.estimators.partitions import cell_sets_table, encounters_from_table
+from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.trajectory import segment_line
 from pipeline.grid import cell_group_expr, cell_id_expr, cell_index
 
 
-def pairs_part(plots: pa.Table, encounter_plots: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame,
-               cfg: TimeRobustConfig, cell_size_m: float, height_fit: FitSettings | None = None) -> list[pl.DataFrame]:
+def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,
+               heights: dict[str, FittedHeights] | None = None) -> list[pl.DataFrame]:
     """One partition of segment_plots: the lines of its segments, paired within each encounter.
 
-    With ``height_fit``, each encounter's heights are fitted on its ``encounter_plots`` (the same
-    partition number) and the segment plots placed at them first (``at_fitted_heights``).
+    With ``heights`` (each encounter's fitted heights, ``encounter_heights``), the segment plots
+    are placed at their encounter's fitted true heights first.
 
     Returns (in a list) one frame of segment_pairs rows: encounter_id, segment_a/b, radar_a/b,
     normal_east/north, cross_m, cross_var_m2, along_m, along_var_m2, direction_east/north,
     speed_mps, height_m, cell_col, cell_row (the cell of the middle of the common stretch)."""
     radars = geom.radars
     df = pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
-    if height_fit is not None and encounter_plots is not None and df.height:
-        df = _at_fitted_heights(df, encounter_plots, geom, frame, height_fit)
+    if heights is not None and df.height:
+        df = _at_fitted_heights(df, heights, geom, frame)
     index = {r: i for i, r in enumerate(radars)}
+    cov = _position_covariances(df, geom, frame) if df.height and _FLOOR else None
     rows = []
+    offset = 0
     for (encounter_id,), enc in df.group_by(["encounter_id"], maintain_order=True):
-        lines = []
+        lines, covs = [], {}
         for (segment_id,), seg in enc.group_by(["segment_id"], maintain_order=True):
             line = segment_line(
                 segment_id, index[seg["radar"][0]], seg["time_s"].to_numpy(),
@@ -52,10 +55,13 @@ def pairs_part(plots: pa.Table, encounter_plots: pa.Table | None, geom: NetworkG
             )
             if line is not None:
                 lines.append(line)
+                covs[segment_id] = None if cov is None else cov[offset: offset + seg.height]
+            offset += seg.height
         for i, a in enumerate(lines):
             for b in lines[i + 1 :]:
                 first, second = (a, b) if a.radar < b.radar else (b, a)
-                for pair in pair_lines(first, second, cfg.max_heading_deg, cfg.min_overlap_m, cfg.max_cross_m, cfg.piece_m):
+                for pair in pair_lines(first, second, cfg.max_heading_deg, cfg.min_overlap_m, cfg.max_cross_m, cfg.piece_m,
+                                       covs[first.segment_id], covs[second.segment_id]):
                     col, row = cell_index(pair["middle"][0], pair["middle"][1], cell_size_m)
                     rows.append({
                         "encounter_id": encounter_id, "segment_a": first.segment_id, "segment_b": second.segment_id,
@@ -109,21 +115,33 @@ def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | 
     return out
 
 
-def _at_fitted_heights(segment_plots: pl.DataFrame, encounter_plots: pa.Table, geom: NetworkGeometry,
-                       frame: geometry.Frame, height_fit: FitSettings) -> pl.DataFrame:
+import os
+_FLOOR = os.environ.get("TR_FLOOR", "1") == "1"
+
+
+def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame) -> np.ndarray:
+    """Per segment plot (rows of ``df``: radar, east_m, north_m, height_m), the 2x2 covariance of its
+    measured horizontal position from its site's range and azimuth sigmas."""
+    radar = geom.index(df["radar"].to_list())
+    east, north, h = df["east_m"].to_numpy(), df["north_m"].to_numpy(), df["height_m"].to_numpy()
+    ecef = geometry.horizontal_to_ecef(frame, east, north, h)
+    lat, lon, _ = geometry.ecef_to_geodetic(ecef)
+    info = position_information(geom, plot_points(frame, radar, east, north, frame.to_enu(ecef)[:, 2], lat, lon))
+    return np.linalg.inv(info)
+
+
+def _at_fitted_heights(segment_plots: pl.DataFrame, heights: dict[str, FittedHeights], geom: NetworkGeometry,
+                       frame: geometry.Frame) -> pl.DataFrame:
     """Segment plots (encounter_id, radar, east_m, north_m, height_m, ...) placed at their encounter's
-    fitted true heights."""
-    encounters, fitted = at_fitted_heights(encounters_from_table(encounter_plots, geom, frame), geom, height_fit)
-    by_encounter = {d.encounter_id: f for d, f in zip(encounters, fitted)}
+    fitted true heights (``measurement.raised``)."""
     parts = []
     for (encounter_id,), seg in segment_plots.group_by(["encounter_id"], maintain_order=True):
-        if encounter_id not in by_encounter:
+        if encounter_id not in heights:
             parts.append(seg)
             continue
-        profile, values = by_encounter[encounter_id]
         h = seg["height_m"].to_numpy()
         radar = geom.index(seg["radar"].to_list())
-        dh = (profile.basis(h) @ values) * ~geom.geometric_heights[radar]
+        dh = heights[encounter_id].correction_m(h) * ~geom.geometric_heights[radar]
         east, north = seg["east_m"].to_numpy(), seg["north_m"].to_numpy()
         ecef = geometry.horizontal_to_ecef(frame, east, north, h)
         lat, lon, _ = geometry.ecef_to_geodetic(ecef)
@@ -160,7 +178,7 @@ class TimeRobustEstimator(NonparametricEstimator):
     def from_config(cls, config) -> "TimeRobustEstimator":
         """From the ``[nonparametric]``, ``[time_robust]`` and ``[gauge]`` sections."""
         return cls(config=config.nonparametric, time_robust=config.time_robust, gauge=config.gauge,
-                   height_fit=height_fit_settings(config, ("range", "gain", "azimuth", "time")))
+                   height_fit=field_height_settings(config))
 
     def _fit(self, source: PartSource) -> None:
         geom, cfg = source.geometry, self.config
@@ -168,8 +186,9 @@ class TimeRobustEstimator(NonparametricEstimator):
         reference = gauge_reference(self.gauge, geom.radars)
         t0 = time.perf_counter()
         source.progress(0, 3)
-        parts = source.map_parts(("segment_plots", "encounter_plots"), pairs_part, geom, source.frame, self.time_robust,
-                                 source.cell_size_m, self.height_fit)
+        self._fit_heights(source)
+        parts = source.map_parts("segment_plots", pairs_part, geom, source.frame, self.time_robust, source.cell_size_m,
+                                 self.fitted_heights_)
         if not parts:
             raise EstimationError(
                 "no segment pairs: the time-robust estimator needs straight flight seen by at least two radars over "

@@ -164,3 +164,42 @@ def test_weather_table_rows_are_checked(tmp_path):
     (tmp_path / "bad.csv").write_text("time,lat_deg,lon_deg,temperature_deviation_k\n")
     with pytest.raises(MetError, match="lacks column.*qnh_hpa"):
         read_met(tmp_path / "bad.csv")
+
+
+def test_field_estimators_share_one_height_pass_and_publish_its_offsets(pressure_network, dask_client):
+    """Both field estimators place the plots at the same fitted heights: the first fits every
+    encounter's heights and keeps them (stage table encounter_heights), the second fits none and
+    takes exactly those; each version publishes them as height_offsets rows, one per encounter it
+    used, near the 150-600 m the day's weather gives (as the parametric ones are)."""
+    wh, cfg = pressure_network["warehouse"], pressure_network["config"]
+    cfg = cfg.override(heights__prior_slope_m_per_km=49.0)  # settings no other test used: nothing kept yet
+    first = run_estimate(wh, cfg, "nonparametric", client=dask_client)
+    second = run_estimate(wh, cfg, "time-robust", client=dask_client)
+    n_encounters = wh.query("SELECT count(DISTINCT encounter_id) AS n FROM encounter_plots")["n"][0]
+    assert first.estimator.n_heights_fitted_ == n_encounters and second.estimator.n_heights_fitted_ == 0
+    a, b = first.estimator.fitted_heights_, second.estimator.fitted_heights_
+    assert a.keys() == b.keys() and all(np.array_equal(a[k].values, b[k].values) for k in a)
+    for outcome in (first, second):
+        rows = wh.query("SELECT * FROM height_offsets WHERE version = ?", params=[outcome.version])
+        assert sorted(rows["encounter_id"]) == sorted(outcome.estimator.used_encounters_)
+        assert rows["algorithm"].unique().to_list() == [outcome.estimator.name]
+        assert 150 < rows["offset_m"].median() < 600 and (rows["offset_sd_m"] > 0).all()
+    # other settings (a different prior) are other heights: fitted again
+    again = run_estimate(wh, cfg.override(heights__prior_slope_m_per_km=48.0), "nonparametric", client=dask_client)
+    assert again.estimator.n_heights_fitted_ == n_encounters
+
+
+def test_a_weather_table_out_of_reach_is_counted_in_the_version(pressure_network, dask_client, tmp_path):
+    """The day's weather moved 20 degrees north lies beyond every encounter's reach: the version
+    says that all the encounters it used kept the standard-atmosphere prior; where it is, no line."""
+    wh, cfg = pressure_network["warehouse"], pressure_network["config"]
+    weather = pl.read_csv(pressure_network["files"]["weather"])
+    far = tmp_path / "far.csv"
+    weather.with_columns(pl.col("lat_deg") + 20.0).write_csv(far)
+    outcome = run_estimate(wh, cfg.override(heights__met_file=str(far)), "parametric", ("range", "azimuth"),
+                           "linearized", client=dask_client)
+    n = outcome.fields["n_encounters"]
+    assert any(w.startswith(f"{n} of {n} encounter(s) lay beyond the reach of weather table") for w in outcome.warnings)
+    near = run_estimate(wh, cfg.override(heights__met_file=str(pressure_network["files"]["weather"])), "parametric",
+                        ("range", "azimuth"), "linearized", client=dask_client)
+    assert not any("beyond the reach" in w for w in near.warnings)

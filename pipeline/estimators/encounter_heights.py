@@ -1,0 +1,170 @@
+"""Each encounter's fitted heights: the field estimators' height pass, its cache, the height_offsets rows.
+
+Reported altitudes are pressure altitudes (README, "Heights"). The field estimators place
+every plot at its encounter's fitted true height before they smooth tracks or fit segment
+lines. The height unknowns of an encounter (``trajectory.HeightProfile``) come from one
+linearised fit with the encounter's own constants free (``encounter_fit.fit_encounter``);
+both field estimators fit them with the same settings (``field_height_settings``), so the
+first to run keeps them in the stage table ``encounter_heights`` and the next takes them
+from there, encounter by encounter, as long as the encounter's plots and the settings are
+the ones they were fitted from.
+
+``height_offset_rows`` makes the published ``height_offsets`` rows of any estimator from its
+per-encounter heights (the parametric estimator's, fitted with the global constants, and
+the field estimators' of this pass).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from pipeline import geometry
+from pipeline.estimators.encounter_fit import FitSettings, fit_encounter, height_fit_settings
+from pipeline.estimators.measurement import NetworkGeometry
+from pipeline.estimators.partitions import encounters_from_table
+from pipeline.estimators.trajectory import HeightProfile
+from pipeline.grid import cell_id_expr, cell_index_exprs
+
+# the constants each encounter's height fit leaves free in the field estimators: what they allow to
+# vary locally (a range error growing with range; an azimuth error) and the time stamps they do not trust
+FIELD_HEIGHT_TERMS = ("range", "gain", "azimuth", "time")
+
+# per encounter: its span, mean position and reported height (the height_offsets rows), and a
+# checksum of its plots (whether heights fitted before are still those of its plots)
+ENCOUNTER_SPANS_SQL = """
+    SELECT encounter_id, min(time_s) AS time_from_s, max(time_s) AS time_to_s, avg(time_s) AS mean_time_s,
+           avg(lat_deg) AS mean_lat_deg,
+           avg(lon_deg) AS mean_lon_deg, avg(east_m) AS mean_east_m, avg(north_m) AS mean_north_m, count(*) AS n_plots,
+           sum(time_s) + sum(range_m) + sum(azimuth_deg) + sum(coalesce(height_m, 0)) AS plots_checksum
+    FROM encounter_plots GROUP BY encounter_id
+"""
+
+
+@dataclass(frozen=True)
+class FittedHeights:
+    """One encounter's height unknowns: the profile (terms, the slope's origin), their values and
+    covariance (metres, metres per km)."""
+    encounter_id: str
+    profile: HeightProfile
+    values: np.ndarray
+    cov: np.ndarray
+
+    def correction_m(self, reported_height_m: np.ndarray) -> np.ndarray:
+        """True height minus reported altitude at each of ``reported_height_m``."""
+        return self.profile.basis(reported_height_m) @ self.values
+
+
+def field_height_settings(config) -> FitSettings | None:
+    """The one height fit of both field estimators (None when ``heights.terms`` is empty)."""
+    return height_fit_settings(config, FIELD_HEIGHT_TERMS)
+
+
+def settings_key(settings: FitSettings) -> str:
+    """A hash of everything the fitted heights depend on besides the plots: the fit settings and
+    the weather table (its source and observations)."""
+    fields = {k: v for k, v in settings.__dict__.items() if k != "met"}
+    met = settings.met
+    if met is not None:
+        fields["met"] = [met.source, met.length_m, met.time_scale_s, hashlib.sha256(np.concatenate(
+            [met.time_s, met.lat_deg, met.lon_deg, met.qnh_hpa, met.temperature_deviation_k, met.geoid_undulation_m]
+        ).tobytes()).hexdigest()]
+    return hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def fit_heights(encounter_plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, settings: FitSettings,
+                skip: frozenset[str] = frozenset()) -> list[dict]:
+    """One encounter_plots partition: each encounter's height unknowns (except those in ``skip``),
+    from one linearised fit at zero biases with the encounter's own constants free under their weak
+    priors, as ``encounter_heights`` rows (without the key columns).
+
+    Their covariance, with the own constants free: the heights' covariance given the constants plus
+    the constants' own covariance carried through the heights' dependence on them; in units of
+    the site sigmas (not scaled by the fit's residuals, which at zero biases hold the biases)."""
+    n_params = len(geom.radars) * len(settings.terms)
+    rows = []
+    for d in encounters_from_table(encounter_plots, geom, frame):
+        if d.encounter_id in skip:
+            continue
+        r = fit_encounter(d, geom, settings, np.zeros(n_params), linearized=True)
+        if r.height.size == 0:
+            continue
+        cov = r.height_cov + r.height_gain @ r.own_cov @ r.height_gain.T
+        rows.append({"encounter_id": d.encounter_id, "reference_m": r.height_reference_m,
+                     "values": r.height_own.tolist(), "cov": (0.5 * (cov + cov.T)).ravel().tolist()})
+    return rows
+
+
+def encounter_heights(source, settings: FitSettings | None) -> tuple[dict[str, FittedHeights] | None, int]:
+    """Every encounter's fitted heights, by encounter id: those kept in ``encounter_heights`` for
+    the same settings and plots, the others fitted now (one task per encounter_plots partition)
+    and kept; and how many were fitted now. (None, 0) without height unknowns. ``source`` is the
+    estimator's PartSource."""
+    if settings is None or not settings.height_terms:
+        return None, 0
+    key = settings_key(settings)
+    spans = source.query(ENCOUNTER_SPANS_SQL).select("encounter_id", "n_plots", "plots_checksum")
+    kept = _kept(source)
+    same = kept.filter(pl.col("settings_key") == key).join(spans, on=["encounter_id", "n_plots", "plots_checksum"],
+                                                           how="semi")
+    skip = frozenset(same["encounter_id"].to_list())
+    new = source.map_parts("encounter_plots", fit_heights, source.geometry, source.frame, settings, skip)
+    if new:
+        fresh = pl.DataFrame(new, schema={"encounter_id": pl.Utf8, "reference_m": pl.Float64,
+                                          "values": pl.List(pl.Float64), "cov": pl.List(pl.Float64)})
+        fresh = fresh.join(spans, on="encounter_id", how="left").with_columns(pl.lit(key).alias("settings_key"))
+        others = kept.filter(pl.col("settings_key") != key)
+        table = pl.concat([others, same, fresh.select(kept.columns)], how="vertical")
+        source.write_stage("encounter_heights", table.to_arrow())
+        same = pl.concat([same, fresh.select(kept.columns)])
+    terms = tuple(t for t in settings.height_terms)
+    out = {}
+    for row in same.iter_rows(named=True):
+        profile = HeightProfile.of(terms, np.array([row["reference_m"]]))
+        n = profile.n
+        out[row["encounter_id"]] = FittedHeights(row["encounter_id"], profile, np.array(row["values"]),
+                                                 np.array(row["cov"]).reshape(n, n))
+    return out, len(new)
+
+
+def _kept(source) -> pl.DataFrame:
+    """The kept heights (the view is empty before the first height pass of the warehouse)."""
+    from pipeline import schemas
+
+    empty = pl.from_arrow(schemas.ENCOUNTER_HEIGHTS.schema.empty_table())
+    return source.query("SELECT * FROM encounter_heights").select(empty.columns).cast(dict(empty.schema))
+
+
+def height_offset_rows(algorithm: str, fitted: list[FittedHeights], spans: pl.DataFrame,
+                       cell_size_m: float) -> pl.DataFrame | None:
+    """The ``height_offsets`` rows (version 0) of an estimate: per encounter of ``fitted`` (its height
+    unknowns and their covariance, already scaled as published), with its span, mean position and
+    cell from ``spans`` (``ENCOUNTER_SPANS_SQL``); None when there are none."""
+    rows = []
+    for f in fitted:
+        if f.values.size == 0:
+            continue
+        terms = f.profile.terms
+        value = dict(zip(terms, f.values))
+        sds = dict(zip(terms, np.sqrt(np.maximum(np.diag(f.cov), 0.0))))
+        rows.append({"encounter_id": f.encounter_id, "reported_altitude_ft": f.profile.reference_m / geometry.FT_TO_M,
+                     "offset_m": value.get("offset"), "offset_sd_m": sds.get("offset"),
+                     "slope_m_per_km": value.get("slope"), "slope_sd_m_per_km": sds.get("slope")})
+    if not rows:
+        return None
+    frame = pl.DataFrame(rows, schema_overrides={"slope_m_per_km": pl.Float64, "slope_sd_m_per_km": pl.Float64,
+                                                  "offset_m": pl.Float64, "offset_sd_m": pl.Float64})
+    frame = frame.join(spans, on="encounter_id", how="left").with_columns(
+        *cell_index_exprs(pl.col("mean_east_m"), pl.col("mean_north_m"), cell_size_m))
+    ts = lambda c: pl.from_epoch((pl.col(c) * 1e6).round().cast(pl.Int64), time_unit="us").dt.replace_time_zone("UTC")  # noqa: E731
+    return frame.select(
+        pl.lit(0, pl.Int64).alias("version"), pl.lit(algorithm).alias("algorithm"), "encounter_id",
+        ts("time_from_s").alias("time_from"), ts("time_to_s").alias("time_to"), cell_id_expr(cell_size_m),
+        "mean_lat_deg", "mean_lon_deg", "reported_altitude_ft", "offset_m", "offset_sd_m", "slope_m_per_km",
+        "slope_sd_m_per_km", pl.col("n_plots").cast(pl.Int64),
+    ).sort("encounter_id")
