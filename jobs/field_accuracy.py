@@ -1,6 +1,6 @@
 """Bias-field accuracy on the simulated scenarios of issues 4 and 5, against the truth.
 
-    python jobs/field_accuracy.py [--workdir DIR] [--seed N]
+    python jobs/field_accuracy.py [--workdir DIR] [--seed N] [--scenarios a,b] [--fields-only]
 
 For the scenarios `position` (azimuth sinusoids of 0.15-0.25 deg, range errors growing
 with range to 200-300 m), `constant`, `time` (time-stamp biases of +1.5 s and -2 s) and
@@ -46,25 +46,30 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", default=None)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--scenarios", default="position,constant,time,time-oneway", help="comma-separated")
+    parser.add_argument("--fields-only", action="store_true",
+                        help="the nonparametric and time-robust fields only (no parametric estimate)")
     args = parser.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="radar-bias-field-"))
     console = Console(width=140)
     config = load_config()
     table = Table("scenario", "field", "cells", "RMS error of relative shifts", "RMS true", "error / truth", "lambda")
     with dask_client(config) as client:
-        for name in ("position", "constant", "time", "time-oneway"):
+        for name in args.scenarios.split(","):
             net = simulate_and_ingest(SCENARIOS[name], args.seed, work / name, config)
             sim, cfg, warehouse = net.sim, net.config, net.warehouse
             radars = {r.site.id: r for r in sim.scenario.radars}
             source = WarehouseParts(warehouse, cfg)
             heights = source.query(CELL_HEIGHTS_SQL)
-            outcomes = {a: run_estimate(warehouse, cfg, a, client=client) for a in ("nonparametric", "time-robust", "parametric")}
+            algorithms = ("nonparametric", "time-robust") + (() if args.fields_only else ("parametric",))
+            outcomes = {a: run_estimate(warehouse, cfg, a, client=client) for a in algorithms}
             fields = {
                 "nonparametric": outcomes["nonparametric"].bias_field,
                 "time-robust": outcomes["time-robust"].bias_field,
-                "parametric, piecewise constant": outcomes["parametric"].bias_field.filter(
-                    pl.col("n_samples") >= cfg.nonparametric.min_tuples),
             }
+            if "parametric" in outcomes:
+                fields["parametric, piecewise constant"] = outcomes["parametric"].bias_field.filter(
+                    pl.col("n_samples") >= cfg.nonparametric.min_tuples)
             for label, field in fields.items():
                 truth = field_truth(field, radars, source.frame, source.cell_size_m, heights)
                 err = relative_shift_error(field, truth[:, 0], truth[:, 1])
@@ -72,6 +77,8 @@ def main() -> int:
                 lam = f"{est.estimator.lambda_:.3g}" if est is not None else ""
                 table.add_row(name, label, f"{err['n_cells']:,}", f"{err['rms_error_m']:.1f} m", f"{err['rms_true_m']:.1f} m",
                               f"{100 * err['ratio']:.1f}%", lam)
+                console.print(f"{name}: {label}: {100 * err['ratio']:.1f}% ({err['rms_error_m']:.1f} m of "
+                              f"{err['rms_true_m']:.1f} m, {err['n_cells']:,} cells)")
             tr = outcomes["time-robust"]
             true_tau = np.array([radars[r].time_bias_s for r in tr.radar_bias["radar"]])
             est_tau = tr.radar_bias["time_bias_s"].to_numpy()
@@ -79,7 +86,7 @@ def main() -> int:
                           f"(sd {np.round(tr.radar_bias['time_bias_sd_s'].to_numpy(), 4).tolist()}), truth in the gauge "
                           f"{np.round(true_tau - true_tau.mean(), 4).tolist()}: largest error "
                           f"{np.max(np.abs(est_tau - (true_tau - true_tau.mean()))):.4f} s")
-            if name == "constant":
+            if name == "constant" and "parametric" in outcomes:
                 par = outcomes["parametric"]
                 fitted = {
                     row["radar"]: dataclasses.replace(radars[row["radar"]], range_bias_m=row["range_bias_m"],

@@ -1,6 +1,6 @@
 """Accuracy when the reported altitudes are pressure altitudes (issue 15), against the truth.
 
-    python jobs/pressure_accuracy.py [--scenario pressure] [--seed N] [--workdir DIR] [--with-gain-time]
+    python jobs/pressure_accuracy.py [--scenario pressure] [--seed N] [--workdir DIR] [--with-gain-time] [--fields-only]
 
 The scenario's aircraft report pressure altitude on its day (`pressure`: ISA+10, QNH from
 about 1010 to 1034 hPa across the network, so the reports sit 100-450 m below the true
@@ -85,6 +85,8 @@ def main() -> int:
     parser.add_argument("--workdir", default=None)
     parser.add_argument("--with-gain-time", action="store_true",
                         help="also range gains and time biases (gains -250..+400 ppm, time +1.5 / -2 s), --terms all four")
+    parser.add_argument("--fields-only", action="store_true",
+                        help="the nonparametric and time-robust fields only (no parametric estimate)")
     args = parser.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="radar-bias-pressure-"))
     console = Console(width=160)
@@ -108,7 +110,7 @@ def main() -> int:
     with dask_client(config) as client:
         for label, height_terms in HEIGHTS.items():
             cfg = net.config.override(heights__terms=height_terms)
-            for variant in ("nonlinear", "linearized"):
+            for variant in () if args.fields_only else ("nonlinear", "linearized"):
                 outcome = run_estimate(net.warehouse, cfg, "parametric", terms, variant, client=client)
                 constants_rows(outcome, radars, constants, label)
                 if height_terms:

@@ -43,7 +43,7 @@ def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cf
     if heights is not None and df.height:
         df = _at_fitted_heights(df, heights, geom, frame)
     index = {r: i for i, r in enumerate(radars)}
-    cov = _position_covariances(df, geom, frame) if df.height and _FLOOR else None
+    cov = _position_covariances(df, geom, frame) if df.height else None
     rows = []
     offset = 0
     for (encounter_id,), enc in df.group_by(["encounter_id"], maintain_order=True):
@@ -113,10 +113,6 @@ def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | 
             "dof": dof, "set_dim": set_dimension(A), "mean_height_m": float(g["height_m"].mean()),
         })
     return out
-
-
-import os
-_FLOOR = os.environ.get("TR_FLOOR", "1") == "1"
 
 
 def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame) -> np.ndarray:

@@ -60,3 +60,23 @@ def test_pair_quadratic_and_time_bias_solve():
     assert abs(tau.sum()) < 1e-12
     tau_ref, _, _ = time_biases(ra, rb, diff, np.full(4, 1e-4), 3, "reference", 2)
     np.testing.assert_allclose(tau_ref, tau_true, atol=1e-9)
+
+
+def test_a_piece_is_never_less_noisy_than_its_plots():
+    """A line refitted on a few plots estimates its own scatter with a couple of degrees of
+    freedom; with the plots' covariances given, a piece's cross-track variance is at least theirs
+    across the line (here plots without noise: the floor alone, sigma^2 (1/n + offset^2 / S))."""
+    a, d = _flight(0, np.zeros(2), 0.0, noise=0.0, n=40)
+    b, _ = _flight(1, np.zeros(2), 0.0, noise=0.0, n=40, t0=2.5)
+    sigma = 30.0
+    cov_a = np.broadcast_to(np.eye(2) * sigma**2, (a.n, 2, 2))
+    cov_b = np.broadcast_to(np.eye(2) * sigma**2, (b.n, 2, 2))
+    bare = pair_lines(a, b, 3.0, 5000.0, 3000.0, 10000.0)
+    floored = pair_lines(a, b, 3.0, 5000.0, 3000.0, 10000.0, cov_a, cov_b)
+    assert len(bare) == len(floored) >= 3
+    for p, q in zip(bare, floored):
+        assert p["cross_var_m2"] < 1e-6 and p["cross_m"] == q["cross_m"]  # the same offsets, other weights
+        # each line's variance at the middle lies between sigma^2 / n (at its centre) and 2 sigma^2 / n
+        n = min(a.n, b.n)
+        assert 2 * sigma**2 / (4 * n) < q["cross_var_m2"] < 2 * 2 * sigma**2 / 4
+        assert q["along_var_m2"] > 2 * sigma**2 / (4 * n)

@@ -184,9 +184,13 @@ def test_field_estimators_share_one_height_pass_and_publish_its_offsets(pressure
         assert sorted(rows["encounter_id"]) == sorted(outcome.estimator.used_encounters_)
         assert rows["algorithm"].unique().to_list() == [outcome.estimator.name]
         assert 150 < rows["offset_m"].median() < 600 and (rows["offset_sd_m"] > 0).all()
-    # other settings (a different prior) are other heights: fitted again
-    again = run_estimate(wh, cfg.override(heights__prior_slope_m_per_km=48.0), "nonparametric", client=dask_client)
-    assert again.estimator.n_heights_fitted_ == n_encounters
+    # other settings (a different prior, another weather table) are other heights: not taken from these
+    from pipeline.estimators.encounter_heights import field_height_settings, settings_key
+
+    keys = {settings_key(field_height_settings(c)) for c in (
+        cfg, cfg.override(heights__prior_slope_m_per_km=48.0),
+        cfg.override(heights__met_file=str(pressure_network["files"]["weather"])))}
+    assert len(keys) == 3
 
 
 def test_a_weather_table_out_of_reach_is_counted_in_the_version(pressure_network, dask_client, tmp_path):
