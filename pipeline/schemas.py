@@ -404,7 +404,7 @@ ENCOUNTER_HEIGHTS = _t(
     ("values", pa.list_(pa.float64()), "the height unknowns, in heights.terms order (offset m, slope m per km)"),
     ("cov", pa.list_(pa.float64()), "their covariance, row-major, in units of the site sigmas"),
     ("n_plots", pa.int64(), "plots of the encounter when fitted"),
-    ("plots_checksum", pa.uint64(), "xor of their plots' hashes (id, time, range, azimuth, position, height) when fitted"),
+    ("plots_checksum", pa.int64(), "xor of their plots' hashes (id, time, range, azimuth, position, height) when fitted"),
     ("settings_key", pa.string(), "hash of the fit settings and the weather table the heights were fitted with"),
     stage=True,
 )

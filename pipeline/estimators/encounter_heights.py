@@ -41,7 +41,7 @@ ENCOUNTER_SPANS_SQL = """
     SELECT encounter_id, min(time_s) AS time_from_s, max(time_s) AS time_to_s, avg(time_s) AS mean_time_s,
            avg(lat_deg) AS mean_lat_deg,
            avg(lon_deg) AS mean_lon_deg, avg(east_m) AS mean_east_m, avg(north_m) AS mean_north_m, count(*) AS n_plots,
-           bit_xor(hash(plot_id, time_s, range_m, azimuth_deg, east_m, north_m, height_m)) AS plots_checksum
+           (bit_xor(hash(plot_id, time_s, range_m, azimuth_deg, east_m, north_m, height_m)) >> 1)::BIGINT AS plots_checksum
     FROM encounter_plots GROUP BY encounter_id
 """
 
