@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import polars as pl
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from pipeline import geometry
 from pipeline.estimators.encounter_fit import FitSettings, fit_encounter, height_fit_settings
@@ -87,10 +88,10 @@ def fit_heights(encounter_plots: pa.Table, geom: NetworkGeometry, frame: geometr
     the constants' own covariance carried through the heights' dependence on them; in units of
     the site sigmas (not scaled by the fit's residuals, which at zero biases hold the biases)."""
     n_params = len(geom.radars) * len(settings.terms)
+    if skip:
+        encounter_plots = encounter_plots.filter(pc.invert(pc.is_in(encounter_plots["encounter_id"], pa.array(sorted(skip)))))
     rows = []
     for d in encounters_from_table(encounter_plots, geom, frame):
-        if d.encounter_id in skip:
-            continue
         r = fit_encounter(d, geom, settings, np.zeros(n_params), linearized=True)
         if r.height.size == 0:
             continue
@@ -113,7 +114,9 @@ def encounter_heights(source, settings: FitSettings | None) -> tuple[dict[str, F
     same = kept.filter(pl.col("settings_key") == key).join(spans, on=["encounter_id", "n_plots", "plots_checksum"],
                                                            how="semi")
     skip = frozenset(same["encounter_id"].to_list())
-    new = source.map_parts("encounter_plots", fit_heights, source.geometry, source.frame, settings, skip)
+    wanted = set(spans["encounter_id"].to_list())
+    new = [] if wanted <= skip else source.map_parts("encounter_plots", fit_heights, source.geometry, source.frame,
+                                                      settings, skip)
     if new:
         fresh = pl.DataFrame(new, schema={"encounter_id": pl.Utf8, "reference_m": pl.Float64,
                                           "values": pl.List(pl.Float64), "cov": pl.List(pl.Float64)})
