@@ -228,8 +228,9 @@ class _Run:
             with TreeMeter() as m:
                 outcome = run_estimate(warehouse, config, "nonparametric", client=client)
             est = outcome.estimator
-            self.detail("  height pass (on Dask)", est.timings_["heights_s"], n_enc,
-                        f"{est.n_heights_fitted_:,} encounters fitted, the others kept")
+            if est.fitted_heights_ is not None:
+                self.detail("  height pass (on Dask)", est.timings_["heights_s"], n_enc,
+                            f"{est.n_heights_fitted_:,} encounters fitted, the others kept")
             self.detail("  stage 1: tuples (smoothing, on Dask)", est.timings_["tuples_s"] - est.timings_["heights_s"], n_enc,
                         f"{est.n_tuples_:,} tuples")
             self.detail("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], n_enc, f"{len(est.cell_rows_):,} cells")
@@ -240,8 +241,9 @@ class _Run:
             with TreeMeter() as m:
                 outcome = run_estimate(warehouse, config, "time-robust", client=client)
             est = outcome.estimator
-            self.detail("  height pass (on Dask)", est.timings_["heights_s"], n_enc,
-                        f"{est.n_heights_fitted_:,} encounters fitted, the others kept")
+            if est.fitted_heights_ is not None:
+                self.detail("  height pass (on Dask)", est.timings_["heights_s"], n_enc,
+                            f"{est.n_heights_fitted_:,} encounters fitted, the others kept")
             self.detail("  segment pairs (on Dask)", est.timings_["pairs_s"] - est.timings_["heights_s"], n_enc,
                         f"{est.n_pairs_:,} pairs")
             self.detail("  cross-track sets + along-track pass (on Dask)",
