@@ -112,6 +112,7 @@ def run_estimate(
         if client is None:
             client = stack.enter_context(dask_client(config, scheduler))
         estimator.fit(WarehouseParts(warehouse, config, client, progress))
+    _weather_reach(warehouse, config, estimator)
     checkpoint("estimate-before-publish")
     tables = estimator.tables()
     fields = {
@@ -136,6 +137,20 @@ def run_estimate(
                            tables.bias_field, fields, estimator, timings)
 
 
+def _weather_reach(warehouse: Warehouse, config: Config, estimator: Estimator) -> None:
+    """With a weather table (``--met``), add to the version's warnings how many of the encounters it
+    used lay beyond the table's reach (``met.reach_warning``)."""
+    if not (config.heights.met_file and config.heights.term_tuple):
+        return
+    from pipeline.estimators.encounter_heights import ENCOUNTER_SPANS_SQL
+    from pipeline.met import read_met, reach_warning
+
+    met = read_met(config.heights.met_file, config.heights.met_length_km, config.heights.met_hours)
+    used = set(estimator.used_encounters_)
+    spans = warehouse.query(ENCOUNTER_SPANS_SQL).filter(pl.col("encounter_id").is_in(sorted(used)))
+    warning = reach_warning(met, spans)
+    if warning is not None:
+        estimator.warnings_.append(warning)
 
 
 def run_change_alarm(warehouse: Warehouse, config: Config, outcome: EstimateOutcome) -> pl.DataFrame:
