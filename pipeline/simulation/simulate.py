@@ -431,7 +431,7 @@ class Traffic:
     held: tuple = ()  # the chunks, when the traffic is small enough to hold
 
     HELD_SAMPLES = 4_000_000
-    CHUNK_SAMPLES = 2_000_000
+    CHUNK_SAMPLES = 500_000
 
     @classmethod
     def fly(cls, rng: np.random.Generator, scenario: Scenario) -> "Traffic":
