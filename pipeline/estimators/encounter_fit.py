@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.linalg import solveh_banded
@@ -123,7 +124,6 @@ class EncounterModel:
         self.spline = Spline(float(data.time_s.min()), float(data.time_s.max()), settings.knot_spacing_s, margin)
         self.nc = 2 * self.spline.n_coef
         self.penalty_scale = 1.0 / (settings.knot_spacing_s**2 * settings.sigma_acceleration_mps2)
-        self.penalty = self.spline.penalty_band(self.penalty_scale)
         self.sigma_r = geom.sigma_range_m[data.points.radar]
         self.sigma_a = geom.sigma_azimuth_deg[data.points.radar]
         self.heights = HeightProfile.of(settings.height_terms, data.height_m)
@@ -133,6 +133,31 @@ class EncounterModel:
         self.height_basis = self.heights.basis(data.height_m) * pressure[:, None]
         self.height_prior = np.array([1.0 / settings.prior_height_sd[t] ** 2 for t in self.heights.terms])
         self.height_prior_mean = self._height_prior_mean()
+
+    @cached_property
+    def penalty(self) -> np.ndarray:
+        """The upper band of the roughness penalty (built on first use: the compiled path adds it itself)."""
+        return self.spline.penalty_band(self.penalty_scale)
+
+    def compiled_fit(self, b_local: np.ndarray, linearized: bool):
+        """``fit_encounter``'s Gauss-Newton and spline elimination in one compiled call
+        (``encounter_kernels.fit``): residuals e and weights w (n, 2), the reduced S and g over
+        the heights and biases, rss, the largest speed and the fitted height unknowns."""
+        from pipeline.estimators import encounter_kernels as kernels
+
+        d, g, s, radars = self.data, self.geom, self.settings, self.radars
+        c = np.ascontiguousarray
+        reject = -1.0 if s.reject_sd is None else float(s.reject_sd)
+        return kernels.fit(
+            c(d.time_s, float), c(d.range_m, float), c(d.azimuth_deg, float), c(self.local_radar, np.int64),
+            c(d.points.measured_xy, float), c(d.points.measured_up, float), c(d.points.slopes, float),
+            c(self.height_basis, float), c(g.position[radars], float), c(g.rotation[radars], float),
+            c(g.sigma_range_m[radars], float), c(g.sigma_azimuth_deg[radars], float), c(b_local, float),
+            np.array([kernels.TERM_CODES[t] for t in s.terms], np.int64), c(self.height_prior, float),
+            c(self.height_prior_mean, float), float(self.spline.t0), float(self.spline.h), int(self.spline.k),
+            int(self.spline.n_coef), float(self.penalty_scale), float(s.huber_threshold), reject,
+            0 if linearized else int(s.trajectory_iterations), not linearized,
+        )
 
     def _height_prior_mean(self) -> np.ndarray:
         """The prior mean of the height unknowns: what the day's weather predicts at each plot
@@ -251,22 +276,12 @@ class EncounterModel:
         return coef + solved[:, 0] - solved[:, 1:] @ step_h, hpar + step_h
 
 
-def fit_encounter(
-    data: EncounterData, geom: NetworkGeometry, settings: FitSettings, b_global: np.ndarray, linearized: bool
-) -> EncounterResult:
-    """Fit the trajectory at the given biases and return the encounter's reduced normal equations.
-
-    ``linearized``: the model is linearised once at the measured positions (one
-    closed-form least-squares solve, no robust weights); otherwise the trajectory is
-    refined by ``trajectory_iterations`` robust Gauss-Newton steps first. The trajectory
-    (spline and height unknowns) is eliminated: the spline by a banded Cholesky, then the
-    few height unknowns by a dense Schur complement, so the cost stays O(plots).
-    """
-    model = EncounterModel(data, geom, settings)
-    b_local = b_global[model.params]
+def _plain_fit(model: EncounterModel, b_local: np.ndarray, linearized: bool):
+    """``EncounterModel.compiled_fit`` in plain numpy (the reference the compiled loops are tested
+    against): the same outputs."""
     coef = model.initial_trajectory(b_local).ravel()
     hpar = model.height_prior_mean.copy()
-    iterations = 0 if linearized else settings.trajectory_iterations
+    iterations = 0 if linearized else model.settings.trajectory_iterations
     robust = not linearized
     for _ in range(iterations):
         coef, hpar = model.trajectory_step(coef, hpar, b_local, robust)
@@ -276,6 +291,29 @@ def fit_encounter(
     S = 0.5 * (S + S.T)
     g = g_x - h_cx.T @ solved[:, 0]
     rss = float(np.sum(w * e * e) - g_c @ solved[:, 0])
+    return e, w, S, g, rss, float(np.max(np.linalg.norm(velocity, axis=1))), hpar
+
+
+def fit_encounter(
+    data: EncounterData, geom: NetworkGeometry, settings: FitSettings, b_global: np.ndarray, linearized: bool,
+    compiled: bool = True,
+) -> EncounterResult:
+    """Fit the trajectory at the given biases and return the encounter's reduced normal equations.
+
+    ``linearized``: the model is linearised once at the measured positions (one
+    closed-form least-squares solve, no robust weights); otherwise the trajectory is
+    refined by ``trajectory_iterations`` robust Gauss-Newton steps first. The trajectory
+    (spline and height unknowns) is eliminated: the spline by a banded Cholesky, then the
+    few height unknowns by a dense Schur complement, so the cost stays O(plots).
+    ``compiled``: the Gauss-Newton in compiled loops (``encounter_kernels``); False: the plain
+    numpy path (``EncounterModel.normal_equations``), the reference it is tested against.
+    """
+    model = EncounterModel(data, geom, settings)
+    b_local = b_global[model.params]
+    if compiled:
+        e, w, S, g, rss, max_speed, hpar = model.compiled_fit(b_local, linearized)
+    else:
+        e, w, S, g, rss, max_speed, hpar = _plain_fit(model, b_local, linearized)
     nh = model.nh
     height = hpar
     height_gain = height_cov = np.zeros((nh, model.nb))
@@ -310,7 +348,7 @@ def fit_encounter(
         cost=cost,
         n_plots_by_radar={int(r): int(n) for r, n in zip(model.radars, counts)},
         n_rejected=int((~used).all(axis=1).sum()),
-        max_speed_mps=float(np.max(np.linalg.norm(velocity, axis=1))),
+        max_speed_mps=float(max_speed),
         height=height,
         height_gain=height_gain,
         height_cov=height_cov if nh else np.zeros((0, 0)),

@@ -1,0 +1,371 @@
+"""One encounter's Gauss-Newton fit as compiled loops (numba): the fast path of ``encounter_fit``.
+
+The model, the robust weights, the banded normal equations and the eliminations are those
+of ``encounter_fit.EncounterModel`` (the plain numpy path, kept as the reference that
+tests compare against), written as loops over the plots so that one encounter costs one
+call instead of about forty small numpy calls per model evaluation. Only the order of the
+sums and the banded Cholesky (written out here, the same unblocked algorithm as LAPACK's
+``dpbtf2``) differ: results agree to about 1e-12 relative.
+
+Compiled on first use and cached on disk (``cache=True``, in ``__pycache__``): a process
+that finds the cache loads the compiled code (well under a second); the first compile
+takes some seconds (README, "Fits in compiled loops").
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+BAND = 7  # trajectory.BAND: each plot touches 4 knots, interleaved east/north
+RAD_TO_DEG = 180.0 / math.pi
+TERM_CODES = {"range": 0, "gain": 1, "azimuth": 2, "time": 3}
+
+
+@njit(cache=True)
+def _wrap_difference_deg(d):
+    d = (d + 180.0) % 360.0 - 180.0
+    return 180.0 if d == -180.0 else d
+
+
+@njit(cache=True)
+def _basis(s, t0, h, k, out_b, out_db):
+    """Spline.basis for one time: first coefficient index, 4 values and 4 time derivatives."""
+    u = (s - t0) / h
+    i = int(min(max(math.floor(u), 0.0), k - 1.0))
+    f = min(max(u - i, 0.0), 1.0)
+    f2, f3 = f * f, f * f * f
+    g = 1.0 - f
+    out_b[0] = g * g * g / 6.0
+    out_b[1] = (3.0 * f3 - 6.0 * f2 + 4.0) / 6.0
+    out_b[2] = (-3.0 * f3 + 3.0 * f2 + 3.0 * f + 1.0) / 6.0
+    out_b[3] = f3 / 6.0
+    den = 6.0 * h
+    out_db[0] = -3.0 * g * g / den
+    out_db[1] = (9.0 * f2 - 12.0 * f) / den
+    out_db[2] = (-9.0 * f2 + 6.0 * f + 3.0) / den
+    out_db[3] = 3.0 * f2 / den
+    return i
+
+
+@njit(cache=True)
+def _add_penalty(ab, n_coef, scale):
+    """Spline.penalty_band: the upper band of D^T D (second differences, each coordinate) times scale^2."""
+    w = (1.0, -2.0, 1.0)
+    s2 = scale * scale
+    for j in range(n_coef - 2):
+        for d in range(2):
+            for u in range(3):
+                for v in range(u, 3):
+                    ab[BAND - 2 * (v - u), 2 * (j + v) + d] += s2 * w[u] * w[v]
+
+
+@njit(cache=True)
+def _subtract_second_differences(g, coef, n_coef, scale):
+    """g -= Spline.second_differences(coef, scale) (coef interleaved east/north)."""
+    s2 = scale * scale
+    for j in range(n_coef - 2):
+        for d in range(2):
+            acc = coef[2 * j + d] - 2.0 * coef[2 * (j + 1) + d] + coef[2 * (j + 2) + d]
+            g[2 * j + d] -= s2 * acc
+            g[2 * (j + 1) + d] += 2.0 * s2 * acc
+            g[2 * (j + 2) + d] -= s2 * acc
+
+
+@njit(cache=True)
+def band_cholesky(ab):
+    """In place: the upper band ``ab`` (LAPACK storage, ab[BAND + i - j, j] = A[i, j]) of a positive
+    definite matrix becomes its Cholesky factor U (A = U^T U); False if A is not positive definite."""
+    n = ab.shape[1]
+    for j in range(n):
+        lo = max(0, j - BAND)
+        for i in range(lo, j):
+            s = ab[BAND + i - j, j]
+            for k in range(max(lo, i - BAND), i):
+                s -= ab[BAND + k - i, i] * ab[BAND + k - j, j]
+            ab[BAND + i - j, j] = s / ab[BAND, i]
+        s = ab[BAND, j]
+        for k in range(lo, j):
+            s -= ab[BAND + k - j, j] ** 2
+        if not s > 0.0:
+            return False
+        ab[BAND, j] = math.sqrt(s)
+    return True
+
+
+@njit(cache=True)
+def band_solve(u, rhs):
+    """In place: rhs (n, m) becomes A^-1 rhs, with U the band Cholesky factor of A (``band_cholesky``)."""
+    n, m = rhs.shape
+    for c in range(m):
+        for i in range(n):  # U^T y = rhs
+            s = rhs[i, c]
+            for k in range(max(0, i - BAND), i):
+                s -= u[BAND + k - i, i] * rhs[k, c]
+            rhs[i, c] = s / u[BAND, i]
+        for i in range(n - 1, -1, -1):  # U x = y
+            s = rhs[i, c]
+            for k in range(i + 1, min(n, i + BAND + 1)):
+                s -= u[BAND + i - k, k] * rhs[k, c]
+            rhs[i, c] = s / u[BAND, i]
+
+
+@njit(cache=True)
+def _solve_band(ab, rhs):
+    if not band_cholesky(ab):
+        raise np.linalg.LinAlgError("the trajectory's normal matrix is not positive definite")
+    band_solve(ab, rhs)
+
+
+@njit(cache=True)
+def _initial_trajectory(t, mxy, lr, sig_r, sig_a, time_bias, t0, h, k, n_coef, scale):
+    """EncounterModel.initial_trajectory: least-squares spline through the measured positions."""
+    nc = 2 * n_coef
+    ab = np.zeros((BAND + 1, nc))
+    rhs = np.zeros((nc, 1))
+    b = np.empty(4)
+    db = np.empty(4)
+    for p in range(t.size):
+        r = lr[p]
+        i = _basis(t[p] - time_bias[r], t0, h, k, b, db)
+        x, y = mxy[p, 0], mxy[p, 1]
+        sigma = math.hypot(sig_r[r], math.radians(sig_a[r]) * math.sqrt(x * x + y * y))
+        w2 = 1.0 / (sigma * sigma)
+        base = 2 * i
+        for a in range(4):
+            for c in range(a, 4):
+                v = b[a] * b[c] * w2
+                for d in range(2):
+                    ab[BAND - 2 * (c - a), base + 2 * c + d] += v
+            # the two coordinates are apart: (2a + 0, 2c + 1) entries are 0
+            rhs[base + 2 * a, 0] += b[a] * w2 * x
+            rhs[base + 2 * a + 1, 0] += b[a] * w2 * y
+    _add_penalty(ab, n_coef, scale)
+    _solve_band(ab, rhs)
+    return rhs[:, 0].copy()
+
+
+@njit(cache=True)
+def normal_equations(t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes,
+                     coef, hpar, h_prior, h_prior_mean, t0, h, k, n_coef, scale, huber, reject_sd, robust,
+                     with_bias):
+    """EncounterModel.normal_equations in one pass over the plots.
+
+    ``lr``: each plot's local radar; ``pos``, ``rot``, ``sig_r``, ``sig_a``: per local radar;
+    ``hb`` (n, nh): the height basis (0 rows for geometric sites); ``codes``: the terms
+    (``TERM_CODES``), ``b_local`` (n_radars * n_terms); ``reject_sd`` <= 0: no rejection.
+    Returns e, w (n, 2), the band ``ab`` (with the penalty and the 1e-12 ridge), g_c, h_cx,
+    h_xx, g_x (border: heights, then with ``with_bias`` the biases; height prior included)
+    and the largest speed.
+    """
+    n = t.size
+    nh = hb.shape[1]
+    nt = codes.size
+    nr = sig_r.size
+    nb = nr * nt if with_bias else 0
+    nx = nh + nb
+    nc = 2 * n_coef
+    # per local radar: the bias values of each term (0 when not estimated)
+    t_range = np.zeros(nr)
+    t_gain = np.zeros(nr)
+    t_az = np.zeros(nr)
+    t_time = np.zeros(nr)
+    for r in range(nr):
+        for q in range(nt):
+            v = b_local[r * nt + q]
+            if codes[q] == 0:
+                t_range[r] = v
+            elif codes[q] == 1:
+                t_gain[r] = v
+            elif codes[q] == 2:
+                t_az[r] = v
+            else:
+                t_time[r] = v
+    e = np.empty((n, 2))
+    w = np.empty((n, 2))
+    ab = np.zeros((BAND + 1, nc))
+    g_c = np.zeros(nc)
+    h_cx = np.zeros((nc, nx))
+    h_xx = np.zeros((nx, nx))
+    g_x = np.zeros(nx)
+    b = np.empty(4)
+    db = np.empty(4)
+    jx = np.empty((2, 2))
+    jc = np.empty((2, 8))
+    border = np.empty((2, nx))
+    max_speed2 = 0.0
+    for p in range(n):
+        r = lr[p]
+        i = _basis(t[p] - t_time[r], t0, h, k, b, db)
+        base = 2 * i
+        x = y = vx = vy = 0.0
+        for q in range(4):
+            x += b[q] * coef[base + 2 * q]
+            y += b[q] * coef[base + 2 * q + 1]
+            vx += db[q] * coef[base + 2 * q]
+            vy += db[q] * coef[base + 2 * q + 1]
+        max_speed2 = max(max_speed2, vx * vx + vy * vy)
+        # measurement.predict
+        sx, sy = slopes[p, 0], slopes[p, 1]
+        up = mup[p] + sx * (x - mxy[p, 0]) + sy * (y - mxy[p, 1])
+        kk = 0.0
+        if nh:
+            kk = math.sqrt(1.0 + sx * sx + sy * sy)
+            dh = 0.0
+            for q in range(nh):
+                dh += hb[p, q] * hpar[q]
+            up += dh * kk
+        rel0, rel1, rel2 = x - pos[r, 0], y - pos[r, 1], up - pos[r, 2]
+        d0 = rot[r, 0, 0] * rel0 + rot[r, 0, 1] * rel1 + rot[r, 0, 2] * rel2
+        d1 = rot[r, 1, 0] * rel0 + rot[r, 1, 1] * rel1 + rot[r, 1, 2] * rel2
+        d2 = rot[r, 2, 0] * rel0 + rot[r, 2, 1] * rel1 + rot[r, 2, 2] * rel2
+        rho = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        ground2 = d0 * d0 + d1 * d1
+        az = math.degrees(math.atan2(d0, d1))
+        u0, u1, u2 = d0 / rho, d1 / rho, d2 / rho
+        ga0, ga1 = d1 / ground2, -d0 / ground2
+        d_rho0 = d_rho1 = d_az0 = d_az1 = 0.0
+        for q in range(3):
+            m0 = rot[r, q, 0] + rot[r, q, 2] * sx
+            m1 = rot[r, q, 1] + rot[r, q, 2] * sy
+            uq = u0 if q == 0 else (u1 if q == 1 else u2)
+            gq = ga0 if q == 0 else (ga1 if q == 1 else 0.0)
+            d_rho0 += uq * m0
+            d_rho1 += uq * m1
+            d_az0 += gq * m0
+            d_az1 += gq * m1
+        d_az0 *= RAD_TO_DEG
+        d_az1 *= RAD_TO_DEG
+        sr, sa = sig_r[r], sig_a[r]
+        gain = 1.0 + t_gain[r] * 1e-6
+        e[p, 0] = (rng[p] - (rho * gain + t_range[r])) / sr
+        e[p, 1] = _wrap_difference_deg(azm[p] - (az + t_az[r])) / sa
+        jx[0, 0] = d_rho0 * (gain / sr)
+        jx[0, 1] = d_rho1 * (gain / sr)
+        jx[1, 0] = d_az0 / sa
+        jx[1, 1] = d_az1 / sa
+        for rr in range(2):
+            for q in range(4):
+                jc[rr, 2 * q] = jx[rr, 0] * b[q]
+                jc[rr, 2 * q + 1] = jx[rr, 1] * b[q]
+        if nh:
+            up_r = rot[r, 0, 2] * kk
+            up_u = rot[r, 1, 2] * kk
+            up_z = rot[r, 2, 2] * kk
+            r_h = u0 * up_r + u1 * up_u + u2 * up_z
+            a_h = RAD_TO_DEG * (ga0 * up_r + ga1 * up_u)
+            for q in range(nh):
+                border[0, q] = r_h * gain / sr * hb[p, q]
+                border[1, q] = a_h / sa * hb[p, q]
+        if with_bias:
+            for q in range(nb):
+                border[0, nh + q] = 0.0
+                border[1, nh + q] = 0.0
+            for q in range(nt):
+                col = nh + r * nt + q
+                c = codes[q]
+                if c == 0:
+                    border[0, col] = 1.0 / sr
+                elif c == 1:
+                    border[0, col] = rho * 1e-6 / sr
+                elif c == 2:
+                    border[1, col] = 1.0 / sa
+                else:
+                    border[0, col] = -(jx[0, 0] * vx + jx[0, 1] * vy)
+                    border[1, col] = -(jx[1, 0] * vx + jx[1, 1] * vy)
+        # EncounterModel.weights
+        if robust:
+            a0, a1 = abs(e[p, 0]), abs(e[p, 1])
+            w[p, 0] = 1.0 if a0 <= huber else huber / max(a0, 1e-300)
+            w[p, 1] = 1.0 if a1 <= huber else huber / max(a1, 1e-300)
+            if reject_sd > 0.0 and (a0 > reject_sd or a1 > reject_sd):
+                w[p, 0] = 0.0
+                w[p, 1] = 0.0
+        else:
+            w[p, 0] = 1.0
+            w[p, 1] = 1.0
+        # the normal equations
+        for rr in range(2):
+            wr = w[p, rr]
+            if wr == 0.0:
+                continue
+            we = wr * e[p, rr]
+            for a in range(8):
+                ja = jc[rr, a] * wr
+                g_c[base + a] += jc[rr, a] * we
+                for c in range(a, 8):
+                    ab[BAND + a - c, base + c] += ja * jc[rr, c]
+                for c in range(nx):
+                    h_cx[base + a, c] += ja * border[rr, c]
+            for a in range(nx):
+                wa = border[rr, a] * wr
+                g_x[a] += border[rr, a] * we
+                for c in range(nx):
+                    h_xx[a, c] += wa * border[rr, c]
+    _add_penalty(ab, n_coef, scale)
+    top = 0.0
+    for j in range(nc):
+        top = max(top, ab[BAND, j])
+    if top == 0.0:
+        top = 1.0
+    for j in range(nc):
+        ab[BAND, j] += 1e-12 * top
+    _subtract_second_differences(g_c, coef, n_coef, scale)
+    for q in range(nh):
+        h_xx[q, q] += h_prior[q]
+        g_x[q] -= h_prior[q] * (hpar[q] - h_prior_mean[q])
+    return e, w, ab, g_c, h_cx, h_xx, g_x, math.sqrt(max_speed2)
+
+
+@njit(cache=True)
+def fit(t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes, h_prior, h_prior_mean,
+        t0, h, k, n_coef, scale, huber, reject_sd, iterations, robust):
+    """fit_encounter's Gauss-Newton and spline elimination: the initial trajectory, ``iterations``
+    trajectory steps at fixed biases, then the normal equations with the border (heights and
+    biases) reduced by the spline block. Returns e, w, the reduced S and g over the border,
+    rss (before the heights are eliminated), the largest speed and the height unknowns."""
+    nh = hb.shape[1]
+    nt = codes.size
+    time_bias = np.zeros(sig_r.size)
+    for r in range(sig_r.size):
+        for q in range(nt):
+            if codes[q] == 3:
+                time_bias[r] = b_local[r * nt + q]
+    coef = _initial_trajectory(t, mxy, lr, sig_r, sig_a, time_bias, t0, h, k, n_coef, scale)
+    hpar = h_prior_mean.copy()
+    nc = coef.size
+    for _ in range(iterations):  # EncounterModel.trajectory_step
+        _, _, ab, g_c, h_ch, h_hh, g_h, _ = normal_equations(
+            t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes, coef, hpar, h_prior,
+            h_prior_mean, t0, h, k, n_coef, scale, huber, reject_sd, robust, False)
+        rhs = np.empty((nc, 1 + nh))
+        rhs[:, 0] = g_c
+        rhs[:, 1:] = h_ch
+        _solve_band(ab, rhs)
+        if nh == 0:
+            coef = coef + rhs[:, 0]
+            continue
+        s_hh = h_hh - h_ch.T @ rhs[:, 1:]
+        step_h = np.linalg.solve(0.5 * (s_hh + s_hh.T), g_h - h_ch.T @ np.ascontiguousarray(rhs[:, 0]))
+        coef = coef + rhs[:, 0] - np.ascontiguousarray(rhs[:, 1:]) @ step_h
+        hpar = hpar + step_h
+    e, w, ab, g_c, h_cx, h_xx, g_x, max_speed = normal_equations(
+        t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes, coef, hpar, h_prior,
+        h_prior_mean, t0, h, k, n_coef, scale, huber, reject_sd, robust, True)
+    nx = h_xx.shape[0]
+    rhs = np.empty((nc, 1 + nx))
+    rhs[:, 0] = g_c
+    rhs[:, 1:] = h_cx
+    _solve_band(ab, rhs)
+    solved_x = np.ascontiguousarray(rhs[:, 1:])
+    S = h_xx - h_cx.T @ solved_x
+    S = 0.5 * (S + S.T)
+    g = g_x - h_cx.T @ np.ascontiguousarray(rhs[:, 0])
+    rss = 0.0
+    for p in range(t.size):
+        rss += w[p, 0] * e[p, 0] * e[p, 0] + w[p, 1] * e[p, 1] * e[p, 1]
+    for j in range(nc):
+        rss -= g_c[j] * rhs[j, 0]
+    return e, w, S, g, rss, max_speed, hpar
