@@ -140,24 +140,35 @@ class EncounterModel:
         return self.spline.penalty_band(self.penalty_scale)
 
     def compiled_fit(self, b_local: np.ndarray, linearized: bool):
-        """``fit_encounter``'s Gauss-Newton and spline elimination in one compiled call
-        (``encounter_kernels.fit``): residuals e and weights w (n, 2), the reduced S and g over
-        the heights and biases, rss, the largest speed and the fitted height unknowns."""
+        """``fit_encounter``'s Gauss-Newton and spline elimination in compiled loops
+        (``encounter_kernels``, a few calls per encounter): residuals e and weights w (n, 2), the
+        reduced S and g over the heights and biases, rss, the largest speed and the height unknowns."""
         from pipeline.estimators import encounter_kernels as kernels
 
-        d, g, s, radars = self.data, self.geom, self.settings, self.radars
+        d, geom, s, radars = self.data, self.geom, self.settings, self.radars
         c = np.ascontiguousarray
-        reject = -1.0 if s.reject_sd is None else float(s.reject_sd)
-        return kernels.fit(
-            c(d.time_s, float), c(d.range_m, float), c(d.azimuth_deg, float), c(self.local_radar, np.int64),
-            c(d.points.measured_xy, float), c(d.points.measured_up, float), c(d.points.slopes, float),
-            c(self.height_basis, float), c(g.position[radars], float), c(g.rotation[radars], float),
-            c(g.sigma_range_m[radars], float), c(g.sigma_azimuth_deg[radars], float), c(b_local, float),
-            np.array([kernels.TERM_CODES[t] for t in s.terms], np.int64), c(self.height_prior, float),
-            c(self.height_prior_mean, float), float(self.spline.t0), float(self.spline.h), int(self.spline.k),
-            int(self.spline.n_coef), float(self.penalty_scale), float(s.huber_threshold), reject,
-            0 if linearized else int(s.trajectory_iterations), not linearized,
-        )
+        sig_r, sig_a = c(geom.sigma_range_m[radars], float), c(geom.sigma_azimuth_deg[radars], float)
+        b_local = c(b_local, float)
+        codes = np.array([kernels.TERM_CODES[t] for t in s.terms], np.int64)
+        time_bias = b_local.reshape(-1, len(s.terms))[:, s.terms.index("time")].copy() if "time" in s.terms \
+            else np.zeros(radars.size)
+        t, mxy, lr = c(d.time_s, float), c(d.points.measured_xy, float), c(self.local_radar, np.int64)
+        spline = (float(self.spline.t0), float(self.spline.h), int(self.spline.k), int(self.spline.n_coef),
+                  float(self.penalty_scale))
+        coef = kernels.initial_trajectory(t, mxy, lr, sig_r, sig_a, time_bias, *spline)
+        hpar = c(self.height_prior_mean, float).copy()
+        fixed = (t, c(d.range_m, float), c(d.azimuth_deg, float), lr, mxy, c(d.points.measured_up, float),
+                 c(d.points.slopes, float), c(self.height_basis, float), c(geom.position[radars], float),
+                 c(geom.rotation[radars], float), sig_r, sig_a, b_local, codes)
+        prior = (c(self.height_prior, float), c(self.height_prior_mean, float))
+        robust = not linearized
+        loss = (float(s.huber_threshold), -1.0 if s.reject_sd is None else float(s.reject_sd), robust)
+        for _ in range(0 if linearized else s.trajectory_iterations):
+            _, _, ab, g_c, h_ch, h_hh, g_h, _ = kernels.normal_equations(*fixed, coef, hpar, *prior, *spline, *loss, False)
+            coef, hpar = kernels.trajectory_update(ab, g_c, h_ch, h_hh, g_h, coef, hpar)
+        e, w, ab, g_c, h_cx, h_xx, g_x, max_speed = kernels.normal_equations(*fixed, coef, hpar, *prior, *spline, *loss, True)
+        S, g, rss = kernels.eliminate_spline(e, w, ab, g_c, h_cx, h_xx, g_x)
+        return e, w, S, g, rss, max_speed, hpar
 
     def _height_prior_mean(self) -> np.ndarray:
         """The prior mean of the height unknowns: what the day's weather predicts at each plot

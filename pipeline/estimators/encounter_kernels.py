@@ -24,13 +24,13 @@ RAD_TO_DEG = 180.0 / math.pi
 TERM_CODES = {"range": 0, "gain": 1, "azimuth": 2, "time": 3}
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _wrap_difference_deg(d):
     d = (d + 180.0) % 360.0 - 180.0
     return 180.0 if d == -180.0 else d
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _basis(s, t0, h, k, out_b, out_db):
     """Spline.basis for one time: first coefficient index, 4 values and 4 time derivatives."""
     u = (s - t0) / h
@@ -50,7 +50,7 @@ def _basis(s, t0, h, k, out_b, out_db):
     return i
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _add_penalty(ab, n_coef, scale):
     """Spline.penalty_band: the upper band of D^T D (second differences, each coordinate) times scale^2."""
     w = (1.0, -2.0, 1.0)
@@ -62,7 +62,7 @@ def _add_penalty(ab, n_coef, scale):
                     ab[BAND - 2 * (v - u), 2 * (j + v) + d] += s2 * w[u] * w[v]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _subtract_second_differences(g, coef, n_coef, scale):
     """g -= Spline.second_differences(coef, scale) (coef interleaved east/north)."""
     s2 = scale * scale
@@ -74,7 +74,7 @@ def _subtract_second_differences(g, coef, n_coef, scale):
             g[2 * (j + 2) + d] -= s2 * acc
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def band_cholesky(ab):
     """In place: the upper band ``ab`` (LAPACK storage, ab[BAND + i - j, j] = A[i, j]) of a positive
     definite matrix becomes its Cholesky factor U (A = U^T U); False if A is not positive definite."""
@@ -95,7 +95,7 @@ def band_cholesky(ab):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def band_solve(u, rhs):
     """In place: rhs (n, m) becomes A^-1 rhs, with U the band Cholesky factor of A (``band_cholesky``)."""
     n, m = rhs.shape
@@ -112,15 +112,15 @@ def band_solve(u, rhs):
             rhs[i, c] = s / u[BAND, i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _solve_band(ab, rhs):
     if not band_cholesky(ab):
         raise np.linalg.LinAlgError("the trajectory's normal matrix is not positive definite")
     band_solve(ab, rhs)
 
 
-@njit(cache=True)
-def _initial_trajectory(t, mxy, lr, sig_r, sig_a, time_bias, t0, h, k, n_coef, scale):
+@njit(cache=True, error_model="numpy")
+def initial_trajectory(t, mxy, lr, sig_r, sig_a, time_bias, t0, h, k, n_coef, scale):
     """EncounterModel.initial_trajectory: least-squares spline through the measured positions."""
     nc = 2 * n_coef
     ab = np.zeros((BAND + 1, nc))
@@ -144,10 +144,13 @@ def _initial_trajectory(t, mxy, lr, sig_r, sig_a, time_bias, t0, h, k, n_coef, s
             rhs[base + 2 * a + 1, 0] += b[a] * w2 * y
     _add_penalty(ab, n_coef, scale)
     _solve_band(ab, rhs)
-    return rhs[:, 0].copy()
+    coef = np.empty(nc)
+    for j in range(nc):
+        coef[j] = rhs[j, 0]
+    return coef
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def normal_equations(t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes,
                      coef, hpar, h_prior, h_prior_mean, t0, h, k, n_coef, scale, huber, reject_sd, robust,
                      with_bias):
@@ -319,53 +322,108 @@ def normal_equations(t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig
     return e, w, ab, g_c, h_cx, h_xx, g_x, math.sqrt(max_speed2)
 
 
-@njit(cache=True)
-def fit(t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes, h_prior, h_prior_mean,
-        t0, h, k, n_coef, scale, huber, reject_sd, iterations, robust):
-    """fit_encounter's Gauss-Newton and spline elimination: the initial trajectory, ``iterations``
-    trajectory steps at fixed biases, then the normal equations with the border (heights and
-    biases) reduced by the spline block. Returns e, w, the reduced S and g over the border,
-    rss (before the heights are eliminated), the largest speed and the height unknowns."""
-    nh = hb.shape[1]
-    nt = codes.size
-    time_bias = np.zeros(sig_r.size)
-    for r in range(sig_r.size):
-        for q in range(nt):
-            if codes[q] == 3:
-                time_bias[r] = b_local[r * nt + q]
-    coef = _initial_trajectory(t, mxy, lr, sig_r, sig_a, time_bias, t0, h, k, n_coef, scale)
-    hpar = h_prior_mean.copy()
-    nc = coef.size
-    for _ in range(iterations):  # EncounterModel.trajectory_step
-        _, _, ab, g_c, h_ch, h_hh, g_h, _ = normal_equations(
-            t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes, coef, hpar, h_prior,
-            h_prior_mean, t0, h, k, n_coef, scale, huber, reject_sd, robust, False)
-        rhs = np.empty((nc, 1 + nh))
-        rhs[:, 0] = g_c
-        rhs[:, 1:] = h_ch
-        _solve_band(ab, rhs)
-        if nh == 0:
-            coef = coef + rhs[:, 0]
-            continue
-        s_hh = h_hh - h_ch.T @ rhs[:, 1:]
-        step_h = np.linalg.solve(0.5 * (s_hh + s_hh.T), g_h - h_ch.T @ np.ascontiguousarray(rhs[:, 0]))
-        coef = coef + rhs[:, 0] - np.ascontiguousarray(rhs[:, 1:]) @ step_h
-        hpar = hpar + step_h
-    e, w, ab, g_c, h_cx, h_xx, g_x, max_speed = normal_equations(
-        t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes, coef, hpar, h_prior,
-        h_prior_mean, t0, h, k, n_coef, scale, huber, reject_sd, robust, True)
-    nx = h_xx.shape[0]
-    rhs = np.empty((nc, 1 + nx))
-    rhs[:, 0] = g_c
-    rhs[:, 1:] = h_cx
+@njit(cache=True, error_model="numpy")
+def _t_times(a, rhs, col0, out):
+    """out (m, k) = a^T @ rhs[:, col0:col0 + k] for a (n, m): written out (numba's matmul and linalg
+    compile for tens of seconds)."""
+    n, m = a.shape
+    for i in range(m):
+        for j in range(out.shape[1]):
+            s = 0.0
+            for p in range(n):
+                s += a[p, i] * rhs[p, col0 + j]
+            out[i, j] = s
+
+
+@njit(cache=True, error_model="numpy")
+def _solve_spd(a, b):
+    """x with a x = b for a small symmetric positive definite ``a`` (Cholesky)."""
+    n = b.size
+    low = np.zeros((n, n))
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= low[j, k] * low[j, k]
+        if not s > 0.0:
+            raise np.linalg.LinAlgError("the height unknowns' normal matrix is not positive definite")
+        low[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s -= low[i, k] * low[j, k]
+            low[i, j] = s / low[j, j]
+    x = b.copy()
+    for i in range(n):
+        for k in range(i):
+            x[i] -= low[i, k] * x[k]
+        x[i] /= low[i, i]
+    for i in range(n - 1, -1, -1):
+        for k in range(i + 1, n):
+            x[i] -= low[k, i] * x[k]
+        x[i] /= low[i, i]
+    return x
+
+
+@njit(cache=True, error_model="numpy")
+def _columns(first, rest):
+    """[first, rest] as one (n, 1 + m) array (loops: numba's slice assignments compile slowly)."""
+    n, m = rest.shape
+    out = np.empty((n, 1 + m))
+    for i in range(n):
+        out[i, 0] = first[i]
+        for j in range(m):
+            out[i, 1 + j] = rest[i, j]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def trajectory_update(ab, g_c, h_ch, h_hh, g_h, coef, hpar):
+    """EncounterModel.trajectory_step's solve: from the normal equations at fixed biases (``ab`` is
+    factorised in place), the next spline coefficients and height unknowns."""
+    nc, nh = h_ch.shape
+    rhs = _columns(g_c, h_ch)
     _solve_band(ab, rhs)
-    solved_x = np.ascontiguousarray(rhs[:, 1:])
-    S = h_xx - h_cx.T @ solved_x
-    S = 0.5 * (S + S.T)
-    g = g_x - h_cx.T @ np.ascontiguousarray(rhs[:, 0])
+    new = coef.copy()
+    for j in range(nc):
+        new[j] += rhs[j, 0]
+    out_h = hpar.copy()
+    if nh == 0:
+        return new, out_h
+    prod = np.empty((nh, 1 + nh))
+    _t_times(h_ch, rhs, 0, prod)
+    s_hh = np.empty((nh, nh))
+    r_h = np.empty(nh)
+    for i in range(nh):
+        r_h[i] = g_h[i] - prod[i, 0]
+        for j in range(nh):
+            s_hh[i, j] = 0.5 * ((h_hh[i, j] - prod[i, 1 + j]) + (h_hh[j, i] - prod[j, 1 + i]))
+    step_h = _solve_spd(s_hh, r_h)
+    for j in range(nc):
+        for q in range(nh):
+            new[j] -= rhs[j, 1 + q] * step_h[q]
+    for q in range(nh):
+        out_h[q] += step_h[q]
+    return new, out_h
+
+
+@njit(cache=True, error_model="numpy")
+def eliminate_spline(e, w, ab, g_c, h_cx, h_xx, g_x):
+    """fit_encounter's elimination of the spline (``ab`` factorised in place): the reduced S and g
+    over the border (heights, biases) and the rss of the quadratic model with the spline re-optimised."""
+    nc, nx = h_cx.shape
+    rhs = _columns(g_c, h_cx)
+    _solve_band(ab, rhs)
+    prod = np.empty((nx, 1 + nx))
+    _t_times(h_cx, rhs, 0, prod)
+    S = np.empty((nx, nx))
+    g = np.empty(nx)
+    for i in range(nx):
+        g[i] = g_x[i] - prod[i, 0]
+        for j in range(nx):
+            S[i, j] = 0.5 * ((h_xx[i, j] - prod[i, 1 + j]) + (h_xx[j, i] - prod[j, 1 + i]))
     rss = 0.0
-    for p in range(t.size):
+    for p in range(e.shape[0]):
         rss += w[p, 0] * e[p, 0] * e[p, 0] + w[p, 1] * e[p, 1] * e[p, 1]
     for j in range(nc):
         rss -= g_c[j] * rhs[j, 0]
-    return e, w, S, g, rss, max_speed, hpar
+    return S, g, rss
