@@ -687,12 +687,14 @@ def demo(config: Config, keep, variant):
 @click.option("--hours", type=float, default=None, help="Override the scenario's duration.")
 @click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True)
 @click.option("--workdir", type=click.Path(file_okay=False), default=None, help="Where to put the files (default: a temporary folder).")
+@click.option("--parametric-only", is_flag=True, help="Of the estimates, time only the parametric one (beside its plain reference).")
 @command
-def benchmark(config: Config, scenario, scale, hours, variant, workdir):
-    """Time every stage on a simulated network: wall and CPU time, plots/s, peak memory of all processes."""
+def benchmark(config: Config, scenario, scale, hours, variant, workdir, parametric_only):
+    """Time every stage on a simulated network: wall and CPU time, plots/s, peak memory of all processes;
+    the parametric estimate beside a plain single-process reference fit of the same model."""
     from pipeline.jobs.benchmark import run_benchmark
 
-    run_benchmark(config, scenario, scale, hours, variant, workdir, out)
+    run_benchmark(config, scenario, scale, hours, variant, workdir, out, parametric_only)
 
 
 @main.command()

@@ -116,6 +116,7 @@ class ParametricConfig:
     warn_correlation: float
     misfit_inflate_above: float
     combined_plots: str
+    compiled_fits: bool  # encounter fits in compiled loops (encounter_kernels); False: plain numpy
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,7 @@ class FitSettings:
     height_terms: tuple[str, ...] = ()  # the encounter's height unknowns (trajectory.HEIGHT_TERMS); () trusts the reports
     prior_height_sd: dict[str, float] = field(default_factory=dict)  # their prior sd (offset m, slope m per km)
     met: MetTable | None = None  # the day's weather: the prior mean of the height unknowns (None: 0)
+    compiled: bool = True  # the Gauss-Newton in compiled loops (encounter_kernels); False: plain numpy
 
     @classmethod
     def from_config(cls, parametric, heights, terms: tuple[str, ...], reject: bool) -> "FitSettings":
@@ -64,6 +65,7 @@ class FitSettings:
             prior_height_sd={"offset": heights.prior_offset_m, "slope": heights.prior_slope_m_per_km},
             met=read_met(heights.met_file, heights.met_length_km, heights.met_hours)
             if heights.met_file and heights.term_tuple else None,
+            compiled=c.compiled_fits,
         )
 
 
@@ -307,7 +309,7 @@ def _plain_fit(model: EncounterModel, b_local: np.ndarray, linearized: bool):
 
 def fit_encounter(
     data: EncounterData, geom: NetworkGeometry, settings: FitSettings, b_global: np.ndarray, linearized: bool,
-    compiled: bool = True,
+    compiled: bool | None = None,
 ) -> EncounterResult:
     """Fit the trajectory at the given biases and return the encounter's reduced normal equations.
 
@@ -317,11 +319,12 @@ def fit_encounter(
     (spline and height unknowns) is eliminated: the spline by a banded Cholesky, then the
     few height unknowns by a dense Schur complement, so the cost stays O(plots).
     ``compiled``: the Gauss-Newton in compiled loops (``encounter_kernels``); False: the plain
-    numpy path (``EncounterModel.normal_equations``), the reference it is tested against.
+    numpy path (``EncounterModel.normal_equations``), the reference it is tested against;
+    None: as ``settings.compiled`` (``parametric.compiled_fits``).
     """
     model = EncounterModel(data, geom, settings)
     b_local = b_global[model.params]
-    if compiled:
+    if settings.compiled if compiled is None else compiled:
         e, w, S, g, rss, max_speed, hpar = model.compiled_fit(b_local, linearized)
     else:
         e, w, S, g, rss, max_speed, hpar = _plain_fit(model, b_local, linearized)

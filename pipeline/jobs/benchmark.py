@@ -3,7 +3,9 @@
 Per stage: wall time, CPU time of all processes (Dask workers included), plots per
 second, and peak resident memory of the whole process tree, sampled every 50 ms.
 Floors, measured in the same run on the same files: DuckDB's own read_csv -> Parquet
-copy (for ingest) and a DuckDB scan of the plot Parquet (for any stage reading all plots).
+copy (for ingest), a DuckDB scan of the plot Parquet (for any stage reading all plots) and,
+for the parametric estimate, a plain single-process joint Gauss-Newton of the same model
+(``reference_fit``) with as many passes.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
 
+import numpy as np
 import psutil
 from rich.table import Table
 
@@ -128,13 +131,15 @@ def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12,
     return 2 * n_radars * len(sets), sol, time.perf_counter() - t0
 
 
-def run_benchmark(config: Config, scenario_name: str, scale: float, hours, variant: str, workdir, out) -> list[Measure]:
-    """Simulate a scenario at ``scale`` and time every pipeline step on it (in ``workdir``, or a temporary folder)."""
+def run_benchmark(config: Config, scenario_name: str, scale: float, hours, variant: str, workdir, out,
+                  parametric_only: bool = False) -> list[Measure]:
+    """Simulate a scenario at ``scale`` and time every pipeline step on it (in ``workdir``, or a temporary
+    folder); ``parametric_only``: of the estimates, only the parametric one and its reference."""
     base = scenario_by_name(scenario_name, hours)
     scenario = dataclasses.replace(base, n_flights=max(2, int(round(base.n_flights * scale))))
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="radar-bias-bench-"))
     config = config.override(warehouse__path=str(work / "warehouse"))
-    bench = _Run(config, work)
+    bench = _Run(config, work, not parametric_only)
     # a scale above 1 is more days (each a day of scale / days times the flights): an
     # archive grows by days, and each day's simulation fits in memory
     n_days = max(1, int(scale)) if scenario.hours >= 24 else 1
@@ -142,7 +147,8 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
     logs, sites = bench.simulate(per_day, n_days)
     warehouse = bench.ingest_and_stages(logs, sites)
     parametric_version = bench.estimates(warehouse, variant)
-    bench.correct_and_solve(warehouse, parametric_version)
+    if not parametric_only:
+        bench.correct_and_solve(warehouse, parametric_version)
     title = (f"benchmark: scenario {scenario.name}, {n_days} x {per_day.n_flights} flights, {n_days} x "
              f"{scenario.hours:g} h, {bench.n:,} plots")
     _print(bench.rows, title, work, out)
@@ -152,8 +158,9 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
 class _Run:
     """One benchmark run: its measures in order, and the steps that add them."""
 
-    def __init__(self, config: Config, work: Path):
+    def __init__(self, config: Config, work: Path, all_estimators: bool = True):
         self.config, self.work = config, work
+        self.all_estimators = all_estimators
         self.rows: list[Measure] = []
         self.n = 0
 
@@ -224,6 +231,9 @@ class _Run:
             self.detail("  publish", outcome.timings["publish_s"], n_enc)
             self.record(f"estimate parametric {variant}", m, n_enc, f"version {outcome.version}")
             parametric_version = outcome.version
+            self.reference(warehouse, est, self.rows[-1])
+            if not self.all_estimators:
+                return parametric_version
 
             with TreeMeter() as m:
                 outcome = run_estimate(warehouse, config, "nonparametric", client=client)
@@ -244,6 +254,20 @@ class _Run:
             self.detail("  stage 2 (two solves)", est.timings_["solve_s"], n_enc)
             self.record("estimate time-robust", m, n_enc, f"version {outcome.version}")
         return parametric_version
+
+    def reference(self, warehouse: Warehouse, est, estimate: Measure) -> None:
+        """The plain single-process joint Gauss-Newton (``reference_fit``) with as many passes as the
+        estimate made, beside it: the ratio of their wall times and how far apart their biases are."""
+        from pipeline.jobs.reference_fit import reference_fit
+
+        with TreeMeter() as m:
+            ref = reference_fit(warehouse, self.config, est.evaluations_, tuple(est.terms))
+        index = [est.geometry_.radars.index(r) for r in ref.radars]
+        with np.errstate(invalid="ignore"):
+            apart = np.nanmax(np.abs(ref.bias - est.bias_[index]) / est.sd_[index])
+        self.record(f"reference: plain joint Gauss-Newton, 1 process ({ref.passes} passes)", m, ref.n_plots,
+                    f"its biases {apart:.2g} sd from the estimate's")
+        estimate.note += f"; {m.wall / estimate.wall_s:.2f}x as fast as the reference"
 
     def correct_and_solve(self, warehouse: Warehouse, version: int) -> None:
         """Correction of a version, and stage 2 alone on a network-sized synthetic system."""
