@@ -180,3 +180,38 @@ def test_recovers_the_constants_within_their_sd(tiny_network, dask_client):
             value, sd = _value(est, radar, term)
             assert 0 < sd < cap and abs(value - truth[key]) < 4 * sd, (radar, term, value, truth[key], sd)
     assert 0.9 < est.residual_sd_ < 1.15
+
+
+def _relative_gap(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(a)), 1e-300)) if a.size else 0.0
+
+
+def test_compiled_fits_equal_the_plain_numpy_fits(time_gain_network):
+    """The compiled encounter fits (encounter_kernels) against the plain numpy path, which they replace:
+    the same model, only sums in another order, so each encounter's reduced normal equations and the
+    estimate agree to 1e-9 relative (they differ by ~1e-13: a wrong term or index would differ by far more)."""
+    import pyarrow.parquet as pq
+
+    from pipeline.estimators.encounter_fit import FitSettings, fit_encounter
+    from pipeline.estimators.partitions import encounters_from_table
+
+    cfg = time_gain_network["config"]
+    parts = WarehouseParts(time_gain_network["warehouse"], cfg, None)
+    geom = parts.geometry
+    encounters = encounters_from_table(pq.read_table(parts.part_files("encounter_plots")[0]), geom, parts.frame)[:12]
+    terms = ("range", "gain", "azimuth", "time")
+    settings = FitSettings.from_config(cfg.parametric, cfg.heights, terms, reject=True)
+    assert settings.height_terms == ("offset", "slope")  # the border holds heights and biases
+    b = np.tile([5.0, 100.0, 0.01, 0.05], len(geom.radars))  # away from 0: every Jacobian column is exercised
+    for linearized in (True, False):
+        for d in encounters:
+            plain = fit_encounter(d, geom, settings, b, linearized, compiled=False)
+            fast = fit_encounter(d, geom, settings, b, linearized, compiled=True)
+            for name in ("S", "g", "rss", "cost", "height", "height_gain", "height_cov", "max_speed_mps"):
+                assert _relative_gap(getattr(plain, name), getattr(fast, name)) < 1e-9, (d.encounter_id, name)
+            assert (plain.n_residuals, plain.n_rejected) == (fast.n_residuals, fast.n_rejected)
+    plain_est = _fit(time_gain_network, terms, parametric__compiled_fits=False)
+    fast_est = _fit(time_gain_network, terms)
+    assert plain_est.evaluations_ == fast_est.evaluations_
+    assert _relative_gap(plain_est.bias_, fast_est.bias_) < 1e-9 and _relative_gap(plain_est.sd_, fast_est.sd_) < 1e-9
