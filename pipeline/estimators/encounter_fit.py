@@ -389,7 +389,10 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
         if known is not None and d.encounter_id in known:
             values = known[d.encounter_id]
         else:
-            values = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True).height_own
+            # the plain numpy fit: the time-robust lines amplify the compiled fit's ~1e-13 differences
+            # in these heights to ~5e-7 of its time biases (README, "Fits in compiled loops")
+            values = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True,
+                                   compiled=False).height_own
         dh = model.height_basis @ values
         out.append(dataclasses.replace(d, points=raised(geom, d.points, dh), height_m=d.height_m + dh))
         fitted.append((model.heights, values))

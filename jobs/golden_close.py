@@ -1,0 +1,114 @@
+"""How far the pipeline's tables are from the pinned golden tables, column by column.
+
+    PYTHONPATH=. python jobs/golden_close.py [--rtol 1e-9]
+
+tests/test_golden.py pins 16 tables bit for bit. A change that only reorders floating-point
+sums (the compiled encounter fits of issue 19) moves numbers by ~1e-13: before such a
+change regenerates the golden tables, this job runs the pipeline on the pinned input
+(tests/fixtures/golden/input, one local Dask cluster) and checks every table against the
+pinned one: the same rows and columns, non-float columns equal, every float within
+``rtol`` relative (of the column's largest magnitude). It prints the largest relative
+difference per table and exits 1 if any is beyond ``rtol``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from test_golden import EXPECTED, golden_tables  # noqa: E402
+
+from pipeline.config import load_config  # noqa: E402
+from pipeline.warehouse.cluster import dask_client  # noqa: E402
+
+
+def table_gap(actual: pl.DataFrame, expected: pl.DataFrame) -> tuple[float, str]:
+    """The largest relative difference over the float columns (inf: rows, columns or other values differ)
+    and the column where it is."""
+    if actual.columns != expected.columns or actual.height != expected.height:
+        return float("inf"), "shape"
+    worst, where = 0.0, ""
+    for name in actual.columns:
+        a, e = actual[name], expected[name]
+        if a.dtype == pl.String and a.str.starts_with("{").any():  # JSON of numbers (residual_rms_by_radar)
+            a, e = (pl.Series([v for text in col for v in _json_values(text)], dtype=pl.Float64) for col in (a, e))
+        while isinstance(a.dtype, pl.List):  # lists of floats (cell_sets.a, ...): their elements in turn
+            if not a.list.len().equals(e.list.len()):
+                return float("inf"), name
+            a, e = a.explode(), e.explode()
+        if a.dtype.is_float():
+            x, y = a.to_numpy().astype(float), e.to_numpy().astype(float)
+            if not np.array_equal(np.isnan(x), np.isnan(y)):
+                return float("inf"), name
+            ok = ~np.isnan(x)
+            scale = np.max(np.abs(y[ok])) if ok.any() else 0.0
+            gap = float(np.max(np.abs(x[ok] - y[ok])) / scale) if scale > 0 else float(np.any(x[ok] != y[ok]))
+            if gap > worst:
+                worst, where = gap, name
+        elif not a.equals(e):
+            return float("inf"), name
+    return worst, where
+
+
+def _json_values(text: str | None) -> list[float]:
+    def numbers(value):
+        if isinstance(value, dict):
+            return [x for _, v in sorted(value.items()) for x in numbers(v)]
+        if isinstance(value, list):
+            return [x for v in value for x in numbers(v)]
+        return [float(value)] if isinstance(value, (int, float)) else []
+    return numbers(json.loads(text)) if text else []
+
+
+def sd_gap(actual: pl.DataFrame, expected: pl.DataFrame) -> float:
+    """radar_bias: the largest difference of an estimate in its own published sd."""
+    worst = 0.0
+    for col in actual.columns:
+        if col.endswith("_sd_m") or col.endswith("_sd_deg") or col.endswith("_sd_ppm") or col.endswith("_sd_s"):
+            value = col.replace("_sd", "")
+            if value in actual.columns:
+                d = (actual[value] - expected[value]).abs() / expected[col]
+                worst = max(worst, float(d.max() or 0.0))
+    return worst
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rtol", type=float, default=1e-9)
+    parser.add_argument("--tables", type=Path, default=None,
+                        help="keep the run's tables here; if they are there already, compare them without a run")
+    args = parser.parse_args()
+    if args.tables and any(args.tables.glob("*.parquet")):
+        tables = {p.stem: pl.read_parquet(p) for p in sorted(args.tables.glob("*.parquet"))}
+    else:
+        config = load_config(None)
+        with tempfile.TemporaryDirectory() as work, dask_client(config) as client:
+            tables = golden_tables(Path(work), config, client)
+        if args.tables:
+            args.tables.mkdir(parents=True, exist_ok=True)
+            for name, frame in tables.items():
+                frame.write_parquet(args.tables / f"{name}.parquet")
+    bad = 0
+    for name, actual in tables.items():
+        expected = pl.read_parquet(EXPECTED / f"{name}.parquet")
+        gap, where = table_gap(actual, expected)
+        bad += gap > args.rtol
+        print(f"{name:18s} largest relative difference {gap:.2e} {where}{'  BEYOND rtol' if gap > args.rtol else ''}")
+        if name == "radar_bias":
+            for version, part in actual.group_by("version", maintain_order=True):
+                old = expected.filter(pl.col("version") == version[0])
+                print(f"    version {version[0]}: largest relative difference {table_gap(part, old)[0]:.2e} "
+                      f"{table_gap(part, old)[1]}, largest difference {sd_gap(part, old):.2e} sd")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
