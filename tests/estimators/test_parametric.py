@@ -211,7 +211,9 @@ def test_compiled_fits_equal_the_plain_numpy_fits(time_gain_network):
             for name in ("S", "g", "rss", "cost", "height", "height_gain", "height_cov", "max_speed_mps"):
                 assert _relative_gap(getattr(plain, name), getattr(fast, name)) < 1e-9, (d.encounter_id, name)
             assert (plain.n_residuals, plain.n_rejected) == (fast.n_residuals, fast.n_rejected)
-    plain_est = _fit(time_gain_network, terms, parametric__compiled_fits=False)
-    fast_est = _fit(time_gain_network, terms)
+    # the whole estimate, linearised (one pass: the nonlinear rounds are checked on the golden network
+    # by jobs/golden_close.py and in every `radar-bias benchmark` against the plain reference fit)
+    plain_est = _fit(time_gain_network, terms, "linearized", parametric__compiled_fits=False)
+    fast_est = _fit(time_gain_network, terms, "linearized")
     assert plain_est.evaluations_ == fast_est.evaluations_
     assert _relative_gap(plain_est.bias_, fast_est.bias_) < 1e-9 and _relative_gap(plain_est.sd_, fast_est.sd_) < 1e-9
