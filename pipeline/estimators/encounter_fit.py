@@ -9,6 +9,8 @@ gradient ``g`` (``S db = g`` is this encounter's Gauss-Newton step for the biase
 
 The trajectory block is banded (each plot touches 4 consecutive knots: half-bandwidth
 7 in interleaved east/north order), so the elimination is a banded Cholesky: O(plots).
+The Gauss-Newton runs in compiled loops (``encounter_kernels``); ``EncounterModel``'s numpy
+methods are the same maths written plainly, the reference those loops are tested against.
 """
 
 from __future__ import annotations
