@@ -9,12 +9,15 @@ gradient ``g`` (``S db = g`` is this encounter's Gauss-Newton step for the biase
 
 The trajectory block is banded (each plot touches 4 consecutive knots: half-bandwidth
 7 in interleaved east/north order), so the elimination is a banded Cholesky: O(plots).
+The Gauss-Newton runs in compiled loops (``encounter_kernels``); ``EncounterModel``'s numpy
+methods are the same maths written plainly, the reference those loops are tested against.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.linalg import solveh_banded
@@ -42,6 +45,7 @@ class FitSettings:
     height_terms: tuple[str, ...] = ()  # the encounter's height unknowns (trajectory.HEIGHT_TERMS); () trusts the reports
     prior_height_sd: dict[str, float] = field(default_factory=dict)  # their prior sd (offset m, slope m per km)
     met: MetTable | None = None  # the day's weather: the prior mean of the height unknowns (None: 0)
+    compiled: bool = True  # the Gauss-Newton in compiled loops (encounter_kernels); False: plain numpy
 
     @classmethod
     def from_config(cls, parametric, heights, terms: tuple[str, ...], reject: bool) -> "FitSettings":
@@ -63,6 +67,7 @@ class FitSettings:
             prior_height_sd={"offset": heights.prior_offset_m, "slope": heights.prior_slope_m_per_km},
             met=read_met(heights.met_file, heights.met_length_km, heights.met_hours)
             if heights.met_file and heights.term_tuple else None,
+            compiled=c.compiled_fits,
         )
 
 
@@ -123,7 +128,6 @@ class EncounterModel:
         self.spline = Spline(float(data.time_s.min()), float(data.time_s.max()), settings.knot_spacing_s, margin)
         self.nc = 2 * self.spline.n_coef
         self.penalty_scale = 1.0 / (settings.knot_spacing_s**2 * settings.sigma_acceleration_mps2)
-        self.penalty = self.spline.penalty_band(self.penalty_scale)
         self.sigma_r = geom.sigma_range_m[data.points.radar]
         self.sigma_a = geom.sigma_azimuth_deg[data.points.radar]
         self.heights = HeightProfile.of(settings.height_terms, data.height_m)
@@ -133,6 +137,43 @@ class EncounterModel:
         self.height_basis = self.heights.basis(data.height_m) * pressure[:, None]
         self.height_prior = np.array([1.0 / settings.prior_height_sd[t] ** 2 for t in self.heights.terms])
         self.height_prior_mean = self._height_prior_mean()
+
+    @cached_property
+    def penalty(self) -> np.ndarray:
+        """The upper band of the roughness penalty (built on first use: the compiled path adds it itself)."""
+        return self.spline.penalty_band(self.penalty_scale)
+
+    def compiled_fit(self, b_local: np.ndarray, linearized: bool):
+        """``fit_encounter``'s Gauss-Newton and spline elimination in compiled loops
+        (``encounter_kernels``, a few calls per encounter): residuals e and weights w (n, 2), the
+        reduced S and g over the heights and biases, rss, the largest speed and the height unknowns."""
+        from pipeline.estimators import encounter_kernels as kernels
+
+        d, geom, s, radars = self.data, self.geom, self.settings, self.radars
+        c = np.ascontiguousarray
+        sig_r, sig_a = c(geom.sigma_range_m[radars], float), c(geom.sigma_azimuth_deg[radars], float)
+        b_local = c(b_local, float)
+        codes = np.array([kernels.TERM_CODES[t] for t in s.terms], np.int64)
+        time_bias = b_local.reshape(-1, len(s.terms))[:, s.terms.index("time")].copy() if "time" in s.terms \
+            else np.zeros(radars.size)
+        t, mxy, lr = c(d.time_s, float), c(d.points.measured_xy, float), c(self.local_radar, np.int64)
+        spline = (float(self.spline.t0), float(self.spline.h), int(self.spline.k), int(self.spline.n_coef),
+                  float(self.penalty_scale))
+        coef = kernels.initial_trajectory(t, mxy, c(self.corrected_xy(b_local), float), lr, sig_r, sig_a, time_bias,
+                                          *spline)
+        hpar = c(self.height_prior_mean, float).copy()
+        fixed = (t, c(d.range_m, float), c(d.azimuth_deg, float), lr, mxy, c(d.points.measured_up, float),
+                 c(d.points.slopes, float), c(self.height_basis, float), c(geom.position[radars], float),
+                 c(geom.rotation[radars], float), sig_r, sig_a, b_local, codes)
+        prior = (c(self.height_prior, float), c(self.height_prior_mean, float))
+        robust = not linearized
+        loss = (float(s.huber_threshold), -1.0 if s.reject_sd is None else float(s.reject_sd), robust)
+        for _ in range(0 if linearized else s.trajectory_iterations):
+            _, _, ab, g_c, h_ch, h_hh, g_h, _ = kernels.normal_equations(*fixed, coef, hpar, *prior, *spline, *loss, False)
+            coef, hpar = kernels.trajectory_update(ab, g_c, h_ch, h_hh, g_h, coef, hpar)
+        e, w, ab, g_c, h_cx, h_xx, g_x, max_speed = kernels.normal_equations(*fixed, coef, hpar, *prior, *spline, *loss, True)
+        S, g, rss = kernels.eliminate_spline(e, w, ab, g_c, h_cx, h_xx, g_x)
+        return e, w, S, g, rss, max_speed, hpar
 
     def _height_prior_mean(self) -> np.ndarray:
         """The prior mean of the height unknowns: what the day's weather predicts at each plot
@@ -271,22 +312,12 @@ class EncounterModel:
         return coef + solved[:, 0] - solved[:, 1:] @ step_h, hpar + step_h
 
 
-def fit_encounter(
-    data: EncounterData, geom: NetworkGeometry, settings: FitSettings, b_global: np.ndarray, linearized: bool
-) -> EncounterResult:
-    """Fit the trajectory at the given biases and return the encounter's reduced normal equations.
-
-    ``linearized``: the model is linearised once at the measured positions (one
-    closed-form least-squares solve, no robust weights); otherwise the trajectory is
-    refined by ``trajectory_iterations`` robust Gauss-Newton steps first. The trajectory
-    (spline and height unknowns) is eliminated: the spline by a banded Cholesky, then the
-    few height unknowns by a dense Schur complement, so the cost stays O(plots).
-    """
-    model = EncounterModel(data, geom, settings)
-    b_local = b_global[model.params]
+def _plain_fit(model: EncounterModel, b_local: np.ndarray, linearized: bool):
+    """``EncounterModel.compiled_fit`` in plain numpy (the reference the compiled loops are tested
+    against): the same outputs."""
     coef = model.initial_trajectory(b_local).ravel()
     hpar = model.height_prior_mean.copy()
-    iterations = 0 if linearized else settings.trajectory_iterations
+    iterations = 0 if linearized else model.settings.trajectory_iterations
     robust = not linearized
     for _ in range(iterations):
         coef, hpar = model.trajectory_step(coef, hpar, b_local, robust)
@@ -296,6 +327,30 @@ def fit_encounter(
     S = 0.5 * (S + S.T)
     g = g_x - h_cx.T @ solved[:, 0]
     rss = float(np.sum(w * e * e) - g_c @ solved[:, 0])
+    return e, w, S, g, rss, float(np.max(np.linalg.norm(velocity, axis=1))), hpar
+
+
+def fit_encounter(
+    data: EncounterData, geom: NetworkGeometry, settings: FitSettings, b_global: np.ndarray, linearized: bool,
+    compiled: bool | None = None,
+) -> EncounterResult:
+    """Fit the trajectory at the given biases and return the encounter's reduced normal equations.
+
+    ``linearized``: the model is linearised once at the measured positions (one
+    closed-form least-squares solve, no robust weights); otherwise the trajectory is
+    refined by ``trajectory_iterations`` robust Gauss-Newton steps first. The trajectory
+    (spline and height unknowns) is eliminated: the spline by a banded Cholesky, then the
+    few height unknowns by a dense Schur complement, so the cost stays O(plots).
+    ``compiled``: the Gauss-Newton in compiled loops (``encounter_kernels``); False: the plain
+    numpy path (``EncounterModel.normal_equations``), the reference it is tested against;
+    None: as ``settings.compiled`` (``parametric.compiled_fits``).
+    """
+    model = EncounterModel(data, geom, settings)
+    b_local = b_global[model.params]
+    if settings.compiled if compiled is None else compiled:
+        e, w, S, g, rss, max_speed, hpar = model.compiled_fit(b_local, linearized)
+    else:
+        e, w, S, g, rss, max_speed, hpar = _plain_fit(model, b_local, linearized)
     nh = model.nh
     height = hpar
     height_gain = height_cov = np.zeros((nh, model.nb))
@@ -330,7 +385,7 @@ def fit_encounter(
         cost=cost,
         n_plots_by_radar={int(r): int(n) for r, n in zip(model.radars, counts)},
         n_rejected=int((~used).all(axis=1).sum()),
-        max_speed_mps=float(np.max(np.linalg.norm(velocity, axis=1))),
+        max_speed_mps=float(max_speed),
         height=height,
         height_gain=height_gain,
         height_cov=height_cov if nh else np.zeros((0, 0)),
@@ -357,7 +412,10 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
         if known is not None and d.encounter_id in known:
             values = known[d.encounter_id]
         else:
-            values = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True).height_own
+            # the plain numpy fit: the time-robust lines amplify the compiled fit's ~1e-13 differences
+            # in these heights to ~5e-7 of its time biases (README, "Fits in compiled loops")
+            values = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True,
+                                   compiled=False).height_own
         dh = model.height_basis @ values
         out.append(dataclasses.replace(d, points=raised(geom, d.points, dh), height_m=d.height_m + dh))
         fitted.append((model.heights, values))
