@@ -92,7 +92,9 @@ def fit_heights(encounter_plots: pa.Table, geom: NetworkGeometry, frame: geometr
         encounter_plots = encounter_plots.filter(pc.invert(pc.is_in(encounter_plots["encounter_id"], pa.array(sorted(skip)))))
     rows = []
     for d in encounters_from_table(encounter_plots, geom, frame):
-        r = fit_encounter(d, geom, settings, np.zeros(n_params), linearized=True)
+        # the plain numpy fit, as in at_fitted_heights: the time-robust lines amplify the compiled
+        # fit's ~1e-13 differences in these heights to ~1e-6 of its time biases
+        r = fit_encounter(d, geom, settings, np.zeros(n_params), linearized=True, compiled=False)
         if r.height.size == 0:
             continue
         cov = r.height_cov + r.height_gain @ r.own_cov @ r.height_gain.T
