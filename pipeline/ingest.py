@@ -595,7 +595,7 @@ def _retake(job: _FileJob, pseudo: rawlogs.RawFile, locations: set[str]) -> File
     k = 0
     try:
         for batch in rawlogs.iter_batches(raw_file, job.sites, job.ingest, job.ingest.batch_bytes):
-            text = batch.text.filter(pl.col("location").is_in(wanted))
+            text = batch.text.filter(pl.col("location").is_in(wanted.implode()))
             if text.height == 0:
                 continue
             placed, rejects = _validate_and_place(text, job.sites, job.frame, job.ingest)
