@@ -121,7 +121,7 @@ class ParametricEstimator(Estimator):
     encounter_weights_, used_encounters_, n_encounters_ : the robust weights and what was used.
     rounds_, evaluations_, start_ : Gauss-Newton rounds, passes over all encounters, chosen start.
     blocks_ : with ``time_block_s`` above 0, the constants per time block (``time_blocks.Blocks``), else None.
-    joint_steps_ : then, per (radar, term), the best single step (``time_blocks.JointStep``), else None.
+    joint_steps_ : then, per (radar, term), the best single step (``time_blocks.StepFit``), else None.
     warnings_, gauge_, timings_ : as every estimator.
     """
 
@@ -225,7 +225,7 @@ class ParametricEstimator(Estimator):
                      reference: int | None) -> None:
         """``--time-blocks``: the constants per time block with a random walk between neighbours
         (``blocks_``), and per radar and term the likelihood-ratio search for one step in the joint
-        normal equations (``joint_steps_``: (radar, term) to ``JointStep``, the change alarm's input);
+        normal equations (``joint_steps_``: (radar, term) to ``StepFit``, the change alarm's input);
         module ``time_blocks``. Every encounter the constants used counts at full weight (a step
         makes encounters disagree with the whole-window constant: the robust weights would hide it)."""
         t0 = time.perf_counter()

@@ -155,9 +155,11 @@ def solve_blocks(results: list[EncounterResult], shares: list[dict[int, float]],
 
 
 @dataclass(frozen=True)
-class JointStep:
-    """The best single step of one parameter, from the joint normal equations: as
-    ``changes.StepFit`` (time, its sd, level before, step, its sd, |z|, encounters, candidates)."""
+class StepFit:
+    """The best single step in one series or of one parameter (``products.changes.step_search``
+    over encounters' own estimates, or ``joint_step_search`` in the joint normal equations): when, the sd
+    of that time, the level before, the step's size and sd, |z|, the encounters and the candidate
+    times searched."""
 
     change_time_s: float
     change_time_sd_s: float
@@ -231,7 +233,7 @@ class JointSystem:
 
 
 def joint_step_search(system: JointSystem, param: int, start_s: np.ndarray, end_s: np.ndarray, sigma2: float,
-                      noise_scale2: float = 1.0, min_side: int = 10, resolution_s: float = 60.0) -> JointStep | None:
+                      noise_scale2: float = 1.0, min_side: int = 10, resolution_s: float = 60.0) -> StepFit | None:
     """The likelihood-ratio search for one step in parameter ``param`` (module docstring), the null
     being ``system`` (every constant, the daily cycle, steps already found). ``start_s``/``end_s``
     (per encounter, NaN where it has no plot of the parameter's radar): the span of that radar's
@@ -284,13 +286,13 @@ def joint_step_search(system: JointSystem, param: int, start_s: np.ndarray, end_
     pre = U[best] < 0.5
     w = s_pp[k_idx]
     before = float(system.b[param] + d_p + np.sum(w[pre] * level[pre]) / np.sum(w[pre]))
-    return JointStep(float(taus[best]), float(time_sd), before, delta, float(np.sqrt(scale2 / v[best])),
+    return StepFit(float(taus[best]), float(time_sd), before, delta, float(np.sqrt(scale2 / v[best])),
                      float(abs(z[best])), int(k_idx.size), int(taus.size))
 
 
 def search_steps(results: list[EncounterResult], b: np.ndarray, b_eval: np.ndarray, G: np.ndarray,
                  params: list[int], spans: dict[int, np.ndarray], sigma2: float, scales2: dict[int, float],
-                 period_s: float, min_side: int, significant) -> dict[int, JointStep]:
+                 period_s: float, min_side: int, significant) -> dict[int, StepFit]:
     """The best single step of each parameter in ``params``, found greedily: the most significant
     step of any parameter first; if ``significant(param, step)`` holds it joins the null (its column
     fixed at its time) and the others are searched again, until none is significant. A step in one
@@ -303,8 +305,8 @@ def search_steps(results: list[EncounterResult], b: np.ndarray, b_eval: np.ndarr
         mid = np.where(np.isfinite(mid), mid, 0.0)
         if period_s > 0:
             columns += [(p, np.cos(2 * np.pi * mid / period_s)), (p, np.sin(2 * np.pi * mid / period_s))]
-    found: dict[int, JointStep] = {}
-    best_of: dict[int, JointStep] = {}
+    found: dict[int, StepFit] = {}
+    best_of: dict[int, StepFit] = {}
     while True:
         system = JointSystem(results, b, b_eval, G, columns)
         best_of = {}

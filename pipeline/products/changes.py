@@ -20,28 +20,13 @@ when the candidates are independent, conservative as they are not). A step must 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 import polars as pl
 from scipy.stats import norm
 
 from pipeline.config import ChangesConfig
-
-
-@dataclass(frozen=True)
-class StepFit:
-    """The best single step in one series: when, the sd of that time, the level before, the
-    step's size and sd, |z|, the encounters and the candidate times searched."""
-
-    change_time_s: float
-    change_time_sd_s: float
-    before: float
-    delta: float
-    delta_sd: float
-    z: float
-    n: int
-    n_candidates: int
+from pipeline.estimators.time_blocks import StepFit
 
 
 def threshold_z(config: ChangesConfig, n_series: int, n_candidates: int) -> float:
@@ -147,7 +132,7 @@ def find_changes(series: pl.DataFrame, config: ChangesConfig, n_series_network: 
     significance, threshold, n_encounters. ``n_series_network``: radars x terms the false-alarm
     rate is shared by (default: the series present). ``fits``: (radar, term) to the best step
     already found (the parametric estimator's search in its joint normal equations, with time
-    blocks on: ``time_blocks.JointStep``, the same fields as ``StepFit``); then those are judged
+    blocks on: ``time_blocks.StepFit``); then those are judged
     instead of a search over ``series``, with the same threshold and smallest step."""
     if fits is not None:
         items = sorted(fits.items())
