@@ -327,6 +327,15 @@ def _check(config: Config) -> None:
                           '"offset" or "" (the reports are true heights)')
     if config.heights.met_length_km <= 0 or config.heights.met_hours <= 0:
         raise ConfigError("heights.met_length_km and heights.met_hours must be positive")
+    if config.parametric.reject_sd <= 0:
+        raise ConfigError("parametric.reject_sd must be positive (a plot beyond that many sds is left out)")
+    if config.parametric.time_block_s < 0:
+        raise ConfigError("parametric.time_block_s must be 0 (no time blocks) or a positive number of seconds")
+    walks = {k: getattr(config.parametric, k) for k in ("block_walk_range_m", "block_walk_gain_ppm",
+                                                         "block_walk_azimuth_deg", "block_walk_time_s")}
+    if any(not v > 0 for v in walks.values()):
+        raise ConfigError(f"parametric.{', parametric.'.join(k for k, v in walks.items() if not v > 0)} must be positive "
+                          "(how far a bias may move from one time block to the next)")
     if config.parametric.combined_plots not in ("ssr", "psr"):
         raise ConfigError('parametric.combined_plots must be "ssr" or "psr"')
     if config.nonparametric.smoothing not in ("cubic", "polyline"):

@@ -336,7 +336,7 @@ def fit_encounter(
 ) -> EncounterResult:
     """Fit the trajectory at the given biases and return the encounter's reduced normal equations.
 
-    ``linearized``: the model is linearised once at the measured positions (one
+    ``linearized``: the model is linearised once at the positions corrected by ``b_global`` (one
     closed-form least-squares solve, no robust weights); otherwise the trajectory is
     refined by ``trajectory_iterations`` robust Gauss-Newton steps first. The trajectory
     (spline and height unknowns) is eliminated: the spline by a banded Cholesky, then the

@@ -66,10 +66,13 @@ def field_height_settings(config) -> FitSettings | None:
     return height_fit_settings(config, FIELD_HEIGHT_TERMS)
 
 
-def settings_key(settings: FitSettings) -> str:
-    """A hash of everything the fitted heights depend on besides the plots: the fit settings and
-    the weather table (its source and observations)."""
-    fields = {k: v for k, v in settings.__dict__.items() if k != "met"}
+def settings_key(settings: FitSettings, geom: NetworkGeometry) -> str:
+    """A hash of everything the fitted heights depend on besides the plots: the fit settings, the
+    sites (their sigmas weight the fit, their altitude reference says which plots get height
+    unknowns) and the weather table (its source and observations)."""
+    fields = {k: v for k, v in settings.__dict__.items() if k not in ("met", "compiled")}  # always the plain fit
+    fields["sites"] = [list(geom.radars), geom.sigma_range_m.tolist(), geom.sigma_azimuth_deg.tolist(),
+                       np.asarray(geom.geometric_heights).tolist(), np.asarray(geom.position).tolist()]
     met = settings.met
     if met is not None:
         fields["met"] = [met.source, met.length_m, met.time_scale_s, hashlib.sha256(np.concatenate(
@@ -110,7 +113,7 @@ def encounter_heights(source, settings: FitSettings | None) -> tuple[dict[str, F
     estimator's PartSource."""
     if settings is None or not settings.height_terms:
         return None, 0
-    key = settings_key(settings)
+    key = settings_key(settings, source.geometry)
     spans = source.query(ENCOUNTER_SPANS_SQL).select("encounter_id", "n_plots", "plots_checksum")
     kept = _kept(source)
     same = kept.filter(pl.col("settings_key") == key).join(spans, on=["encounter_id", "n_plots", "plots_checksum"],
@@ -123,7 +126,9 @@ def encounter_heights(source, settings: FitSettings | None) -> tuple[dict[str, F
         fresh = pl.DataFrame(new, schema={"encounter_id": pl.Utf8, "reference_m": pl.Float64,
                                           "values": pl.List(pl.Float64), "cov": pl.List(pl.Float64)})
         fresh = fresh.join(spans, on="encounter_id", how="left").with_columns(pl.lit(key).alias("settings_key"))
-        others = kept.filter(pl.col("settings_key") != key)
+        # other settings' rows only for the encounters still there: a nightly weather table changes
+        # the key every night, and the table holds at most one row per key for the window's encounters
+        others = kept.filter((pl.col("settings_key") != key) & pl.col("encounter_id").is_in(sorted(wanted)))
         table = pl.concat([others, same, fresh.select(kept.columns)], how="vertical")
         source.write_stage("encounter_heights", table.to_arrow())
         same = pl.concat([same, fresh.select(kept.columns)])

@@ -106,9 +106,9 @@ class NonparametricEstimator(Estimator):
         self.timings_ = {}
         self.warnings_: list[str] = []
         reference = gauge_reference(self.gauge, geom.radars)
-        t0 = time.perf_counter()
         source.progress(0, 3)
         self._fit_heights(source)
+        t0 = time.perf_counter()  # the height pass has its own timing (heights_s)
         known = None if self.fitted_heights_ is None else {k: f.values for k, f in self.fitted_heights_.items()}
         parts = source.map_parts(("encounter_plots", "epochs"), synchronised_positions, geom, frame, cfg, source.cell_size_m,
                                  self.height_fit, known)

@@ -281,7 +281,7 @@ class ParametricEstimator(Estimator):
 
     def _fits(self, source: PartSource, b: np.ndarray, first: bool, gate: bool = True) -> list[EncounterResult]:
         """One pass over all encounters at biases ``b`` (``first``: linearised, no rejection), on the
-        cluster; encounters faster than the speed limit are dropped (with a warning on the first pass),
+        cluster; encounters faster than the speed limit are dropped (counted in ``too_fast_``, warned at the last pass),
         and after the first pass (``gate``) those that do not fit (``_gate``)."""
         t0 = time.perf_counter()
         settings = self._settings(reject=not first)

@@ -133,7 +133,7 @@ def solve_blocks(results: list[EncounterResult], shares: list[dict[int, float]],
     rhs = ZJ.T @ g
     M_inv = np.linalg.pinv(0.5 * (M + M.T), rcond=1e-13, hermitian=True)
     d = ZJ @ (M_inv @ rhs)
-    cov_diag = np.einsum("ij,jk,ik->i", ZJ, M_inv, ZJ) * sigma2
+    cov_diag = np.sum((ZJ @ M_inv) * ZJ, axis=1) * sigma2  # a product, not a cubic loop
     value = np.full((J, n), np.nan)
     sd = np.full((J, n), np.nan)
     value[:, idx] = b[idx][None, :] + d.reshape(J, m)
@@ -263,7 +263,7 @@ def joint_step_search(system: JointSystem, param: int, start_s: np.ndarray, end_
     G_s = U @ system.grad(param)[k_idx]
     R, G_r = system.R, system.G_r
     a = G_s - H_rs @ (R @ G_r)
-    v = H_ss - np.einsum("kp,pq,kq->k", H_rs, R, H_rs)
+    v = H_ss - np.sum((H_rs @ R) * H_rs, axis=1)
     ok = v > 1e-12 * max(float(s_pp.sum()), 1e-300)
     if not ok.any():
         return None

@@ -180,9 +180,9 @@ class TimeRobustEstimator(NonparametricEstimator):
         geom, cfg = source.geometry, self.config
         self.timings_, self.warnings_ = {}, []
         reference = gauge_reference(self.gauge, geom.radars)
-        t0 = time.perf_counter()
         source.progress(0, 3)
         self._fit_heights(source)
+        t0 = time.perf_counter()  # the height pass has its own timing (heights_s)
         parts = source.map_parts("segment_plots", pairs_part, geom, source.frame, self.time_robust, source.cell_size_m,
                                  self.fitted_heights_)
         if not parts:

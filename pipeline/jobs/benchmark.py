@@ -241,7 +241,7 @@ class _Run:
             if est.fitted_heights_ is not None:
                 self.detail("  height pass (on Dask)", est.timings_["heights_s"], n_enc,
                             f"{est.n_heights_fitted_:,} encounters fitted, the others kept")
-            self.detail("  stage 1: tuples (smoothing, on Dask)", est.timings_["tuples_s"] - est.timings_["heights_s"], n_enc,
+            self.detail("  stage 1: tuples (smoothing, on Dask)", est.timings_["tuples_s"], n_enc,
                         f"{est.n_tuples_:,} tuples")
             self.detail("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], n_enc, f"{len(est.cell_rows_):,} cells")
             self.detail("  stage 2: lambda search + solve", est.timings_["solve_s"], n_enc,
@@ -254,7 +254,7 @@ class _Run:
             if est.fitted_heights_ is not None:
                 self.detail("  height pass (on Dask)", est.timings_["heights_s"], n_enc,
                             f"{est.n_heights_fitted_:,} encounters fitted, the others kept")
-            self.detail("  segment pairs (on Dask)", est.timings_["pairs_s"] - est.timings_["heights_s"], n_enc,
+            self.detail("  segment pairs (on Dask)", est.timings_["pairs_s"], n_enc,
                         f"{est.n_pairs_:,} pairs")
             self.detail("  cross-track sets + along-track pass (on Dask)",
                         est.timings_["cell_sets_s"] + est.timings_.get("along_track_pass_s", 0.0), n_enc,

@@ -184,13 +184,19 @@ def test_field_estimators_share_one_height_pass_and_publish_its_offsets(pressure
         assert sorted(rows["encounter_id"]) == sorted(outcome.estimator.used_encounters_)
         assert rows["algorithm"].unique().to_list() == [outcome.estimator.name]
         assert 150 < rows["offset_m"].median() < 600 and (rows["offset_sd_m"] > 0).all()
-    # other settings (a different prior, another weather table) are other heights: not taken from these
+    # other settings (a different prior, another weather table, other site sigmas, a site whose
+    # altitudes are geometric) are other heights: not taken from these
     from pipeline.estimators.encounter_heights import field_height_settings, settings_key
+    from pipeline.warehouse.cluster import WarehouseParts
 
-    keys = {settings_key(field_height_settings(c)) for c in (
+    geom = WarehouseParts(wh, cfg, None).geometry
+    keys = {settings_key(field_height_settings(c), geom) for c in (
         cfg, cfg.override(heights__prior_slope_m_per_km=48.0),
         cfg.override(heights__met_file=str(pressure_network["files"]["weather"])))}
-    assert len(keys) == 3
+    settings = field_height_settings(cfg)
+    keys |= {settings_key(settings, dataclasses.replace(geom, sigma_range_m=geom.sigma_range_m * 2)),
+             settings_key(settings, dataclasses.replace(geom, geometric_heights=~geom.geometric_heights))}
+    assert len(keys) == 5
 
 
 def test_a_weather_table_out_of_reach_is_counted_in_the_version(pressure_network, dask_client, tmp_path):
