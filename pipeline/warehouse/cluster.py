@@ -113,7 +113,10 @@ class WarehouseParts:
         if self.client is None:
             results = [_run_part(paths, fn, args) for paths in work]
         else:
-            futures = self.client.map(_run_part, work, fn=fn, args=args, pure=False)
+            # the arguments once to every worker, not inside each task: a large one (a network-day's
+            # fitted heights) embedded in a map of tasks broke the scheduler ("TaskState 'args'")
+            [shared] = self.client.scatter([args], broadcast=True, hash=False)
+            futures = self.client.map(_run_part, work, fn=fn, args=shared, pure=False)
             results = self.client.gather(futures)
         return [item for part in results for item in part]
 
