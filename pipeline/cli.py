@@ -286,9 +286,12 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
     "--date", "asterix_date", default=None, type=click.DateTime(formats=["%Y-%m-%d"]),
     help="UTC date of the first record of raw ASTERIX files without one in their name (captures carry their own).",
 )
+@click.option("--scheduler", default=None,
+              help="Address of a running Dask scheduler: each file is converted as a task on its workers, which must "
+                   "see the same files and warehouse (default: threads in this process).")
 @warehouse_option
 @command
-def ingest(config: Config, paths, sites_file, asterix_date):
+def ingest(config: Config, paths, sites_file, asterix_date, scheduler):
     """Ingest raw plot logs into the warehouse: CSV, CSV.gz, Parquet, and ASTERIX CAT048/CAT034
     as raw data blocks (.ast, .raw) or pcap/pcapng captures of ASTERIX over UDP. Folders are
     searched recursively; the format is recognised from the content.
@@ -325,7 +328,7 @@ def ingest(config: Config, paths, sites_file, asterix_date):
                 stage_task = bar.add_task("stages", total=None)
             bar.update(stage_task, description=f"stage {name}")
 
-        result, stats = run_ingest(list(paths), sites_file, warehouse, config, on_file, on_stage)
+        result, stats = run_ingest(list(paths), sites_file, warehouse, config, on_file, on_stage, scheduler)
     table = Table("file", "status", "read", "accepted", "rejected", title="ingest", title_justify="left")
     for f in result.files:
         table.add_row(f.source, f.status + (f": {f.message}" if f.message else ""), f"{f.n_read:,}", f"{f.n_accepted:,}", f"{f.n_rejected:,}")

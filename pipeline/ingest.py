@@ -12,7 +12,7 @@ import logging
 import math
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timedelta, timezone
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -453,11 +453,15 @@ def ingest(
     warehouse: Warehouse,
     config: Config,
     progress: Callable[[str, int, int], None] | None = None,
+    client=None,
 ) -> IngestResult:
     """Ingest files and folders; re-ingesting a file already in the manifest is a no-op.
 
-    Files are converted in parallel (``ingest.threads``) and committed one by one, in
-    order: a file's plots become visible when its manifest entry is written.
+    Files are converted in parallel (``ingest.threads``, or one Dask task per file on
+    ``client``, a distributed Client whose workers see the same files and warehouse) and
+    committed one by one, in order, here: a file's plots become visible when its manifest
+    entry is written. The tasks return only their counts, so the tables are the same
+    whichever way the files were converted.
     """
     files, skipped = rawlogs.discover(paths, exclude=warehouse.root)
     result = IngestResult(skipped=[str(p) for p in skipped])
@@ -496,9 +500,12 @@ def ingest(
         total_bytes = sum(r.size_bytes for r, _ in todo) or 1
         bytes_done = 0
         with ThreadPoolExecutor(config.ingest.threads) as pool, ThreadPoolExecutor(config.ingest.threads) as chunks:
-            futures = [
-                pool.submit(_convert, _FileJob(raw, number, all_sites, frame, config.ingest, warehouse, chunks)) for raw, number in todo
-            ]
+            if client is None:
+                futures = [pool.submit(_convert, _FileJob(raw, number, all_sites, frame, config.ingest, warehouse, chunks))
+                           for raw, number in todo]
+            else:
+                jobs = [_FileJob(raw, number, all_sites, frame, config.ingest, warehouse, None) for raw, number in todo]
+                futures = client.map(_convert_on_worker, jobs, pure=False)
             for (raw_file, number), future in zip(todo, futures):
                 if progress:
                     progress(str(raw_file.path), bytes_done, total_bytes)
@@ -532,7 +539,8 @@ def _unreadable(warehouse: Warehouse, path: Path, exc: OSError, number: int) -> 
 @dataclass(frozen=True)
 class _FileJob:
     """One file to ingest and what its conversion needs: the file and its number in the manifest,
-    the sites, the network frame, the ``[ingest]`` settings, the warehouse, the chunk pool."""
+    the sites, the network frame, the ``[ingest]`` settings, the warehouse, the chunk pool (None
+    for a Dask task, which makes its own)."""
 
     raw_file: rawlogs.RawFile
     number: int
@@ -611,6 +619,13 @@ def _retake(job: _FileJob, pseudo: rawlogs.RawFile, locations: set[str]) -> File
         return FileResult(str(raw_file.path), "unreadable", message=str(exc))
     result.n_batches = k
     return result
+
+
+def _convert_on_worker(job: _FileJob) -> FileResult:
+    """``_convert`` as a Dask task: the file's chunks on a thread pool of the worker's own."""
+    checkpoint("dask-task")
+    with ThreadPoolExecutor(job.ingest.threads) as chunks, threadpool_limits(limits=1, user_api="blas"):
+        return _convert(replace(job, chunks=chunks))
 
 
 def _convert(job: _FileJob) -> FileResult:

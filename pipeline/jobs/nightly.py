@@ -14,6 +14,7 @@ one even though it finds no new file. A night with nothing new publishes nothing
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
@@ -27,6 +28,7 @@ from pipeline.stages import run_stages
 from pipeline.sites import load_sites
 from pipeline.ingest import ingest
 from pipeline.warehouse import Warehouse, utcnow
+from pipeline.warehouse.cluster import dask_client
 
 EXIT_OK, EXIT_FAILED, EXIT_NOTHING_NEW, EXIT_LOCKED, EXIT_CHANGED = 0, 1, 2, 3, 4
 
@@ -116,7 +118,9 @@ def run_nightly(
         timings = {}
         try:
             t = time.perf_counter()
-            result = ingest([r.path for r in new], sites, warehouse, config) if new else None
+            with contextlib.ExitStack() as stack:  # on the cluster when there is one, else in threads here
+                cluster = client or (stack.enter_context(dask_client(config, scheduler)) if scheduler and new else None)
+                result = ingest([r.path for r in new], sites, warehouse, config, client=cluster) if new else None
             timings["ingest_s"] = time.perf_counter() - t
             record["ingested"] = [] if result is None else [
                 {"file": f.source, "status": f.status, "read": f.n_read, "accepted": f.n_accepted, "rejected": f.n_rejected}

@@ -14,6 +14,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 import pytest
+from distributed import Client
 
 from pipeline.simulation.simulate import SCENARIOS, simulate
 from pipeline.simulation.files import write_simulation
@@ -152,7 +153,7 @@ def test_separate_scheduler_gives_the_same_tables(days, tmp_path):
                                  "--no-dashboard", "--local-directory", str(tmp_path)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(2)]
     try:
-        tables = {}
+        tables, plots = {}, {}
         for name, extra in (("local", ()), ("remote", ("--scheduler", address))):
             archive, wh = tmp_path / name / "archive", tmp_path / name / "wh"
             shutil.copytree(days[0]["logs"], archive / "day1")
@@ -162,8 +163,15 @@ def test_separate_scheduler_gives_the_same_tables(days, tmp_path):
             tables[name] = con.execute(
                 "SELECT range_bias_m, azimuth_bias_deg, range_bias_sd_m, azimuth_bias_sd_deg FROM radar_bias ORDER BY radar"
             ).fetchall()
+            plots[name] = con.sql("SELECT * FROM plots ORDER BY plot_id").pl()
             con.close()
         np.testing.assert_allclose(np.array(tables["remote"]), np.array(tables["local"]), rtol=0, atol=1e-9)
+        # the files were converted on the workers (one task each), into the same plots
+        with Client(address, timeout="20s") as client:
+            prefixes = client.run_on_scheduler(lambda dask_scheduler: sorted(dask_scheduler.task_prefixes))
+        assert "convert_on_worker" in prefixes  # (Dask drops the leading underscore)
+        assert plots["remote"].height == plots["local"].height > 0
+        assert plots["remote"].equals(plots["local"])
     finally:
         for p in [*workers, scheduler]:
             p.terminate()
