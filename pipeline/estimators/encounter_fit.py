@@ -159,12 +159,12 @@ class EncounterModel:
         t, mxy, lr = c(d.time_s, float), c(d.points.measured_xy, float), c(self.local_radar, np.int64)
         spline = (float(self.spline.t0), float(self.spline.h), int(self.spline.k), int(self.spline.n_coef),
                   float(self.penalty_scale))
-        coef = kernels.initial_trajectory(t, mxy, c(self.corrected_xy(b_local), float), lr, sig_r, sig_a, time_bias,
-                                          *spline)
+        pos, rot = c(geom.position[radars], float), c(geom.rotation[radars], float)
+        coef = kernels.initial_trajectory(t, mxy, self._compiled_corrected_xy(b_local, pos, rot), lr, sig_r, sig_a,
+                                          time_bias, *spline)
         hpar = c(self.height_prior_mean, float).copy()
         fixed = (t, c(d.range_m, float), c(d.azimuth_deg, float), lr, mxy, c(d.points.measured_up, float),
-                 c(d.points.slopes, float), c(self.height_basis, float), c(geom.position[radars], float),
-                 c(geom.rotation[radars], float), sig_r, sig_a, b_local, codes)
+                 c(d.points.slopes, float), c(self.height_basis, float), pos, rot, sig_r, sig_a, b_local, codes)
         prior = (c(self.height_prior, float), c(self.height_prior_mean, float))
         robust = not linearized
         loss = (float(s.huber_threshold), -1.0 if s.reject_sd is None else float(s.reject_sd), robust)
@@ -174,6 +174,24 @@ class EncounterModel:
         e, w, ab, g_c, h_cx, h_xx, g_x, max_speed = kernels.normal_equations(*fixed, coef, hpar, *prior, *spline, *loss, True)
         S, g, rss = kernels.eliminate_spline(e, w, ab, g_c, h_cx, h_xx, g_x)
         return e, w, S, g, rss, max_speed, hpar
+
+    def _compiled_corrected_xy(self, b_local: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        """``corrected_xy`` in compiled loops (``pos``, ``rot``: per local radar)."""
+        from pipeline.estimators import encounter_kernels as kernels
+
+        pts, terms = self.data.points, self.settings.terms
+        per_radar = b_local.reshape(-1, len(terms))
+
+        def term(name, default):
+            return np.ascontiguousarray(per_radar[:, terms.index(name)], float) if name in terms \
+                else np.full(self.radars.size, default)
+
+        r_b, a_b, gain = term("range", 0.0), term("azimuth", 0.0), 1.0 + term("gain", 0.0) * 1e-6
+        if not (np.any(r_b) or np.any(a_b) or np.any(gain != 1.0)):
+            return np.ascontiguousarray(pts.measured_xy, float)
+        c = np.ascontiguousarray
+        return kernels.corrected_xy(c(pts.measured_xy, float), c(pts.measured_up, float), c(pts.slopes, float),
+                                    c(self.local_radar, np.int64), pos, rot, r_b, gain, a_b, 3)
 
     def _height_prior_mean(self) -> np.ndarray:
         """The prior mean of the height unknowns: what the day's weather predicts at each plot

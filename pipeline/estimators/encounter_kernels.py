@@ -153,6 +153,61 @@ def initial_trajectory(t, mxy, xy, lr, sig_r, sig_a, time_bias, t0, h, k, n_coef
 
 
 @njit(cache=True, error_model="numpy")
+def _predict(x, y, lift, mxy, mup, slopes, p, pos, rot, r):
+    """measurement.predict for plot ``p`` of local radar ``r`` at horizontal position (x, y), its
+    constant-height surface lifted by ``lift`` metres in the network frame: range, azimuth (deg),
+    d(range)/d(x, y), d(azimuth)/d(x, y), the unit line of sight (site ENU) and d(azimuth, rad)/d(site
+    east, north)."""
+    sx, sy = slopes[p, 0], slopes[p, 1]
+    up = mup[p] + sx * (x - mxy[p, 0]) + sy * (y - mxy[p, 1])
+    if lift != 0.0:
+        up += lift
+    rel0, rel1, rel2 = x - pos[r, 0], y - pos[r, 1], up - pos[r, 2]
+    d0 = rot[r, 0, 0] * rel0 + rot[r, 0, 1] * rel1 + rot[r, 0, 2] * rel2
+    d1 = rot[r, 1, 0] * rel0 + rot[r, 1, 1] * rel1 + rot[r, 1, 2] * rel2
+    d2 = rot[r, 2, 0] * rel0 + rot[r, 2, 1] * rel1 + rot[r, 2, 2] * rel2
+    rho = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    ground2 = d0 * d0 + d1 * d1
+    az = math.degrees(math.atan2(d0, d1))
+    u0, u1, u2 = d0 / rho, d1 / rho, d2 / rho
+    ga0, ga1 = d1 / ground2, -d0 / ground2
+    d_rho0 = d_rho1 = d_az0 = d_az1 = 0.0
+    for q in range(3):
+        m0 = rot[r, q, 0] + rot[r, q, 2] * sx
+        m1 = rot[r, q, 1] + rot[r, q, 2] * sy
+        uq = u0 if q == 0 else (u1 if q == 1 else u2)
+        gq = ga0 if q == 0 else (ga1 if q == 1 else 0.0)
+        d_rho0 += uq * m0
+        d_rho1 += uq * m1
+        d_az0 += gq * m0
+        d_az1 += gq * m1
+    return rho, az, d_rho0, d_rho1, d_az0 * RAD_TO_DEG, d_az1 * RAD_TO_DEG, u0, u1, u2, ga0, ga1
+
+
+@njit(cache=True, error_model="numpy")
+def corrected_xy(mxy, mup, slopes, lr, pos, rot, r_b, gain, a_b, iterations):
+    """EncounterModel.corrected_xy: each plot's horizontal position with its local radar's range
+    bias ``r_b``, gain factor ``gain`` and azimuth bias ``a_b`` taken out (Newton on range and
+    azimuth from the measured position; the 2x2 steps by Cramer's rule)."""
+    n = mxy.shape[0]
+    xy = np.empty((n, 2))
+    for p in range(n):
+        r = lr[p]
+        x, y = mxy[p, 0], mxy[p, 1]
+        rho0, az0 = _predict(x, y, 0.0, mxy, mup, slopes, p, pos, rot, r)[:2]
+        target_r, target_a = (rho0 - r_b[r]) / gain[r], az0 - a_b[r]
+        for _ in range(iterations):
+            rho, az, j00, j01, j10, j11 = _predict(x, y, 0.0, mxy, mup, slopes, p, pos, rot, r)[:6]
+            m0, m1 = target_r - rho, _wrap_difference_deg(target_a - az)
+            det = j00 * j11 - j01 * j10
+            x += (m0 * j11 - j01 * m1) / det
+            y += (j00 * m1 - j10 * m0) / det
+        xy[p, 0] = x
+        xy[p, 1] = y
+    return xy
+
+
+@njit(cache=True, error_model="numpy")
 def normal_equations(t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes,
                      coef, hpar, h_prior, h_prior_mean, t0, h, k, n_coef, scale, huber, reject_sd, robust,
                      with_bias):
@@ -212,37 +267,15 @@ def normal_equations(t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig
             vx += db[q] * coef[base + 2 * q]
             vy += db[q] * coef[base + 2 * q + 1]
         max_speed2 = max(max_speed2, vx * vx + vy * vy)
-        # measurement.predict
-        sx, sy = slopes[p, 0], slopes[p, 1]
-        up = mup[p] + sx * (x - mxy[p, 0]) + sy * (y - mxy[p, 1])
         kk = 0.0
+        dh = 0.0
         if nh:
+            sx, sy = slopes[p, 0], slopes[p, 1]
             kk = math.sqrt(1.0 + sx * sx + sy * sy)
-            dh = 0.0
             for q in range(nh):
                 dh += hb[p, q] * hpar[q]
-            up += dh * kk
-        rel0, rel1, rel2 = x - pos[r, 0], y - pos[r, 1], up - pos[r, 2]
-        d0 = rot[r, 0, 0] * rel0 + rot[r, 0, 1] * rel1 + rot[r, 0, 2] * rel2
-        d1 = rot[r, 1, 0] * rel0 + rot[r, 1, 1] * rel1 + rot[r, 1, 2] * rel2
-        d2 = rot[r, 2, 0] * rel0 + rot[r, 2, 1] * rel1 + rot[r, 2, 2] * rel2
-        rho = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        ground2 = d0 * d0 + d1 * d1
-        az = math.degrees(math.atan2(d0, d1))
-        u0, u1, u2 = d0 / rho, d1 / rho, d2 / rho
-        ga0, ga1 = d1 / ground2, -d0 / ground2
-        d_rho0 = d_rho1 = d_az0 = d_az1 = 0.0
-        for q in range(3):
-            m0 = rot[r, q, 0] + rot[r, q, 2] * sx
-            m1 = rot[r, q, 1] + rot[r, q, 2] * sy
-            uq = u0 if q == 0 else (u1 if q == 1 else u2)
-            gq = ga0 if q == 0 else (ga1 if q == 1 else 0.0)
-            d_rho0 += uq * m0
-            d_rho1 += uq * m1
-            d_az0 += gq * m0
-            d_az1 += gq * m1
-        d_az0 *= RAD_TO_DEG
-        d_az1 *= RAD_TO_DEG
+        rho, az, d_rho0, d_rho1, d_az0, d_az1, u0, u1, u2, ga0, ga1 = _predict(
+            x, y, dh * kk, mxy, mup, slopes, p, pos, rot, r)
         sr, sa = sig_r[r], sig_a[r]
         gain = 1.0 + t_gain[r] * 1e-6
         e[p, 0] = (rng[p] - (rho * gain + t_range[r])) / sr

@@ -211,7 +211,7 @@ def test_compiled_fits_equal_the_plain_numpy_fits(time_gain_network):
     estimate agree to 1e-9 relative (they differ by ~1e-13: a wrong term or index would differ by far more)."""
     import pyarrow.parquet as pq
 
-    from pipeline.estimators.encounter_fit import FitSettings, fit_encounter
+    from pipeline.estimators.encounter_fit import EncounterModel, FitSettings, fit_encounter
     from pipeline.estimators.partitions import encounters_from_table
 
     cfg = time_gain_network["config"]
@@ -229,6 +229,15 @@ def test_compiled_fits_equal_the_plain_numpy_fits(time_gain_network):
             for name in ("S", "g", "rss", "cost", "height", "height_gain", "height_cov", "max_speed_mps"):
                 assert _relative_gap(getattr(plain, name), getattr(fast, name)) < 1e-9, (d.encounter_id, name)
             assert (plain.n_residuals, plain.n_rejected) == (fast.n_residuals, fast.n_rejected)
+    # the start of each fit: the plots corrected by large biases (1 km, 300 ppm, 1.5 deg), compiled
+    # against numpy (three Newton steps each; the step solved by Cramer's rule, not LAPACK)
+    large = np.tile([1000.0, 300.0, 1.5, 0.0], len(geom.radars))
+    for d in encounters:
+        model = EncounterModel(d, geom, settings)
+        pos, rot = (np.ascontiguousarray(a[model.radars]) for a in (geom.position, geom.rotation))
+        plain_xy = model.corrected_xy(large[model.params])
+        assert np.abs(plain_xy - d.points.measured_xy).max() > 1000.0  # the biases moved the plots
+        assert np.abs(model._compiled_corrected_xy(large[model.params], pos, rot) - plain_xy).max() < 1e-6
     # the whole estimate, linearised (one pass: the nonlinear rounds are checked on the golden network
     # by jobs/golden_close.py and in every `radar-bias benchmark` against the plain reference fit)
     plain_est = _fit(time_gain_network, terms, "linearized", parametric__compiled_fits=False)
