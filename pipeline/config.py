@@ -186,10 +186,11 @@ class GaugeConfig:
 
 @dataclass(frozen=True)
 class DaskConfig:
-    """[dask]: the local cluster's workers, threads and memory."""
+    """[dask]: the local cluster's workers, threads and memory; each process's cache of prepared partitions."""
     n_workers: int
     threads_per_worker: int
     memory_limit: str
+    part_cache_mb: float = 1024.0
 
 
 @dataclass(frozen=True)
@@ -321,6 +322,8 @@ def _check(config: Config) -> None:
         raise ConfigError('gauge.kind = "reference" needs gauge.reference_radar')
     if config.encounters.partitions < 1 or config.dask.n_workers < 1:
         raise ConfigError("encounters.partitions and dask.n_workers must be at least 1")
+    if config.dask.part_cache_mb < 0:
+        raise ConfigError(f"dask.part_cache_mb must be 0 (no cache) or more, not {config.dask.part_cache_mb}")
     unknown_heights = set(config.heights.term_tuple) - {"offset", "slope"}
     if unknown_heights:
         raise ConfigError(f'heights.terms: unknown {", ".join(sorted(unknown_heights))}; use "offset,slope", '

@@ -114,7 +114,7 @@ def run_estimate(
     with contextlib.ExitStack() as stack:
         if client is None:
             client = stack.enter_context(dask_client(config, scheduler))
-        estimator.fit(WarehouseParts(warehouse, config, client, progress))
+        estimator.fit(stack.enter_context(contextlib.closing(WarehouseParts(warehouse, config, client, progress))))
     _weather_reach(warehouse, config, estimator)
     checkpoint("estimate-before-publish")
     tables = estimator.tables()

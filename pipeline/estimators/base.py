@@ -14,6 +14,8 @@ line, ``estimate``, ``correct``, ``report`` and the nightly job take it from the
 
 from __future__ import annotations
 
+import hashlib
+import pickle
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any, Callable, ClassVar, Protocol
@@ -30,6 +32,23 @@ class EstimationError(ValueError):
     """Too little or unusable data for an estimate; the message says what is missing."""
 
 
+@dataclass(frozen=True)
+class Prepare:
+    """How a task turns its first table's partition into what ``fn`` takes, ``fn(table, *args)``
+    (an ``encounter_plots`` partition split into encounters): done once per process and kept
+    (``dask.part_cache_mb``) for the passes after, keyed by the file and by ``key``, a hash
+    of ``fn`` and ``args``."""
+
+    fn: Callable[..., Any]
+    args: tuple = ()
+    key: str = ""
+
+    @classmethod
+    def of(cls, fn: Callable[..., Any], *args: Any) -> "Prepare":
+        digest = hashlib.sha256(pickle.dumps((fn.__module__, fn.__qualname__, args))).hexdigest()
+        return cls(fn, args, digest)
+
+
 class PartSource(Protocol):
     """Partitions of the stage tables, a way to run a function over each, and small queries.
 
@@ -41,8 +60,10 @@ class PartSource(Protocol):
     frame: Frame
     cell_size_m: float
 
-    def map_parts(self, table: str | tuple[str, ...], fn: Callable[..., list], *args: Any) -> list:
-        """Concatenated ``fn(part_table, *args)`` over the partitions of ``table``, in partition order."""
+    def map_parts(self, table: str | tuple[str, ...], fn: Callable[..., list], *args: Any,
+                  prepare: Prepare | None = None) -> list:
+        """Concatenated ``fn(part_table, *args)`` over the partitions of ``table``, in partition order
+        (``prepare``: the part as ``prepare.fn(part_table, *prepare.args)``, kept for the next call)."""
         ...
 
     def query(self, sql: str, **frames: pl.DataFrame) -> pl.DataFrame:

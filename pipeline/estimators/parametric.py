@@ -18,12 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import polars as pl
-import pyarrow as pa
 
-from pipeline import geometry
 from pipeline.config import ChangesConfig, GaugeConfig, HeightsConfig, ParametricConfig
-from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, gauge_reference, register
-from pipeline.estimators.encounter_fit import TERMS, EncounterResult, FitSettings, fit_encounter
+from pipeline.estimators.base import TERM_COLUMNS, EstimationError, Estimator, PartSource, Prepare, gauge_reference, register
+from pipeline.estimators.encounter_fit import TERMS, EncounterData, EncounterResult, FitSettings, fit_encounter
 from pipeline.estimators.encounter_heights import ENCOUNTER_SPANS_SQL, FittedHeights, height_offset_rows
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
 from pipeline.estimators.time_blocks import own_spread2, search_steps, solve_blocks
@@ -50,10 +48,10 @@ def parse_terms(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
 
 
 def fit_part(
-    table: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, settings: FitSettings, b: np.ndarray, linearized: bool
+    encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings, b: np.ndarray, linearized: bool
 ) -> list[EncounterResult]:
-    """The per-partition task: every encounter of the partition, fitted at biases ``b``."""
-    return [fit_encounter(d, geom, settings, b, linearized) for d in encounters_from_table(table, geom, frame)]
+    """The per-partition task: every encounter of the partition (``encounters_from_table``), fitted at biases ``b``."""
+    return [fit_encounter(d, geom, settings, b, linearized) for d in encounters]
 
 
 @dataclass(frozen=True)
@@ -285,7 +283,8 @@ class ParametricEstimator(Estimator):
         and after the first pass (``gate``) those that do not fit (``_gate``)."""
         t0 = time.perf_counter()
         settings = self._settings(reject=not first)
-        results = source.map_parts("encounter_plots", fit_part, self.fit_geometry_, source.frame, settings, b, first)
+        results = source.map_parts("encounter_plots", fit_part, self.fit_geometry_, settings, b, first,
+                                   prepare=Prepare.of(encounters_from_table, self.fit_geometry_, source.frame))
         self.timings_["fits_s"] += time.perf_counter() - t0
         self.evaluations_ += 1
         if not results:

@@ -13,12 +13,14 @@ import contextlib
 import logging
 import os
 import signal
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable
 
 import pyarrow.parquet as pq
 
 from pipeline.config import Config
+from pipeline.estimators.base import Prepare
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.faults import checkpoint
 from pipeline.warehouse import Warehouse, WarehouseError
@@ -77,9 +79,32 @@ def dask_client(config: Config, scheduler: str | None = None):
             cluster.close()
 
 
-def _run_part(paths: tuple[str | None, ...], fn: Callable[..., list], args: tuple) -> list:
+# per process: prepared partitions, least recently used first: key -> (Parquet bytes, value)
+_PREPARED: OrderedDict[tuple, tuple[int, Any]] = OrderedDict()
+
+
+def _prepared(path: str, prepare: Prepare, budget_bytes: float) -> Any:
+    """``prepare.fn(table, *prepare.args)`` of the partition at ``path``, from this process's cache
+    when the same file (path, size, modification time) was prepared the same way before."""
+    stat = os.stat(path)
+    key = (path, stat.st_size, stat.st_mtime_ns, prepare.key)
+    if key in _PREPARED:
+        _PREPARED.move_to_end(key)
+        return _PREPARED[key][1]
+    value = prepare.fn(pq.read_table(path), *prepare.args)
+    if stat.st_size <= budget_bytes:
+        _PREPARED[key] = (stat.st_size, value)
+        while sum(size for size, _ in _PREPARED.values()) > budget_bytes:
+            _PREPARED.popitem(last=False)
+    return value
+
+
+def _run_part(paths: tuple[str | None, ...], fn: Callable[..., list], args: tuple, prepare: Prepare | None = None,
+              budget_bytes: float = 0.0) -> list:
     checkpoint("dask-task")
-    return fn(*[pq.read_table(p) if p else None for p in paths], *args)
+    if prepare is None:
+        return fn(*[pq.read_table(p) if p else None for p in paths], *args)
+    return fn(_prepared(paths[0], prepare, budget_bytes), *[pq.read_table(p) if p else None for p in paths[1:]], *args)
 
 
 class WarehouseParts:
@@ -96,6 +121,8 @@ class WarehouseParts:
             raise WarehouseError("the warehouse has no sites: ingest plots with --radars SITES.toml first")
         self.geometry = NetworkGeometry.from_sites(sites, self.frame)
         self.cell_size_m = config.grid.cell_size_m
+        self.cache_bytes = config.dask.part_cache_mb * 1e6
+        self._con = None
 
     def part_files(self, table: str) -> list[str]:
         """The Parquet files of stage table ``table``, in partition-number order."""
@@ -105,33 +132,55 @@ class WarehouseParts:
         files = sorted(root.rglob("*.parquet"), key=lambda p: (_part_number(p), str(p)))
         return [str(p) for p in files]
 
-    def map_parts(self, table: str | tuple[str, ...], fn: Callable[..., list], *args: Any) -> list:
-        """``fn(part_of_table_1, part_of_table_2, ..., *args)`` for every partition number of the first table."""
+    def map_parts(self, table: str | tuple[str, ...], fn: Callable[..., list], *args: Any,
+                  prepare: Prepare | None = None) -> list:
+        """``fn(part_of_table_1, part_of_table_2, ..., *args)`` for every partition number of the first table.
+
+        ``prepare``: the first table's part is given as ``prepare.fn(part, *prepare.args)``, made
+        once per process and kept for the next call (an estimator's next pass); on a cluster each
+        partition number goes to the same worker every call (when it is still there), so that
+        worker finds it prepared.
+        """
         tables = (table,) if isinstance(table, str) else tuple(table)
         by_number = [{_part_number(Path(f)): f for f in self.part_files(t)} for t in tables]
         work = [tuple(parts.get(n) for parts in by_number) for n in sorted(by_number[0])]
         if self.client is None:
-            results = [_run_part(paths, fn, args) for paths in work]
+            results = [_run_part(paths, fn, args, prepare, self.cache_bytes) for paths in work]
         else:
             # the arguments once to every worker, not inside each task: a large one (a network-day's
             # fitted heights) embedded in a map of tasks broke the scheduler ("TaskState 'args'")
             [shared] = self.client.scatter([args], broadcast=True, hash=False)
-            futures = self.client.map(_run_part, work, fn=fn, args=shared, pure=False)
+            workers = sorted(self.client.scheduler_info()["workers"]) if prepare is not None else []
+            placed = [{"workers": [workers[k % len(workers)]], "allow_other_workers": True} if workers else {}
+                      for k in range(len(work))]
+            futures = [self.client.submit(_run_part, paths, fn, shared, prepare, self.cache_bytes, pure=False, **where)
+                       for paths, where in zip(work, placed)]
             results = self.client.gather(futures)
         return [item for part in results for item in part]
 
     def write_stage(self, name: str, table, partition_by: str | None = None) -> None:
         """Replace a stage table computed by an estimator (tuples, cell_sets)."""
+        self.close()  # the next query binds the views again, over the new files
         self.warehouse.write_stage_table(name, table, partition_by)
 
     def query(self, sql: str, **frames):
-        """One read over the warehouse views, with ``frames`` (polars) registered as tables, as a polars frame."""
-        if not frames:
-            return self.warehouse.query(sql)
-        with self.warehouse.connection() as con:
+        """One read over the warehouse views, with ``frames`` (polars) registered as tables, as a polars
+        frame; the queries of one estimate share one connection (each costs binding every view)."""
+        if self._con is None:
+            self._con = self.warehouse.connect()
+        try:
             for name, frame in frames.items():
-                con.register(name, frame.to_arrow())
-            return con.sql(sql).pl()
+                self._con.register(name, frame.to_arrow())
+            return self._con.sql(sql).pl()
+        finally:
+            for name in frames:
+                self._con.unregister(name)
+
+    def close(self) -> None:
+        """Close the queries' connection (the next query opens another)."""
+        if self._con is not None:
+            self._con.close()
+            self._con = None
 
     def progress(self, step: int, total: int) -> None:
         """Pass an estimator's progress to the command's progress bar, if any."""
