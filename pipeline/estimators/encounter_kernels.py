@@ -462,3 +462,70 @@ def eliminate_spline(e, w, ab, g_c, h_cx, h_xx, g_x):
     for j in range(nc):
         rss -= g_c[j] * rhs[j, 0]
     return S, g, rss
+
+
+@njit(cache=True, error_model="numpy")
+def smooth_spline(t, xy, info, epochs, t0, h, k, n_coef, scale):
+    """trajectory.smooth_spline in compiled loops: the cubic B-spline through one radar's plots
+    (t, xy, 2x2 information ``info`` each) under the roughness penalty ``scale``, and its positions
+    (n_e, 2) and information matrices (n_e, 2, 2) at ``epochs``. The plots' whitening by the
+    Cholesky factor of their information and the 2x2 inverses are written out."""
+    nc = 2 * n_coef
+    ab = np.zeros((BAND + 1, nc))
+    rhs = np.zeros((nc, 1))
+    b = np.empty(4)
+    db = np.empty(4)
+    jac = np.empty((2, 8))
+    for p in range(t.size):
+        i = _basis(t[p], t0, h, k, b, db)
+        base = 2 * i
+        l00 = math.sqrt(info[p, 0, 0])  # info = L L'
+        l10 = info[p, 1, 0] / l00
+        l11 = math.sqrt(info[p, 1, 1] - l10 * l10)
+        # whitened residual L' (xy - x(t)): row 0 = l00 x + l10 y, row 1 = l11 y
+        white0 = l00 * xy[p, 0] + l10 * xy[p, 1]
+        white1 = l11 * xy[p, 1]
+        for q in range(4):
+            jac[0, 2 * q] = l00 * b[q]
+            jac[0, 2 * q + 1] = l10 * b[q]
+            jac[1, 2 * q] = 0.0
+            jac[1, 2 * q + 1] = l11 * b[q]
+        for a in range(8):
+            rhs[base + a, 0] += jac[0, a] * white0 + jac[1, a] * white1
+            for c in range(a, 8):
+                ab[BAND + a - c, base + c] += jac[0, a] * jac[0, c] + jac[1, a] * jac[1, c]
+    _add_penalty(ab, n_coef, scale)
+    top = 0.0
+    for j in range(nc):
+        top = max(top, ab[BAND, j])
+    for j in range(nc):
+        ab[BAND, j] += 1e-12 * top
+    if not band_cholesky(ab):
+        raise np.linalg.LinAlgError("the track's normal matrix is not positive definite")
+    band_solve(ab, rhs)
+    n_e = epochs.size
+    z = np.zeros((n_e, 2))
+    rhs_e = np.zeros((nc, 2 * n_e))
+    e_idx = np.empty(n_e, np.int64)
+    e_b = np.empty((n_e, 4))
+    for e in range(n_e):
+        e_idx[e] = _basis(epochs[e], t0, h, k, b, db)
+        for q in range(4):
+            e_b[e, q] = b[q]
+            for d in range(2):
+                z[e, d] += b[q] * rhs[2 * (e_idx[e] + q) + d, 0]
+                rhs_e[2 * (e_idx[e] + q) + d, 2 * e + d] = b[q]
+    band_solve(ab, rhs_e)
+    out = np.empty((n_e, 2, 2))
+    for e in range(n_e):
+        cov = np.zeros((2, 2))
+        for d in range(2):
+            for o in range(2):
+                for q in range(4):
+                    cov[d, o] += e_b[e, q] * rhs_e[2 * (e_idx[e] + q) + d, 2 * e + o]
+        c01 = 0.5 * (cov[0, 1] + cov[1, 0])
+        det = cov[0, 0] * cov[1, 1] - c01 * c01
+        out[e, 0, 0] = cov[1, 1] / det
+        out[e, 1, 1] = cov[0, 0] / det
+        out[e, 0, 1] = out[e, 1, 0] = -c01 / det
+    return z, out

@@ -162,11 +162,20 @@ def smooth_polyline(
 
 
 def smooth_spline(
-    t: np.ndarray, xy: np.ndarray, info: np.ndarray, epochs: np.ndarray, knot_s: float, sigma_acc: float
+    t: np.ndarray, xy: np.ndarray, info: np.ndarray, epochs: np.ndarray, knot_s: float, sigma_acc: float,
+    compiled: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """As ``smooth_polyline``, with a uniform cubic B-spline instead of a polyline: it follows
-    a turn to metres where a polyline with the same knots cuts the corner by tens of metres."""
+    a turn to metres where a polyline with the same knots cuts the corner by tens of metres.
+    ``compiled``: in compiled loops (``encounter_kernels.smooth_spline``); False: this numpy
+    code, the reference the tests compare against."""
     spline = Spline(float(t.min()), float(t.max()), knot_s, 0.0)
+    if compiled:
+        from pipeline.estimators import encounter_kernels as kernels
+
+        c = np.ascontiguousarray
+        return kernels.smooth_spline(c(t, float), c(xy, float), c(info, float), c(epochs, float), float(spline.t0),
+                                     float(spline.h), int(spline.k), int(spline.n_coef), 1.0 / (knot_s**2 * sigma_acc))
     nc = 2 * spline.n_coef
     idx, basis, _ = spline.basis(t)
     L = np.linalg.cholesky(info)  # info = L L'; whitened residual L' (xy - x(t))

@@ -130,3 +130,20 @@ def test_cubic_smoother_matches_dense_and_follows_a_turn():
     cov = np.linalg.inv(W_cubic)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
     assert np.all(np.diagonal(cov, axis1=1, axis2=2) < np.diagonal(np.linalg.inv(info), axis1=1, axis2=2).max())
+
+
+def test_compiled_cubic_smoother_equals_the_numpy_one():
+    """encounter_kernels.smooth_spline (the nonparametric tuples' and the report's smoother) against
+    the numpy code it replaces: the same sums in another order, so 1e-9 relative is far above
+    their ~1e-14 difference and far below what a wrong index or term would give."""
+    rng = np.random.default_rng(11)
+    for n in (8, 60, 400):
+        t = np.sort(rng.uniform(0, 1200, n))
+        xy = np.c_[200 * t + rng.normal(0, 50, n), 3e4 + 20 * t + 0.01 * t**2 + rng.normal(0, 50, n)]
+        A = rng.normal(size=(n, 2, 2))
+        info = np.einsum("pij,pkj->pik", A, A) / 2500 + np.eye(2) * 1e-4
+        epochs = np.sort(rng.uniform(t.min(), t.max(), 25))
+        z0, W0 = smooth_spline(t, xy, info, epochs, 60.0, 0.5, compiled=False)
+        z1, W1 = smooth_spline(t, xy, info, epochs, 60.0, 0.5, compiled=True)
+        assert np.abs(z1 - z0).max() <= 1e-9 * np.abs(z0).max()
+        assert np.abs(W1 - W0).max() <= 1e-9 * np.abs(W0).max()
