@@ -27,6 +27,7 @@ elif __name__ == "__main__" or os.path.basename(sys.argv[0]) == "radar-bias":  #
     signal.signal(signal.SIGINT, _interrupted_early)
     signal.signal(signal.SIGTERM, _interrupted_early)
 
+import contextlib
 import functools
 import logging
 import shutil
@@ -302,6 +303,7 @@ def ingest(config: Config, paths, sites_file, asterix_date, scheduler):
     as copies. The SQL stages are rebuilt after.
     """
     from pipeline.run import run_ingest
+    from pipeline.warehouse.cluster import dask_client
 
     INTERRUPT_NOTE["text"] = ("each file is committed whole or not at all: those done before it stay, "
                               "the rest of this run is not visible; run the same command again to go on")
@@ -313,22 +315,29 @@ def ingest(config: Config, paths, sites_file, asterix_date, scheduler):
     for given in paths:
         if not Path(given).exists():
             raise RawLogError(f"{given} does not exist")
-    warehouse = Warehouse.from_config(config, create=True)
-    with _progress() as bar:
-        task = bar.add_task("ingest", total=1)
+    with contextlib.ExitStack() as stack:  # a scheduler that cannot be reached is an error before anything is created
+        client = stack.enter_context(dask_client(config, scheduler)) if scheduler else None
+        warehouse = Warehouse.from_config(config, create=True)
+        with _progress() as bar:
+            task = bar.add_task("ingest", total=1)
 
-        def on_file(name, done, total):
-            bar.update(task, completed=done, total=total, description=f"ingest {Path(name).name}" if name else "ingest")
+            def on_file(name, done, total):
+                bar.update(task, completed=done, total=total, description=f"ingest {Path(name).name}" if name else "ingest")
 
-        stage_task = None
+            stage_task = None
 
-        def on_stage(name):
-            nonlocal stage_task
-            if stage_task is None:
-                stage_task = bar.add_task("stages", total=None)
-            bar.update(stage_task, description=f"stage {name}")
+            def on_stage(name):
+                nonlocal stage_task
+                if stage_task is None:
+                    stage_task = bar.add_task("stages", total=None)
+                bar.update(stage_task, description=f"stage {name}")
 
-        result, stats = run_ingest(list(paths), sites_file, warehouse, config, on_file, on_stage, scheduler)
+            result, stats = run_ingest(list(paths), sites_file, warehouse, config, on_file, on_stage, client)
+    _print_ingest(result, stats, warehouse)
+
+
+def _print_ingest(result, stats, warehouse: Warehouse) -> None:
+    """The ingest's summary: per file and in total, then what it noticed."""
     table = Table("file", "status", "read", "accepted", "rejected", title="ingest", title_justify="left")
     for f in result.files:
         table.add_row(f.source, f.status + (f": {f.message}" if f.message else ""), f"{f.n_read:,}", f"{f.n_accepted:,}", f"{f.n_rejected:,}")

@@ -30,13 +30,11 @@ log = logging.getLogger(__name__)
 
 
 def run_ingest(paths, sites_file, warehouse: Warehouse, config: Config, progress=None, stage_progress=None,
-               scheduler: str | None = None):
-    """Ingest paths with a sites file (each file a task on ``scheduler`` if given, else in threads
-    here), rebuild the stages, record the run: (IngestResult, stage statistics or None)."""
+               client=None):
+    """Ingest paths with a sites file (each file a task on the Dask ``client`` if given, else in
+    threads here), rebuild the stages, record the run: (IngestResult, stage statistics or None)."""
     sites = load_sites(sites_file)
-    with contextlib.ExitStack() as stack:
-        client = stack.enter_context(dask_client(config, scheduler)) if scheduler else None
-        result: IngestResult = ingest(paths, sites, warehouse, config, progress, client=client)
+    result: IngestResult = ingest(paths, sites, warehouse, config, progress, client=client)
     stats = run_stages(warehouse, config, stage_progress)
     warehouse.record_run(
         "ingest",
