@@ -122,6 +122,25 @@ def accumulate_pairs(radar_a, radar_b, normal, cross, var, m: int):
     return A, b, c, float(radar_a.size)
 
 
+def pair_scores(unknown_a, unknown_b, vector, value, var, shift, cluster, n_clusters: int):
+    """Per cluster (encounter), the score ``sum g (value - g's) / var`` of its pairs' measurements at
+    the field ``shift`` (n_unknown_pairs, 2), ``g = vector`` at radar b's unknown pair and ``-vector``
+    at radar a's (``unknown_a``, ``unknown_b``: (n,)), as a sparse (2 n_unknown_pairs, n_clusters)
+    matrix: the gradient of -q/2 that the cluster contributes (``accumulate_pairs``), for the
+    sandwich sds."""
+    import scipy.sparse as sp
+
+    r = (value - np.einsum("na,na->n", vector, shift[unknown_b] - shift[unknown_a])) / var
+    rows, vals = [], []
+    for unknown, sign in ((unknown_a, -1.0), (unknown_b, 1.0)):
+        rows.append((2 * unknown[:, None] + np.arange(2)).ravel())
+        vals.append((sign * r[:, None] * vector).ravel())
+    cols = np.repeat(cluster, 2)
+    n = 2 * shift.shape[0]
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate([cols, cols]))),
+                         shape=(n, n_clusters))
+
+
 def time_biases(radar_a, radar_b, difference, var, n_radars: int, gauge: str, reference: int | None):
     """Weighted least squares for tau from pairs measuring tau_b - tau_a, under the gauge.
 

@@ -11,9 +11,15 @@ radar's shift. The normal equations are one sparse symmetric positive definite s
 solution equals its expected value at the true shifts (the tuples' degrees of freedom),
 found by bisection on log(lambda); if the misfit cannot reach it, the configured
 fallback is used and the choice is recorded as such.
-Standard deviations are the square roots of the diagonal of the inverse (the posterior
-covariance when the weights are right): exact up to 8000 unknowns, above that a
-stochastic estimate with random +-1 probes.
+Standard deviations: the estimate is ``s = M^-1 r`` (M the normal matrix, r the data's
+right-hand side), so its covariance is ``M^-1 Var(r) M^-1``. The samples of one encounter are
+correlated (one smoothed track per radar, one line per segment, crossing several cells),
+which the quadratics treat as independent; so with the per-encounter scores ``g_e`` (the
+encounter's part of ``r - D s`` at the solution) ``Var(r)`` is estimated by ``sum_e g_e g_e'``
+(the sandwich by encounter), floored at the diagonal of the inverse (the posterior covariance
+when the weights are right and the samples independent, which also holds the smoothing's
+prior where data are thin). Both exact up to 8000 unknowns, above that stochastic estimates
+with random +-1 probes.
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ class FieldSolution:
     misfit: float
     expected_misfit: float
     solve_s: float
+    sd_method: str = "inverse diagonal"
 
 
 def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
@@ -131,31 +138,71 @@ def _gauge_penalty(sets: list[CellSet], index: dict, n: int, gauge: str, referen
     return sp.csr_matrix((np.ones(g_r.size), (g_r, g_c)), shape=(n, n))
 
 
+def unknown_positions(index: dict[tuple[int, int, int], int], col, row, radar) -> np.ndarray:
+    """The unknown pair of each (cell col, cell row, radar), vectorised over the arrays, from the index
+    ``solve_field`` gives its ``scores`` function; a key not in the index is an error (every sample's
+    (cell, radar) has an unknown)."""
+    keys = np.array(list(index), dtype=np.int64).reshape(-1, 3)
+    pos = np.array(list(index.values()), dtype=np.int64)
+
+    def code(c, r, i):
+        return ((np.asarray(c, np.int64) + 2**20) * 2**21 + (np.asarray(r, np.int64) + 2**20)) * 2**12 + np.asarray(i, np.int64)
+
+    known = code(keys[:, 0], keys[:, 1], keys[:, 2])
+    order = np.argsort(known)
+    wanted = code(col, row, radar)
+    at = np.clip(np.searchsorted(known[order], wanted), 0, max(known.size - 1, 0))
+    if known.size == 0 or np.any(known[order][at] != wanted):
+        raise ValueError("a sample's (cell, radar) has no unknown in the field")
+    return pos[order][at]
+
+
 EXACT_DIAGONAL_MAX = 8000  # unknowns up to which the diagonal of the inverse is computed exactly
 
 
-def _inverse_diagonal(lu, n: int, n_probes: int, seed: int) -> np.ndarray:
-    """diag(M^-1): exactly, by solves against blocks of unit vectors, up to EXACT_DIAGONAL_MAX
-    unknowns; above, the stochastic estimate mean(v * M^-1 v) over +-1 probes (relative error
-    about sqrt(2 / n_probes) where the inverse is nearly diagonal, worse where smoothing
-    correlates the cells)."""
+def _inverse_diagonal(lu, n: int, n_probes: int, seed: int, scores=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """diag(M^-1) and, with ``scores`` G (sparse, n x encounters), diag(M^-1 G G' M^-1) (else None).
+
+    Exactly, by solves against blocks of unit vectors (M^-1's rows, M being symmetric, times G give
+    the sandwich's rows), up to EXACT_DIAGONAL_MAX unknowns; above, the stochastic estimates
+    mean(v * M^-1 v) and mean((M^-1 G w)^2) over +-1 probes v of the unknowns and w of the
+    encounters, in one solve (relative error about sqrt(2 / n_probes) where the inverse is nearly
+    diagonal, worse where smoothing correlates the cells)."""
     if n <= EXACT_DIAGONAL_MAX:
         diag = np.empty(n)
+        sandwich = None if scores is None else np.empty(n)
+        gt = None if scores is None else sp.csr_matrix(scores.T)
         for start in range(0, n, 512):
             stop = min(n, start + 512)
             block = np.zeros((n, stop - start))
             block[np.arange(start, stop), np.arange(stop - start)] = 1.0
-            diag[start:stop] = lu.solve(block)[np.arange(start, stop), np.arange(stop - start)]
-        return diag
-    probes = np.random.default_rng(seed).choice([-1.0, 1.0], size=(n, n_probes))
-    return np.mean(probes * lu.solve(probes), axis=1)
+            inv = lu.solve(block)  # M^-1's columns start..stop, its rows by symmetry
+            diag[start:stop] = inv[np.arange(start, stop), np.arange(stop - start)]
+            if gt is not None:  # rows of G' M^-1, a few thousand encounters at a time
+                sandwich[start:stop] = sum(np.sum(np.asarray(gt[e0:e0 + 4096] @ inv) ** 2, axis=0)
+                                           for e0 in range(0, gt.shape[0], 4096))
+        return diag, sandwich
+    rng = np.random.default_rng(seed)
+    probes = rng.choice([-1.0, 1.0], size=(n, n_probes))
+    if scores is None:
+        return np.mean(probes * lu.solve(probes), axis=1), None
+    w = np.random.default_rng(seed + 2).choice([-1.0, 1.0], size=(scores.shape[1], n_probes))
+    both = lu.solve(np.hstack([probes, np.asarray(scores @ w)]))
+    return np.mean(probes * both[:, :n_probes], axis=1), np.mean(both[:, n_probes:] ** 2, axis=1)
 
 
 def solve_field(
-    sets: list[CellSet], *, gauge: str, reference: int | None, method: str, fallback: float, n_probes: int, seed: int = 0
+    sets: list[CellSet], *, gauge: str, reference: int | None, method: str, fallback: float, n_probes: int, seed: int = 0,
+    scores=None,
 ) -> FieldSolution:
     """The field minimising data misfit + lambda * roughness + gauge, lambda chosen by ``method``
-    (``discrepancy``, ``gcv`` or ``fixed`` at ``fallback``), with sds from the inverse's diagonal."""
+    (``discrepancy``, ``gcv`` or ``fixed`` at ``fallback``).
+
+    Standard deviations: without ``scores``, the square roots of the inverse's diagonal; with
+    ``scores``, a function ``scores(shift, index)`` of the solution's shifts (n_unknown_pairs, 2)
+    and the unknown pairs' index keyed (cell col, cell row, radar), returning the per-encounter
+    scores (sparse, 2 n_unknown_pairs x encounters), the sandwich estimate by encounter
+    ``diag(M^-1 (sum_e g_e g_e') M^-1)`` floored at the inverse's diagonal."""
     import time
 
     keys, data, lap, fixed, rhs, scale = _assemble(sets, gauge, reference)
@@ -181,8 +228,16 @@ def solve_field(
     t1 = time.perf_counter()
     lu, s, misfit = solve(lam)
     solve_s = time.perf_counter() - t1
-    sd = np.sqrt(np.maximum(_inverse_diagonal(lu, s.size, n_probes, seed), 0.0))
-    return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s)
+    g = None
+    if scores is not None:
+        g = scores(s.reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
+    var, sandwich = _inverse_diagonal(lu, s.size, n_probes, seed, g)
+    sd_method = "inverse diagonal"
+    if sandwich is not None:
+        var = np.maximum(var, sandwich)
+        sd_method = f"sandwich by encounter ({g.shape[1]} encounters), floored at the inverse diagonal"
+    sd = np.sqrt(np.maximum(var, 0.0))
+    return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s, sd_method)
 
 
 def _gcv_lambda(solve, data, n: int, dof: float, scale: float, seed: int) -> tuple[float, str]:

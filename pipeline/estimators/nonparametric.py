@@ -22,12 +22,12 @@ import pyarrow as pa
 from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig
 from pipeline.estimators.base import EstimationError, Estimator, PartSource, gauge_reference, register
-from pipeline.estimators.cell_sets import accumulate_cell, set_dimension
+from pipeline.estimators.cell_sets import accumulate_cell, set_dimension, tuple_scores
 from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import (
     ENCOUNTER_SPANS_SQL, FittedHeights, encounter_heights, field_height_settings, height_offset_rows,
 )
-from pipeline.estimators.field_solve import CellSet, solve_field
+from pipeline.estimators.field_solve import CellSet, solve_field, unknown_positions
 from pipeline.estimators.measurement import NetworkGeometry, local_view
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.synchronised import synchronised_positions
@@ -127,7 +127,7 @@ class NonparametricEstimator(Estimator):
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         cell_rows = sorted(sets, key=lambda r: r["cell"])
         source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
-        solution = self._solve(source, cell_rows, reference)
+        solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars))
         self._store(source, solution, cell_rows, cfg.min_tuples)
         self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
         self.n_encounters_ = int(tuples["encounter_id"].n_unique())
@@ -149,8 +149,9 @@ class NonparametricEstimator(Estimator):
         fitted: list[FittedHeights] = [self.fitted_heights_[e] for e in self.used_encounters_ if e in self.fitted_heights_]
         return height_offset_rows(self.name, fitted, self.encounter_spans_, self.cell_size_m_)
 
-    def _solve(self, source: PartSource, cell_rows: list[dict], reference: int | None):
-        """Stage 2 over the cells' quadratics (cell_sets or cross_track_sets rows)."""
+    def _solve(self, source: PartSource, cell_rows: list[dict], reference: int | None, scores=None):
+        """Stage 2 over the cells' quadratics (cell_sets or cross_track_sets rows); ``scores``: the
+        per-encounter scores for the sandwich sds (``field_solve.solve_field``)."""
         t0 = time.perf_counter()
         source.progress(2, 3)
         sets = [
@@ -161,7 +162,8 @@ class NonparametricEstimator(Estimator):
         ]
         cfg = self.config
         solution = solve_field(sets, gauge=self.gauge.kind, reference=reference, method=cfg.lambda_method,
-                               fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes)
+                               fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes, scores=scores)
+        self.sd_method_ = solution.sd_method
         self.timings_["solve_s"] = time.perf_counter() - t0
         self.timings_["final_solve_s"] = solution.solve_s
         return solution
@@ -252,3 +254,28 @@ def _cells_with_index(tuples: pa.Table, radars: tuple[str, ...], n_radars: int) 
     index = {r: i for i, r in enumerate(radars)}
     df = pl.from_arrow(tuples).with_columns(pl.col("radar").replace_strict(index, return_dtype=pl.Int64).alias("radar_idx"))
     return cells_part(df.to_arrow(), n_radars)
+
+
+def _tuple_scores(tuples: pl.DataFrame, radars: tuple[str, ...]):
+    """The per-encounter scores of the tuples (``cell_sets.tuple_scores``) as a function of the
+    solution's shifts and its unknown index keyed (cell col, cell row, radar), for the sandwich sds:
+    one tuple per (cell, encounter, epoch), as in ``cells_part``."""
+    index = {r: i for i, r in enumerate(radars)}
+    t = tuples.select(
+        "east_m", "north_m", "w_ee", "w_en", "w_nn", "cell_col", "cell_row",
+        pl.col("radar").replace_strict(index, return_dtype=pl.Int64).alias("radar_idx"),
+        pl.struct("cell", "encounter_id", "epoch_s").rank("dense").alias("tuple"),
+        pl.col("encounter_id").rank("dense").alias("cluster"),
+    )
+    z = np.stack([t["east_m"].to_numpy(), t["north_m"].to_numpy()], axis=1)
+    W = np.stack([np.stack([t["w_ee"].to_numpy(), t["w_en"].to_numpy()], 1),
+                  np.stack([t["w_en"].to_numpy(), t["w_nn"].to_numpy()], 1)], axis=1)
+    tuple_id = t["tuple"].to_numpy().astype(np.int64)
+    cluster = t["cluster"].to_numpy().astype(np.int64) - 1
+    col, row, radar = (t[c].to_numpy() for c in ("cell_col", "cell_row", "radar_idx"))
+
+    def scores(shift: np.ndarray, unknown_index: dict):
+        unknown = unknown_positions(unknown_index, col, row, radar)
+        return tuple_scores(z, W, unknown, tuple_id, shift, cluster, int(cluster.max()) + 1 if cluster.size else 0)
+
+    return scores

@@ -18,10 +18,11 @@ from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
 from pipeline.estimators.base import EstimationError, PartSource, gauge_reference, register
 from pipeline.estimators.cell_sets import set_dimension
-from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
+from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, pair_scores, time_biases
 from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
+from pipeline.estimators.field_solve import unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.trajectory import segment_line
@@ -78,34 +79,43 @@ def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cf
     return [pl.DataFrame(rows, schema_overrides={"along_m": pl.Float64, "along_var_m2": pl.Float64})]
 
 
+def pair_measurements(g: pl.DataFrame, index: dict[str, int], tau: np.ndarray | None = None,
+                      tau_sd: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """The linear measurements of segment pairs (rows of ``g``): global radar a and b, unit vector,
+    value, variance and the row of ``g`` each comes from. Each pair's cross-track offset measures
+    ``normal . (s_b - s_a)``; with time biases ``tau`` (from a first, cross-track-only field), the
+    along-track offset corrected for them, ``along + v (tau_b - tau_a)``, measures
+    ``direction . (s_b - s_a)`` too: a cell crossed in one direction only then sees the whole shift
+    difference."""
+    ra = np.array([index[r] for r in g["radar_a"]], dtype=np.int64)
+    rb = np.array([index[r] for r in g["radar_b"]], dtype=np.int64)
+    row = np.arange(g.height)
+    parts = [(ra, rb, np.stack([g["normal_east"].to_numpy(), g["normal_north"].to_numpy()], axis=1),
+              g["cross_m"].to_numpy(), g["cross_var_m2"].to_numpy(), row)]
+    if tau is not None:
+        timed = g["along_m"].is_not_null().to_numpy() & (g["speed_mps"].to_numpy() > 50.0)
+        v = g["speed_mps"].to_numpy()[timed]
+        parts.append((ra[timed], rb[timed],
+                      np.stack([g["direction_east"].to_numpy(), g["direction_north"].to_numpy()], axis=1)[timed],
+                      g["along_m"].to_numpy()[timed] + v * (tau[rb[timed]] - tau[ra[timed]]),
+                      g["along_var_m2"].to_numpy()[timed] + v**2 * (tau_sd[ra[timed]] ** 2 + tau_sd[rb[timed]] ** 2),
+                      row[timed]))
+    return tuple(np.concatenate(x) for x in zip(*parts))
+
+
 def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | None = None,
                     tau_sd: np.ndarray | None = None) -> list[dict]:
-    """One group of cells: the quadratic of each cell from its pairs' cross-track offsets.
-
-    With time biases ``tau`` (from a first, cross-track-only field), the along-track offsets
-    corrected for them, ``along + v (tau_b - tau_a)``, measure ``d . (s_b - s_a)`` too: a cell
-    crossed in one direction only then sees the whole shift difference.
-    """
+    """One group of cells: the quadratic of each cell from its pairs' measurements
+    (``pair_measurements``: the cross-track offsets, and with ``tau`` the along-track ones)."""
     index = {r: i for i, r in enumerate(radars)}
     df = pl.from_arrow(pairs).sort(["cell", "encounter_id", "segment_a", "segment_b", "cross_m"])
     out = []
     for (cell,), g in df.group_by(["cell"], maintain_order=True):
-        ra = np.array([index[r] for r in g["radar_a"]])
-        rb = np.array([index[r] for r in g["radar_b"]])
+        ra, rb, vectors, values, variances, _ = pair_measurements(g, index, tau, tau_sd)
         present = np.unique(np.concatenate([ra, rb]))
-        la, lb = np.searchsorted(present, ra), np.searchsorted(present, rb)
-        vectors = [np.stack([g["normal_east"].to_numpy(), g["normal_north"].to_numpy()], axis=1)]
-        values, variances, rows_a, rows_b = [g["cross_m"].to_numpy()], [g["cross_var_m2"].to_numpy()], [la], [lb]
-        if tau is not None:
-            timed = g["along_m"].is_not_null().to_numpy() & (g["speed_mps"].to_numpy() > 50.0)
-            v = g["speed_mps"].to_numpy()[timed]
-            vectors.append(np.stack([g["direction_east"].to_numpy(), g["direction_north"].to_numpy()], axis=1)[timed])
-            values.append(g["along_m"].to_numpy()[timed] + v * (tau[rb[timed]] - tau[ra[timed]]))
-            variances.append(g["along_var_m2"].to_numpy()[timed] + v**2 * (tau_sd[ra[timed]] ** 2 + tau_sd[rb[timed]] ** 2))
-            rows_a.append(la[timed])
-            rows_b.append(lb[timed])
-        A, b, c, dof = accumulate_pairs(np.concatenate(rows_a), np.concatenate(rows_b), np.concatenate(vectors),
-                                        np.concatenate(values), np.concatenate(variances), present.size)
+        la, lb = np.searchsorted(present, ra[: g.height]), np.searchsorted(present, rb[: g.height])  # the pairs
+        A, b, c, dof = accumulate_pairs(np.searchsorted(present, ra), np.searchsorted(present, rb), vectors, values,
+                                        variances, present.size)
         out.append({
             "cell": cell, "cell_col": int(g["cell_col"][0]), "cell_row": int(g["cell_row"][0]),
             "radar_idx": present.tolist(), "a": A.ravel().tolist(), "b": b.tolist(), "c": c, "n_tuples": g.height,
@@ -198,8 +208,12 @@ class TimeRobustEstimator(NonparametricEstimator):
         cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars), key=lambda r: r["cell"])
         source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
-        solution = self._solve(source, cell_rows, reference)
+        # the sandwich sds only for the published solve (the first one gives the time biases)
+        final = not (self.time_robust.use_along_track)
+        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars) if final else None)
         self._time_biases(pairs, solution, cell_rows, geom, reference)
+        if not final and not np.isfinite(self.time_bias_).any():  # no second pass: this one is published
+            solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
         if self.time_robust.use_along_track and np.isfinite(self.time_bias_).any():
             # second pass: the along-track offsets, corrected for the time biases, as more information
             t3 = time.perf_counter()
@@ -209,7 +223,7 @@ class TimeRobustEstimator(NonparametricEstimator):
                                key=lambda r: r["cell"])
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
             self.timings_["along_track_pass_s"] = time.perf_counter() - t3
-            solution = self._solve(source, cell_rows, reference)
+            solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars, tau, tau_sd))
         self._store(source, solution, cell_rows, self.time_robust.min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
@@ -257,3 +271,21 @@ class TimeRobustEstimator(NonparametricEstimator):
         return table.with_columns(
             pl.Series("time_bias_s", tau).fill_nan(None), pl.Series("time_bias_sd_s", sd).fill_nan(None)
         )
+
+
+def _pair_scores(pairs: pl.DataFrame, radars: tuple[str, ...], tau: np.ndarray | None = None,
+                 tau_sd: np.ndarray | None = None):
+    """The per-encounter scores of the pairs' measurements (``pair_measurements``, as the cells'
+    quadratics were built: ``cross_track.pair_scores``) as a function of the solution's shifts and
+    its unknown index keyed (cell col, cell row, radar), for the sandwich sds."""
+    index = {r: i for i, r in enumerate(radars)}
+    ra, rb, vectors, values, variances, row = pair_measurements(pairs, index, tau, tau_sd)
+    col, cell_row = pairs["cell_col"].to_numpy()[row], pairs["cell_row"].to_numpy()[row]
+    cluster = pairs["encounter_id"].rank("dense").to_numpy().astype(np.int64)[row] - 1
+
+    def scores(shift: np.ndarray, unknown_index: dict):
+        ua = unknown_positions(unknown_index, col, cell_row, ra)
+        ub = unknown_positions(unknown_index, col, cell_row, rb)
+        return pair_scores(ua, ub, vectors, values, variances, shift, cluster, int(cluster.max()) + 1 if cluster.size else 0)
+
+    return scores
