@@ -8,7 +8,8 @@ with range to 200-300 m), `constant`, `time` (time-stamp biases of +1.5 s and -2
 the relative shifts (the part radar data can see) over the supported cells, for the
 nonparametric and time-robust fields and the parametric constant model's
 piecewise-constant field, against the truth; the time-robust relative time biases;
-and on `constant`, how closely the fields agree with each other, per cell.
+and on `constant`, how closely the fields agree with each other, per cell. Beside each error,
+the RMS of error / reported sd over the rows and coordinates (1 when the sds are honest).
 """
 
 from __future__ import annotations
@@ -26,7 +27,9 @@ from rich.table import Table
 
 from pipeline.warehouse.cluster import WarehouseParts, dask_client
 from pipeline.config import load_config
-from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
+from pipeline.products.evaluation import (
+    CELL_HEIGHTS_SQL, field_error_summary, field_errors, field_truth, relative_shift_error,
+)
 from pipeline.run import run_estimate, simulate_and_ingest
 from pipeline.simulation.simulate import SCENARIOS
 
@@ -42,6 +45,12 @@ def agreement(field: pl.DataFrame, other_east: np.ndarray, other_north: np.ndarr
             f"95th percentile {np.percentile(diff, 95):.1f} m, within 10 m: {100 * np.mean(diff <= 10):.0f}%")
 
 
+def error_over_sd(field: pl.DataFrame, truth: np.ndarray) -> float:
+    """RMS over rows (cells with two or more radars) and coordinates of the relative-shift error over
+    the row's reported sd: 1 when the sds are honest (``jobs/monte_carlo.field_errors``)."""
+    return field_error_summary(field_errors(field, truth))["z"]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", default=None)
@@ -53,7 +62,8 @@ def main() -> int:
     work = Path(args.workdir or tempfile.mkdtemp(prefix="radar-bias-field-"))
     console = Console(width=140)
     config = load_config()
-    table = Table("scenario", "field", "cells", "RMS error of relative shifts", "RMS true", "error / truth", "lambda")
+    table = Table("scenario", "field", "cells", "RMS error of relative shifts", "RMS true", "error / truth",
+                  "RMS error / sd", "lambda")
     with dask_client(config) as client:
         for name in args.scenarios.split(","):
             net = simulate_and_ingest(SCENARIOS[name], args.seed, work / name, config)
@@ -76,9 +86,10 @@ def main() -> int:
                 est = outcomes.get(label)
                 lam = f"{est.estimator.lambda_:.3g}" if est is not None else ""
                 table.add_row(name, label, f"{err['n_cells']:,}", f"{err['rms_error_m']:.1f} m", f"{err['rms_true_m']:.1f} m",
-                              f"{100 * err['ratio']:.1f}%", lam)
+                              f"{100 * err['ratio']:.1f}%", f"{error_over_sd(field, truth):.2f}", lam)
                 console.print(f"{name}: {label}: {100 * err['ratio']:.1f}% ({err['rms_error_m']:.1f} m of "
-                              f"{err['rms_true_m']:.1f} m, {err['n_cells']:,} cells)")
+                              f"{err['rms_true_m']:.1f} m, {err['n_cells']:,} cells), RMS error / sd "
+                              f"{error_over_sd(field, truth):.2f}")
             tr = outcomes["time-robust"]
             true_tau = np.array([radars[r].time_bias_s for r in tr.radar_bias["radar"]])
             est_tau = tr.radar_bias["time_bias_s"].to_numpy()

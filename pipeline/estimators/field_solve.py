@@ -11,15 +11,18 @@ radar's shift. The normal equations are one sparse symmetric positive definite s
 solution equals its expected value at the true shifts (the tuples' degrees of freedom),
 found by bisection on log(lambda); if the misfit cannot reach it, the configured
 fallback is used and the choice is recorded as such.
-Standard deviations: the estimate is ``s = M^-1 r`` (M the normal matrix, r the data's
-right-hand side), so its covariance is ``M^-1 Var(r) M^-1``. The samples of one encounter are
-correlated (one smoothed track per radar, one line per segment, crossing several cells),
-which the quadratics treat as independent; so with the per-encounter scores ``g_e`` (the
-encounter's part of ``r - D s`` at the solution) ``Var(r)`` is estimated by ``sum_e g_e g_e'``
-(the sandwich by encounter), floored at the diagonal of the inverse (the posterior covariance
-when the weights are right and the samples independent, which also holds the smoothing's
-prior where data are thin). Both exact up to 8000 unknowns, above that stochastic estimates
-with random +-1 probes.
+Standard deviations. With ``M = D + lambda L + gauge`` (D the data's normal matrix, L the
+roughness Laplacian), the posterior covariance when the weights are right and the samples
+independent is ``M^-1 = M^-1 (D + lambda L) M^-1`` (up to the stiff gauge's negligible part):
+the data's part and the smoothing prior's, which is what holds a thinly supported cell's sd
+up. But the samples of one encounter are correlated (one smoothed track per radar, one line
+per segment, crossing several cells), which D treats as independent. So with the
+per-encounter scores ``g_e`` (the encounter's part of ``r - D s`` at the solution, r the
+right-hand side) D is replaced by the sandwich by encounter ``sum_e g_e g_e'``: the
+covariance is ``M^-1 (sum_e g_e g_e' + lambda L) M^-1``. Exact up to 8000 unknowns (from the
+rows of M^-1), above that a stochastic estimate ``mean((M^-1 (G w + sqrt(lambda) B u))^2)``
+over random +-1 weights w of the encounters and u of the roughness edges (``L = B B'``), the
+same number of solves as the plain ``mean(v * M^-1 v)`` without scores.
 """
 
 from __future__ import annotations
@@ -72,10 +75,11 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
             keys.append((k, r))
     n = 2 * len(keys)
     data, rhs, scale = _data_term(sets, index, n)
-    lap = _neighbour_laplacian(sets, index, n)
+    edges = _neighbour_edges(sets, index)
+    lap = _neighbour_laplacian(edges, n)
     gauge_m = _gauge_penalty(sets, index, n, gauge, reference)
     ridge = sp.identity(n, format="csr") * (1e-9 * scale)
-    return keys, data, lap, gauge_m * (1e4 * scale) + ridge, rhs, scale
+    return keys, data, lap, gauge_m * (1e4 * scale) + ridge, rhs, scale, edges
 
 
 def _data_term(sets: list[CellSet], index: dict, n: int):
@@ -95,8 +99,8 @@ def _data_term(sets: list[CellSet], index: dict, n: int):
     return data, rhs, float(np.median(np.concatenate(diag_scale))) or 1.0
 
 
-def _neighbour_laplacian(sets: list[CellSet], index: dict, n: int):
-    """sum over cells sharing an edge, radar by radar, of |s_k - s_l|^2, as a sparse matrix."""
+def _neighbour_edges(sets: list[CellSet], index: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The unknown pairs (k, l) of one radar in two cells sharing an edge, as two index arrays."""
     where = {(cs.col, cs.row): k for k, cs in enumerate(sets)}
     r_l, c_l = [], []
     for k, cs in enumerate(sets):
@@ -108,7 +112,13 @@ def _neighbour_laplacian(sets: list[CellSet], index: dict, n: int):
                 if (l, r) in index:
                     r_l.append(index[(k, r)])
                     c_l.append(index[(l, r)])
-    ia, ib = np.array(r_l, dtype=np.int64), np.array(c_l, dtype=np.int64)
+    return np.array(r_l, dtype=np.int64), np.array(c_l, dtype=np.int64)
+
+
+def _neighbour_laplacian(edges: tuple[np.ndarray, np.ndarray], n: int):
+    """sum over the edges (``_neighbour_edges``), coordinate by coordinate, of |s_k - s_l|^2, as a sparse
+    matrix: B B' with B the edges' incidence (``_edge_incidence``)."""
+    ia, ib = edges
     lap_rows, lap_cols, lap_vals = [], [], []
     for d in (0, 1):
         a, b = 2 * ia + d, 2 * ib + d
@@ -120,6 +130,16 @@ def _neighbour_laplacian(sets: list[CellSet], index: dict, n: int):
                                                         np.concatenate(lap_cols) if lap_cols else [])),
         shape=(n, n),
     )
+
+
+def _edge_incidence(edges: tuple[np.ndarray, np.ndarray], n: int) -> sp.csr_matrix:
+    """B (n x 2 edges): per edge and coordinate, +1 at the first unknown and -1 at the second, so that
+    the roughness sum_edges |s_k - s_l|^2 is |B's|^2 and the Laplacian B B'."""
+    ia, ib = edges
+    rows = np.concatenate([2 * ia, 2 * ia + 1, 2 * ib, 2 * ib + 1])
+    cols = np.concatenate([2 * np.arange(ia.size), 2 * np.arange(ia.size) + 1] * 2)
+    vals = np.concatenate([np.ones(2 * ia.size), -np.ones(2 * ia.size)])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n, 2 * ia.size))
 
 
 def _gauge_penalty(sets: list[CellSet], index: dict, n: int, gauge: str, reference: int | None):
@@ -160,35 +180,42 @@ def unknown_positions(index: dict[tuple[int, int, int], int], col, row, radar) -
 EXACT_DIAGONAL_MAX = 8000  # unknowns up to which the diagonal of the inverse is computed exactly
 
 
-def _inverse_diagonal(lu, n: int, n_probes: int, seed: int, scores=None) -> tuple[np.ndarray, np.ndarray | None]:
-    """diag(M^-1) and, with ``scores`` G (sparse, n x encounters), diag(M^-1 G G' M^-1) (else None).
-
-    Exactly, by solves against blocks of unit vectors (M^-1's rows, M being symmetric, times G give
-    the sandwich's rows), up to EXACT_DIAGONAL_MAX unknowns; above, the stochastic estimates
-    mean(v * M^-1 v) and mean((M^-1 G w)^2) over +-1 probes v of the unknowns and w of the
-    encounters, in one solve (relative error about sqrt(2 / n_probes) where the inverse is nearly
-    diagonal, worse where smoothing correlates the cells)."""
+def _inverse_diagonal(lu, n: int, n_probes: int, seed: int) -> np.ndarray:
+    """diag(M^-1): exactly, by solves against blocks of unit vectors, up to EXACT_DIAGONAL_MAX
+    unknowns; above, the stochastic estimate mean(v * M^-1 v) over +-1 probes (relative error
+    about sqrt(2 / n_probes) where the inverse is nearly diagonal, worse where smoothing
+    correlates the cells)."""
     if n <= EXACT_DIAGONAL_MAX:
         diag = np.empty(n)
-        sandwich = None if scores is None else np.empty(n)
-        gt = None if scores is None else sp.csr_matrix(scores.T)
+        for start in range(0, n, 512):
+            stop = min(n, start + 512)
+            block = np.zeros((n, stop - start))
+            block[np.arange(start, stop), np.arange(stop - start)] = 1.0
+            diag[start:stop] = lu.solve(block)[np.arange(start, stop), np.arange(stop - start)]
+        return diag
+    probes = np.random.default_rng(seed).choice([-1.0, 1.0], size=(n, n_probes))
+    return np.mean(probes * lu.solve(probes), axis=1)
+
+
+def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int) -> np.ndarray:
+    """diag(M^-1 H H' M^-1) for a sparse H (n x k): exactly up to EXACT_DIAGONAL_MAX unknowns, from
+    M^-1's rows (solves against blocks of unit vectors, M being symmetric) times H, a few thousand
+    of H's columns at a time; above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative
+    error about sqrt(2 / n_probes))."""
+    n = factors.shape[0]
+    if n <= EXACT_DIAGONAL_MAX:
+        ht = sp.csr_matrix(factors.T)
+        diag = np.empty(n)
         for start in range(0, n, 512):
             stop = min(n, start + 512)
             block = np.zeros((n, stop - start))
             block[np.arange(start, stop), np.arange(stop - start)] = 1.0
             inv = lu.solve(block)  # M^-1's columns start..stop, its rows by symmetry
-            diag[start:stop] = inv[np.arange(start, stop), np.arange(stop - start)]
-            if gt is not None:  # rows of G' M^-1, a few thousand encounters at a time
-                sandwich[start:stop] = sum(np.sum(np.asarray(gt[e0:e0 + 4096] @ inv) ** 2, axis=0)
-                                           for e0 in range(0, gt.shape[0], 4096))
-        return diag, sandwich
-    rng = np.random.default_rng(seed)
-    probes = rng.choice([-1.0, 1.0], size=(n, n_probes))
-    if scores is None:
-        return np.mean(probes * lu.solve(probes), axis=1), None
-    w = np.random.default_rng(seed + 2).choice([-1.0, 1.0], size=(scores.shape[1], n_probes))
-    both = lu.solve(np.hstack([probes, np.asarray(scores @ w)]))
-    return np.mean(probes * both[:, :n_probes], axis=1), np.mean(both[:, n_probes:] ** 2, axis=1)
+            diag[start:stop] = sum(np.sum(np.asarray(ht[c0:c0 + 4096] @ inv) ** 2, axis=0)
+                                   for c0 in range(0, ht.shape[0], 4096))
+        return diag
+    w = np.random.default_rng(seed + 2).choice([-1.0, 1.0], size=(factors.shape[1], n_probes))
+    return np.mean(lu.solve(np.asarray(factors @ w)) ** 2, axis=1)
 
 
 def solve_field(
@@ -201,11 +228,11 @@ def solve_field(
     Standard deviations: without ``scores``, the square roots of the inverse's diagonal; with
     ``scores``, a function ``scores(shift, index)`` of the solution's shifts (n_unknown_pairs, 2)
     and the unknown pairs' index keyed (cell col, cell row, radar), returning the per-encounter
-    scores (sparse, 2 n_unknown_pairs x encounters), the sandwich estimate by encounter
-    ``diag(M^-1 (sum_e g_e g_e') M^-1)`` floored at the inverse's diagonal."""
+    scores G (sparse, 2 n_unknown_pairs x encounters), ``diag(M^-1 (G G' + lambda L) M^-1)``: the
+    sandwich by encounter for the data, with the smoothing prior's part (module docstring)."""
     import time
 
-    keys, data, lap, fixed, rhs, scale = _assemble(sets, gauge, reference)
+    keys, data, lap, fixed, rhs, scale, edges = _assemble(sets, gauge, reference)
     c_total = sum(cs.c for cs in sets)
     dof = sum(cs.dof for cs in sets)
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
@@ -228,14 +255,13 @@ def solve_field(
     t1 = time.perf_counter()
     lu, s, misfit = solve(lam)
     solve_s = time.perf_counter() - t1
-    g = None
-    if scores is not None:
+    if scores is None:
+        var, sd_method = _inverse_diagonal(lu, s.size, n_probes, seed), "inverse diagonal"
+    else:
         g = scores(s.reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
-    var, sandwich = _inverse_diagonal(lu, s.size, n_probes, seed, g)
-    sd_method = "inverse diagonal"
-    if sandwich is not None:
-        var = np.maximum(var, sandwich)
-        sd_method = f"sandwich by encounter ({g.shape[1]} encounters), floored at the inverse diagonal"
+        var = _sandwich_diagonal(lu, sp.hstack([g, _edge_incidence(edges, s.size) * np.sqrt(lam)], format="csr"),
+                                 n_probes, seed)
+        sd_method = f"sandwich by encounter ({g.shape[1]} encounters) with the smoothing prior"
     sd = np.sqrt(np.maximum(var, 0.0))
     return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s, sd_method)
 

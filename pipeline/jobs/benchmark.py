@@ -108,17 +108,21 @@ class TreeMeter:
         return False
 
 
-def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12, seed: int = 0):
-    """The stage-2 system of a 600 km x 600 km grid at 10 km cells with 8 radars (57,600 unknowns)."""
+def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12, seed: int = 0, sandwich: bool = True,
+                    cells_per_encounter: int = 5):
+    """The stage-2 system of a 600 km x 600 km grid at 10 km cells with 8 radars (57,600 unknowns).
+
+    ``sandwich``: with the sds by encounter the estimators use, each encounter's tuples crossing
+    ``cells_per_encounter`` cells of a row (one tuple index in each), 8,640 encounters."""
     import numpy as np
 
-    from pipeline.estimators.cell_sets import accumulate_cell
-    from pipeline.estimators.field_solve import CellSet, solve_field
+    from pipeline.estimators.cell_sets import accumulate_cell, tuple_scores
+    from pipeline.estimators.field_solve import CellSet, solve_field, unknown_positions
 
     rng = np.random.default_rng(seed)
     radar = np.tile(np.arange(n_radars), tuples)
     tid = np.repeat(np.arange(tuples), n_radars)
-    sets = []
+    sets, rows = [], []
     for col in range(n_cells_side):
         for row in range(n_cells_side):
             z = rng.normal(0, 50, (radar.size, 2))
@@ -126,8 +130,20 @@ def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12,
             W = np.einsum("nij,nkj->nik", L, L) / 900 + np.eye(2) / 2500
             A, b, c, dof = accumulate_cell(z, W, radar, tid, n_radars)
             sets.append(CellSet(f"{col}_{row}", col, row, tuple(range(n_radars)), A, b, c, (tuples,) * n_radars, dof))
+            if sandwich:
+                encounter = (row * (n_cells_side // cells_per_encounter) + col // cells_per_encounter) * tuples + tid
+                rows.append((z, W, np.full(radar.size, col), np.full(radar.size, row), radar,
+                             (col * n_cells_side + row) * tuples + tid, encounter))
+    scores = None
+    if sandwich:
+        z, W, cols, rws, rad, tuple_id, encounter = (np.concatenate(x) for x in zip(*rows))
+
+        def scores(shift, index):
+            return tuple_scores(z, W, unknown_positions(index, cols, rws, rad), tuple_id, shift, encounter,
+                                int(encounter.max()) + 1)
+
     t0 = time.perf_counter()
-    sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48)
+    sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores)
     return 2 * n_radars * len(sets), sol, time.perf_counter() - t0
 
 
@@ -285,7 +301,8 @@ class _Run:
         with TreeMeter() as m:
             unknowns, sol, solve_s = synthetic_solve()
         self.record("stage 2 alone: 600x600 km, 10 km cells, 8 radars", m, 0,
-                    f"{unknowns:,} unknowns: factorise + solve {sol.solve_s:.2f} s, with sd {solve_s:.2f} s (fixed lambda)")
+                    f"{unknowns:,} unknowns: factorise + solve {sol.solve_s:.2f} s, with sd {solve_s:.2f} s (fixed lambda; "
+                    f"{sol.sd_method})")
 
 
 def _print(rows: list[Measure], title: str, work: Path, out) -> None:

@@ -34,6 +34,32 @@ def relative_shift_error(field: pl.DataFrame, truth_east: np.ndarray, truth_nort
             "n_rows": rel.height, "n_cells": rel["cell"].n_unique()}
 
 
+def field_errors(field: pl.DataFrame, truth: np.ndarray) -> pl.DataFrame:
+    """Per bias_field row (cells with two or more radars): the relative-shift error east and north
+    (each radar's shift minus the mean of the cell's rows, against the same of the truth ``truth``
+    (n, 2)), the row's reported sds, and the true relative shift."""
+    f = field.select("cell", "shift_east_m", "shift_north_m", "sd_east_m", "sd_north_m").with_columns(
+        pl.Series("te", truth[:, 0]), pl.Series("tn", truth[:, 1]))
+    f = f.filter(pl.len().over("cell") >= 2)
+    rel = {c: pl.col(c) - pl.col(c).mean().over("cell") for c in ("shift_east_m", "shift_north_m", "te", "tn")}
+    return f.select(
+        (rel["shift_east_m"] - rel["te"]).alias("err_east"), (rel["shift_north_m"] - rel["tn"]).alias("err_north"),
+        "sd_east_m", "sd_north_m", rel["te"].alias("true_east"), rel["tn"].alias("true_north"),
+    )
+
+
+def field_error_summary(rows: pl.DataFrame) -> dict:
+    """Over ``field_errors`` rows and both coordinates: the RMSE, the RMS of the reported sds, their
+    ratio, the RMS of error / sd (``z``: 1 when the sds are honest), the relative-shift error (RMSE
+    over the RMS true relative shift) and the number of rows."""
+    err = np.concatenate([rows["err_east"].to_numpy(), rows["err_north"].to_numpy()])
+    sd = np.concatenate([rows["sd_east_m"].to_numpy(), rows["sd_north_m"].to_numpy()])
+    true = np.concatenate([rows["true_east"].to_numpy(), rows["true_north"].to_numpy()])
+    rmse, rms_sd = float(np.sqrt(np.mean(err**2))), float(np.sqrt(np.mean(sd**2)))
+    return {"rmse": rmse, "rms_sd": rms_sd, "ratio": rmse / rms_sd, "z": float(np.sqrt(np.mean((err / sd) ** 2))),
+            "relative": rmse / float(np.sqrt(np.mean(true**2))), "n": rows.height}
+
+
 def field_truth(field: pl.DataFrame, radars: dict, frame, cell_size_m: float, cell_heights: pl.DataFrame) -> np.ndarray:
     """True shifts (n, 2) of bias_field rows at their cells' centres, at the cells' mean aircraft
     heights (``cell_heights``: cell, h). ``radars``: radar id -> simulate.RadarTruth."""

@@ -60,8 +60,8 @@ def _correlated_tuples(rng, truth, n_enc=100, per_enc=8, noise=5.0, shared=15.0)
             a[:, 5:7])
 
 
-def _fit(rng, truth, noise=5.0, n_probes=8):
-    enc, tid, col, row, radar, z = _correlated_tuples(rng, truth, noise=noise)
+def _fit(rng, truth, noise=5.0, n_probes=8, shared=15.0, lam=1e-6):
+    enc, tid, col, row, radar, z = _correlated_tuples(rng, truth, noise=noise, shared=shared)
     W = np.broadcast_to(np.eye(2) / noise**2, (radar.size, 2, 2)).copy()
     sets = []
     for c, r in CELLS:
@@ -72,7 +72,7 @@ def _fit(rng, truth, noise=5.0, n_probes=8):
     def scores(shift, index):
         return tuple_scores(z, W, unknown_positions(index, col, row, radar), tid, shift, enc, int(enc.max()) + 1)
 
-    kwargs = dict(gauge="mean", reference=None, method="fixed", fallback=1e-6, n_probes=n_probes)
+    kwargs = dict(gauge="mean", reference=None, method="fixed", fallback=lam, n_probes=n_probes)
     model = solve_field(sets, **kwargs)
     sandwich = solve_field(sets, **kwargs, scores=scores)
     true = np.array([truth[CELLS[k]][i] - truth[CELLS[k]].mean(axis=0) for k, i in model.keys])  # the mean gauge
@@ -100,6 +100,23 @@ def test_sandwich_sds_are_honest_where_an_encounters_samples_are_correlated():
     # of 288 error / sd terms (4%); measured 4.6 and 0.92
     assert rms_model > 3.0
     assert 0.8 < rms_sandwich < 1.3
+
+
+def test_sandwich_with_the_prior_is_the_inverse_where_samples_are_independent():
+    # no shared offset: the encounters' scores scatter as the model says, so the sandwich with the
+    # smoothing prior's part comes back to the posterior covariance M^-1, at a smoothing weight
+    # where the prior matters (lambda = 2 on each of an unknown's two edges, against its data
+    # information of 5.6 /m^2)
+    ratios = []
+    for k in range(6):
+        model, sandwich, _ = _fit(np.random.default_rng(10 + k), TRUTH, shared=0.0, lam=2.0)
+        ratios.append(sandwich.sd / model.sd)
+    ratio = np.concatenate(ratios)
+    # each variance from 100 encounters scatters by about sqrt(2 / 100) = 14%, its sd by 7%;
+    # averaged over 6 repetitions and 24 unknowns, the mean ratio within a few % (measured 1.014),
+    # each within 5 of those sds
+    assert 0.9 < float(np.mean(ratio)) < 1.1
+    assert np.all((ratio > 0.6) & (ratio < 1.4))
 
 
 def test_probe_sandwich_agrees_with_the_exact_one(monkeypatch):
