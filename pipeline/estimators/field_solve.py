@@ -19,9 +19,11 @@ up. But the samples of one encounter are correlated (one smoothed track per rada
 per segment, crossing several cells), which D treats as independent. So with the
 per-encounter scores ``g_e`` (the encounter's part of ``r - D s`` at the solution, r the
 right-hand side) D is replaced by the sandwich by encounter ``sum_e g_e g_e'``: the
-covariance is ``M^-1 (sum_e g_e g_e' + lambda L) M^-1``. Exact up to 8000 unknowns (from the
-rows of M^-1), above that a stochastic estimate ``mean((M^-1 (G w + sqrt(lambda) B u))^2)``
-over random +-1 weights w of the encounters and u of the roughness edges (``L = B B'``), the
+covariance is ``M^-1 (sum_e g_e g_e' + lambda L) M^-1``, floored at the model's variance (a
+sandwich from a cell's few encounters can come out small by chance). Exact up to 8000 unknowns
+(from the rows of M^-1, floored at its diagonal), above that a stochastic estimate
+``mean((M^-1 (G w + sqrt(lambda) B u))^2)`` over random +-1 weights w of the encounters and u of
+the roughness edges (``L = B B'``), floored at ``1 / diag(M)`` (a lower bound of diag(M^-1)): the
 same number of solves as the plain ``mean(v * M^-1 v)`` without scores.
 """
 
@@ -197,11 +199,14 @@ def _inverse_diagonal(lu, n: int, n_probes: int, seed: int) -> np.ndarray:
     return np.mean(probes * lu.solve(probes), axis=1)
 
 
-def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int) -> np.ndarray:
-    """diag(M^-1 H H' M^-1) for a sparse H (n x k): exactly up to EXACT_DIAGONAL_MAX unknowns, from
-    M^-1's rows (solves against blocks of unit vectors, M being symmetric) times H, a few thousand
-    of H's columns at a time; above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative
-    error about sqrt(2 / n_probes))."""
+def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int, matrix_diagonal: np.ndarray) -> np.ndarray:
+    """diag(M^-1 H H' M^-1) for a sparse H (n x k), floored at the model's variance: exactly up to
+    EXACT_DIAGONAL_MAX unknowns, from M^-1's rows (solves against blocks of unit vectors, M being
+    symmetric) times H, a few thousand of H's columns at a time, floored at diag(M^-1) from the same
+    rows; above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative error about
+    sqrt(2 / n_probes)), floored at 1 / diag(M) (``matrix_diagonal``; a lower bound of diag(M^-1),
+    which would cost as many solves again). The floor keeps a sandwich from few encounters, which
+    can come out small by chance, from reporting less than the model."""
     n = factors.shape[0]
     if n <= EXACT_DIAGONAL_MAX:
         ht = sp.csr_matrix(factors.T)
@@ -211,11 +216,11 @@ def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int) -> 
             block = np.zeros((n, stop - start))
             block[np.arange(start, stop), np.arange(stop - start)] = 1.0
             inv = lu.solve(block)  # M^-1's columns start..stop, its rows by symmetry
-            diag[start:stop] = sum(np.sum(np.asarray(ht[c0:c0 + 4096] @ inv) ** 2, axis=0)
-                                   for c0 in range(0, ht.shape[0], 4096))
+            sandwich = sum(np.sum(np.asarray(ht[c0:c0 + 4096] @ inv) ** 2, axis=0) for c0 in range(0, ht.shape[0], 4096))
+            diag[start:stop] = np.maximum(sandwich, inv[np.arange(start, stop), np.arange(stop - start)])
         return diag
     w = np.random.default_rng(seed + 2).choice([-1.0, 1.0], size=(factors.shape[1], n_probes))
-    return np.mean(lu.solve(np.asarray(factors @ w)) ** 2, axis=1)
+    return np.maximum(np.mean(lu.solve(np.asarray(factors @ w)) ** 2, axis=1), 1.0 / matrix_diagonal)
 
 
 def solve_field(
@@ -260,8 +265,9 @@ def solve_field(
     else:
         g = scores(s.reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
         var = _sandwich_diagonal(lu, sp.hstack([g, _edge_incidence(edges, s.size) * np.sqrt(lam)], format="csr"),
-                                 n_probes, seed)
-        sd_method = f"sandwich by encounter ({g.shape[1]} encounters) with the smoothing prior"
+                                 n_probes, seed, (data + lap * lam + fixed).diagonal())
+        sd_method = (f"sandwich by encounter ({g.shape[1]} encounters) with the smoothing prior, floored at the model's "
+                     + ("inverse diagonal" if s.size <= EXACT_DIAGONAL_MAX else "1 / diagonal"))
     sd = np.sqrt(np.maximum(var, 0.0))
     return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s, sd_method)
 
