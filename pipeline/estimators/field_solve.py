@@ -265,7 +265,7 @@ def solve_field(
     else:
         g = scores(s.reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
         var = _sandwich_diagonal(lu, sp.hstack([g, _edge_incidence(edges, s.size) * np.sqrt(lam)], format="csr"),
-                                 n_probes, seed, (data + lap * lam + fixed).diagonal())
+                                 n_probes, seed, data.diagonal() + lam * lap.diagonal() + fixed.diagonal())
         sd_method = (f"sandwich by encounter ({g.shape[1]} encounters) with the smoothing prior, floored at the model's "
                      + ("inverse diagonal" if s.size <= EXACT_DIAGONAL_MAX else "1 / diagonal"))
     sd = np.sqrt(np.maximum(var, 0.0))
