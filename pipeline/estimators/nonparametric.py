@@ -85,6 +85,8 @@ class NonparametricEstimator(Estimator):
     fitted_heights_ : each encounter's fitted heights by encounter id (None without height unknowns);
         ``n_heights_fitted_``: how many of them this estimate fitted (the others were kept from the last).
     residual_sd_ : sqrt(misfit / expected misfit) of stage 2.
+    sd_method_ : how the field's sds were computed (``field_solve.solve_field``: the sandwich by
+        encounter with the smoothing prior, floored at the model's variance).
     warnings_, gauge_, timings_ : as every estimator.
     """
 
