@@ -208,12 +208,9 @@ class TimeRobustEstimator(NonparametricEstimator):
         cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars), key=lambda r: r["cell"])
         source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
-        # the sandwich sds only for the published solve (the first one gives the time biases)
-        final = not (self.time_robust.use_along_track)
-        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars) if final else None)
+        # the sds by encounter in both solves (the first one's are published when there is no second pass)
+        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
         self._time_biases(pairs, solution, cell_rows, geom, reference)
-        if not final and not np.isfinite(self.time_bias_).any():  # no second pass: this one is published
-            solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
         if self.time_robust.use_along_track and np.isfinite(self.time_bias_).any():
             # second pass: the along-track offsets, corrected for the time biases, as more information
             t3 = time.perf_counter()
