@@ -127,3 +127,48 @@ def test_probe_sandwich_agrees_with_the_exact_one(monkeypatch):
     # each variance from 400 +-1 probes: relative sd at most sqrt(2 / 400) = 7%, so the sds within
     # 4 of those (halved by the square root) over 24 entries
     np.testing.assert_allclose(probed.sd, exact.sd, rtol=0.15)
+
+
+def test_the_estimators_scores_sum_to_the_gradient_of_the_assembled_system():
+    """The nonparametric and time-robust score builders map each sample to its (cell, radar)
+    unknown: summed over the encounters, their scores are b - D s of the assembled stage 2."""
+    import polars as pl
+
+    from pipeline.estimators.field_solve import _assemble
+    from pipeline.estimators.nonparametric import _tuple_scores, cells_part
+    from pipeline.estimators.time_robust import _pair_scores, cross_sets_part
+
+    rng = np.random.default_rng(8)
+    radars = ("A", "B", "C")
+    rows = []
+    for e in range(12):
+        for epoch in range(6):
+            col, row = CELLS[rng.integers(len(CELLS))]
+            for i in rng.permutation(3)[: rng.integers(2, 4)]:
+                w = rng.uniform(0.5, 2.0, 2)
+                rows.append({"encounter_id": f"e{e}", "epoch_s": float(epoch), "radar": radars[i], "radar_idx": int(i),
+                             "cell_col": col, "cell_row": row, "cell": f"c{col}_{row}", "height_m": 9000.0,
+                             "east_m": rng.normal(0, 30), "north_m": rng.normal(0, 30),
+                             "w_ee": w[0], "w_en": 0.1, "w_nn": w[1]})
+    tuples = pl.DataFrame(rows)
+    pairs = pl.DataFrame([{
+        "encounter_id": f"e{k % 7}", "segment_a": k, "segment_b": 100 + k, "radar_a": radars[k % 2],
+        "radar_b": radars[k % 2 + 1], "normal_east": np.cos(k), "normal_north": np.sin(k), "cross_m": rng.normal(0, 20),
+        "cross_var_m2": rng.uniform(1, 4), "along_m": rng.normal(0, 20), "along_var_m2": rng.uniform(1, 4),
+        "direction_east": -np.sin(k), "direction_north": np.cos(k), "speed_mps": 200.0, "height_m": 9000.0,
+        "cell_col": CELLS[k % 4][0], "cell_row": CELLS[k % 4][1], "cell": f"c{CELLS[k % 4][0]}_{CELLS[k % 4][1]}",
+    } for k in range(40)])
+    tau, tau_sd = np.array([0.5, -0.2, 0.0]), np.full(3, 0.01)
+    for cell_rows, scores in (
+        (cells_part(tuples.to_arrow(), 3), _tuple_scores(tuples, radars)),
+        (cross_sets_part(pairs.to_arrow(), radars, tau, tau_sd), _pair_scores(pairs, radars, tau, tau_sd)),
+    ):
+        sets = [CellSet(r["cell"], r["cell_col"], r["cell_row"], tuple(r["radar_idx"]),
+                        np.array(r["a"]).reshape(2 * len(r["radar_idx"]), -1), np.array(r["b"]), r["c"],
+                        tuple(r["n_by_radar"]), r["dof"]) for r in cell_rows]
+        keys, data, _, _, rhs, _, _ = _assemble(sets, "mean", None)
+        shift = rng.normal(0, 10, (len(keys), 2))
+        index = {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)}
+        g = scores(shift, index)
+        assert g.shape[1] > 1  # more than one encounter
+        np.testing.assert_allclose(np.asarray(g.sum(axis=1)).ravel(), rhs - data @ shift.ravel(), rtol=1e-9, atol=1e-9)
