@@ -7,7 +7,7 @@
 The default is small (the `tiny` scenario: 3 radars, 1 hour, constant biases, ~35k plots per
 seed; 5 seeds). The README's table came from
 ``--scenario tiny --seeds 20 --estimators parametric`` and
-``--scenario position --hours 2 --seeds 3 --estimators nonparametric,time-robust``.
+``--scenario position --seeds 3 --estimators nonparametric,time-robust``.
 
 Per estimator, over all seeds:
 
