@@ -234,7 +234,8 @@ def solve_field(
     ``scores``, a function ``scores(shift, index)`` of the solution's shifts (n_unknown_pairs, 2)
     and the unknown pairs' index keyed (cell col, cell row, radar), returning the per-encounter
     scores G (sparse, 2 n_unknown_pairs x encounters), ``diag(M^-1 (G G' + lambda L) M^-1)``: the
-    sandwich by encounter for the data, with the smoothing prior's part (module docstring)."""
+    sandwich by encounter for the data, with the smoothing prior's part, floored at the model's
+    variance (``_sandwich_diagonal``, module docstring)."""
     import time
 
     keys, data, lap, fixed, rhs, scale, edges = _assemble(sets, gauge, reference)
