@@ -114,6 +114,13 @@ class EncounterResult:
     height_own: np.ndarray = field(default_factory=lambda: np.zeros(0))  # height unknowns with this encounter's own biases free
 
 
+def height_basis(profile: HeightProfile, height_m: np.ndarray, geom: NetworkGeometry, radar: np.ndarray) -> np.ndarray:
+    """(n_plots, n_unknowns): d(true height)/d(height unknowns) of plots reported at ``height_m`` by
+    radars ``radar``; zero rows for a site whose altitudes are geometric (its plots have their true height)."""
+    pressure = ~geom.geometric_heights[radar]
+    return profile.basis(height_m) * pressure[:, None]
+
+
 class EncounterModel:
     """The measurement model of one encounter at given biases, with its derivatives."""
 
@@ -133,8 +140,7 @@ class EncounterModel:
         self.heights = HeightProfile.of(settings.height_terms, data.height_m)
         self.nh = self.heights.n
         # a plot from a site whose altitudes are geometric has its true height: no correction
-        pressure = ~geom.geometric_heights[data.points.radar]
-        self.height_basis = self.heights.basis(data.height_m) * pressure[:, None]
+        self.height_basis = height_basis(self.heights, data.height_m, geom, data.points.radar)
         self.height_prior = np.array([1.0 / settings.prior_height_sd[t] ** 2 for t in self.heights.terms])
         self.height_prior_mean = self._height_prior_mean()
 
@@ -193,6 +199,10 @@ class EncounterModel:
         nt = len(self.settings.terms)
         return b_local.reshape(-1, nt)[self.local_radar, self.settings.terms.index(term)]
 
+    def height_change(self, hpar: np.ndarray) -> np.ndarray:
+        """Per plot, its true height minus its reported one at height unknowns ``hpar``."""
+        return self.height_basis @ hpar
+
     def evaluate(self, coef: np.ndarray, hpar: np.ndarray, b_local: np.ndarray, with_bias: bool = True):
         """Normalised residuals (n, 2), Jacobians wrt the spline (n, 2, 8) and wrt the border: the
         height unknowns and (``with_bias``) the biases, (n, 2, nh [+ nb]); spline column base, velocity."""
@@ -204,7 +214,7 @@ class EncounterModel:
         xy = np.einsum("nk,nkd->nd", basis, window)
         velocity = np.einsum("nk,nkd->nd", dbasis, window)
         if self.nh:
-            rho, az, d_rho, d_az, r_h, a_h = predict(self.geom, d.points, xy, self.height_basis @ hpar, with_height=True)
+            rho, az, d_rho, d_az, r_h, a_h = predict(self.geom, d.points, xy, self.height_change(hpar), with_height=True)
         else:
             rho, az, d_rho, d_az = predict(self.geom, d.points, xy)
         gain = 1.0 + self.term_values(b_local, "gain") * 1e-6
@@ -249,6 +259,10 @@ class EncounterModel:
         """Least-squares spline through the positions corrected by the biases (the linearisation
         point): with biases of a degree the measured positions lie kilometres (many sds) apart
         between radars, and a robust fit started there would reject most plots as gross outliers."""
+        return solveh_banded(*self.initial_equations(b_local), lower=False)
+
+    def initial_equations(self, b_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``initial_trajectory``'s normal equations: the upper band and the right-hand side."""
         d = self.data
         s = d.time_s - self.term_values(b_local, "time")
         base_idx, basis, _ = self.spline.basis(s)
@@ -258,7 +272,7 @@ class EncounterModel:
         w = np.ones((d.n_plots, 2))
         ab = band_accumulate(self.nc, 2 * base_idx, jac, w) + self.penalty
         rhs = scatter_rows(self.nc, 2 * base_idx, np.einsum("prc,pr->pc", jac, xy / sigma[:, None]))
-        return solveh_banded(ab, rhs, lower=False)
+        return ab, rhs
 
     def corrected_xy(self, b_local: np.ndarray, iterations: int = 3) -> np.ndarray:
         """Each plot's position with its radar's range, gain and azimuth biases taken out (Newton on
@@ -322,12 +336,44 @@ def _plain_fit(model: EncounterModel, b_local: np.ndarray, linearized: bool):
     for _ in range(iterations):
         coef, hpar = model.trajectory_step(coef, hpar, b_local, robust)
     e, w, ab, g_c, h_cx, h_xx, g_x, velocity = model.normal_equations(coef, hpar, b_local, robust)
+    solved, S, g = eliminate_spline(ab, g_c, h_cx, h_xx, g_x)
+    rss = float(np.sum(w * e * e) - g_c @ solved[:, 0])
+    return e, w, S, g, rss, float(np.max(np.linalg.norm(velocity, axis=1))), hpar
+
+
+def eliminate_spline(ab: np.ndarray, g_c: np.ndarray, h_cx: np.ndarray, h_xx: np.ndarray, g_x: np.ndarray):
+    """The spline eliminated from the normal equations (banded block ``ab``, gradient ``g_c``, border
+    blocks ``h_cx``, ``h_xx``, border gradient ``g_x``): the solved columns [g_c, h_cx], and the border's
+    reduced information S and gradient g."""
     solved = solveh_banded(ab, np.column_stack([g_c, h_cx]), lower=False)
     S = h_xx - h_cx.T @ solved[:, 1:]
     S = 0.5 * (S + S.T)
     g = g_x - h_cx.T @ solved[:, 0]
-    rss = float(np.sum(w * e * e) - g_c @ solved[:, 0])
-    return e, w, S, g, rss, float(np.max(np.linalg.norm(velocity, axis=1))), hpar
+    return solved, S, g
+
+
+@dataclass(frozen=True)
+class HeightElimination:
+    """The height unknowns eliminated from an encounter's reduced equations over (heights, biases)."""
+    own: np.ndarray  # the heights with the encounter's own biases free under their weak priors
+    cov: np.ndarray  # their covariance given the biases
+    at_b: np.ndarray  # the heights at the biases of the fit
+    gain: np.ndarray  # d(height)/d(b local)
+    S: np.ndarray  # the biases' reduced information and gradient, heights eliminated
+    g: np.ndarray
+    rss_drop: float  # what eliminating them takes off the rss
+
+
+def eliminate_heights(S: np.ndarray, g: np.ndarray, hpar: np.ndarray, nh: int, prior: np.ndarray) -> HeightElimination:
+    """The first ``nh`` unknowns of (S, g) (the height unknowns, fitted at ``hpar``) eliminated; ``prior``:
+    the biases' weak prior information (diagonal) for the encounter's own estimate of its heights."""
+    own = hpar + np.linalg.solve(S + np.diag(np.r_[np.zeros(nh), prior]), g)[:nh]
+    s_hh, s_hb = S[:nh, :nh], S[:nh, nh:]
+    cov = np.linalg.inv(s_hh)
+    k = cov @ np.column_stack([g[:nh], s_hb])
+    reduced = S[nh:, nh:] - s_hb.T @ k[:, 1:]
+    return HeightElimination(own, cov, hpar + k[:, 0], k[:, 1:], 0.5 * (reduced + reduced.T), g[nh:] - s_hb.T @ k[:, 0],
+                             float(g[:nh] @ k[:, 0]))
 
 
 def fit_encounter(
@@ -357,15 +403,9 @@ def fit_encounter(
     prior = np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * model.radars.size)
     height_own = hpar
     if nh:  # the heights with the encounter's own biases free (weak priors), then the heights eliminated
-        height_own = hpar + np.linalg.solve(S + np.diag(np.r_[np.zeros(nh), prior]), g)[:nh]
-        s_hh, s_hb = S[:nh, :nh], S[:nh, nh:]
-        height_cov = np.linalg.inv(s_hh)
-        k = height_cov @ np.column_stack([g[:nh], s_hb])
-        rss -= float(g[:nh] @ k[:, 0])
-        height, height_gain = hpar + k[:, 0], k[:, 1:]
-        S = S[nh:, nh:] - s_hb.T @ k[:, 1:]
-        S = 0.5 * (S + S.T)
-        g = g[nh:] - s_hb.T @ k[:, 0]
+        h = eliminate_heights(S, g, hpar, nh, prior)
+        height_own, height_cov, height, height_gain, S, g = h.own, h.cov, h.at_b, h.gain, h.S, h.g
+        rss -= h.rss_drop
     own_cov = np.linalg.inv(S + np.diag(prior))
     used = w > 0
     k = settings.huber_threshold
@@ -397,28 +437,47 @@ def fit_encounter(
 
 
 def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings,
-                      known: dict[str, np.ndarray] | None = None):
+                      known: dict[str, np.ndarray] | None = None, fitted_now: dict | None = None):
     """Each encounter with its plots placed again at their fitted true heights: the height unknowns
     estimated with the encounter's own biases free (one linearised fit each), so that what is
     built from the positions (synchronised positions, segment lines) carries no height error.
     ``known``: height unknowns already fitted, by encounter id (the same encounters corrected
     by a version: a correction moves plots, not heights). Returns the encounters and, per
-    encounter, the fitted unknowns (``HeightProfile``, values)."""
-    if not settings.height_terms:
+    encounter, the fitted unknowns (``HeightProfile``, values). ``fitted_now``: if given, gets the
+    fits of the encounters not in ``known`` (``height_batch.OwnHeights``, by encounter id).
+
+    The heights are fitted in batches (``height_batch.own_heights``: the plain numpy fit, bit for
+    bit) and every plot is placed in one ``measurement.raised`` call over all the encounters: per
+    plot the same arithmetic as a call per encounter (the same bits), without its per-call cost."""
+    if not settings.height_terms or not encounters:
         return encounters, []
-    out, fitted = [], []
+    from pipeline.estimators.height_batch import own_heights  # it builds on this module
+
+    new = [d for d in encounters if known is None or d.encounter_id not in known]
+    fits = {d.encounter_id: f for d, f in zip(new, own_heights(new, geom, settings))} if new else {}
+    if fitted_now is not None:
+        fitted_now.update(fits)
+    fitted, dh = [], []
     for d in encounters:
-        model = EncounterModel(d, geom, settings)
-        if known is not None and d.encounter_id in known:
-            values = known[d.encounter_id]
+        if d.encounter_id in fits:
+            f = fits[d.encounter_id]
+            profile, basis, values = f.model.heights, f.model.height_basis, f.heights.own
         else:
-            # the plain numpy fit: the time-robust lines amplify the compiled fit's ~1e-13 differences
-            # in these heights to ~5e-7 of its time biases (README, "Fits in compiled loops")
-            values = fit_encounter(d, geom, settings, np.zeros(int(model.params.max()) + 1), linearized=True,
-                                   compiled=False).height_own
-        dh = model.height_basis @ values
-        out.append(dataclasses.replace(d, points=raised(geom, d.points, dh), height_m=d.height_m + dh))
-        fitted.append((model.heights, values))
+            values = known[d.encounter_id]
+            profile = HeightProfile.of(settings.height_terms, d.height_m)
+            basis = height_basis(profile, d.height_m, geom, d.points.radar)
+        dh.append(basis @ values)
+        fitted.append((profile, values))
+    pts = [d.points for d in encounters]
+    moved = raised(geom, PlotPoints(np.concatenate([p.radar for p in pts]), np.concatenate([p.measured_xy for p in pts]),
+                                    np.concatenate([p.measured_up for p in pts]), np.concatenate([p.slopes for p in pts])),
+                   np.concatenate(dh))
+    out, lo = [], 0
+    for d, h in zip(encounters, dh):
+        sl = slice(lo, lo + d.n_plots)
+        lo += d.n_plots
+        placed = PlotPoints(d.points.radar, moved.measured_xy[sl], moved.measured_up[sl], d.points.slopes)
+        out.append(dataclasses.replace(d, points=placed, height_m=d.height_m + h))
     return out, fitted
 
 

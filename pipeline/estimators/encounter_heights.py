@@ -26,7 +26,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline import geometry
-from pipeline.estimators.encounter_fit import FitSettings, fit_encounter, height_fit_settings
+from pipeline.estimators.encounter_fit import FitSettings, height_fit_settings
+from pipeline.estimators.height_batch import OwnHeights, own_heights
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.estimators.partitions import encounters_from_table
 from pipeline.estimators.trajectory import HeightProfile
@@ -85,61 +86,106 @@ def fit_heights(encounter_plots: pa.Table, geom: NetworkGeometry, frame: geometr
                 skip: frozenset[str] = frozenset()) -> list[dict]:
     """One encounter_plots partition: each encounter's height unknowns (except those in ``skip``),
     from one linearised fit at zero biases with the encounter's own constants free under their weak
-    priors, as ``encounter_heights`` rows (without the key columns).
-
-    Their covariance, with the own constants free: the heights' covariance given the constants plus
-    the constants' own covariance carried through the heights' dependence on them; in units of
-    the site sigmas (not scaled by the fit's residuals, which at zero biases hold the biases)."""
-    n_params = len(geom.radars) * len(settings.terms)
+    priors, as ``encounter_heights`` rows (without the key columns): ``heights_row``."""
     if skip:
         encounter_plots = encounter_plots.filter(pc.invert(pc.is_in(encounter_plots["encounter_id"], pa.array(sorted(skip)))))
-    rows = []
-    for d in encounters_from_table(encounter_plots, geom, frame):
-        # the plain numpy fit, as in at_fitted_heights: the time-robust lines amplify the compiled
-        # fit's ~1e-13 differences in these heights to ~1e-6 of its time biases
-        r = fit_encounter(d, geom, settings, np.zeros(n_params), linearized=True, compiled=False)
-        if r.height.size == 0:
-            continue
-        cov = r.height_cov + r.height_gain @ r.own_cov @ r.height_gain.T
-        rows.append({"encounter_id": d.encounter_id, "reference_m": r.height_reference_m,
-                     "values": r.height_own.tolist(), "cov": (0.5 * (cov + cov.T)).ravel().tolist()})
-    return rows
+    encounters = encounters_from_table(encounter_plots, geom, frame)
+    # the plain numpy fit (in batches, bit for bit), as in at_fitted_heights: the time-robust lines
+    # amplify the compiled fit's ~1e-13 differences in these heights to ~1e-6 of its time biases
+    fits = own_heights(encounters, geom, settings) if encounters else []
+    return [row for row in (heights_row(d.encounter_id, f) for d, f in zip(encounters, fits)) if row is not None]
 
 
-def encounter_heights(source, settings: FitSettings | None) -> tuple[dict[str, FittedHeights] | None, int]:
+def heights_row(encounter_id: str, fit: OwnHeights) -> dict | None:
+    """An ``encounter_heights`` row (without the key columns) of one encounter's fitted heights; None
+    without height unknowns. Their covariance, with the own constants free: the heights' covariance
+    given the constants plus the constants' own covariance carried through the heights' dependence
+    on them; in units of the site sigmas (not scaled by the fit's residuals, which at zero biases
+    hold the biases)."""
+    h = fit.heights
+    if h.own.size == 0:
+        return None
+    cov = h.cov + h.gain @ fit.own_cov @ h.gain.T
+    return {"encounter_id": encounter_id, "reference_m": fit.model.heights.reference_m, "values": h.own.tolist(),
+            "cov": (0.5 * (cov + cov.T)).ravel().tolist()}
+
+
+@dataclass
+class HeightCache:
+    """What ``encounter_heights`` keeps for one estimate's settings: the encounters' spans
+    (``ENCOUNTER_SPANS_SQL``), the kept rows and those of them still valid (same settings key,
+    plot count and checksum)."""
+    settings: FitSettings
+    key: str
+    spans: pl.DataFrame
+    kept: pl.DataFrame
+    same: pl.DataFrame
+
+    @classmethod
+    def read(cls, source, settings: FitSettings) -> "HeightCache":
+        """The kept heights of ``source`` (the estimator's PartSource) for ``settings``."""
+        key = settings_key(settings, source.geometry)
+        spans = source.query(ENCOUNTER_SPANS_SQL)
+        kept = _kept(source)
+        same = kept.filter(pl.col("settings_key") == key).join(
+            spans.select("encounter_id", "n_plots", "plots_checksum"), on=["encounter_id", "n_plots", "plots_checksum"],
+            how="semi")
+        return cls(settings, key, spans, kept, same)
+
+    @property
+    def valid_ids(self) -> frozenset[str]:
+        """The encounters whose kept heights hold."""
+        return frozenset(self.same["encounter_id"].to_list())
+
+    @property
+    def complete(self) -> bool:
+        """Every encounter of the plots has kept heights."""
+        return set(self.spans["encounter_id"].to_list()) <= self.valid_ids
+
+    def known(self) -> dict[str, np.ndarray]:
+        """The valid kept heights' values, by encounter id (``at_fitted_heights``'s ``known``)."""
+        return {e: np.array(v) for e, v in zip(self.same["encounter_id"].to_list(), self.same["values"].to_list())}
+
+    def add(self, source, new: list[dict]) -> tuple[dict[str, FittedHeights], int]:
+        """Keep the heights fitted now (``heights_row`` rows, written to ``encounter_heights`` with the
+        kept ones); every encounter's heights by encounter id, and how many were fitted now."""
+        same = self.same
+        if new:
+            fresh = pl.DataFrame(new, schema={"encounter_id": pl.Utf8, "reference_m": pl.Float64,
+                                              "values": pl.List(pl.Float64), "cov": pl.List(pl.Float64)})
+            fresh = fresh.join(self.spans.select("encounter_id", "n_plots", "plots_checksum"), on="encounter_id",
+                               how="left").with_columns(pl.lit(self.key).alias("settings_key"))
+            # other settings' rows only for the encounters still there: a nightly weather table changes
+            # the key every night, and the table holds at most one row per key for the window's encounters
+            wanted = sorted(set(self.spans["encounter_id"].to_list()))
+            kept = self.kept
+            others = kept.filter((pl.col("settings_key") != self.key) & pl.col("encounter_id").is_in(wanted))
+            table = pl.concat([others, same, fresh.select(kept.columns)], how="vertical")
+            source.write_stage("encounter_heights", table.to_arrow())
+            same = pl.concat([same, fresh.select(kept.columns)])
+        terms = tuple(t for t in self.settings.height_terms)
+        out = {}
+        for row in same.iter_rows(named=True):
+            profile = HeightProfile.of(terms, np.array([row["reference_m"]]))
+            n = profile.n
+            out[row["encounter_id"]] = FittedHeights(row["encounter_id"], profile, np.array(row["values"]),
+                                                     np.array(row["cov"]).reshape(n, n))
+        return out, len(new)
+
+
+def encounter_heights(source, settings: FitSettings | None) -> tuple[dict[str, FittedHeights] | None, int,
+                                                                     pl.DataFrame | None]:
     """Every encounter's fitted heights, by encounter id: those kept in ``encounter_heights`` for
     the same settings and plots, the others fitted now (one task per encounter_plots partition)
-    and kept; and how many were fitted now. (None, 0) without height unknowns. ``source`` is the
-    estimator's PartSource."""
+    and kept; how many were fitted now; and the encounters' spans (``ENCOUNTER_SPANS_SQL``).
+    (None, 0, None) without height unknowns. ``source`` is the estimator's PartSource."""
     if settings is None or not settings.height_terms:
-        return None, 0
-    key = settings_key(settings, source.geometry)
-    spans = source.query(ENCOUNTER_SPANS_SQL).select("encounter_id", "n_plots", "plots_checksum")
-    kept = _kept(source)
-    same = kept.filter(pl.col("settings_key") == key).join(spans, on=["encounter_id", "n_plots", "plots_checksum"],
-                                                           how="semi")
-    skip = frozenset(same["encounter_id"].to_list())
-    wanted = set(spans["encounter_id"].to_list())
-    new = [] if wanted <= skip else source.map_parts("encounter_plots", fit_heights, source.geometry, source.frame,
-                                                      settings, skip)
-    if new:
-        fresh = pl.DataFrame(new, schema={"encounter_id": pl.Utf8, "reference_m": pl.Float64,
-                                          "values": pl.List(pl.Float64), "cov": pl.List(pl.Float64)})
-        fresh = fresh.join(spans, on="encounter_id", how="left").with_columns(pl.lit(key).alias("settings_key"))
-        # other settings' rows only for the encounters still there: a nightly weather table changes
-        # the key every night, and the table holds at most one row per key for the window's encounters
-        others = kept.filter((pl.col("settings_key") != key) & pl.col("encounter_id").is_in(sorted(wanted)))
-        table = pl.concat([others, same, fresh.select(kept.columns)], how="vertical")
-        source.write_stage("encounter_heights", table.to_arrow())
-        same = pl.concat([same, fresh.select(kept.columns)])
-    terms = tuple(t for t in settings.height_terms)
-    out = {}
-    for row in same.iter_rows(named=True):
-        profile = HeightProfile.of(terms, np.array([row["reference_m"]]))
-        n = profile.n
-        out[row["encounter_id"]] = FittedHeights(row["encounter_id"], profile, np.array(row["values"]),
-                                                 np.array(row["cov"]).reshape(n, n))
-    return out, len(new)
+        return None, 0, None
+    cache = HeightCache.read(source, settings)
+    new = [] if cache.complete else source.map_parts("encounter_plots", fit_heights, source.geometry, source.frame,
+                                                      settings, cache.valid_ids)
+    heights, n_new = cache.add(source, new)
+    return heights, n_new, cache.spans
 
 
 def _kept(source) -> pl.DataFrame:

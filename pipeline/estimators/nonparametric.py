@@ -25,7 +25,7 @@ from pipeline.estimators.base import EstimationError, Estimator, PartSource, gau
 from pipeline.estimators.cell_sets import accumulate_cell, set_dimension
 from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import (
-    ENCOUNTER_SPANS_SQL, FittedHeights, encounter_heights, field_height_settings, height_offset_rows,
+    FittedHeights, HeightCache, encounter_heights, field_height_settings, height_offset_rows, heights_row,
 )
 from pipeline.estimators.field_solve import CellSet, solve_field
 from pipeline.estimators.measurement import NetworkGeometry, local_view
@@ -107,11 +107,23 @@ class NonparametricEstimator(Estimator):
         self.warnings_: list[str] = []
         reference = gauge_reference(self.gauge, geom.radars)
         source.progress(0, 3)
-        self._fit_heights(source)
-        t0 = time.perf_counter()  # the height pass has its own timing (heights_s)
-        known = None if self.fitted_heights_ is None else {k: f.values for k, f in self.fitted_heights_.items()}
-        parts = source.map_parts(("encounter_plots", "epochs"), synchronised_positions, geom, frame, cfg, source.cell_size_m,
-                                 self.height_fit, known)
+        # the heights kept from the last height pass of these plots; the others are fitted in the
+        # tuples tasks, which read and split the same partitions (one pass over the plots, not two)
+        t0 = time.perf_counter()
+        cache = None if self.height_fit is None else HeightCache.read(source, self.height_fit)
+        self.timings_["heights_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, frame, cfg, source.cell_size_m,
+                                   self.height_fit, None if cache is None else cache.known())
+        parts = [p for frames, _ in results for p in frames]
+        t1 = time.perf_counter()
+        if cache is None:
+            self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = None, 0, None
+        else:
+            self.fitted_heights_, self.n_heights_fitted_ = cache.add(source, [r for _, rows in results for r in rows])
+            self.encounter_spans_ = cache.spans
+        self.timings_["heights_s"] += time.perf_counter() - t1
+        t0 += time.perf_counter() - t1  # tuples_s: without keeping the heights
         if not parts:
             raise EstimationError(
                 "no encounters: the nonparametric estimator needs aircraft seen by at least two radars over a "
@@ -136,10 +148,10 @@ class NonparametricEstimator(Estimator):
 
     def _fit_heights(self, source: PartSource) -> None:
         """Each encounter's heights (``fitted_heights_``), fitted or taken from the last height pass of
-        the same plots and settings (``n_heights_fitted_``: how many were fitted now); ``timings_["heights_s"]``."""
+        the same plots and settings (``n_heights_fitted_``: how many were fitted now); ``timings_["heights_s"]``.
+        (The time-robust estimator's height pass; this one fits them in its tuples tasks.)"""
         t0 = time.perf_counter()
-        self.fitted_heights_, self.n_heights_fitted_ = encounter_heights(source, self.height_fit)
-        self.encounter_spans_ = None if self.fitted_heights_ is None else source.query(ENCOUNTER_SPANS_SQL)
+        self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = encounter_heights(source, self.height_fit)
         self.timings_["heights_s"] = time.perf_counter() - t0
 
     def _height_offsets(self) -> pl.DataFrame | None:
@@ -246,6 +258,17 @@ class NonparametricEstimator(Estimator):
     def _bias_field(self) -> pl.DataFrame:
         """The published field: bias_field_ without its Jacobian columns."""
         return self.bias_field_.drop("_d_rho_e", "_d_rho_n", "_d_az_e", "_d_az_n")
+
+
+def _tuples_part(plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame,
+                 cfg: NonparametricConfig, cell_size_m: float, height_fit: FitSettings | None,
+                 known: dict | None) -> list[tuple[list[pl.DataFrame], list[dict]]]:
+    """One encounter partition's tuples (``synchronised_positions``) and the ``encounter_heights`` rows
+    of the encounters whose heights it fitted (those not in ``known``)."""
+    fitted: dict = {}
+    frames = synchronised_positions(plots, epochs, geom, frame, cfg, cell_size_m, height_fit, known, fitted)
+    rows = [heights_row(e, f) for e, f in fitted.items()]
+    return [(frames, [r for r in rows if r is not None])]
 
 
 def _cells_with_index(tuples: pa.Table, radars: tuple[str, ...], n_radars: int) -> list[dict]:

@@ -24,13 +24,15 @@ from pipeline.grid import cell_index_exprs
 def synchronised_positions(
     plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame, cfg: NonparametricConfig,
     cell_size_m: float, height_fit: FitSettings | None = None, known_heights: dict | None = None,
+    fitted_now: dict | None = None,
 ) -> list[pl.DataFrame]:
     """One encounter partition: every radar's smoothed track evaluated at the encounter's epochs.
 
     With ``height_fit`` (settings with height unknowns) the plots are first placed at each
     encounter's fitted true heights (``encounter_fit.at_fitted_heights``; ``known_heights``:
-    those already fitted, by encounter id): reported altitudes are pressure altitudes, and a
-    height error moves each radar's plots differently.
+    those already fitted, by encounter id; ``fitted_now`` gets the fits of the others, by
+    encounter id): reported altitudes are pressure altitudes, and a height error moves each
+    radar's plots differently.
 
     Returns (in a list, as a partition function does) one frame of tuples rows: encounter_id,
     epoch_s, radar, east_m, north_m (the synchronised position), w_ee, w_en, w_nn (its 2x2
@@ -42,7 +44,7 @@ def synchronised_positions(
     rows = []
     encounters = encounters_from_table(plots, geom, frame)
     if height_fit is not None:
-        encounters, _ = at_fitted_heights(encounters, geom, height_fit, known_heights)
+        encounters, _ = at_fitted_heights(encounters, geom, height_fit, known_heights, fitted_now)
     for enc in encounters:
         info = position_information(geom, enc.points)
         for radar_idx in np.unique(enc.points.radar):

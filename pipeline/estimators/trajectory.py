@@ -21,6 +21,7 @@ because that form gives the band structure directly.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ from scipy.linalg import solveh_banded
 
 BAND = 7  # upper bandwidth of the spline block: each plot touches 4 knots, interleaved east/north
 POLY_BAND = 4  # the polyline's: second differences span 3 knots, 4 unknowns apart
+REDUCE_ROWS = 1024  # sum_by_base reduces at most about this many plots in one call
 
 
 class Spline:
@@ -47,21 +49,14 @@ class Spline:
         f = np.clip(u - i, 0.0, 1.0)
         f2, f3 = f * f, f * f * f
         b = np.stack([(1 - f) ** 3, 3 * f3 - 6 * f2 + 4, -3 * f3 + 3 * f2 + 3 * f + 1, f3], axis=1) / 6.0
-        db = np.stack([-3 * (1 - f) ** 2, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], axis=1) / (6.0 * self.h)
+        # (t0, h, k may be per time: height_batch's splines of several encounters)
+        db = np.stack([-3 * (1 - f) ** 2, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], axis=1) / (6.0 * np.asarray(self.h))[..., None]
         return i, b, db
 
     def penalty_band(self, scale: float) -> np.ndarray:
-        """Upper band of D^T D for second differences of the coefficients (each coordinate), times scale^2."""
-        n = 2 * self.n_coef
-        ab = np.zeros((BAND + 1, n))
-        weights = np.array([1.0, -2.0, 1.0])
-        j = np.arange(self.n_coef - 2)
-        for d in (0, 1):
-            for u in range(3):
-                for v in range(u, 3):
-                    col = 2 * (j + v) + d
-                    np.add.at(ab, (BAND - 2 * (v - u), col), scale**2 * weights[u] * weights[v])
-        return ab
+        """Upper band of D^T D for second differences of the coefficients (each coordinate), times scale^2
+        (read-only: one array per number of coefficients and scale, built once)."""
+        return _penalty_band(self.n_coef, float(scale))
 
     def second_differences(self, coef: np.ndarray, scale: float) -> np.ndarray:
         """(P c) for the penalty: D^T D c times scale^2, flattened like the coefficients."""
@@ -73,6 +68,21 @@ class Spline:
         return scale**2 * out.ravel()
 
 
+@functools.lru_cache(maxsize=512)
+def _penalty_band(n_coef: int, scale: float) -> np.ndarray:
+    n = 2 * n_coef
+    ab = np.zeros((BAND + 1, n))
+    weights = np.array([1.0, -2.0, 1.0])
+    j = np.arange(n_coef - 2)
+    for d in (0, 1):
+        for u in range(3):
+            for v in range(u, 3):
+                col = 2 * (j + v) + d
+                np.add.at(ab, (BAND - 2 * (v - u), col), scale**2 * weights[u] * weights[v])
+    ab.flags.writeable = False
+    return ab
+
+
 def sum_by_base(base: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sum ``values`` (n_plots, ...) over plots sharing a base index: (unique bases, sums)."""
     if base.size > 1 and np.all(base[1:] >= base[:-1]):  # plots in time order: no sort needed
@@ -81,7 +91,16 @@ def sum_by_base(base: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.nd
         order = np.argsort(base, kind="stable")
         sorted_base, sorted_values = base[order], values[order]
     starts = np.flatnonzero(np.concatenate([[True], sorted_base[1:] != sorted_base[:-1]]))
-    return sorted_base[starts], np.add.reduceat(sorted_values, starts, axis=0)
+    n = sorted_values.shape[0]
+    if n <= 2 * REDUCE_ROWS:
+        return sorted_base[starts], np.add.reduceat(sorted_values, starts, axis=0)
+    # reduceat slows several times once its rows leave the cache (height_batch's many encounters):
+    # in pieces cut at run starts, the same sums
+    cuts = np.unique(np.r_[starts[np.searchsorted(starts, np.arange(0, n, REDUCE_ROWS))], n])
+    first = np.searchsorted(starts, cuts)
+    sums = [np.add.reduceat(sorted_values[a:b], starts[i:j] - a, axis=0)
+            for a, b, i, j in zip(cuts[:-1], cuts[1:], first[:-1], first[1:])]
+    return sorted_base[starts], np.concatenate(sums)
 
 
 def band_accumulate(n: int, base: np.ndarray, jac: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -1,0 +1,143 @@
+"""The field estimators' height fit over many encounters at once, bit for bit the plain one.
+
+Each encounter's height unknowns come from one linearised fit at zero biases with the
+encounter's own constants free (``encounter_heights.fit_heights``,
+``encounter_fit.at_fitted_heights``): the plain numpy fit of ``fit_encounter(...,
+linearized=True, compiled=False)``. For one encounter that fit is a few hundred small numpy
+calls, and their per-call cost, not the arithmetic, was its time. Here the per-plot work of
+all the encounters with the same number of border unknowns is done in single calls over their
+plots put end to end, by the same code (``EncounterModel.evaluate`` and ``initial_equations`` on
+a model of the concatenation, whose spline numbers every encounter's coefficients apart); what
+sums over one encounter's plots or solves its equations is still one call per encounter, with
+the same operands. So every number is the plain fit's to the last bit
+(``tests/estimators/test_height_batch.py``). The compiled fit is not an option here: the
+time-robust estimator amplifies its ~1e-13 differences in the heights to ~1e-6 of its time biases.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solveh_banded
+
+from pipeline.estimators.encounter_fit import (
+    EncounterData, EncounterModel, FitSettings, HeightElimination, eliminate_heights, eliminate_spline,
+)
+from pipeline.estimators.measurement import NetworkGeometry, PlotPoints
+from pipeline.estimators.trajectory import BAND, Spline, band_accumulate, scatter_rows
+
+
+@dataclass(frozen=True)
+class OwnHeights:
+    """One encounter's heights from the linearised fit with its own constants free: the model (its
+    ``heights`` profile and ``height_basis``), the elimination (``own``, ``cov``, ``gain``) and the own
+    constants' covariance."""
+    model: EncounterModel
+    heights: HeightElimination
+    own_cov: np.ndarray
+
+
+def own_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings) -> list[OwnHeights]:
+    """Every encounter's height unknowns as ``fit_encounter(d, geom, settings, zeros, linearized=True,
+    compiled=False)`` fits them (``height_own``, ``height_cov``, ``height_gain``, ``own_cov`` equal to its
+    bits), in batches of encounters with as many border unknowns; in the order of ``encounters``."""
+    if not settings.height_terms:
+        raise ValueError("own_heights needs height unknowns (heights.terms)")
+    models = [EncounterModel(d, geom, settings) for d in encounters]
+    out: list[OwnHeights | None] = [None] * len(models)
+    groups: dict[int, list[int]] = {}
+    for i, m in enumerate(models):
+        groups.setdefault(m.nb, []).append(i)
+    for idx in groups.values():
+        for i, fitted in zip(idx, _fit_batch([models[i] for i in idx], geom, settings)):
+            out[i] = fitted
+    return out
+
+
+class _Concatenated(Spline):
+    """The splines of several encounters as one: per plot its encounter's knots, and coefficient
+    indices numbered on from the previous encounter's."""
+
+    def __init__(self, splines: list[Spline], n_plots: np.ndarray):
+        self.t0 = np.repeat([s.t0 for s in splines], n_plots)
+        self.h = np.repeat([s.h for s in splines], n_plots)
+        self.k = np.repeat([s.k for s in splines], n_plots)
+        first = np.cumsum([0] + [s.n_coef for s in splines])
+        self.n_coef = int(first[-1])
+        self.first = np.repeat(first[:-1], n_plots)
+
+    def basis(self, t: np.ndarray):
+        i, b, db = super().basis(t)
+        return i + self.first, b, db
+
+
+class _Batch(EncounterModel):
+    """An EncounterModel over the plots of several encounters with the same biases (same ``nb``) put
+    end to end: what it computes per plot is what each encounter's own model computes."""
+
+    def __init__(self, models: list[EncounterModel], geom: NetworkGeometry, settings: FitSettings):
+        cat = np.concatenate
+        self.models, self.geom, self.settings = models, geom, settings
+        data = [m.data for m in models]
+        pts = [d.points for d in data]
+        points = PlotPoints(cat([p.radar for p in pts]), cat([p.measured_xy for p in pts]),
+                            cat([p.measured_up for p in pts]), cat([p.slopes for p in pts]))
+        self.data = EncounterData("", cat([d.time_s for d in data]), cat([d.range_m for d in data]),
+                                  cat([d.azimuth_deg for d in data]), points, cat([d.height_m for d in data]))
+        self.n_plots = np.array([d.n_plots for d in data])
+        self.plot_start = np.r_[0, np.cumsum(self.n_plots)]
+        self.local_radar = cat([m.local_radar for m in models])
+        self.nb, self.nh = models[0].nb, models[0].nh
+        self.spline = _Concatenated([m.spline for m in models], self.n_plots)
+        self.nc = 2 * self.spline.n_coef
+        self.coef_start = np.r_[0, np.cumsum([m.nc for m in models])]
+        self.penalty_scale = models[0].penalty_scale
+        self.sigma_r, self.sigma_a = cat([m.sigma_r for m in models]), cat([m.sigma_a for m in models])
+        self.height_basis = cat([m.height_basis for m in models])
+        self.__dict__["penalty"] = np.concatenate([m.penalty for m in models], axis=1)
+
+    def height_change(self, hpar: list[np.ndarray]) -> np.ndarray:
+        """Per plot, its true height minus its reported one at each encounter's height unknowns."""
+        return np.concatenate([m.height_change(h) for m, h in zip(self.models, hpar)])
+
+    def plots(self, i: int) -> slice:
+        return slice(self.plot_start[i], self.plot_start[i + 1])
+
+    def coefs(self, i: int) -> slice:
+        return slice(self.coef_start[i], self.coef_start[i + 1])
+
+
+def _fit_batch(models: list[EncounterModel], geom: NetworkGeometry, settings: FitSettings) -> list[OwnHeights]:
+    """``_plain_fit(model, zeros, linearized=True)`` and ``fit_encounter``'s height elimination for
+    encounters with the same ``nb``."""
+    batch = _Batch(models, geom, settings)
+    b_local = np.zeros(batch.nb)
+    ab, rhs = batch.initial_equations(b_local)
+    coef = np.concatenate([solveh_banded(ab[:, batch.coefs(i)], rhs[batch.coefs(i)], lower=False).ravel()
+                           for i in range(len(models))])
+    hpar = [m.height_prior_mean.copy() for m in models]
+    # EncounterModel.normal_equations(coef, hpar, b_local, robust=False): its per-plot part over the
+    # batch, its sums over an encounter's plots and its priors per encounter
+    e, jc, jx, base, _ = batch.evaluate(coef, hpar, b_local)
+    w = np.ones_like(e)
+    ab = band_accumulate(batch.nc, base, jc, w) + batch.penalty
+    we = w * e
+    g_c = scatter_rows(batch.nc, base, np.matmul(we[:, None, :], jc)[:, 0, :])
+    wjx = jx * w[:, :, None]
+    h_cx = scatter_rows(batch.nc, base, np.matmul(jc.transpose(0, 2, 1), wjx))
+    out = []
+    for i, m in enumerate(models):
+        c, p = batch.coefs(i), batch.plots(i)
+        ab_i = ab[:, c]
+        ab_i[BAND] += 1e-12 * (ab_i[BAND].max() or 1.0)
+        g_c_i = g_c[c] - m.spline.second_differences(coef[c].reshape(-1, 2), m.penalty_scale)
+        h_xx = np.tensordot(jx[p], wjx[p], axes=([0, 1], [0, 1]))
+        g_x = np.tensordot(jx[p], we[p], axes=([0, 1], [0, 1]))
+        h_xx[: m.nh, : m.nh] += np.diag(m.height_prior)
+        g_x[: m.nh] -= m.height_prior * (hpar[i] - m.height_prior_mean)
+        _, S, g = eliminate_spline(ab_i, g_c_i, h_cx[c], h_xx, g_x)
+        prior = np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * m.radars.size)
+        h = eliminate_heights(S, g, hpar[i], m.nh, prior)
+        out.append(OwnHeights(m, h, np.linalg.inv(h.S + np.diag(prior))))
+    return out
