@@ -1,0 +1,72 @@
+"""The field estimators' height fit in batches is the plain fit to the last bit.
+
+The time-robust estimator amplifies differences of 1e-13 in the fitted heights to 1e-6 of
+its time biases, so the batched fit (``height_batch.own_heights``), the plots placed in one
+call (``encounter_fit.at_fitted_heights``) and ``sum_by_base`` in pieces must give exactly
+the numbers of the one-encounter-at-a-time code they replace: every comparison here is
+equality, not a tolerance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.estimators.encounter_fit import at_fitted_heights, fit_encounter
+from pipeline.estimators.encounter_heights import field_height_settings
+from pipeline.estimators.height_batch import own_heights
+from pipeline.estimators.measurement import raised
+from pipeline.estimators.partitions import encounters_from_table
+from pipeline.estimators.trajectory import REDUCE_ROWS, sum_by_base
+from pipeline.warehouse.cluster import WarehouseParts
+
+
+@pytest.fixture(scope="module")
+def encounters(tiny_network):
+    source = WarehouseParts(tiny_network["warehouse"], tiny_network["config"], None)
+    parts = [encounters_from_table(pq.read_table(f), source.geometry, source.frame)
+             for f in source.part_files("encounter_plots")]
+    return source.geometry, field_height_settings(tiny_network["config"]), [e for p in parts[:6] for e in p]
+
+
+@pytest.mark.parametrize("geometric_site", [False, True])
+def test_batched_height_fits_are_the_plain_fits_bit_for_bit(encounters, geometric_site):
+    geom, settings, data = encounters
+    if geometric_site:  # one site's altitudes are true heights: its plots get no height correction
+        geom = dataclasses.replace(geom, geometric_heights=np.arange(len(geom.radars)) == 0)
+    assert len(data) >= 10  # batches of many encounters
+    zeros = np.zeros(len(geom.radars) * len(settings.terms))
+    for d, f in zip(data, own_heights(data, geom, settings)):
+        r = fit_encounter(d, geom, settings, zeros, linearized=True, compiled=False)
+        assert np.array_equal(f.heights.own, r.height_own)
+        assert np.array_equal(f.heights.cov, r.height_cov) and np.array_equal(f.heights.gain, r.height_gain)
+        assert np.array_equal(f.own_cov, r.own_cov)
+        assert f.model.heights.reference_m == r.height_reference_m
+
+
+def test_plots_placed_in_one_call_are_placed_as_one_encounter_at_a_time(encounters):
+    geom, settings, data = encounters
+    fitted_now: dict = {}
+    placed, fitted = at_fitted_heights(data, geom, settings, fitted_now=fitted_now)
+    assert sorted(fitted_now) == sorted(d.encounter_id for d in data)
+    known = {d.encounter_id: values for d, (_, values) in zip(data, fitted)}
+    again, _ = at_fitted_heights(data, geom, settings, known)  # kept heights: no fit, the same placing
+    for d, p, q, (profile, values) in zip(data, placed, again, fitted):
+        dh = profile.basis(d.height_m) @ values
+        one = raised(geom, d.points, dh)
+        assert np.array_equal(p.points.measured_xy, one.measured_xy) and np.array_equal(p.points.measured_up, one.measured_up)
+        assert np.array_equal(p.height_m, d.height_m + dh)
+        assert np.array_equal(q.points.measured_xy, p.points.measured_xy) and np.array_equal(q.height_m, p.height_m)
+
+
+def test_sums_by_base_in_pieces_are_one_reduceat():
+    rng = np.random.default_rng(5)
+    n = 5 * REDUCE_ROWS + 17
+    base = np.sort(rng.integers(0, n // 7, n))  # runs of ~7 plots, some of more than 8 (pairwise sums)
+    values = rng.normal(size=(n, 8, 3)) * 10.0 ** rng.uniform(-6, 6, size=(n, 8, 3))
+    bases, sums = sum_by_base(base, values)
+    starts = np.flatnonzero(np.r_[True, base[1:] != base[:-1]])
+    assert np.array_equal(bases, base[starts]) and np.array_equal(sums, np.add.reduceat(values, starts, axis=0))
