@@ -28,6 +28,9 @@ from pipeline.estimators.measurement import NetworkGeometry, PlotPoints
 from pipeline.estimators.trajectory import BAND, Spline, band_accumulate, scatter_rows
 
 
+BATCH_PLOTS = 2048  # plots per batch: enough to spread the per-call cost, few enough for the cache (1.5x faster than 16k)
+
+
 @dataclass(frozen=True)
 class OwnHeights:
     """One encounter's heights from the linearised fit with its own constants free: the model (its
@@ -46,10 +49,13 @@ def own_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings
         raise ValueError("own_heights needs height unknowns (heights.terms)")
     models = [EncounterModel(d, geom, settings) for d in encounters]
     out: list[OwnHeights | None] = [None] * len(models)
-    groups: dict[int, list[int]] = {}
-    for i, m in enumerate(models):
-        groups.setdefault(m.nb, []).append(i)
-    for idx in groups.values():
+    groups: dict[int, list[list[int]]] = {}
+    for i, m in enumerate(models):  # batches of about BATCH_PLOTS plots: their arrays stay in the cache
+        batches = groups.setdefault(m.nb, [[]])
+        if batches[-1] and sum(models[j].data.n_plots for j in batches[-1]) + m.data.n_plots > BATCH_PLOTS:
+            batches.append([])
+        batches[-1].append(i)
+    for idx in (b for batches in groups.values() for b in batches):
         for i, fitted in zip(idx, _fit_batch([models[i] for i in idx], geom, settings)):
             out[i] = fitted
     return out

@@ -17,6 +17,7 @@ import pytest
 
 from pipeline.estimators.encounter_fit import at_fitted_heights, fit_encounter
 from pipeline.estimators.encounter_heights import field_height_settings
+from pipeline.estimators import height_batch
 from pipeline.estimators.height_batch import own_heights
 from pipeline.estimators.measurement import raised
 from pipeline.estimators.partitions import encounters_from_table
@@ -32,9 +33,11 @@ def encounters(tiny_network):
     return source.geometry, field_height_settings(tiny_network["config"]), [e for p in parts[:6] for e in p]
 
 
-@pytest.mark.parametrize("geometric_site", [False, True])
-def test_batched_height_fits_are_the_plain_fits_bit_for_bit(encounters, geometric_site):
+@pytest.mark.parametrize("geometric_site, batch_plots", [(False, None), (True, 10**9)])
+def test_batched_height_fits_are_the_plain_fits_bit_for_bit(encounters, geometric_site, batch_plots, monkeypatch):
     geom, settings, data = encounters
+    if batch_plots:  # every encounter with as many radars in one batch
+        monkeypatch.setattr(height_batch, "BATCH_PLOTS", batch_plots)
     if geometric_site:  # one site's altitudes are true heights: its plots get no height correction
         geom = dataclasses.replace(geom, geometric_heights=np.arange(len(geom.radars)) == 0)
     assert len(data) >= 10  # batches of many encounters
