@@ -49,8 +49,8 @@ class Spline:
         f = np.clip(u - i, 0.0, 1.0)
         f2, f3 = f * f, f * f * f
         b = np.stack([(1 - f) ** 3, 3 * f3 - 6 * f2 + 4, -3 * f3 + 3 * f2 + 3 * f + 1, f3], axis=1) / 6.0
-        # (t0, h, k may be per time: height_batch's splines of several encounters)
-        db = np.stack([-3 * (1 - f) ** 2, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], axis=1) / (6.0 * np.asarray(self.h))[..., None]
+        scale = (6.0 * np.asarray(self.h))[..., None]  # t0, h, k may be per time: height_batch's concatenation
+        db = np.stack([-3 * (1 - f) ** 2, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], axis=1) / scale
         return i, b, db
 
     def penalty_band(self, scale: float) -> np.ndarray:
