@@ -295,7 +295,7 @@ class ReportBase:
 
 def report_base(warehouse: Warehouse, config: Config) -> ReportBase:
     """The shared part of the reports over the warehouse's current input (see ``ReportBase``)."""
-    from pipeline.estimators.encounter_fit import height_fit_settings
+    from pipeline.estimators.encounter_heights import HeightCache, field_height_settings
     from pipeline.estimators.measurement import NetworkGeometry
     from pipeline.products.consistency import fitted_heights, synchronised_distances
 
@@ -304,8 +304,13 @@ def report_base(warehouse: Warehouse, config: Config) -> ReportBase:
     with warehouse.connection() as con:
         plots = con.sql("SELECT * FROM encounter_plots ORDER BY encounter_id, time_s, plot_id").pl()
         epochs = con.sql("SELECT * FROM epochs ORDER BY encounter_id, epoch_s, radar").pl()
-    heights = height_fit_settings(config)
-    known = fitted_heights(plots, geom, frame, heights)
+    # the field estimators' height fit: what their height pass kept (stage encounter_heights) is reused
+    heights = field_height_settings(config)
+    kept = None
+    if heights is not None:
+        with contextlib.closing(WarehouseParts(warehouse, config)) as source:
+            kept = HeightCache.read(source, heights).known()
+    known = fitted_heights(plots, geom, frame, heights, kept)
     before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, config.grid.cell_size_m, heights,
                                     known)
     return ReportBase(plots, epochs, geom, frame, sites, heights, known, before, warehouse.input_fingerprint())

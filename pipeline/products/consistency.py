@@ -37,13 +37,15 @@ def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, 
     )
 
 
-def fitted_heights(encounter_plots: pl.DataFrame, geom, frame, height_fit) -> dict | None:
+def fitted_heights(encounter_plots: pl.DataFrame, geom, frame, height_fit, kept: dict | None = None) -> dict | None:
     """Each encounter's height unknowns (by encounter id), fitted once for the figures before and
-    after a correction (a correction moves plots, not heights); None without height unknowns."""
+    after a correction (a correction moves plots, not heights); those in ``kept`` (by encounter id:
+    the field estimators' height pass, same settings) are taken as they are. None without height
+    unknowns."""
     if height_fit is None:
         return None
     encounters = encounters_from_table(encounter_plots.to_arrow(), geom, frame)
-    _, fitted = at_fitted_heights(encounters, geom, height_fit)
+    _, fitted = at_fitted_heights(encounters, geom, height_fit, kept)
     return {d.encounter_id: values for d, (_, values) in zip(encounters, fitted)}
 
 
