@@ -148,6 +148,7 @@ class TimeRobustConfig:
     piece_m: float
     use_along_track: bool
     min_pairs: int
+    gradient_radius_cells: int  # second pass: each offset moved to its cell's centre by the first field's gradient (0: not)
 
 
 @dataclass(frozen=True)

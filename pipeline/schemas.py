@@ -387,6 +387,8 @@ SEGMENT_PAIRS = _t(
     ("direction_north", pa.float64(), "north"),
     ("speed_mps", pa.float64(), "ground speed"),
     ("height_m", pa.float64(), "mean height"),
+    ("middle_east_m", pa.float64(), "the middle of the common stretch, where the offsets are measured (network frame, east)"),
+    ("middle_north_m", pa.float64(), "north"),
     ("cell", pa.string(), "grid cell of the middle of the common stretch"),
     ("cell_col", pa.int64(), "its column"),
     ("cell_row", pa.int64(), "its row"),

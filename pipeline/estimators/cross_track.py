@@ -154,3 +154,43 @@ def time_biases(radar_a, radar_b, difference, var, n_radars: int, gauge: str, re
     tau[idx] = tau_a
     sd[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return tau, sd, factor
+
+
+def difference_gradients(cells: list[tuple[int, int]], radars: list[int], shifts: np.ndarray, size_m: float,
+                         radius_cells: int = 2) -> dict:
+    """Per (cell, radar a, radar b), the spatial gradient (2x2, per metre: rows east/north of
+    ``s_b - s_a``, columns d/d east, d/d north) of a solved field's shift differences.
+
+    ``cells``, ``radars``, ``shifts``: one entry per solved (cell, radar) (col, row; radar index;
+    shift (2,)). The gradient is the least-squares plane through ``s_b - s_a`` over the 3 x 3 cells
+    around the cell where both radars are solved; none (left out) where those cells do not span a
+    plane. Differences only, so any per-cell gauge (the mean over the radars of a cell) cancels.
+    """
+    by_cell: dict[tuple[int, int], dict[int, np.ndarray]] = {}
+    for cell, r, s in zip(cells, radars, shifts):
+        by_cell.setdefault(tuple(cell), {})[int(r)] = np.asarray(s, float)
+    out = {}
+    for (col, row), present in by_cell.items():
+        ids = sorted(present)
+        for i, a in enumerate(ids):
+            for b in ids[i + 1:]:
+                design, values = [], []
+                for dc in range(-radius_cells, radius_cells + 1):
+                    for dr in range(-radius_cells, radius_cells + 1):
+                        other = by_cell.get((col + dc, row + dr))
+                        if other is not None and a in other and b in other:
+                            design.append((1.0, dc * size_m, dr * size_m))
+                            values.append(other[b] - other[a])
+                X = np.array(design)
+                if X.shape[0] < 3 or np.linalg.matrix_rank(X) < 3:
+                    continue
+                coef, *_ = np.linalg.lstsq(X, np.array(values), rcond=None)  # (3, 2): offset, d/de, d/dn
+                out[((col, row), a, b)] = coef[1:3].T
+    return out
+
+
+def to_cell_centre(difference_gradient: np.ndarray, offset_m: np.ndarray) -> np.ndarray:
+    """How much ``s_b - s_a`` changes from a cell's centre to points ``offset_m`` (n, 2) from it,
+    with gradients (n, 2, 2) from ``difference_gradients``: subtract its projection from an offset
+    measured there to move the measurement to the centre."""
+    return np.einsum("nij,nj->ni", difference_gradient, offset_m)

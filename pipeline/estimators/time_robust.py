@@ -18,14 +18,15 @@ from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
 from pipeline.estimators.base import EstimationError, PartSource, gauge_reference, register
 from pipeline.estimators.cell_sets import set_dimension
-from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
+from pipeline.estimators.cross_track import (accumulate_pairs, difference_gradients, pair_lines, time_biases,
+                                             to_cell_centre)
 from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
 from pipeline.estimators.nonparametric import NonparametricEstimator
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.trajectory import segment_line
-from pipeline.grid import cell_group_expr, cell_id_expr, cell_index
+from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr, cell_index
 
 
 def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,
@@ -37,7 +38,8 @@ def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cf
 
     Returns (in a list) one frame of segment_pairs rows: encounter_id, segment_a/b, radar_a/b,
     normal_east/north, cross_m, cross_var_m2, along_m, along_var_m2, direction_east/north,
-    speed_mps, height_m, cell_col, cell_row (the cell of the middle of the common stretch)."""
+    speed_mps, height_m, middle_east_m, middle_north_m (where the offsets are measured), cell_col,
+    cell_row (the cell of that middle)."""
     radars = geom.radars
     df = pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
     if heights is not None and df.height:
@@ -71,6 +73,7 @@ def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cf
                         "along_m": pair["along_m"], "along_var_m2": pair["along_var_m2"],
                         "direction_east": pair["direction"][0], "direction_north": pair["direction"][1],
                         "speed_mps": pair["speed_mps"], "height_m": pair["height_m"],
+                        "middle_east_m": float(pair["middle"][0]), "middle_north_m": float(pair["middle"][1]),
                         "cell_col": int(col), "cell_row": int(row),
                     })
     if not rows:
@@ -79,12 +82,17 @@ def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cf
 
 
 def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | None = None,
-                    tau_sd: np.ndarray | None = None) -> list[dict]:
+                    tau_sd: np.ndarray | None = None, gradients: dict | None = None,
+                    cell_size_m: float | None = None) -> list[dict]:
     """One group of cells: the quadratic of each cell from its pairs' cross-track offsets.
 
     With time biases ``tau`` (from a first, cross-track-only field), the along-track offsets
     corrected for them, ``along + v (tau_b - tau_a)``, measure ``d . (s_b - s_a)`` too: a cell
     crossed in one direction only then sees the whole shift difference.
+
+    With ``gradients`` (``cross_track.difference_gradients`` of a first field, on cells of
+    ``cell_size_m``), each offset, measured at its piece's middle, is moved to its cell's centre
+    (``centre_corrections``), where the cell's unknowns are.
     """
     index = {r: i for i, r in enumerate(radars)}
     df = pl.from_arrow(pairs).sort(["cell", "encounter_id", "segment_a", "segment_b", "cross_m"])
@@ -94,13 +102,19 @@ def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | 
         rb = np.array([index[r] for r in g["radar_b"]])
         present = np.unique(np.concatenate([ra, rb]))
         la, lb = np.searchsorted(present, ra), np.searchsorted(present, rb)
-        vectors = [np.stack([g["normal_east"].to_numpy(), g["normal_north"].to_numpy()], axis=1)]
-        values, variances, rows_a, rows_b = [g["cross_m"].to_numpy()], [g["cross_var_m2"].to_numpy()], [la], [lb]
+        normal = np.stack([g["normal_east"].to_numpy(), g["normal_north"].to_numpy()], axis=1)
+        direction = np.stack([g["direction_east"].to_numpy(), g["direction_north"].to_numpy()], axis=1)
+        change = (np.zeros((g.height, 2)) if gradients is None
+                  else centre_corrections(g, ra, rb, gradients, cell_size_m))
+        vectors = [normal]
+        values = [g["cross_m"].to_numpy() - np.einsum("ij,ij->i", normal, change)]
+        variances, rows_a, rows_b = [g["cross_var_m2"].to_numpy()], [la], [lb]
         if tau is not None:
             timed = g["along_m"].is_not_null().to_numpy() & (g["speed_mps"].to_numpy() > 50.0)
             v = g["speed_mps"].to_numpy()[timed]
-            vectors.append(np.stack([g["direction_east"].to_numpy(), g["direction_north"].to_numpy()], axis=1)[timed])
-            values.append(g["along_m"].to_numpy()[timed] + v * (tau[rb[timed]] - tau[ra[timed]]))
+            vectors.append(direction[timed])
+            values.append(g["along_m"].to_numpy()[timed] - np.einsum("ij,ij->i", direction, change)[timed]
+                          + v * (tau[rb[timed]] - tau[ra[timed]]))
             variances.append(g["along_var_m2"].to_numpy()[timed] + v**2 * (tau_sd[ra[timed]] ** 2 + tau_sd[rb[timed]] ** 2))
             rows_a.append(la[timed])
             rows_b.append(lb[timed])
@@ -113,6 +127,20 @@ def cross_sets_part(pairs: pa.Table, radars: tuple[str, ...], tau: np.ndarray | 
             "dof": dof, "set_dim": set_dimension(A), "mean_height_m": float(g["height_m"].mean()),
         })
     return out
+
+
+def centre_corrections(pairs: pl.DataFrame, radar_a: np.ndarray, radar_b: np.ndarray, gradients: dict,
+                       cell_size_m: float) -> np.ndarray:
+    """Per pair row (cell_col, cell_row, middle_east_m, middle_north_m; radar indices ``radar_a``,
+    ``radar_b``), how much ``s_b - s_a`` changes from its cell's centre to its piece's middle, by
+    ``gradients`` (``cross_track.difference_gradients``); zero where a cell has no gradient."""
+    col, row = pairs["cell_col"].to_numpy(), pairs["cell_row"].to_numpy()
+    ce, cn = cell_centres(col, row, cell_size_m)
+    offset = np.stack([pairs["middle_east_m"].to_numpy() - ce, pairs["middle_north_m"].to_numpy() - cn], axis=1)
+    zero = np.zeros((2, 2))
+    grad = np.stack([gradients.get(((int(c), int(r)), int(a), int(b)), zero)
+                     for c, r, a, b in zip(col, row, radar_a, radar_b)]) if col.size else np.zeros((0, 2, 2))
+    return to_cell_centre(grad, offset)
 
 
 def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame) -> np.ndarray:
@@ -199,13 +227,18 @@ class TimeRobustEstimator(NonparametricEstimator):
         source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         solution = self._solve(source, cell_rows, reference)
-        self._time_biases(pairs, solution, cell_rows, geom, reference)
-        if self.time_robust.use_along_track and np.isfinite(self.time_bias_).any():
-            # second pass: the along-track offsets, corrected for the time biases, as more information
+        radius = self.time_robust.gradient_radius_cells
+        gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius) if radius > 0 else None
+        self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m)
+        along = self.time_robust.use_along_track and np.isfinite(self.time_bias_).any()
+        if along or gradients:
+            # second pass: the along-track offsets, corrected for the time biases, as more information;
+            # every offset moved to its cell's centre by the first field's gradient
             t3 = time.perf_counter()
-            tau = np.nan_to_num(self.time_bias_)
-            tau_sd = np.nan_to_num(self.time_bias_sd_, nan=1e3)
-            cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd),
+            tau = np.nan_to_num(self.time_bias_) if along else None
+            tau_sd = np.nan_to_num(self.time_bias_sd_, nan=1e3) if along else None
+            cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd, gradients,
+                                                source.cell_size_m),
                                key=lambda r: r["cell"])
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
             self.timings_["along_track_pass_s"] = time.perf_counter() - t3
@@ -217,12 +250,24 @@ class TimeRobustEstimator(NonparametricEstimator):
         self.used_encounters_ = pairs["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
 
-    def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference) -> None:
+    @staticmethod
+    def _gradients(solution, cell_rows, cell_size_m: float, radius_cells: int) -> dict:
+        """The solved field's gradients of the shift differences, per (cell, radar a, radar b)."""
+        cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in solution.keys]
+        return difference_gradients(cells, [r for _, r in solution.keys], solution.shift, cell_size_m, radius_cells)
+
+    def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference, gradients: dict | None = None,
+                     cell_size_m: float | None = None) -> None:
         shift = {(cell_rows[k]["cell"], r): s for (k, r), s in zip(solution.keys, solution.shift)}
         index = {r: i for i, r in enumerate(geom.radars)}
         timed = pairs.filter(pl.col("along_m").is_not_null() & (pl.col("speed_mps") > 50.0))
+        if gradients and timed.height:  # the field at each piece's middle, not at its cell's centre
+            change = centre_corrections(timed, np.array([index[r] for r in timed["radar_a"]]),
+                                        np.array([index[r] for r in timed["radar_b"]]), gradients, cell_size_m)
+        else:
+            change = np.zeros((timed.height, 2))
         ra, rb, diff, var = [], [], [], []
-        for row in timed.iter_rows(named=True):
+        for row, dc in zip(timed.iter_rows(named=True), change):
             a, b = index[row["radar_a"]], index[row["radar_b"]]
             s_a, s_b = shift.get((row["cell"], a)), shift.get((row["cell"], b))
             if s_a is None or s_b is None:
@@ -231,7 +276,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             v = row["speed_mps"]
             ra.append(a)
             rb.append(b)
-            diff.append((d @ (s_b - s_a) - row["along_m"]) / v)  # tau_b - tau_a
+            diff.append((d @ (s_b - s_a + dc) - row["along_m"]) / v)  # tau_b - tau_a
             var.append(row["along_var_m2"] / v**2)
         if not diff:
             self.warnings_.append("no segment pairs overlap in time: time biases not estimated")

@@ -15,6 +15,7 @@ from collections.abc import Iterator
 import duckdb
 import polars as pl
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from pipeline import schemas
 from pipeline.warehouse.layout import sql_str
@@ -93,7 +94,10 @@ class Views:
         if not files:
             return f"CREATE OR REPLACE VIEW {name} AS {empty_select(spec)}"
         glob = sql_str(str(folder / "**" / "*.parquet"))
-        return f"CREATE OR REPLACE VIEW {name} AS SELECT {', '.join(spec.names)} FROM read_parquet('{glob}', hive_partitioning = false)"
+        # a stage built before a column was added has none: NULL in it until the stage is built again
+        built = set(pq.read_schema(files[0]).names)
+        cols = ", ".join(n if n in built else f"NULL::{_duck_type(k)} AS {n}" for n, k, _ in spec.columns)
+        return f"CREATE OR REPLACE VIEW {name} AS SELECT {cols} FROM read_parquet('{glob}', hive_partitioning = false)"
 
     def _ingest_views(self) -> list[str]:
         """plots, rejects, service_messages, adsb_reports (committed files only), manifest and sites."""

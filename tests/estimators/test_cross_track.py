@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
+from pipeline.estimators.cross_track import accumulate_pairs, difference_gradients, pair_lines, time_biases, to_cell_centre
 from pipeline.estimators.trajectory import segment_line
 
 
@@ -80,3 +80,35 @@ def test_a_piece_is_never_less_noisy_than_its_plots():
         n = min(a.n, b.n)
         assert 2 * sigma**2 / (4 * n) < q["cross_var_m2"] < 2 * 2 * sigma**2 / 4
         assert q["along_var_m2"] > 2 * sigma**2 / (4 * n)
+
+
+def test_the_gradient_of_shift_differences_is_the_plane_through_the_cells_around():
+    """A field whose shift difference is linear in position: the plane through the cells around
+    gives its gradient exactly (a different common shift in every cell, the per-cell gauge, cancels);
+    a cell whose neighbours lie on one line gets none; moving an offset to the centre is J @ offset."""
+    size = 20_000.0
+    J = np.array([[2e-4, -1e-4], [5e-5, 3e-4]])  # d(s_b - s_a)/d(east, north), per metre
+    rng = np.random.default_rng(3)
+    cells, radars, shifts = [], [], []
+    for col in range(4):
+        for row in range(3):
+            centre = np.array([(col + 0.5) * size, (row + 0.5) * size])
+            common = rng.normal(0.0, 50.0, 2)  # the gauge of this cell
+            s_a = np.array([10.0, -5.0]) + common
+            for r, s in ((0, s_a), (2, s_a + np.array([30.0, 40.0]) + J @ centre)):
+                cells.append((col, row))
+                radars.append(r)
+                shifts.append(s)
+    cells.append((10, 0))  # a lone column of cells: no plane
+    cells.append((10, 0))
+    cells.append((10, 1))
+    cells.append((10, 1))
+    radars += [0, 2, 0, 2]
+    shifts += [np.zeros(2), np.ones(2), np.zeros(2), np.ones(2)]
+    grads = difference_gradients(cells, radars, np.array(shifts), size, radius_cells=1)
+    for col in range(4):
+        for row in range(3):
+            np.testing.assert_allclose(grads[((col, row), 0, 2)], J, atol=1e-12)
+    assert ((10, 0), 0, 2) not in grads and ((10, 1), 0, 2) not in grads
+    offset = np.array([[3000.0, -4000.0]])
+    np.testing.assert_allclose(to_cell_centre(grads[((1, 1), 0, 2)][None], offset)[0], J @ offset[0], atol=1e-9)
