@@ -60,6 +60,25 @@ def test_every_stage_table_in_the_schemas_has_a_view(tmp_path):
             assert [r[0] for r in con.execute(f"DESCRIBE {name}").fetchall()] == schemas.TABLES[name].names
 
 
+def test_a_stage_built_before_a_column_was_added_reads_null_in_it(tmp_path):
+    """segment_pairs gained middle_east_m / middle_north_m: a warehouse whose stage predates them still
+    answers every query (NULL there) until the next time-robust estimate builds the stage again."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    wh = Warehouse.open(tmp_path / "wh", create=True)
+    spec = schemas.TABLES["segment_pairs"]
+    row = {n: 1 if k == pa.int64() else 0.5 if k == pa.float64() else "x" for n, k, _ in spec.columns}
+    full = pl.DataFrame([row]).to_arrow().cast(spec.schema)
+    wh.write_stage_table("segment_pairs", full)
+    old = full.drop(["middle_east_m", "middle_north_m"])
+    [part] = list(wh.stage_dir("segment_pairs").rglob("*.parquet"))
+    pq.write_table(old, part)  # as the previous code wrote it
+    frame = wh.query("SELECT * FROM segment_pairs")
+    assert frame.columns == spec.names and frame.height == 1
+    assert frame["middle_east_m"].to_list() == [None] and frame["cross_m"].to_list() == [0.5]
+
+
 def test_writing_a_table_that_is_not_a_stage_is_refused(tmp_path):
     wh = Warehouse.open(tmp_path / "wh", create=True)
     with pytest.raises(WarehouseError, match="radar_bias is not a stage table"):
