@@ -157,14 +157,15 @@ def time_biases(radar_a, radar_b, difference, var, n_radars: int, gauge: str, re
 
 
 def difference_gradients(cells: list[tuple[int, int]], radars: list[int], shifts: np.ndarray, size_m: float,
-                         radius_cells: int = 2) -> dict:
+                         radius_cells: int) -> dict:
     """Per (cell, radar a, radar b), the spatial gradient (2x2, per metre: rows east/north of
     ``s_b - s_a``, columns d/d east, d/d north) of a solved field's shift differences.
 
     ``cells``, ``radars``, ``shifts``: one entry per solved (cell, radar) (col, row; radar index;
-    shift (2,)). The gradient is the least-squares plane through ``s_b - s_a`` over the 3 x 3 cells
-    around the cell where both radars are solved; none (left out) where those cells do not span a
-    plane. Differences only, so any per-cell gauge (the mean over the radars of a cell) cancels.
+    shift (2,)). The gradient is the least-squares plane through ``s_b - s_a`` over the cells within
+    ``radius_cells`` of the cell (a square of 2 radius + 1 cells a side) where both radars are
+    solved; none (left out) where those cells do not span a plane. Differences only, so any
+    per-cell gauge (the mean over the radars of a cell) cancels.
     """
     by_cell: dict[tuple[int, int], dict[int, np.ndarray]] = {}
     for cell, r, s in zip(cells, radars, shifts):
