@@ -29,6 +29,9 @@ from pipeline.estimators.trajectory import segment_line
 from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr, cell_index
 
 
+GRADIENT_PASSES = 2  # solves with the offsets moved to the centres: the first field's gradient, then the corrected one's
+
+
 def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,
                heights: dict[str, FittedHeights] | None = None) -> list[pl.DataFrame]:
     """One partition of segment_plots: the lines of its segments, paired within each encounter.
@@ -237,12 +240,15 @@ class TimeRobustEstimator(NonparametricEstimator):
             t3 = time.perf_counter()
             tau = np.nan_to_num(self.time_bias_) if along else None
             tau_sd = np.nan_to_num(self.time_bias_sd_, nan=1e3) if along else None
-            cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd, gradients,
-                                                source.cell_size_m),
-                               key=lambda r: r["cell"])
+            for again in range(GRADIENT_PASSES if gradients else 1):
+                if again:  # the gradient of the field solved from offsets already moved to the centres
+                    gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius)
+                cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd,
+                                                    gradients, source.cell_size_m),
+                                   key=lambda r: r["cell"])
+                solution = self._solve(source, cell_rows, reference)
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
             self.timings_["along_track_pass_s"] = time.perf_counter() - t3
-            solution = self._solve(source, cell_rows, reference)
         self._store(source, solution, cell_rows, self.time_robust.min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
