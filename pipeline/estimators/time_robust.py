@@ -237,18 +237,21 @@ class TimeRobustEstimator(NonparametricEstimator):
         if along or gradients:
             # second pass: the along-track offsets, corrected for the time biases, as more information;
             # every offset moved to its cell's centre by the first field's gradient
-            t3 = time.perf_counter()
             tau = np.nan_to_num(self.time_bias_) if along else None
             tau_sd = np.nan_to_num(self.time_bias_sd_, nan=1e3) if along else None
+            sets_s = 0.0  # the passes' cell sets (their solves are in solve_s)
             for again in range(GRADIENT_PASSES if gradients else 1):
+                t3 = time.perf_counter()
                 if again:  # the gradient of the field solved from offsets already moved to the centres
                     gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius)
                 cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd,
                                                     gradients, source.cell_size_m),
                                    key=lambda r: r["cell"])
+                sets_s += time.perf_counter() - t3
                 solution = self._solve(source, cell_rows, reference)
+            t3 = time.perf_counter()
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
-            self.timings_["along_track_pass_s"] = time.perf_counter() - t3
+            self.timings_["along_track_pass_s"] = sets_s + time.perf_counter() - t3
         self._store(source, solution, cell_rows, self.time_robust.min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
