@@ -282,9 +282,13 @@ class _Run:
     def reference(self, warehouse: Warehouse, est, estimate: Measure) -> None:
         """The plain single-process joint Gauss-Newton (``reference_fit``) with as many passes as the
         estimate made, beside it: the ratio of their wall times and how far apart their biases are."""
+        from threadpoolctl import threadpool_limits
+
         from pipeline.jobs.reference_fit import reference_fit
 
-        with TreeMeter() as m:
+        # BLAS on one thread, as in the Dask workers (their nannies set it so): the reference's
+        # small matrices only wait on a BLAS thread pool (its time swung 12-22 s from run to run)
+        with TreeMeter() as m, threadpool_limits(limits=1, user_api="blas"):
             ref = reference_fit(warehouse, self.config, est.evaluations_, tuple(est.terms))
         index = [est.geometry_.radars.index(r) for r in ref.radars]
         with np.errstate(invalid="ignore"):
