@@ -113,6 +113,34 @@ def band_solve(u, rhs):
 
 
 @njit(cache=True, error_model="numpy")
+def _band_get(zb, i, j):
+    """Element (i, j) of a symmetric matrix from its upper band (LAPACK storage)."""
+    return zb[BAND + i - j, j] if i <= j else zb[BAND + j - i, i]
+
+
+@njit(cache=True, error_model="numpy")
+def band_inverse(u):
+    """The upper band of A^-1 from the band Cholesky factor U of A (``band_cholesky``; A = U'U),
+    by the Takahashi recurrences from the last row up: Z = U^-1 U^-T, so for j >= i
+    Z[i, j] = (i == j) / U[i, i]^2 - sum_{k = i+1}^{i+BAND} U[i, k] Z[k, j] / U[i, i], and every Z
+    needed lies within the band. O(n BAND^2), where solving for the band's columns is O(n^2 BAND)."""
+    n = u.shape[1]
+    zb = np.zeros_like(u)
+    for i in range(n - 1, -1, -1):
+        top = min(n - 1, i + BAND)
+        uii = u[BAND, i]
+        for j in range(top, i - 1, -1):
+            acc = 0.0
+            for k in range(i + 1, top + 1):
+                acc += u[BAND + i - k, k] * _band_get(zb, k, j)
+            value = -acc / uii
+            if j == i:
+                value += 1.0 / (uii * uii)
+            zb[BAND + i - j, j] = value
+    return zb
+
+
+@njit(cache=True, error_model="numpy")
 def _solve_band(ab, rhs):
     if not band_cholesky(ab):
         raise np.linalg.LinAlgError("the trajectory's normal matrix is not positive definite")
@@ -505,24 +533,21 @@ def smooth_spline(t, xy, info, epochs, t0, h, k, n_coef, scale):
     band_solve(ab, rhs)
     n_e = epochs.size
     z = np.zeros((n_e, 2))
-    rhs_e = np.zeros((nc, 2 * n_e))
-    e_idx = np.empty(n_e, np.int64)
-    e_b = np.empty((n_e, 4))
-    for e in range(n_e):
-        e_idx[e] = _basis(epochs[e], t0, h, k, b, db)
-        for q in range(4):
-            e_b[e, q] = b[q]
-            for d in range(2):
-                z[e, d] += b[q] * rhs[2 * (e_idx[e] + q) + d, 0]
-                rhs_e[2 * (e_idx[e] + q) + d, 2 * e + d] = b[q]
-    band_solve(ab, rhs_e)
+    zb = band_inverse(ab)  # the band of A^-1: all the epochs' 2x2 covariances need (4 knots apart at most)
     out = np.empty((n_e, 2, 2))
+    cov = np.empty((2, 2))
     for e in range(n_e):
-        cov = np.zeros((2, 2))
+        i = _basis(epochs[e], t0, h, k, b, db)
+        for d in range(2):
+            for q in range(4):
+                z[e, d] += b[q] * rhs[2 * (i + q) + d, 0]
         for d in range(2):
             for o in range(2):
+                acc = 0.0
                 for q in range(4):
-                    cov[d, o] += e_b[e, q] * rhs_e[2 * (e_idx[e] + q) + d, 2 * e + o]
+                    for r in range(4):
+                        acc += b[q] * b[r] * _band_get(zb, 2 * (i + q) + d, 2 * (i + r) + o)
+                cov[d, o] = acc
         c01 = 0.5 * (cov[0, 1] + cov[1, 0])
         det = cov[0, 0] * cov[1, 1] - c01 * c01
         out[e, 0, 0] = cov[1, 1] / det
