@@ -461,7 +461,7 @@ BIAS_FIELD = _t(
     ("center_lon_deg", pa.float64(), "cell centre longitude"),
     ("shift_east_m", pa.float64(), "measured minus true horizontal position, east, metres"),
     ("shift_north_m", pa.float64(), "north, metres"),
-    ("sd_east_m", pa.float64(), "standard deviation of shift_east_m"),
+    ("sd_east_m", pa.float64(), "standard deviation of shift_east_m (field estimators: the sandwich by encounter with the smoothing prior, floored at the model's; parametric: from its constants' covariance)"),
     ("sd_north_m", pa.float64(), "standard deviation of shift_north_m"),
     ("range_bias_m", pa.float64(), "the shift as this radar's local slant-range bias at the cell centre"),
     ("azimuth_bias_deg", pa.float64(), "the shift as this radar's local azimuth bias: degrees(across / ground_range)"),
