@@ -31,6 +31,7 @@ eligible AS (
 
 candidate_pairs AS (
     SELECT
+        row_number() OVER () AS pair_id,  -- one integer key for the time alignment's joins
         a.track_id AS track_a,
         b.track_id AS track_b,
         a.address IS NOT NULL AS by_address,
@@ -59,41 +60,41 @@ pair_plots AS (
 ),
 
 a_side AS (
-    SELECT c.track_a, c.track_b, tp.time, tp.east_m, tp.north_m
+    SELECT c.pair_id, tp.time, tp.east_m, tp.north_m
     FROM candidate_pairs AS c
     JOIN pair_plots AS tp ON tp.track_id = c.track_a
     WHERE tp.time BETWEEN c.overlap_start AND c.overlap_end
 ),
 
+-- track b's plots within gap_limit_s of the overlap (a plot further out brackets no plot of a
+-- within the gap limit), each with the plot after it
 b_side AS (
-    SELECT c.track_a, c.track_b, tp.time, tp.east_m, tp.north_m
+    SELECT c.pair_id, tp.time, tp.east_m, tp.north_m,
+        lead(tp.time) OVER next AS next_time, lead(tp.east_m) OVER next AS next_east_m,
+        lead(tp.north_m) OVER next AS next_north_m
     FROM candidate_pairs AS c
     JOIN pair_plots AS tp ON tp.track_id = c.track_b
+    WHERE tp.time BETWEEN c.overlap_start - to_seconds(getvariable('gap_limit_s'))
+                      AND c.overlap_end + to_seconds(getvariable('gap_limit_s'))
+    WINDOW next AS (PARTITION BY c.pair_id ORDER BY tp.time)
 ),
 
--- time alignment: track b's plots just before and just after each plot of track a
-aligned AS (
-    SELECT
-        a.track_a, a.track_b, a.time, a.east_m, a.north_m,
-        before.time AS time_0, before.east_m AS east_0_m, before.north_m AS north_0_m
-    FROM a_side AS a
-    ASOF JOIN b_side AS before
-        ON a.track_a = before.track_a AND a.track_b = before.track_b AND a.time >= before.time
-),
-
+-- time alignment: track b's plots just before (or at) and just after each plot of track a; a
+-- plot of b at the same instant is both
 bracketed AS (
     SELECT
-        al.*,
-        after.time AS time_1, after.east_m AS east_1_m, after.north_m AS north_1_m
-    FROM aligned AS al
-    ASOF JOIN b_side AS after
-        ON al.track_a = after.track_a AND al.track_b = after.track_b AND al.time <= after.time
+        a.pair_id, a.time, a.east_m, a.north_m,
+        b.time AS time_0, b.east_m AS east_0_m, b.north_m AS north_0_m,
+        CASE WHEN a.time = b.time THEN b.time ELSE b.next_time END AS time_1,
+        CASE WHEN a.time = b.time THEN b.east_m ELSE b.next_east_m END AS east_1_m,
+        CASE WHEN a.time = b.time THEN b.north_m ELSE b.next_north_m END AS north_1_m
+    FROM a_side AS a
+    ASOF JOIN b_side AS b ON a.pair_id = b.pair_id AND a.time >= b.time
 ),
 
 separations AS (
     SELECT
-        track_a,
-        track_b,
+        pair_id,
         coalesce((epoch(time) - epoch(time_0)) / nullif(epoch(time_1) - epoch(time_0), 0), 0) AS w,
         sqrt(
             (east_m - (east_0_m + w * (east_1_m - east_0_m))) ^ 2
@@ -104,10 +105,10 @@ separations AS (
 ),
 
 valid_pairs AS (
-    SELECT s.track_a, s.track_b, median(s.separation_m) AS median_separation_m
+    SELECT c.track_a, c.track_b, median(s.separation_m) AS median_separation_m
     FROM separations AS s
-    JOIN candidate_pairs AS c USING (track_a, track_b)
-    GROUP BY s.track_a, s.track_b, c.by_address
+    JOIN candidate_pairs AS c USING (pair_id)
+    GROUP BY c.track_a, c.track_b, c.by_address
     HAVING median(s.separation_m) <= CASE WHEN c.by_address THEN getvariable('max_identity_separation_m')
                                           ELSE getvariable('max_separation_m') END
         OR bool_or(c.vouched)

@@ -131,3 +131,31 @@ def test_segments_split_at_turns_and_ignore_the_north_wrap(tmp_path, config):
     headings = seg["heading_deg"].to_list()
     assert min(headings[0], 360 - headings[0]) < 0.5 and abs(headings[1] - 90.0) < 0.5
     assert all(n >= 25 for n in seg["n_plots"])
+
+
+def test_encounter_separation_brackets_match_a_brute_force(tmp_path, config):
+    """The time alignment's median separation against a plain loop over track a's plots: b's
+    plot at or before and at or after each instant, a plot of b at the same instant taken as
+    both, gaps at the track limit bridged, and b's plots outside the overlap used."""
+    gap = config.tracks.gap_limit_s
+    # track a (BERZ: the pair's first radar by name): off b's instants, a gap at the limit, on b's
+    # instants, a gap at the limit, off b's instants; track b (KOLT) every 6 s, from before a's start
+    # to after its end, so that the first and last brackets reach outside the overlap
+    ta = np.concatenate([np.arange(31.0, 200.0, 7.0), np.arange(258.0, 481.0, 6.0), np.arange(540.0, 599.0, 5.0)])
+    tb = np.arange(0.0, 601.0, 6.0)
+    assert np.diff(ta).max() == gap
+    rows = plot_rows("BERZ", "S:ABCDEF", ta, 200.0 * ta, 0.0, address="ABCDEF")
+    rows += plot_rows("KOLT", "S:ABCDEF", tb, 200.0 * tb, 100.0 + 0.5 * tb, address="ABCDEF")
+    wh = load(tmp_path, config, rows)
+    (got,) = sql(wh, "SELECT DISTINCT median_separation_m FROM encounters")["median_separation_m"].to_list()
+
+    start, end = max(ta[0], tb[0]), min(ta[-1], tb[-1])
+    separations = []
+    for t in ta[(ta >= start) & (ta <= end)]:
+        t0, t1 = tb[tb <= t].max(), tb[tb >= t].min()
+        if t1 - t0 <= gap:
+            w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+            at = t0 + w * (t1 - t0)
+            separations.append(np.hypot(200.0 * t - 200.0 * at, 100.0 + 0.5 * at))
+    assert len(separations) == ((ta >= start) & (ta <= end)).sum() == ta.size
+    assert got == pytest.approx(float(np.median(separations)), abs=1e-6)
