@@ -25,6 +25,7 @@ from pipeline.estimators.encounter_heights import FittedHeights, field_height_se
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
 from pipeline.estimators.field_solve import unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
+from pipeline.estimators import segment_kernels
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.trajectory import segment_line
 from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr, cell_index
@@ -34,55 +35,82 @@ GRADIENT_PASSES = 2  # solves with the offsets moved to the centres: the first f
 
 
 def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,
-               heights: dict[str, FittedHeights] | None = None) -> list[pl.DataFrame]:
+               heights: dict[str, FittedHeights] | None = None, compiled: bool = True) -> list[pl.DataFrame]:
     """One partition of segment_plots: the lines of its segments, paired within each encounter.
 
     With ``heights`` (each encounter's fitted heights, ``encounter_heights``), the segment plots
-    are placed at their encounter's fitted true heights first.
+    are placed at their encounter's fitted true heights first. ``compiled``: the lines, pairs and
+    offsets in compiled loops (``segment_kernels.encounter_pieces``); False: the numpy reference
+    (``trajectory.segment_line``, ``cross_track.pair_lines``).
 
     Returns (in a list) one frame of segment_pairs rows: encounter_id, segment_a/b, radar_a/b,
     normal_east/north, cross_m, cross_var_m2, along_m, along_var_m2, direction_east/north,
     speed_mps, height_m, middle_east_m, middle_north_m (where the offsets are measured), cell_col,
     cell_row (the cell of that middle)."""
-    radars = geom.radars
     df = pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
     if heights is not None and df.height:
         df = _at_fitted_heights(df, heights, geom, frame)
-    index = {r: i for i, r in enumerate(radars)}
-    cov = _position_covariances(df, geom, frame) if df.height else None
-    rows = []
-    offset = 0
-    for (encounter_id,), enc in df.group_by(["encounter_id"], maintain_order=True):
-        lines, covs = [], {}
-        for (segment_id,), seg in enc.group_by(["segment_id"], maintain_order=True):
-            line = segment_line(
-                segment_id, index[seg["radar"][0]], seg["time_s"].to_numpy(),
-                np.stack([seg["east_m"].to_numpy(), seg["north_m"].to_numpy()], axis=1), seg["height_m"].to_numpy(),
-            )
-            if line is not None:
-                lines.append(line)
-                covs[segment_id] = None if cov is None else cov[offset: offset + seg.height]
-            offset += seg.height
-        for i, a in enumerate(lines):
-            for b in lines[i + 1 :]:
-                first, second = (a, b) if a.radar < b.radar else (b, a)
-                for pair in pair_lines(first, second, cfg.max_heading_deg, cfg.min_overlap_m, cfg.max_cross_m, cfg.piece_m,
-                                       covs[first.segment_id], covs[second.segment_id]):
-                    col, row = cell_index(pair["middle"][0], pair["middle"][1], cell_size_m)
-                    rows.append({
-                        "encounter_id": encounter_id, "segment_a": first.segment_id, "segment_b": second.segment_id,
-                        "radar_a": radars[first.radar], "radar_b": radars[second.radar],
-                        "normal_east": pair["normal"][0], "normal_north": pair["normal"][1],
-                        "cross_m": pair["cross_m"], "cross_var_m2": pair["cross_var_m2"],
-                        "along_m": pair["along_m"], "along_var_m2": pair["along_var_m2"],
-                        "direction_east": pair["direction"][0], "direction_north": pair["direction"][1],
-                        "speed_mps": pair["speed_mps"], "height_m": pair["height_m"],
-                        "middle_east_m": float(pair["middle"][0]), "middle_north_m": float(pair["middle"][1]),
-                        "cell_col": int(col), "cell_row": int(row),
-                    })
-    if not rows:
+    if not df.height:
         return []
-    return [pl.DataFrame(rows, schema_overrides={"along_m": pl.Float64, "along_var_m2": pl.Float64})]
+    cov = _position_covariances(df, geom, frame)
+    radar = np.asarray(geom.index(df["radar"].to_list()), dtype=np.int64)
+    segment_ids = df["segment_id"].to_numpy()
+    encounter_ids = df["encounter_id"].to_numpy()
+    seg_start = np.flatnonzero(np.r_[True, (segment_ids[1:] != segment_ids[:-1])
+                                     | (encounter_ids[1:] != encounter_ids[:-1]), True])
+    enc_first_seg = np.flatnonzero(np.r_[True, encounter_ids[seg_start[1:-1]] != encounter_ids[seg_start[:-2]], True])
+    t, x, y, h = (df[c].to_numpy().astype(float) for c in ("time_s", "east_m", "north_m", "height_m"))
+    pieces, owners = [], []
+    for e0, e1 in zip(enc_first_seg[:-1], enc_first_seg[1:]):
+        starts = seg_start[e0: e1 + 1]
+        p0, p1 = starts[0], starts[-1]
+        local = starts - p0
+        args = (t[p0:p1], x[p0:p1], y[p0:p1], h[p0:p1], cov[p0:p1], radar[starts[:-1]], local)
+        rows = _pieces_compiled(*args, cfg) if compiled else _pieces_numpy(*args, cfg)
+        if rows.shape[0]:
+            pieces.append(rows)
+            owners.append(e0 + rows[:, :2].astype(np.int64))  # the partition's segment numbers
+    if not pieces:
+        return []
+    rows, seg = np.concatenate(pieces), np.concatenate(owners)
+    plot_a, plot_b = seg_start[seg[:, 0]], seg_start[seg[:, 1]]  # each piece's segments' first plots
+    out = {name: rows[:, k] for k, name in enumerate(segment_kernels.PIECE_COLUMNS) if k >= 2}
+    col, row = cell_index(out["middle_east_m"], out["middle_north_m"], cell_size_m)
+    pairs = pl.DataFrame({
+        "encounter_id": df["encounter_id"].gather(plot_a), "segment_a": df["segment_id"].gather(plot_a),
+        "segment_b": df["segment_id"].gather(plot_b), "radar_a": df["radar"].gather(plot_a),
+        "radar_b": df["radar"].gather(plot_b), **out, "cell_col": col, "cell_row": row,
+    })
+    return [pairs.with_columns(pl.col("along_m", "along_var_m2").fill_nan(None))]
+
+
+def _pieces_compiled(t, x, y, h, cov, seg_radar, seg_start, cfg: TimeRobustConfig) -> np.ndarray:
+    """One encounter's pieces (``segment_kernels.PIECE_COLUMNS``), in compiled loops."""
+    return segment_kernels.encounter_pieces(
+        t, x, y, h, np.ascontiguousarray(cov), True, seg_start, seg_radar, float(np.cos(np.radians(cfg.max_heading_deg))),
+        float(cfg.min_overlap_m), float(cfg.max_cross_m), float(cfg.piece_m))
+
+
+def _pieces_numpy(t, x, y, h, cov, seg_radar, seg_start, cfg: TimeRobustConfig) -> np.ndarray:
+    """The same as ``_pieces_compiled`` with the numpy reference: ``trajectory.segment_line`` per
+    segment and ``cross_track.pair_lines`` per pair of lines."""
+    lines, covs = [], {}
+    for s in range(seg_radar.size):
+        a, b = seg_start[s], seg_start[s + 1]
+        line = segment_line(s, int(seg_radar[s]), t[a:b], np.stack([x[a:b], y[a:b]], axis=1), h[a:b])
+        if line is not None:
+            lines.append(line)
+            covs[s] = cov[a:b]
+    rows = []
+    for i, a in enumerate(lines):
+        for b in lines[i + 1:]:
+            first, second = (a, b) if a.radar < b.radar else (b, a)
+            for p in pair_lines(first, second, cfg.max_heading_deg, cfg.min_overlap_m, cfg.max_cross_m, cfg.piece_m,
+                                covs[first.segment_id], covs[second.segment_id]):
+                along = (np.nan, np.nan) if p["along_m"] is None else (p["along_m"], p["along_var_m2"])
+                rows.append([first.segment_id, second.segment_id, *p["normal"], p["cross_m"], p["cross_var_m2"],
+                             *along, *p["direction"], p["speed_mps"], p["height_m"], *p["middle"]])
+    return np.array(rows, dtype=float).reshape(-1, len(segment_kernels.PIECE_COLUMNS))
 
 
 def pair_measurements(g: pl.DataFrame, index: dict[str, int], tau: np.ndarray | None = None,
@@ -166,23 +194,31 @@ def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geomet
 
 def _at_fitted_heights(segment_plots: pl.DataFrame, heights: dict[str, FittedHeights], geom: NetworkGeometry,
                        frame: geometry.Frame) -> pl.DataFrame:
-    """Segment plots (encounter_id, radar, east_m, north_m, height_m, ...) placed at their encounter's
-    fitted true heights (``measurement.raised``)."""
-    parts = []
-    for (encounter_id,), seg in segment_plots.group_by(["encounter_id"], maintain_order=True):
-        if encounter_id not in heights:
-            parts.append(seg)
-            continue
-        h = seg["height_m"].to_numpy()
-        radar = geom.index(seg["radar"].to_list())
-        dh = heights[encounter_id].correction_m(h) * ~geom.geometric_heights[radar]
-        east, north = seg["east_m"].to_numpy(), seg["north_m"].to_numpy()
-        ecef = geometry.horizontal_to_ecef(frame, east, north, h)
-        lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-        pts = raised(geom, plot_points(frame, radar, east, north, frame.to_enu(ecef)[:, 2], lat, lon), dh)
-        parts.append(seg.with_columns(pl.Series("east_m", pts.measured_xy[:, 0]), pl.Series("north_m", pts.measured_xy[:, 1]),
-                                      pl.Series("height_m", h + dh)))
-    return pl.concat(parts)
+    """Segment plots (encounter_id, radar, east_m, north_m, height_m, ...; sorted by encounter) placed
+    at their encounter's fitted true heights (``measurement.raised``), all in one pass; the plots of
+    an encounter without fitted heights stay as they are."""
+    ids = segment_plots["encounter_id"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1], True])
+    h = segment_plots["height_m"].to_numpy().astype(float)
+    dh, fitted = np.zeros(h.size), np.zeros(h.size, bool)
+    for a, b in zip(starts[:-1], starts[1:]):
+        found = heights.get(ids[a])
+        if found is not None:
+            dh[a:b], fitted[a:b] = found.correction_m(h[a:b]), True
+    if not fitted.any():
+        return segment_plots
+    radar = np.asarray(geom.index(segment_plots["radar"].to_list()))[fitted]
+    dh = dh[fitted] * ~geom.geometric_heights[radar]
+    east, north = segment_plots["east_m"].to_numpy()[fitted], segment_plots["north_m"].to_numpy()[fitted]
+    ecef = geometry.horizontal_to_ecef(frame, east, north, h[fitted])
+    lat, lon, _ = geometry.ecef_to_geodetic(ecef)
+    pts = raised(geom, plot_points(frame, radar, east, north, frame.to_enu(ecef)[:, 2], lat, lon), dh)
+    columns = {}
+    for name, moved in (("east_m", pts.measured_xy[:, 0]), ("north_m", pts.measured_xy[:, 1]), ("height_m", h[fitted] + dh)):
+        values = segment_plots[name].to_numpy().astype(float)
+        values[fitted] = moved
+        columns[name] = values
+    return segment_plots.with_columns(**{k: pl.Series(k, v) for k, v in columns.items()})
 
 
 @register
