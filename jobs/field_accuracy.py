@@ -1,6 +1,7 @@
 """Bias-field accuracy on the simulated scenarios of issues 4 and 5, against the truth.
 
     python jobs/field_accuracy.py [--workdir DIR] [--seed N] [--scenarios a,b] [--fields-only]
+        [--algorithms nonparametric,time-robust] [--nonparametric-radius 0,3]
 
 For the scenarios `position` (azimuth sinusoids of 0.15-0.25 deg, range errors growing
 with range to 200-300 m), `constant`, `time` (time-stamp biases of +1.5 s and -2 s) and
@@ -10,6 +11,11 @@ nonparametric and time-robust fields and the parametric constant model's
 piecewise-constant field, against the truth; the time-robust relative time biases;
 and on `constant`, how closely the fields agree with each other, per cell. Beside each error,
 the RMS of error / reported sd over the rows and coordinates (1 when the sds are honest).
+Any other scenario of the simulator runs too (`position-b`, `position-corridors`,
+`position-sparse`: other field shapes and traffic; `pressure`). `--nonparametric-radius`
+estimates the nonparametric field once per within-cell gradient radius
+(`nonparametric.gradient_radius_cells`; 0: the tuples taken at their cell's centre) on the
+same simulation: the before and after in one run.
 """
 
 from __future__ import annotations
@@ -58,7 +64,18 @@ def main() -> int:
     parser.add_argument("--scenarios", default="position,constant,time,time-oneway", help="comma-separated")
     parser.add_argument("--fields-only", action="store_true",
                         help="the nonparametric and time-robust fields only (no parametric estimate)")
+    parser.add_argument("--algorithms", default="nonparametric,time-robust",
+                        help="comma-separated field estimators (nonparametric, time-robust)")
+    parser.add_argument("--nonparametric-radius", default=None,
+                        help="comma-separated nonparametric.gradient_radius_cells, one nonparametric estimate each "
+                             "(default: the configured one)")
     args = parser.parse_args()
+    wanted = args.algorithms.split(",")
+    if not set(wanted) <= {"nonparametric", "time-robust"}:
+        parser.error("--algorithms: choose from nonparametric, time-robust")
+    unknown = [s for s in args.scenarios.split(",") if s not in SCENARIOS]
+    if unknown:
+        parser.error(f"unknown scenario {', '.join(unknown)}; choose from {', '.join(SCENARIOS)}")
     work = Path(args.workdir or tempfile.mkdtemp(prefix="radar-bias-field-"))
     console = Console(width=140)
     config = load_config()
@@ -71,12 +88,19 @@ def main() -> int:
             radars = {r.site.id: r for r in sim.scenario.radars}
             source = WarehouseParts(warehouse, cfg)
             heights = source.query(CELL_HEIGHTS_SQL)
-            algorithms = ("nonparametric", "time-robust") + (() if args.fields_only else ("parametric",))
-            outcomes = {a: run_estimate(warehouse, cfg, a, client=client) for a in algorithms}
-            fields = {
-                "nonparametric": outcomes["nonparametric"].bias_field,
-                "time-robust": outcomes["time-robust"].bias_field,
-            }
+            outcomes = {}
+            if "nonparametric" in wanted:
+                radii = ([cfg.nonparametric.gradient_radius_cells] if args.nonparametric_radius is None
+                         else [int(r) for r in args.nonparametric_radius.split(",")])
+                for radius in radii:
+                    label = "nonparametric" if args.nonparametric_radius is None else f"nonparametric, radius {radius}"
+                    outcomes[label] = run_estimate(warehouse, cfg.override(nonparametric__gradient_radius_cells=radius),
+                                                   "nonparametric", client=client)
+            if "time-robust" in wanted:
+                outcomes["time-robust"] = run_estimate(warehouse, cfg, "time-robust", client=client)
+            if not args.fields_only:
+                outcomes["parametric"] = run_estimate(warehouse, cfg, "parametric", client=client)
+            fields = {a: o.bias_field for a, o in outcomes.items() if a != "parametric"}
             if "parametric" in outcomes:
                 fields["parametric, piecewise constant"] = outcomes["parametric"].bias_field.filter(
                     pl.col("n_samples") >= cfg.nonparametric.min_tuples)
@@ -90,13 +114,14 @@ def main() -> int:
                 console.print(f"{name}: {label}: {100 * err['ratio']:.1f}% ({err['rms_error_m']:.1f} m of "
                               f"{err['rms_true_m']:.1f} m, {err['n_cells']:,} cells), RMS error / sd "
                               f"{error_over_sd(field, truth):.2f}")
-            tr = outcomes["time-robust"]
-            true_tau = np.array([radars[r].time_bias_s for r in tr.radar_bias["radar"]])
-            est_tau = tr.radar_bias["time_bias_s"].to_numpy()
-            console.print(f"{name}: time-robust time biases {np.round(est_tau, 4).tolist()} "
-                          f"(sd {np.round(tr.radar_bias['time_bias_sd_s'].to_numpy(), 4).tolist()}), truth in the gauge "
-                          f"{np.round(true_tau - true_tau.mean(), 4).tolist()}: largest error "
-                          f"{np.max(np.abs(est_tau - (true_tau - true_tau.mean()))):.4f} s")
+            tr = outcomes.get("time-robust")
+            if tr is not None:
+                true_tau = np.array([radars[r].time_bias_s for r in tr.radar_bias["radar"]])
+                est_tau = tr.radar_bias["time_bias_s"].to_numpy()
+                console.print(f"{name}: time-robust time biases {np.round(est_tau, 4).tolist()} "
+                              f"(sd {np.round(tr.radar_bias['time_bias_sd_s'].to_numpy(), 4).tolist()}), truth in the "
+                              f"gauge {np.round(true_tau - true_tau.mean(), 4).tolist()}: largest error "
+                              f"{np.max(np.abs(est_tau - (true_tau - true_tau.mean()))):.4f} s")
             if name == "constant" and "parametric" in outcomes:
                 par = outcomes["parametric"]
                 fitted = {
@@ -104,15 +129,17 @@ def main() -> int:
                                                       azimuth_bias_deg=row["azimuth_bias_deg"])
                     for row in par.radar_bias.iter_rows(named=True)
                 }
-                nonpar_field = fields["nonparametric"]
-                model = field_truth(nonpar_field, fitted, source.frame, source.cell_size_m, heights)
-                console.print("constant: nonparametric vs parametric constants, per (cell, radar): "
-                              + agreement(nonpar_field, model[:, 0], model[:, 1]))
-                joined = fields["time-robust"].join(nonpar_field.select("cell", "radar", pl.col("shift_east_m").alias("np_e"),
-                                                                        pl.col("shift_north_m").alias("np_n")),
-                                                    on=["cell", "radar"], how="inner")
-                console.print("constant: time-robust vs nonparametric field, per (cell, radar) published by both: "
-                              + agreement(joined, joined["np_e"].to_numpy(), joined["np_n"].to_numpy()))
+                for label in [a for a in fields if a.startswith("nonparametric")]:
+                    nonpar_field = fields[label]
+                    model = field_truth(nonpar_field, fitted, source.frame, source.cell_size_m, heights)
+                    console.print(f"constant: {label} vs parametric constants, per (cell, radar): "
+                                  + agreement(nonpar_field, model[:, 0], model[:, 1]))
+                    if "time-robust" in fields:
+                        joined = fields["time-robust"].join(
+                            nonpar_field.select("cell", "radar", pl.col("shift_east_m").alias("np_e"),
+                                                pl.col("shift_north_m").alias("np_n")), on=["cell", "radar"], how="inner")
+                        console.print(f"constant: time-robust vs {label} field, per (cell, radar) published by both: "
+                                      + agreement(joined, joined["np_e"].to_numpy(), joined["np_n"].to_numpy()))
             for a, o in outcomes.items():
                 if a != "parametric":
                     console.print(f"{name}: {a} timings {o.estimator.timings_}; lambda: {o.estimator.lambda_method_}")

@@ -137,6 +137,7 @@ class NonparametricConfig:
     lambda_method: str
     lambda_fallback: float
     sd_probes: int
+    gradient_radius_cells: int  # more solves: each tuple moved to its cell's centre by the field's gradient (0: not)
 
 
 @dataclass(frozen=True)
@@ -333,9 +334,10 @@ def _check(config: Config) -> None:
         raise ConfigError("heights.met_length_km and heights.met_hours must be positive")
     if config.parametric.reject_sd <= 0:
         raise ConfigError("parametric.reject_sd must be positive (a plot beyond that many sds is left out)")
-    if config.time_robust.gradient_radius_cells < 0:
-        raise ConfigError("time_robust.gradient_radius_cells must be 0 (offsets taken at the cell's centre) or a "
-                          "positive number of cells")
+    for section in ("nonparametric", "time_robust"):
+        if getattr(config, section).gradient_radius_cells < 0:
+            raise ConfigError(f"{section}.gradient_radius_cells must be 0 (samples taken at the cell's centre) or a "
+                              "positive number of cells")
     if config.parametric.time_block_s < 0:
         raise ConfigError("parametric.time_block_s must be 0 (no time blocks) or a positive number of seconds")
     walks = {k: getattr(config.parametric, k) for k in ("block_walk_range_m", "block_walk_gain_ppm",

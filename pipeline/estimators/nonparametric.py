@@ -31,27 +31,45 @@ from pipeline.estimators.field_solve import CellSet, solve_field, unknown_positi
 from pipeline.estimators.measurement import NetworkGeometry, local_view
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.synchronised import synchronised_positions
+from pipeline.estimators.within_cell import GRADIENT_PASSES, field_gradients, tuple_changes
 from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr
 
 log = logging.getLogger(__name__)
 
 
-def cells_part(tuples: pa.Table, n_radars: int) -> list[dict]:
+def tuple_measurements(t: pl.DataFrame, tuple_id: np.ndarray, gradients: dict | None = None,
+                       cell_size_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The tuples' rows (``t``: east_m, north_m, w_ee, w_en, w_nn, radar_idx, cell_col, cell_row;
+    ``tuple_id`` one per tuple) as positions z (n, 2) and informations W (n, 2, 2). With
+    ``gradients`` (``within_cell.difference_gradients`` of a first field, on cells of
+    ``cell_size_m``), each tuple is moved from where it was taken to its cell's centre
+    (``within_cell.tuple_changes``), where the cell's unknowns are. The cells' quadratics
+    (``cells_part``) and the sandwich scores (``_tuple_scores``) are both made from these."""
+    z = np.stack([t["east_m"].to_numpy(), t["north_m"].to_numpy()], axis=1)
+    W = np.stack(
+        [np.stack([t["w_ee"].to_numpy(), t["w_en"].to_numpy()], 1), np.stack([t["w_en"].to_numpy(), t["w_nn"].to_numpy()], 1)],
+        axis=1,
+    )
+    if gradients is not None:
+        z = z - tuple_changes(t["cell_col"].to_numpy(), t["cell_row"].to_numpy(), z, t["radar_idx"].to_numpy(),
+                              tuple_id, gradients, cell_size_m)
+    return z, W
+
+
+def cells_part(tuples: pa.Table, n_radars: int, gradients: dict | None = None,
+               cell_size_m: float | None = None) -> list[dict]:
     """One group of cells (tuples with ``radar_idx``): the uncertainty set of each cell, as a dict
     of cell, cell_col, cell_row, radar_idx, a, b, c (the quadratic), n_tuples, n_by_radar, dof,
-    set_dim, mean_height_m."""
+    set_dim, mean_height_m; with ``gradients``, from the tuples moved to their cells' centres
+    (``tuple_measurements``)."""
     df = pl.from_arrow(tuples).sort(["cell", "encounter_id", "epoch_s", "radar"])
     out = []
     for (cell,), g in df.group_by(["cell"], maintain_order=True):
         radar_idx = g["radar_idx"].to_numpy()
         present = np.unique(radar_idx)
         local = np.searchsorted(present, radar_idx)
-        z = np.stack([g["east_m"].to_numpy(), g["north_m"].to_numpy()], axis=1)
-        W = np.stack(
-            [np.stack([g["w_ee"].to_numpy(), g["w_en"].to_numpy()], 1), np.stack([g["w_en"].to_numpy(), g["w_nn"].to_numpy()], 1)],
-            axis=1,
-        )
         tuple_id = g.select(pl.struct("encounter_id", "epoch_s").rank("dense"))[:, 0].to_numpy()
+        z, W = tuple_measurements(g, tuple_id, gradients, cell_size_m)
         A, b, c, dof = accumulate_cell(z, W, local, tuple_id, present.size)
         out.append(
             {
@@ -140,8 +158,22 @@ class NonparametricEstimator(Estimator):
         sets = source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         cell_rows = sorted(sets, key=lambda r: r["cell"])
-        source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
         solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars))
+        radius = cfg.gradient_radius_cells
+        if radius > 0:
+            # each tuple moved to its cell's centre by the field's within-cell gradient: the first
+            # field's, then the corrected one's (the sds by encounter from the same moved tuples)
+            sets_s = 0.0
+            for _ in range(GRADIENT_PASSES):
+                t3 = time.perf_counter()
+                gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius)
+                cell_rows = sorted(source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars), gradients,
+                                                    source.cell_size_m), key=lambda r: r["cell"])
+                sets_s += time.perf_counter() - t3
+                solution = self._solve(source, cell_rows, reference,
+                                       scores=_tuple_scores(tuples, geom.radars, gradients, source.cell_size_m))
+            self.timings_["gradient_pass_s"] = sets_s
+        source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
         self._store(source, solution, cell_rows, cfg.min_tuples)
         self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
         self.n_encounters_ = int(tuples["encounter_id"].n_unique())
@@ -275,16 +307,19 @@ def _tuples_part(plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry
     return [(frames, [r for r in rows if r is not None])]
 
 
-def _cells_with_index(tuples: pa.Table, radars: tuple[str, ...], n_radars: int) -> list[dict]:
+def _cells_with_index(tuples: pa.Table, radars: tuple[str, ...], n_radars: int, gradients: dict | None = None,
+                      cell_size_m: float | None = None) -> list[dict]:
     index = {r: i for i, r in enumerate(radars)}
     df = pl.from_arrow(tuples).with_columns(pl.col("radar").replace_strict(index, return_dtype=pl.Int64).alias("radar_idx"))
-    return cells_part(df.to_arrow(), n_radars)
+    return cells_part(df.to_arrow(), n_radars, gradients, cell_size_m)
 
 
-def _tuple_scores(tuples: pl.DataFrame, radars: tuple[str, ...]):
+def _tuple_scores(tuples: pl.DataFrame, radars: tuple[str, ...], gradients: dict | None = None,
+                  cell_size_m: float | None = None):
     """The per-encounter scores of the tuples (``cell_sets.tuple_scores``) as a function of the
     solution's shifts and its unknown index keyed (cell col, cell row, radar), for the sandwich sds:
-    one tuple per (cell, encounter, epoch), as in ``cells_part``."""
+    one tuple per (cell, encounter, epoch), as in ``cells_part``, from the same measurements
+    (``tuple_measurements``: with ``gradients``, moved to the cells' centres)."""
     index = {r: i for i, r in enumerate(radars)}
     t = tuples.select(
         "east_m", "north_m", "w_ee", "w_en", "w_nn", "cell_col", "cell_row",
@@ -292,10 +327,8 @@ def _tuple_scores(tuples: pl.DataFrame, radars: tuple[str, ...]):
         pl.struct("cell", "encounter_id", "epoch_s").rank("dense").alias("tuple"),
         pl.col("encounter_id").rank("dense").alias("cluster"),
     )
-    z = np.stack([t["east_m"].to_numpy(), t["north_m"].to_numpy()], axis=1)
-    W = np.stack([np.stack([t["w_ee"].to_numpy(), t["w_en"].to_numpy()], 1),
-                  np.stack([t["w_en"].to_numpy(), t["w_nn"].to_numpy()], 1)], axis=1)
     tuple_id = t["tuple"].to_numpy().astype(np.int64)
+    z, W = tuple_measurements(t, tuple_id, gradients, cell_size_m)
     cluster = t["cluster"].to_numpy().astype(np.int64) - 1
     col, row, radar = (t[c].to_numpy() for c in ("cell_col", "cell_row", "radar_idx"))
 

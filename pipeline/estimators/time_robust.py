@@ -18,8 +18,7 @@ from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
 from pipeline.estimators.base import EstimationError, PartSource, gauge_reference, register
 from pipeline.estimators.cell_sets import set_dimension
-from pipeline.estimators.cross_track import (accumulate_pairs, difference_gradients, pair_lines, pair_scores,
-                                             time_biases, to_cell_centre)
+from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, pair_scores, time_biases
 from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
@@ -27,10 +26,8 @@ from pipeline.estimators.field_solve import unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.trajectory import segment_line
-from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr, cell_index
-
-
-GRADIENT_PASSES = 2  # solves with the offsets moved to the centres: the first field's gradient, then the corrected one's
+from pipeline.estimators.within_cell import GRADIENT_PASSES, field_gradients, pair_changes
+from pipeline.grid import cell_group_expr, cell_id_expr, cell_index
 
 
 def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,
@@ -93,7 +90,7 @@ def pair_measurements(g: pl.DataFrame, index: dict[str, int], tau: np.ndarray | 
     ``normal . (s_b - s_a)``; with time biases ``tau`` (from a first, cross-track-only field), the
     along-track offset corrected for them, ``along + v (tau_b - tau_a)``, measures
     ``direction . (s_b - s_a)`` too: a cell crossed in one direction only then sees the whole shift
-    difference. With ``gradients`` (``cross_track.difference_gradients`` of a first field, on cells
+    difference. With ``gradients`` (``within_cell.difference_gradients`` of a first field, on cells
     of ``cell_size_m``), each offset, measured at its piece's middle, is moved to its cell's centre
     (``centre_corrections``), where the cell's unknowns are."""
     ra = np.array([index[r] for r in g["radar_a"]], dtype=np.int64)
@@ -143,14 +140,9 @@ def centre_corrections(pairs: pl.DataFrame, radar_a: np.ndarray, radar_b: np.nda
                        cell_size_m: float) -> np.ndarray:
     """Per pair row (cell_col, cell_row, middle_east_m, middle_north_m; radar indices ``radar_a``,
     ``radar_b``), how much ``s_b - s_a`` changes from its cell's centre to its piece's middle, by
-    ``gradients`` (``cross_track.difference_gradients``); zero where a cell has no gradient."""
-    col, row = pairs["cell_col"].to_numpy(), pairs["cell_row"].to_numpy()
-    ce, cn = cell_centres(col, row, cell_size_m)
-    offset = np.stack([pairs["middle_east_m"].to_numpy() - ce, pairs["middle_north_m"].to_numpy() - cn], axis=1)
-    zero = np.zeros((2, 2))
-    grad = np.stack([gradients.get(((int(c), int(r)), int(a), int(b)), zero)
-                     for c, r, a, b in zip(col, row, radar_a, radar_b)]) if col.size else np.zeros((0, 2, 2))
-    return to_cell_centre(grad, offset)
+    ``gradients`` (``within_cell.difference_gradients``); zero where a cell has no gradient."""
+    return pair_changes(pairs["cell_col"].to_numpy(), pairs["cell_row"].to_numpy(), pairs["middle_east_m"].to_numpy(),
+                        pairs["middle_north_m"].to_numpy(), radar_a, radar_b, gradients, cell_size_m)
 
 
 def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame) -> np.ndarray:
@@ -239,7 +231,7 @@ class TimeRobustEstimator(NonparametricEstimator):
         # the sds by encounter in every solve (the first one's are published when there is no second pass)
         solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
         radius = self.time_robust.gradient_radius_cells
-        gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius) if radius > 0 else None
+        gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius) if radius > 0 else None
         self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m)
         along = self.time_robust.use_along_track and np.isfinite(self.time_bias_).any()
         if along or gradients:
@@ -251,7 +243,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             for again in range(GRADIENT_PASSES if gradients else 1):
                 t3 = time.perf_counter()
                 if again:  # the gradient of the field solved from offsets already moved to the centres
-                    gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius)
+                    gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius)
                 cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd,
                                                     gradients, source.cell_size_m),
                                    key=lambda r: r["cell"])
@@ -267,12 +259,6 @@ class TimeRobustEstimator(NonparametricEstimator):
         self.n_encounters_ = int(pairs["encounter_id"].n_unique())
         self.used_encounters_ = pairs["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
-
-    @staticmethod
-    def _gradients(solution, cell_rows, cell_size_m: float, radius_cells: int) -> dict:
-        """The solved field's gradients of the shift differences, per (cell, radar a, radar b)."""
-        cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in solution.keys]
-        return difference_gradients(cells, [r for _, r in solution.keys], solution.shift, cell_size_m, radius_cells)
 
     def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference, gradients: dict | None = None,
                      cell_size_m: float | None = None) -> None:

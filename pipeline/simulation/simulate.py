@@ -266,6 +266,40 @@ SCENARIOS: dict[str, Scenario] = {
                 range_quadratic_m=[250.0, -200.0, 300.0],
             ),
         ),
+        # other field shapes and traffic for the position-dependent fields (held out: issue 16)
+        Scenario(
+            "position-b",
+            "as 'position', other shapes: azimuth sinusoids of other amplitudes and phases (0.1-0.3 deg), "
+            "range gains of -400..+500 ppm in place of the quadratic range errors",
+            _with(
+                _CONSTANT,
+                azimuth_sine_deg=[0.3, 0.1, 0.2],
+                azimuth_sine_phase_deg=[250.0, 20.0, 300.0],
+                range_gain_ppm=[500.0, -400.0, 250.0],
+            ),
+        ),
+        Scenario(
+            "position-corridors",
+            "as 'position', one-way traffic: eastbound and northbound corridors, no turns",
+            _with(
+                _CONSTANT,
+                azimuth_sine_deg=[0.2, 0.15, 0.25],
+                azimuth_sine_phase_deg=[30.0, 200.0, 110.0],
+                range_quadratic_m=[250.0, -200.0, 300.0],
+            ),
+            one_way_headings_deg=(90.0, 0.0),
+        ),
+        Scenario(
+            "position-sparse",
+            "as 'position', a third of the traffic (145 flights): thin support",
+            _with(
+                _CONSTANT,
+                azimuth_sine_deg=[0.2, 0.15, 0.25],
+                azimuth_sine_phase_deg=[30.0, 200.0, 110.0],
+                range_quadratic_m=[250.0, -200.0, 300.0],
+            ),
+            n_flights=145,
+        ),
         Scenario(
             "demo",
             "4 radars, 2 hours, constant biases: the demo's network",

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.estimators.cross_track import accumulate_pairs, difference_gradients, pair_lines, time_biases, to_cell_centre
+from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, time_biases
+from pipeline.estimators.within_cell import difference_gradients, to_cell_centre
 from pipeline.estimators.trajectory import segment_line
 
 

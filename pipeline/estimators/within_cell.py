@@ -1,0 +1,134 @@
+"""Where in the cell: the field's gradient inside a cell, and measurements moved to its centre.
+
+A cell's unknowns are the radars' shifts at its centre, but a sample (a time-robust piece, a
+nonparametric tuple) measures the field where it was taken, up to 14 km from the centre of a
+20 km cell; with 0.2 deg of azimuth bias at 100 km the shift turns by several metres per
+kilometre. After a first solve, the plane through the solved shift differences of the cells
+around (``difference_gradients``) says how much each measured difference changes from the
+centre to the sample (``to_cell_centre``); the measurement less that change is the one the
+cell's unknowns see. Differences only: radar data see nothing else, and any per-cell gauge
+(the mean over the radars of a cell) cancels. Both field estimators use it: the time-robust
+offsets (``pair_changes``) and the nonparametric tuples (``tuple_changes``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.grid import cell_centres
+
+GRADIENT_PASSES = 2  # solves with the samples moved to the centres: the first field's gradient, then the corrected one's
+
+
+def difference_gradients(cells: list[tuple[int, int]], radars: list[int], shifts: np.ndarray, size_m: float,
+                         radius_cells: int) -> dict:
+    """Per (cell, radar a, radar b), the spatial gradient (2x2, per metre: rows east/north of
+    ``s_b - s_a``, columns d/d east, d/d north) of a solved field's shift differences.
+
+    ``cells``, ``radars``, ``shifts``: one entry per solved (cell, radar) (col, row; radar index;
+    shift (2,)). The gradient is the least-squares plane through ``s_b - s_a`` over the cells within
+    ``radius_cells`` of the cell (a square of 2 radius + 1 cells a side) where both radars are
+    solved; none (left out) where those cells do not span a plane. Keys have a < b. Differences
+    only, so any per-cell gauge (the mean over the radars of a cell) cancels.
+    """
+    by_cell: dict[tuple[int, int], dict[int, np.ndarray]] = {}
+    for cell, r, s in zip(cells, radars, shifts):
+        by_cell.setdefault(tuple(cell), {})[int(r)] = np.asarray(s, float)
+    out = {}
+    for (col, row), present in by_cell.items():
+        ids = sorted(present)
+        for i, a in enumerate(ids):
+            for b in ids[i + 1:]:
+                design, values = [], []
+                for dc in range(-radius_cells, radius_cells + 1):
+                    for dr in range(-radius_cells, radius_cells + 1):
+                        other = by_cell.get((col + dc, row + dr))
+                        if other is not None and a in other and b in other:
+                            design.append((1.0, dc * size_m, dr * size_m))
+                            values.append(other[b] - other[a])
+                X = np.array(design)
+                if X.shape[0] < 3 or np.linalg.matrix_rank(X) < 3:
+                    continue
+                coef, *_ = np.linalg.lstsq(X, np.array(values), rcond=None)  # (3, 2): offset, d/de, d/dn
+                out[((col, row), a, b)] = coef[1:3].T
+    return out
+
+
+def field_gradients(solution, cell_rows: list[dict], cell_size_m: float, radius_cells: int) -> dict:
+    """``difference_gradients`` of a stage-2 solution (``field_solve.FieldSolution``, keys (cell
+    index into ``cell_rows``, radar)) over cells of ``cell_size_m``."""
+    cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in solution.keys]
+    return difference_gradients(cells, [r for _, r in solution.keys], solution.shift, cell_size_m, radius_cells)
+
+
+def to_cell_centre(difference_gradient: np.ndarray, offset_m: np.ndarray) -> np.ndarray:
+    """How much ``s_b - s_a`` changes from a cell's centre to points ``offset_m`` (n, 2) from it,
+    with gradients (n, 2, 2) from ``difference_gradients``: subtract its projection from an offset
+    measured there to move the measurement to the centre."""
+    return np.einsum("nij,nj->ni", difference_gradient, offset_m)
+
+
+def centre_offsets(col: np.ndarray, row: np.ndarray, east_m: np.ndarray, north_m: np.ndarray,
+                   cell_size_m: float) -> np.ndarray:
+    """(n, 2): points (east, north) less the centres of their cells (col, row)."""
+    ce, cn = cell_centres(col, row, cell_size_m)
+    return np.stack([np.asarray(east_m) - ce, np.asarray(north_m) - cn], axis=1)
+
+
+def _gradient_table(gradients: dict, col: np.ndarray, row: np.ndarray, radar_a: np.ndarray,
+                    radar_b: np.ndarray) -> np.ndarray:
+    """(n, 2, 2): the gradient of ``s_b - s_a`` per row (either order of the radars; zero where the
+    cell has none, and for a == b), looked up once per distinct (cell, a, b)."""
+    if col.size == 0:
+        return np.zeros((0, 2, 2))
+    keys = np.stack([col, row, radar_a, radar_b], axis=1).astype(np.int64)
+    distinct, inverse = np.unique(keys, axis=0, return_inverse=True)
+    zero = np.zeros((2, 2))
+    table = np.empty((distinct.shape[0], 2, 2))
+    for i, (c, r, a, b) in enumerate(distinct.tolist()):
+        if a < b:
+            table[i] = gradients.get(((c, r), a, b), zero)
+        elif a > b:
+            table[i] = -gradients.get(((c, r), b, a), zero)
+        else:
+            table[i] = zero
+    return table[inverse.ravel()]
+
+
+def pair_changes(col: np.ndarray, row: np.ndarray, east_m: np.ndarray, north_m: np.ndarray, radar_a: np.ndarray,
+                 radar_b: np.ndarray, gradients: dict, cell_size_m: float) -> np.ndarray:
+    """Per measurement of ``s_b - s_a`` taken at (east, north) in cell (col, row): how much that
+    difference changes from the cell's centre to there (n, 2), by ``gradients``
+    (``difference_gradients``); zero where the cell has no gradient for the pair."""
+    col, row = np.asarray(col), np.asarray(row)
+    grad = _gradient_table(gradients, col, row, np.asarray(radar_a), np.asarray(radar_b))
+    return to_cell_centre(grad, centre_offsets(col, row, east_m, north_m, cell_size_m))
+
+
+def tuple_changes(col: np.ndarray, row: np.ndarray, z: np.ndarray, radar: np.ndarray, tuple_id: np.ndarray,
+                  gradients: dict, cell_size_m: float) -> np.ndarray:
+    """Per row of a nonparametric tuple (radar's synchronised position ``z`` (n, 2), global
+    ``radar``, ``tuple_id`` one per tuple, in cell (col, row)): the change, from the cell's centre
+    to the tuple's position (the mean of its rows, where its cell was chosen), of the row's shift
+    relative to the tuple's radars, ``s_i - mean_j s_j``, by ``gradients`` (``difference_gradients``:
+    ``mean_j grad(s_i - s_j)``). Subtracted from ``z``, it moves the tuple to its cell's centre: the
+    tuple's eliminated true position absorbs the common part, so for a field linear over the cell
+    the tuple's quadratic is then exactly that of its shifts at the centre. A pair of radars
+    without a gradient in the cell adds zero."""
+    n = radar.size
+    if n == 0:
+        return np.zeros((0, 2))
+    _, t = np.unique(tuple_id, return_inverse=True)
+    t = t.ravel()
+    k = np.bincount(t)
+    mean = np.stack([np.bincount(t, weights=z[:, a]) for a in (0, 1)], axis=1) / k[:, None]
+    offset = centre_offsets(col, row, mean[t, 0], mean[t, 1], cell_size_m)
+    # every ordered pair (i, j) of rows of one tuple: rows sorted by tuple, then j over the tuple's rows
+    order = np.argsort(t, kind="stable")
+    start = np.concatenate([[0], np.cumsum(k)[:-1]])
+    i_rows = np.repeat(np.arange(n), k[t])
+    j_rows = order[start[t][i_rows] + (np.arange(i_rows.size) - np.repeat(np.cumsum(k[t]) - k[t], k[t]))]
+    grad = _gradient_table(gradients, col[i_rows], row[i_rows], radar[j_rows], radar[i_rows])  # of s_i - s_j
+    total = np.zeros((n, 2, 2))
+    np.add.at(total, i_rows, grad)
+    return to_cell_centre(total / k[t][:, None, None], offset)
