@@ -31,7 +31,7 @@ from pipeline.estimators.field_solve import CellSet, solve_field, unknown_positi
 from pipeline.estimators.measurement import NetworkGeometry, local_view
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.synchronised import synchronised_positions
-from pipeline.estimators.within_cell import GRADIENT_PASSES, field_gradients, tuple_changes
+from pipeline.estimators.within_cell import recentred_solves, tuple_changes
 from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr
 
 log = logging.getLogger(__name__)
@@ -159,20 +159,17 @@ class NonparametricEstimator(Estimator):
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         cell_rows = sorted(sets, key=lambda r: r["cell"])
         solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars))
-        radius = cfg.gradient_radius_cells
-        if radius > 0:
+        if cfg.gradient_radius_cells > 0:
             # each tuple moved to its cell's centre by the field's within-cell gradient: the first
             # field's, then the corrected one's (the sds by encounter from the same moved tuples)
-            sets_s = 0.0
-            for _ in range(GRADIENT_PASSES):
-                t3 = time.perf_counter()
-                gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius)
-                cell_rows = sorted(source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars), gradients,
-                                                    source.cell_size_m), key=lambda r: r["cell"])
-                sets_s += time.perf_counter() - t3
-                solution = self._solve(source, cell_rows, reference,
-                                       scores=_tuple_scores(tuples, geom.radars, gradients, source.cell_size_m))
-            self.timings_["gradient_pass_s"] = sets_s
+            t3 = time.perf_counter()
+            solution, cell_rows = recentred_solves(
+                solution, cell_rows, source.cell_size_m, cfg.gradient_radius_cells,
+                lambda gradients: sorted(source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars),
+                                                          gradients, source.cell_size_m), key=lambda r: r["cell"]),
+                lambda rows, gradients: self._solve(source, rows, reference, scores=_tuple_scores(
+                    tuples, geom.radars, gradients, source.cell_size_m)))
+            self.timings_["gradient_passes_s"] = time.perf_counter() - t3  # their cell sets and solves
         source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
         self._store(source, solution, cell_rows, cfg.min_tuples)
         self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())

@@ -13,6 +13,8 @@ offsets (``pair_changes``) and the nonparametric tuples (``tuple_changes``).
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 from pipeline.grid import cell_centres
@@ -59,6 +61,21 @@ def field_gradients(solution, cell_rows: list[dict], cell_size_m: float, radius_
     index into ``cell_rows``, radar)) over cells of ``cell_size_m``."""
     cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in solution.keys]
     return difference_gradients(cells, [r for _, r in solution.keys], solution.shift, cell_size_m, radius_cells)
+
+
+def recentred_solves(solution, cell_rows: list[dict], cell_size_m: float, radius_cells: int,
+                     build_sets: Callable[[dict], list[dict]], solve: Callable[[list[dict], dict], object],
+                     passes: int = GRADIENT_PASSES):
+    """``passes`` more stage-2 solves, each from the samples moved to their cells' centres by the
+    gradient of the field solved last (``field_gradients``): ``build_sets(gradients)`` makes the
+    cells' quadratics (rows as ``cell_rows``) from the moved samples, ``solve(cell_rows, gradients)``
+    solves them (its sandwich scores from the same moved samples). Returns the last solution and
+    its cell rows."""
+    for _ in range(passes):
+        gradients = field_gradients(solution, cell_rows, cell_size_m, radius_cells)
+        cell_rows = build_sets(gradients)
+        solution = solve(cell_rows, gradients)
+    return solution, cell_rows
 
 
 def to_cell_centre(difference_gradient: np.ndarray, offset_m: np.ndarray) -> np.ndarray:
