@@ -36,6 +36,11 @@ from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr
 
 log = logging.getLogger(__name__)
 
+# solves with the tuples moved to their cells' centres (``within_cell.recentred_solves``), after the
+# first: chosen on `position` seed 1, where a second (with the corrected field's gradient) gave
+# 3.66 % against 3.68 % for one more stage 2
+GRADIENT_PASSES = 1
+
 
 def tuple_measurements(t: pl.DataFrame, tuple_id: np.ndarray, gradients: dict | None = None,
                        cell_size_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -160,15 +165,15 @@ class NonparametricEstimator(Estimator):
         cell_rows = sorted(sets, key=lambda r: r["cell"])
         solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars))
         if cfg.gradient_radius_cells > 0:
-            # each tuple moved to its cell's centre by the field's within-cell gradient: the first
-            # field's, then the corrected one's (the sds by encounter from the same moved tuples)
+            # each tuple moved to its cell's centre by the first field's within-cell gradient (the
+            # sds by encounter from the same moved tuples)
             t3 = time.perf_counter()
             solution, cell_rows = recentred_solves(
                 solution, cell_rows, source.cell_size_m, cfg.gradient_radius_cells,
                 lambda gradients: sorted(source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars),
                                                           gradients, source.cell_size_m), key=lambda r: r["cell"]),
                 lambda rows, gradients: self._solve(source, rows, reference, scores=_tuple_scores(
-                    tuples, geom.radars, gradients, source.cell_size_m)))
+                    tuples, geom.radars, gradients, source.cell_size_m)), GRADIENT_PASSES)
             self.timings_["gradient_passes_s"] = time.perf_counter() - t3  # their cell sets and solves
         source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
         self._store(source, solution, cell_rows, cfg.min_tuples)

@@ -26,8 +26,11 @@ from pipeline.estimators.field_solve import unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.trajectory import segment_line
-from pipeline.estimators.within_cell import GRADIENT_PASSES, field_gradients, pair_changes
+from pipeline.estimators.within_cell import field_gradients, pair_changes
 from pipeline.grid import cell_group_expr, cell_id_expr, cell_index
+
+
+GRADIENT_PASSES = 2  # solves with the offsets moved to the centres: the first field's gradient, then the corrected one's
 
 
 def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,

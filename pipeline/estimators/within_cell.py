@@ -19,8 +19,6 @@ import numpy as np
 
 from pipeline.grid import cell_centres
 
-GRADIENT_PASSES = 2  # solves with the samples moved to the centres: the first field's gradient, then the corrected one's
-
 
 def difference_gradients(cells: list[tuple[int, int]], radars: list[int], shifts: np.ndarray, size_m: float,
                          radius_cells: int) -> dict:
@@ -65,7 +63,7 @@ def field_gradients(solution, cell_rows: list[dict], cell_size_m: float, radius_
 
 def recentred_solves(solution, cell_rows: list[dict], cell_size_m: float, radius_cells: int,
                      build_sets: Callable[[dict], list[dict]], solve: Callable[[list[dict], dict], object],
-                     passes: int = GRADIENT_PASSES):
+                     passes: int):
     """``passes`` more stage-2 solves, each from the samples moved to their cells' centres by the
     gradient of the field solved last (``field_gradients``): ``build_sets(gradients)`` makes the
     cells' quadratics (rows as ``cell_rows``) from the moved samples, ``solve(cell_rows, gradients)``

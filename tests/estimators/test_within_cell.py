@@ -6,7 +6,7 @@ import numpy as np
 import polars as pl
 
 from pipeline.estimators.field_solve import CellSet, solve_field
-from pipeline.estimators.nonparametric import _tuple_scores, cells_part
+from pipeline.estimators.nonparametric import GRADIENT_PASSES, _tuple_scores, cells_part
 from pipeline.estimators.within_cell import difference_gradients, recentred_solves, tuple_changes
 from pipeline.grid import cell_centres, cell_index
 
@@ -95,7 +95,8 @@ def test_the_gradient_passes_remove_the_offset_of_tuples_taken_off_centre():
     first_rows = sorted(cells_part(table, 3), key=lambda r: r["cell"])
     first = solve(first_rows, None)
     moved, moved_rows = recentred_solves(first, first_rows, SIZE, 3,
-                                         lambda g: sorted(cells_part(table, 3, g, SIZE), key=lambda r: r["cell"]), solve)
+                                         lambda g: sorted(cells_part(table, 3, g, SIZE), key=lambda r: r["cell"]), solve,
+                                         GRADIENT_PASSES)
 
     def errors(solution, rows):
         """Relative-shift errors at the cell centres (the mean gauge) over their sds."""
