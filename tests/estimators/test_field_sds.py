@@ -159,9 +159,17 @@ def test_the_estimators_scores_sum_to_the_gradient_of_the_assembled_system():
         "cell_col": CELLS[k % 4][0], "cell_row": CELLS[k % 4][1], "cell": f"c{CELLS[k % 4][0]}_{CELLS[k % 4][1]}",
     } for k in range(40)])
     tau, tau_sd = np.array([0.5, -0.2, 0.0]), np.full(3, 0.01)
+    # within-cell gradients of the shift differences (per metre, on 1 km cells): the tuples and
+    # pieces moved to their cells' centres, in the quadratics and in the scores alike
+    gradients = {((c, r), a, b): rng.normal(0, 0.05, (2, 2)) for c, r in CELLS for a in range(3) for b in range(a + 1, 3)}
+    pairs = pairs.with_columns(middle_east_m=pl.Series(rng.uniform(0, 2000, 40)),
+                               middle_north_m=pl.Series(rng.uniform(0, 2000, 40)))
     for cell_rows, scores in (
         (cells_part(tuples.to_arrow(), 3), _tuple_scores(tuples, radars)),
+        (cells_part(tuples.to_arrow(), 3, gradients, 1000.0), _tuple_scores(tuples, radars, gradients, 1000.0)),
         (cross_sets_part(pairs.to_arrow(), radars, tau, tau_sd), _pair_scores(pairs, radars, tau, tau_sd)),
+        (cross_sets_part(pairs.to_arrow(), radars, tau, tau_sd, gradients, 1000.0),
+         _pair_scores(pairs, radars, tau, tau_sd, gradients, 1000.0)),
     ):
         sets = [CellSet(r["cell"], r["cell_col"], r["cell_row"], tuple(r["radar_idx"]),
                         np.array(r["a"]).reshape(2 * len(r["radar_idx"]), -1), np.array(r["b"]), r["c"],
