@@ -225,7 +225,7 @@ def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int, mat
 
 def solve_field(
     sets: list[CellSet], *, gauge: str, reference: int | None, method: str, fallback: float, n_probes: int, seed: int = 0,
-    scores=None,
+    scores=None, sds: bool = True,
 ) -> FieldSolution:
     """The field minimising data misfit + lambda * roughness + gauge, lambda chosen by ``method``
     (``discrepancy``, ``gcv`` or ``fixed`` at ``fallback``).
@@ -235,7 +235,8 @@ def solve_field(
     and the unknown pairs' index keyed (cell col, cell row, radar), returning the per-encounter
     scores G (sparse, 2 n_unknown_pairs x encounters), ``diag(M^-1 (G G' + lambda L) M^-1)``: the
     sandwich by encounter for the data, with the smoothing prior's part, floored at the model's
-    variance (``_sandwich_diagonal``, module docstring)."""
+    variance (``_sandwich_diagonal``, module docstring). ``sds=False``: none (NaN; an intermediate
+    solve whose field alone is used: the sds cost more than the lambda search)."""
     import time
 
     keys, data, lap, fixed, rhs, scale, edges = _assemble(sets, gauge, reference)
@@ -261,7 +262,9 @@ def solve_field(
     t1 = time.perf_counter()
     lu, s, misfit = solve(lam)
     solve_s = time.perf_counter() - t1
-    if scores is None:
+    if not sds:
+        var, sd_method = np.full(s.size, np.nan), "not computed"
+    elif scores is None:
         var, sd_method = _inverse_diagonal(lu, s.size, n_probes, seed), "inverse diagonal"
     else:
         g = scores(s.reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
@@ -269,7 +272,7 @@ def solve_field(
                                  n_probes, seed, data.diagonal() + lam * lap.diagonal() + fixed.diagonal())
         sd_method = (f"sandwich by encounter ({g.shape[1]} encounters) with the smoothing prior, floored at the model's "
                      + ("inverse diagonal" if s.size <= EXACT_DIAGONAL_MAX else "1 / diagonal"))
-    sd = np.sqrt(np.maximum(var, 0.0))
+    sd = np.sqrt(np.maximum(var, 0.0)) if sds else var
     return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s, sd_method)
 
 

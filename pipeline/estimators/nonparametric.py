@@ -163,7 +163,9 @@ class NonparametricEstimator(Estimator):
         sets = source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         cell_rows = sorted(sets, key=lambda r: r["cell"])
-        solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars))
+        # with a gradient pass to follow, the first field is only its gradient: no sds
+        solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars),
+                               sds=cfg.gradient_radius_cells == 0)
         if cfg.gradient_radius_cells > 0:
             # each tuple moved to its cell's centre by the first field's within-cell gradient (the
             # sds by encounter from the same moved tuples)
@@ -197,9 +199,10 @@ class NonparametricEstimator(Estimator):
         fitted: list[FittedHeights] = [self.fitted_heights_[e] for e in self.used_encounters_ if e in self.fitted_heights_]
         return height_offset_rows(self.name, fitted, self.encounter_spans_, self.cell_size_m_)
 
-    def _solve(self, source: PartSource, cell_rows: list[dict], reference: int | None, scores=None):
+    def _solve(self, source: PartSource, cell_rows: list[dict], reference: int | None, scores=None, sds: bool = True):
         """Stage 2 over the cells' quadratics (cell_sets or cross_track_sets rows); ``scores``: the
-        per-encounter scores for the sandwich sds (``field_solve.solve_field``)."""
+        per-encounter scores for the sandwich sds (``field_solve.solve_field``; ``sds=False``: none,
+        for a field used only for its gradient)."""
         t0 = time.perf_counter()
         source.progress(2, 3)
         sets = [
@@ -210,7 +213,7 @@ class NonparametricEstimator(Estimator):
         ]
         cfg = self.config
         solution = solve_field(sets, gauge=self.gauge.kind, reference=reference, method=cfg.lambda_method,
-                               fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes, scores=scores)
+                               fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes, scores=scores, sds=sds)
         self.sd_method_ = solution.sd_method
         self.timings_["solve_s"] = time.perf_counter() - t0
         self.timings_["final_solve_s"] = solution.solve_s

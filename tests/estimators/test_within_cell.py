@@ -94,6 +94,10 @@ def test_the_gradient_passes_remove_the_offset_of_tuples_taken_off_centre():
 
     first_rows = sorted(cells_part(table, 3), key=lambda r: r["cell"])
     first = solve(first_rows, None)
+    # a field solved only for its gradient: the same field, no sds (the estimator's first solve)
+    bare = solve_field(_sets(first_rows), gauge="mean", reference=None, method="fixed", fallback=1e-3, n_probes=8, sds=False)
+    np.testing.assert_array_equal(bare.shift, first.shift)
+    assert np.isnan(bare.sd).all()
     moved, moved_rows = recentred_solves(first, first_rows, SIZE, 3,
                                          lambda g: sorted(cells_part(table, 3, g, SIZE), key=lambda r: r["cell"]), solve,
                                          GRADIENT_PASSES)
