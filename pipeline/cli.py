@@ -247,7 +247,7 @@ def _progress() -> Progress:
 def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt, adsb, steps, drifts):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
-    SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, demo, tiny, network, pressure, pressure-tiny, primary, primary-large, primary-tiny, psr-ssr.
+    SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, position-b, position-corridors, position-sparse, demo, tiny, network, pressure, pressure-tiny, primary, primary-large, primary-tiny, psr-ssr.
     """
     from pipeline.simulation.simulate import SCENARIOS, scenario_by_name, simulate as run_simulation
     from pipeline.simulation.files import write_simulation
