@@ -231,9 +231,10 @@ class TimeRobustEstimator(NonparametricEstimator):
         cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars), key=lambda r: r["cell"])
         source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
-        # the sds by encounter in every solve (the first one's are published when there is no second pass)
-        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
+        # the sds by encounter of the published solve only: a field solved for its gradient or time
+        # biases alone has none (the first one's are published when there is no second pass)
         radius = self.time_robust.gradient_radius_cells
+        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars), sds=radius == 0)
         gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius) if radius > 0 else None
         self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m)
         along = self.time_robust.use_along_track and np.isfinite(self.time_bias_).any()
@@ -243,7 +244,8 @@ class TimeRobustEstimator(NonparametricEstimator):
             tau = np.nan_to_num(self.time_bias_) if along else None
             tau_sd = np.nan_to_num(self.time_bias_sd_, nan=1e3) if along else None
             sets_s = 0.0  # the passes' cell sets (their solves are in solve_s)
-            for again in range(GRADIENT_PASSES if gradients else 1):
+            passes = GRADIENT_PASSES if gradients else 1
+            for again in range(passes):
                 t3 = time.perf_counter()
                 if again:  # the gradient of the field solved from offsets already moved to the centres
                     gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius)
@@ -252,10 +254,13 @@ class TimeRobustEstimator(NonparametricEstimator):
                                    key=lambda r: r["cell"])
                 sets_s += time.perf_counter() - t3
                 solution = self._solve(source, cell_rows, reference,
-                                       scores=_pair_scores(pairs, geom.radars, tau, tau_sd, gradients, source.cell_size_m))
+                                       scores=_pair_scores(pairs, geom.radars, tau, tau_sd, gradients, source.cell_size_m),
+                                       sds=again == passes - 1)
             t3 = time.perf_counter()
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
             self.timings_["along_track_pass_s"] = sets_s + time.perf_counter() - t3
+        elif radius > 0:  # no second pass after all (no gradient, no time biases): the first field's sds
+            solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
         self._store(source, solution, cell_rows, self.time_robust.min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
