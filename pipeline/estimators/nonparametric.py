@@ -164,8 +164,9 @@ class NonparametricEstimator(Estimator):
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         cell_rows = sorted(sets, key=lambda r: r["cell"])
         # with a gradient pass to follow, the first field is only its gradient: no sds
-        solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars),
-                               sds=cfg.gradient_radius_cells == 0)
+        plain = cfg.gradient_radius_cells == 0
+        solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars) if plain else None,
+                               sds=plain)
         if cfg.gradient_radius_cells > 0:
             # each tuple moved to its cell's centre by the first field's within-cell gradient (the
             # sds by encounter from the same moved tuples)
