@@ -228,6 +228,11 @@ def _with(radars, **per_radar_lists):
     return tuple(out)
 
 
+# the position-dependent errors of `position` (and its variants of traffic)
+_POSITION = _with(_CONSTANT, azimuth_sine_deg=[0.2, 0.15, 0.25], azimuth_sine_phase_deg=[30.0, 200.0, 110.0],
+                  range_quadratic_m=[250.0, -200.0, 300.0])
+
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
@@ -259,12 +264,7 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario(
             "position",
             "3 radars, 4 hours: azimuth sinusoids of 0.15-0.25 deg and range errors growing with range",
-            _with(
-                _CONSTANT,
-                azimuth_sine_deg=[0.2, 0.15, 0.25],
-                azimuth_sine_phase_deg=[30.0, 200.0, 110.0],
-                range_quadratic_m=[250.0, -200.0, 300.0],
-            ),
+            _POSITION,
         ),
         # other field shapes and traffic for the position-dependent fields (held out: issue 16)
         Scenario(
@@ -281,23 +281,13 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario(
             "position-corridors",
             "as 'position', one-way traffic: eastbound and northbound corridors, no turns",
-            _with(
-                _CONSTANT,
-                azimuth_sine_deg=[0.2, 0.15, 0.25],
-                azimuth_sine_phase_deg=[30.0, 200.0, 110.0],
-                range_quadratic_m=[250.0, -200.0, 300.0],
-            ),
+            _POSITION,
             one_way_headings_deg=(90.0, 0.0),
         ),
         Scenario(
             "position-sparse",
             "as 'position', a third of the traffic (145 flights): thin support",
-            _with(
-                _CONSTANT,
-                azimuth_sine_deg=[0.2, 0.15, 0.25],
-                azimuth_sine_phase_deg=[30.0, 200.0, 110.0],
-                range_quadratic_m=[250.0, -200.0, 300.0],
-            ),
+            _POSITION,
             n_flights=145,
         ),
         Scenario(
