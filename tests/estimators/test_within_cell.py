@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import polars as pl
+import pytest
 
 from pipeline.estimators.field_solve import CellSet, solve_field
 from pipeline.estimators.nonparametric import GRADIENT_PASSES, _tuple_scores, cells_part
@@ -22,19 +23,37 @@ def _shift(radar: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return OFFSET[radar] + np.einsum("nij,nj->ni", J[radar], xy)
 
 
-def _tuples(rng, n_cells=6, per_cell=40, noise=3.0) -> pl.DataFrame:
-    """Tuples of 2 or 3 radars over n_cells x n_cells cells, all taken in the north-east quarter of
-    their cell (5 km east and north of the centre on average): z_i = x + s_i(z's mean) + noise."""
+# a curved field: the linear one plus a sinusoid in east of 150 m and a 400 km period per radar
+# (the shape of an azimuth sinusoid 60 km from its radar), up to 2.4 m/km more, bending across a cell
+WAVE = np.array([[150.0, 75.0], [-100.0, 120.0], [0.0, 0.0]])
+
+
+def _curved(radar: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    return _shift(radar, xy) + WAVE[radar] * np.sin(2 * np.pi * xy[:, :1] / 400e3 + radar[:, None])
+
+
+# where in its cell a tuple is taken (fractions of the cell, east and north): the north-east
+# quarter (5 km east and north of the centre on average), or an east-west corridor 7.5 km north
+QUARTER = ((0.55, 0.95), (0.55, 0.95))
+CORRIDOR = ((0.02, 0.98), (0.8, 0.95))
+
+
+def _tuples(rng, n_cells=6, per_cell=40, noise=3.0, field=_shift, where=QUARTER) -> pl.DataFrame:
+    """Tuples of 2 or 3 radars over n_cells x n_cells cells, each taken ``where`` in its cell:
+    z_i = x + s_i(z's mean) + noise, ``field`` s."""
     rows = []
     k = 0
     for col in range(n_cells):
         for row in range(n_cells):
             for _ in range(per_cell):
                 radar = np.arange(3) if rng.random() < 0.7 else np.sort(rng.choice(3, 2, replace=False))
-                x = (np.array([col, row]) + rng.uniform(0.55, 0.95, 2)) * SIZE
-                # where the field is sampled: the tuple's mean, p = x + mean_i s_i(p) (linear in p)
-                p = np.linalg.solve(np.eye(2) - J[radar].mean(axis=0), x + OFFSET[radar].mean(axis=0))
-                z = x + _shift(radar, np.tile(p, (radar.size, 1))) + rng.normal(0.0, noise, (radar.size, 2))
+                x = (np.array([col, row]) + [rng.uniform(*where[0]), rng.uniform(*where[1])]) * SIZE
+                # where the field is sampled: the tuple's mean, p = x + mean_i s_i(p), by iteration
+                # (the field moves by a few m per km: each step shrinks the miss ~300-fold)
+                p = x
+                for _ in range(4):
+                    p = x + field(radar, np.tile(p, (radar.size, 1))).mean(axis=0)
+                z = x + field(radar, np.tile(p, (radar.size, 1))) + rng.normal(0.0, noise, (radar.size, 2))
                 c, r = cell_index(z[:, 0].mean(), z[:, 1].mean(), SIZE)
                 for i, zi in zip(radar, z):
                     rows.append({"encounter_id": f"e{k // 5}", "epoch_s": float(k), "radar": RADARS[i], "radar_idx": int(i),
@@ -83,9 +102,11 @@ def _sets(rows: list[dict]) -> list[CellSet]:
                     tuple(r["n_by_radar"]), r["dof"]) for r in rows]
 
 
-def test_the_gradient_passes_remove_the_offset_of_tuples_taken_off_centre():
+@pytest.mark.parametrize("field, where, left, z_max", [(_shift, QUARTER, 0.1, 1.4), (_curved, CORRIDOR, 0.15, 1.6)],
+                         ids=["linear-quarter", "curved-corridor"])
+def test_the_gradient_passes_remove_the_offset_of_tuples_taken_off_centre(field, where, left, z_max):
     rng = np.random.default_rng(7)
-    t = _tuples(rng)
+    t = _tuples(rng, field=field, where=where)
     table = t.to_arrow()
 
     def solve(rows, gradients):
@@ -108,19 +129,24 @@ def test_the_gradient_passes_remove_the_offset_of_tuples_taken_off_centre():
         for k, r in solution.keys:
             centre = np.array(cell_centres(rows[k]["cell_col"], rows[k]["cell_row"], SIZE), float)
             present = np.array(rows[k]["radar_idx"])
-            truth[(k, r)] = _shift(np.array([r]), centre[None])[0] - _shift(present, np.tile(centre, (present.size, 1))).mean(0)
+            truth[(k, r)] = field(np.array([r]), centre[None])[0] - field(present, np.tile(centre, (present.size, 1))).mean(0)
         err = solution.shift - np.array([truth[key] for key in solution.keys])
         return float(np.sqrt(np.mean(err**2))), float(np.sqrt(np.mean((err / solution.sd) ** 2)))
 
     rms_first, z_first = errors(first, first_rows)
     rms_moved, z_moved = errors(moved, moved_rows)
-    # taken 5 km east and north of the centre on average, the tuples see the differences of 1-4
-    # m/km gradients 5-20 m away: that offset is the first field's error (measured 9.4 m), far
-    # beyond its sds (~0.35 m from ~40 tuples of 3 m noise per cell; measured 9.2 m, 11.7)
+    # taken 5 km east and north of the centre on average (7.5 km north in the corridor), the
+    # tuples see the differences of 1-4 m/km gradients 5-20 m away: that offset is the first
+    # field's error (measured 9.2 m and 11.7 sds; curved, in the corridor, 10.9 m and 11.2), far
+    # beyond its sds (~0.35 m from ~40 tuples of 3 m noise per cell)
     assert rms_first > 5.0 and z_first > 10.0
-    # moved by the field's own gradient (a plane over 7 x 7 cells of noisy shifts), what is left is
-    # the noise: errors / sd of chi-square scale over 216 terms (RMS within ~10% of 1; the sds err
-    # on the safe side, floored at the model's variance, and the plane's own noise adds a little:
-    # measured 0.39 m and 0.89 here, 0.36-0.41 m and 0.82-0.92 over six other seeds)
-    assert rms_moved < 0.1 * rms_first
-    assert 0.7 < z_moved < 1.4
+    # moved by the field's own gradient (a plane over 7 x 7 cells of noisy shifts), what is left on
+    # the linear field is the noise: errors / sd of chi-square scale over 216 terms (RMS within
+    # ~10% of 1; the sds err on the safe side, floored at the model's variance, and the plane's own
+    # noise adds a little: measured 0.39 m and 0.90 here, 0.36-0.44 m and 0.82-0.99 over eleven
+    # other seeds). On the curved field the plane over 140 km of a 400 km sinusoid misses part of
+    # the gradient and all of the bend inside a cell, more so at the edge cells where the plane is
+    # one-sided: a systematic rest of a few tenths of a metre, so the sds hold a little less
+    # (measured 0.65 m and 1.26 here, 0.56-0.66 m and 1.09-1.26 over five other seeds)
+    assert rms_moved < left * rms_first
+    assert 0.7 < z_moved < z_max
