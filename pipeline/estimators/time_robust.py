@@ -18,8 +18,7 @@ from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
 from pipeline.estimators.base import EstimationError, PartSource, gauge_reference, register
 from pipeline.estimators.cell_sets import set_dimension
-from pipeline.estimators.cross_track import (accumulate_pairs, difference_gradients, pair_lines, pair_scores,
-                                             time_biases, to_cell_centre)
+from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, pair_scores, time_biases
 from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
@@ -27,7 +26,8 @@ from pipeline.estimators.field_solve import unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.trajectory import segment_line
-from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr, cell_index
+from pipeline.estimators.within_cell import field_gradients, pair_changes
+from pipeline.grid import cell_group_expr, cell_id_expr, cell_index
 
 
 GRADIENT_PASSES = 2  # solves with the offsets moved to the centres: the first field's gradient, then the corrected one's
@@ -93,7 +93,7 @@ def pair_measurements(g: pl.DataFrame, index: dict[str, int], tau: np.ndarray | 
     ``normal . (s_b - s_a)``; with time biases ``tau`` (from a first, cross-track-only field), the
     along-track offset corrected for them, ``along + v (tau_b - tau_a)``, measures
     ``direction . (s_b - s_a)`` too: a cell crossed in one direction only then sees the whole shift
-    difference. With ``gradients`` (``cross_track.difference_gradients`` of a first field, on cells
+    difference. With ``gradients`` (``within_cell.difference_gradients`` of a first field, on cells
     of ``cell_size_m``), each offset, measured at its piece's middle, is moved to its cell's centre
     (``centre_corrections``), where the cell's unknowns are."""
     ra = np.array([index[r] for r in g["radar_a"]], dtype=np.int64)
@@ -143,14 +143,9 @@ def centre_corrections(pairs: pl.DataFrame, radar_a: np.ndarray, radar_b: np.nda
                        cell_size_m: float) -> np.ndarray:
     """Per pair row (cell_col, cell_row, middle_east_m, middle_north_m; radar indices ``radar_a``,
     ``radar_b``), how much ``s_b - s_a`` changes from its cell's centre to its piece's middle, by
-    ``gradients`` (``cross_track.difference_gradients``); zero where a cell has no gradient."""
-    col, row = pairs["cell_col"].to_numpy(), pairs["cell_row"].to_numpy()
-    ce, cn = cell_centres(col, row, cell_size_m)
-    offset = np.stack([pairs["middle_east_m"].to_numpy() - ce, pairs["middle_north_m"].to_numpy() - cn], axis=1)
-    zero = np.zeros((2, 2))
-    grad = np.stack([gradients.get(((int(c), int(r)), int(a), int(b)), zero)
-                     for c, r, a, b in zip(col, row, radar_a, radar_b)]) if col.size else np.zeros((0, 2, 2))
-    return to_cell_centre(grad, offset)
+    ``gradients`` (``within_cell.difference_gradients``); zero where a cell has no gradient."""
+    return pair_changes(pairs["cell_col"].to_numpy(), pairs["cell_row"].to_numpy(), pairs["middle_east_m"].to_numpy(),
+                        pairs["middle_north_m"].to_numpy(), radar_a, radar_b, gradients, cell_size_m)
 
 
 def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame) -> np.ndarray:
@@ -236,10 +231,11 @@ class TimeRobustEstimator(NonparametricEstimator):
         cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars), key=lambda r: r["cell"])
         source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
-        # the sds by encounter in every solve (the first one's are published when there is no second pass)
-        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
+        # the sds by encounter of the published solve only: a field solved for its gradient or time
+        # biases alone has none (the first one's are published when there is no second pass)
         radius = self.time_robust.gradient_radius_cells
-        gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius) if radius > 0 else None
+        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars), sds=radius == 0)
+        gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius) if radius > 0 else None
         self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m)
         along = self.time_robust.use_along_track and np.isfinite(self.time_bias_).any()
         if along or gradients:
@@ -248,31 +244,29 @@ class TimeRobustEstimator(NonparametricEstimator):
             tau = np.nan_to_num(self.time_bias_) if along else None
             tau_sd = np.nan_to_num(self.time_bias_sd_, nan=1e3) if along else None
             sets_s = 0.0  # the passes' cell sets (their solves are in solve_s)
-            for again in range(GRADIENT_PASSES if gradients else 1):
+            passes = GRADIENT_PASSES if gradients else 1
+            for again in range(passes):
                 t3 = time.perf_counter()
                 if again:  # the gradient of the field solved from offsets already moved to the centres
-                    gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius)
+                    gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius)
                 cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd,
                                                     gradients, source.cell_size_m),
                                    key=lambda r: r["cell"])
                 sets_s += time.perf_counter() - t3
                 solution = self._solve(source, cell_rows, reference,
-                                       scores=_pair_scores(pairs, geom.radars, tau, tau_sd, gradients, source.cell_size_m))
+                                       scores=_pair_scores(pairs, geom.radars, tau, tau_sd, gradients, source.cell_size_m),
+                                       sds=again == passes - 1)
             t3 = time.perf_counter()
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
             self.timings_["along_track_pass_s"] = sets_s + time.perf_counter() - t3
+        elif radius > 0:  # no second pass after all (no gradient, no time biases): the first field's sds
+            solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
         self._store(source, solution, cell_rows, self.time_robust.min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
         self.n_encounters_ = int(pairs["encounter_id"].n_unique())
         self.used_encounters_ = pairs["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
-
-    @staticmethod
-    def _gradients(solution, cell_rows, cell_size_m: float, radius_cells: int) -> dict:
-        """The solved field's gradients of the shift differences, per (cell, radar a, radar b)."""
-        cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in solution.keys]
-        return difference_gradients(cells, [r for _, r in solution.keys], solution.shift, cell_size_m, radius_cells)
 
     def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference, gradients: dict | None = None,
                      cell_size_m: float | None = None) -> None:
