@@ -192,6 +192,8 @@ class DaskConfig:
     threads_per_worker: int
     memory_limit: str
     part_cache_mb: float = 1024.0
+    stage_day_margin_s: float = 10800.0  # the SQL stages per day on a cluster: plots read around each day
+
 
 
 @dataclass(frozen=True)
@@ -323,6 +325,9 @@ def _check(config: Config) -> None:
         raise ConfigError('gauge.kind = "reference" needs gauge.reference_radar')
     if config.encounters.partitions < 1 or config.dask.n_workers < 1:
         raise ConfigError("encounters.partitions and dask.n_workers must be at least 1")
+    if config.dask.stage_day_margin_s < config.tracks.gap_limit_s:
+        raise ConfigError(f"dask.stage_day_margin_s ({config.dask.stage_day_margin_s:g}) must be at least "
+                          f"tracks.gap_limit_s ({config.tracks.gap_limit_s:g})")
     if config.dask.part_cache_mb < 0:
         raise ConfigError(f"dask.part_cache_mb must be 0 (no cache) or more, not {config.dask.part_cache_mb}")
     unknown_heights = set(config.heights.term_tuple) - {"offset", "slope"}

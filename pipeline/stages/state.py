@@ -11,6 +11,7 @@ import hashlib
 import json
 
 from pipeline.config import Config
+from pipeline.stages.by_day import execute_stages_by_day
 from pipeline.stages.executor import execute_stages
 from pipeline.stages.registry import STAGES
 from pipeline.warehouse import Warehouse
@@ -27,7 +28,8 @@ def stage_state(warehouse: Warehouse, config: Config, window=None) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool = False, window=None) -> dict | None:
+def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool = False, window=None,
+               client=None) -> dict | None:
     """Rebuild the SQL stages if the plots, the stage parameters or the window changed since they were built.
 
     Parameters
@@ -38,12 +40,18 @@ def run_stages(warehouse: Warehouse, config: Config, progress=None, force: bool 
         Rebuild even if nothing changed.
     window
         (start, end), UTC: build the stages over the plots of that span only.
+    client
+        A Dask client: build them as tasks on its workers, one per day, each with its own
+        DuckDB (``by_day``; the same tables). Default: in this process's DuckDB.
 
     Returns the build statistics ({stage: {"rows", "seconds"}}), or None when nothing was rebuilt.
     """
     state = stage_state(warehouse, config, window)
     if not force and warehouse.read_state("stages").get("state") == state:
         return None
-    stats = execute_stages(warehouse, STAGES, config, progress, window)
+    if client is None:
+        stats = execute_stages(warehouse, STAGES, config, progress, window)
+    else:
+        stats = execute_stages_by_day(warehouse, STAGES, config, client, progress, window)
     warehouse.write_state("stages", {"state": state, "stats": stats})
     return stats

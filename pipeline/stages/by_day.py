@@ -1,0 +1,330 @@
+"""The SQL stages per day partition, as Dask tasks, each with its own DuckDB (``--scheduler``).
+
+The same ``sql/*.sql`` files as the local build (``executor``), unchanged; each task runs them
+over the plots of one UTC day and of ``dask.stage_day_margin_s`` either side, and keeps the rows
+the day **owns** (``OWNED``): tracks and encounters cross midnight, so a day keeps those that
+start on it, and everything made from them. Three passes, each a set of tasks:
+
+1. ``tracks`` per day, over [day - margin, day + 1 day + margin). A track owned by the day
+   starts at least ``margin >= gap_limit_s`` after the window's start, so its start is the true
+   one; its end is checked: an owned track that ends within ``gap_limit_s`` of the window's end
+   *and* has a plot of its key after that within ``gap_limit_s`` (the track goes on) makes the
+   task widen its margin (doubling, up to 8x) and build again, never keep a cut track.
+2. the stages that are global by nature (``WHOLE``: ``primary_plots``, whose association votes
+   one bias per primary radar over all its links) once, as one task over the whole span.
+3. the other stages per day, over the **whole** tracks of pass 1 that reach the day (ending on or
+   after its start, starting before its window's end) and their plots. An encounter is owned by
+   the day of its first track's start; its island of overlapping tracks is whole when its last
+   track ends before the window's end (else the margin is widened as in pass 1).
+
+Each task writes its owned rows into the new stage generation (unpublished: readers see the
+generation in force); the partitioned tables (``part``, read one partition per estimator task)
+are then put together, one task per partition, into one file per partition in the order of the
+stage's own ``ORDER BY``; the driver publishes the generation once all are done. Only counts
+and seconds come back to the driver. Rows equal the local build's (ids are hashes of radar, key
+and start time): ``tests/stages/test_by_day.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import time
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+from pipeline.config import Config
+from pipeline.faults import checkpoint
+from pipeline.stages.executor import build_stage
+from pipeline.stages.registry import STAGES, Stage
+from pipeline.warehouse import Warehouse, WarehouseError
+from pipeline.warehouse.layout import sql_str
+
+DAY = timedelta(days=1)
+MAX_WIDENING = 8  # a day's margin doubles up to this many times the configured one
+
+_DAY_BOUNDS = "getvariable('day_start') AND {col} < getvariable('day_end')"
+_OWNED_TRACKS = f"SELECT track_id FROM tracks WHERE time_start >= {_DAY_BOUNDS.format(col='time_start')}"
+_OWNED_ENCOUNTERS = (
+    "SELECT encounter_id FROM encounters GROUP BY encounter_id "
+    f"HAVING min(time_start) >= {_DAY_BOUNDS.format(col='min(time_start)')}"
+)
+
+# the rows of each stage table a day owns: a condition on the table's rows, in the day's DuckDB
+# (its views are the stages as the day's task built them; day_start <= t < day_end is the day)
+OWNED: dict[str, str] = {
+    "tracks": f"time_start >= {_DAY_BOUNDS.format(col='time_start')}",  # a track: the day it starts
+    "track_plots": f"track_id IN ({_OWNED_TRACKS})",  # its track's day
+    "segments": f"track_id IN ({_OWNED_TRACKS})",
+    # a plot's cell: the plot's own day (a function of the plot and cell_size_m alone)
+    "grid": f"plot_id IN (SELECT plot_id FROM plots WHERE time >= {_DAY_BOUNDS.format(col='time')})",
+    "encounters": f"encounter_id IN ({_OWNED_ENCOUNTERS})",  # an encounter: its first track's start
+    "encounter_plots": f"encounter_id IN ({_OWNED_ENCOUNTERS})",  # its encounter's day
+    "epochs": f"encounter_id IN ({_OWNED_ENCOUNTERS})",
+    "segment_plots": f"encounter_id IN ({_OWNED_ENCOUNTERS})",
+}
+FIRST = ("tracks",)  # pass 1: from the plots alone
+WHOLE = ("primary_plots",)  # pass 2: once over the whole span
+
+
+class StageMarginError(WarehouseError):
+    """A day's tracks or encounters reach beyond its widest window."""
+
+
+def stage_days(warehouse: Warehouse, window: tuple[datetime, datetime] | None = None) -> list[datetime]:
+    """The UTC days holding plots (from the ``plots/day=D`` folders: no scan), within ``window``."""
+    days = sorted(datetime.fromisoformat(p.name.split("=", 1)[1]).replace(tzinfo=timezone.utc)
+                  for p in warehouse.plots_dir.glob("day=*") if p.is_dir()) if warehouse.plots_dir.exists() else []
+    if window is not None:
+        days = [d for d in days if d + DAY > window[0] and d < window[1]]
+    return days
+
+
+def execute_stages_by_day(warehouse: Warehouse, stages: tuple[Stage, ...], config: Config, client, progress=None,
+                          window: tuple[datetime, datetime] | None = None) -> dict[str, dict]:
+    """Build ``stages`` as Dask tasks on ``client``: per day, with each task's own DuckDB (module docstring).
+
+    Same arguments and the same tables as ``execute_stages``; returns {stage: {"rows", "seconds",
+    "tasks"}}, seconds being the tasks' time summed (over workers), and for the first stage of each
+    per-day pass (``tracks``, ``track_plots``) also ``margin_s``, the widest margin a day needed. The generation is published only when every
+    task is done; a failure publishes nothing."""
+    names = [s.name for s in stages]
+    unknown = [n for n in names if n not in OWNED and n not in WHOLE]
+    if unknown:
+        raise WarehouseError(f"stage(s) {', '.join(unknown)} have no day-ownership rule in pipeline/stages/by_day.py "
+                             "(OWNED): add one, or build the stages without --scheduler")
+    first = [n for n in names if n in FIRST]
+    whole = [n for n in names if n in WHOLE]
+    rest = [n for n in names if n not in FIRST and n not in WHOLE]
+    stats: dict[str, dict] = {n: {"rows": 0, "seconds": 0.0, "tasks": 0} for n in names}
+    with warehouse.lock("stages"):
+        days = stage_days(warehouse, window)
+        generation = warehouse.new_stage_generation()
+        staging = warehouse.tmp_dir()
+        try:
+            for name in names:  # the generation's SQL stage tables start empty (not the linked old ones)
+                shutil.rmtree(warehouse.stage_dir(name, generation), ignore_errors=True)
+                warehouse.stage_dir(name, generation).mkdir(parents=True)
+            partitioned = {s.name: s.partition_by for s in stages if s.partition_by}
+            job = dict(warehouse=warehouse, config=config, generation=generation, staging=str(staging),
+                       window=window, partitioned=partitioned)
+            for group in (first, whole, rest):
+                if not group:
+                    continue
+                if progress:
+                    for name in group:
+                        progress(name + ("" if group is whole else f" ({len(days)} days)"))
+                if group is whole:
+                    futures = [client.submit(_whole_task, group, pure=False, **job)]
+                else:
+                    futures = [client.submit(_day_task, group, day, pure=False, **job) for day in days]
+                for result in client.gather(futures):
+                    for name, st in result.items():
+                        if name == "margin_s":  # the widest margin a day of this pass needed
+                            stats[group[0]]["margin_s"] = max(stats[group[0]].get("margin_s", 0.0), st)
+                            continue
+                        stats[name]["rows"] += st["rows"]
+                        stats[name]["seconds"] += st["seconds"]
+                        stats[name]["tasks"] += 1
+            tasks = [(name, by, part) for name, by in partitioned.items()
+                     for part in sorted({p.name for p in (staging / name).glob(f"{by}=*")})]
+            for (name, _, _), seconds in zip(tasks, client.gather(
+                    [client.submit(_gather_part, warehouse, generation, str(staging), name, part, pure=False)
+                     for name, _, part in tasks])):
+                stats[name]["seconds"] += seconds
+            checkpoint("stages-before-publish")
+        except BaseException:
+            shutil.rmtree(warehouse.root / "stages" / generation, ignore_errors=True)
+            raise
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        warehouse.publish_stage_generation(generation)
+    return stats
+
+
+def _stage(name: str) -> Stage:
+    return next(s for s in STAGES if s.name == name)
+
+
+def _open(warehouse: Warehouse, generation: str, window, lo: datetime, hi: datetime):
+    """A DuckDB over the warehouse whose stage views are ``generation``'s and whose ``plots`` are
+    those with lo <= time < hi (within ``window``); ``window_plots`` are all of the window's."""
+    con = warehouse.connect()
+    for name in [s.name for s in STAGES]:
+        con.execute(warehouse.stage_view(name, generation))
+    con.execute("ALTER VIEW plots RENAME TO all_plots")
+    w0, w1 = window if window is not None else (None, None)
+    con.execute("SET VARIABLE window_start = ?::TIMESTAMPTZ", [w0])
+    con.execute("SET VARIABLE window_end = ?::TIMESTAMPTZ", [w1])
+    con.execute("CREATE VIEW window_plots AS SELECT * FROM all_plots WHERE "
+                "(getvariable('window_start') IS NULL OR time >= getvariable('window_start')) AND "
+                "(getvariable('window_end') IS NULL OR time < getvariable('window_end'))")
+    con.execute("SET VARIABLE span_start = ?::TIMESTAMPTZ", [lo])
+    con.execute("SET VARIABLE span_end = ?::TIMESTAMPTZ", [hi])
+    con.execute("CREATE VIEW plots AS SELECT * FROM window_plots "
+                "WHERE time >= getvariable('span_start') AND time < getvariable('span_end')")
+    return con
+
+
+def _build_local(con, stage: Stage, config: Config, scratch: Path) -> float:
+    """Build ``stage`` over ``con`` into ``scratch`` (this task's, not the warehouse's) and make its view
+    read it; returns the seconds taken."""
+    start = time.perf_counter()
+    for key, value in stage.parameters(config).items():
+        con.execute(f"SET VARIABLE {key} = {value!r}")
+    path = scratch / f"{stage.name}.parquet"
+    con.execute(f"COPY ({stage.sql().strip().rstrip(';')}) TO '{sql_str(str(path))}' (FORMAT parquet)")
+    con.execute(f"CREATE OR REPLACE VIEW {stage.name} AS SELECT * FROM read_parquet('{sql_str(str(path))}')")
+    return time.perf_counter() - start
+
+
+def _write_owned(con, warehouse: Warehouse, generation: str, staging: Path, name: str, day: datetime,
+                 partition_by: str | None) -> int:
+    """Write the day's own rows of ``name``: into the generation, or (partitioned) into ``staging``
+    by partition, to be put together by ``_gather_part``. Returns the rows written."""
+    query = f"SELECT * FROM {name} WHERE {OWNED[name]}"
+    stem = f"day-{day:%Y%m%d}"
+    if partition_by is None:
+        target = warehouse.stage_dir(name, generation) / f"{stem}.parquet"
+        tmp = target.with_name(f".{stem}.{os.getpid()}.tmp")
+        con.execute(f"COPY ({query}) TO '{sql_str(str(tmp))}' (FORMAT parquet)")
+        os.replace(tmp, target)  # a task run again (a worker lost) replaces its own file
+    else:
+        built = staging / f".{name}-{stem}-{os.getpid()}"
+        shutil.rmtree(built, ignore_errors=True)
+        con.execute(f"COPY ({query}) TO '{sql_str(str(built))}' "
+                    f"(FORMAT parquet, PARTITION_BY ({partition_by}), WRITE_PARTITION_COLUMNS true)")
+        for folder in built.glob(f"{partition_by}=*"):
+            (staging / name / folder.name).mkdir(parents=True, exist_ok=True)
+            for k, f in enumerate(sorted(folder.glob("*.parquet"))):
+                os.replace(f, staging / name / folder.name / f"{stem}-{k}.parquet")
+        shutil.rmtree(built, ignore_errors=True)
+    return con.execute(f"SELECT count(*) FROM ({query})").fetchone()[0]
+
+
+def _day_task(names: list[str], day: datetime, *, warehouse: Warehouse, config: Config, generation: str,
+              staging: str, window, partitioned: dict[str, str]) -> dict:
+    """One day's stages ``names`` (pass 1: tracks from the plots; pass 3: the rest from the whole
+    tracks), widening its margin until what it owns lies inside its window."""
+    checkpoint("dask-task")
+    staging = Path(staging)
+    w0, w1 = window if window is not None else (None, None)
+    day_start, day_end = max(day, w0) if w0 else day, min(day + DAY, w1) if w1 else day + DAY
+    margin = config.dask.stage_day_margin_s
+    gap = config.tracks.gap_limit_s
+    while True:
+        scratch = warehouse.tmp_dir()
+        try:
+            hi = day + DAY + timedelta(seconds=margin)
+            if FIRST[0] in names:
+                lo = day - timedelta(seconds=margin)
+                con = _open(warehouse, generation, window, lo, hi)
+            else:
+                con = _open(warehouse, generation, window, day, hi)  # the plots' span is set below
+                con.execute("ALTER VIEW tracks RENAME TO all_tracks")
+                con.execute("SET VARIABLE reach_start = ?::TIMESTAMPTZ", [day_start])
+                con.execute("SET VARIABLE reach_end = ?::TIMESTAMPTZ", [hi])
+                con.execute("CREATE VIEW tracks AS SELECT * FROM all_tracks WHERE time_end >= getvariable('reach_start') "
+                            "AND time_start < getvariable('reach_end')")
+                first, last = con.execute("SELECT min(time_start), max(time_end) FROM tracks").fetchone()
+                lo = min(day_start, first) if first is not None else day_start
+                span_end = max(day_end, last + timedelta(microseconds=1)) if last is not None else day_end
+                con.execute("SET VARIABLE span_start = ?::TIMESTAMPTZ", [lo])
+                con.execute("SET VARIABLE span_end = ?::TIMESTAMPTZ", [span_end])
+            try:
+                con.execute("SET VARIABLE day_start = ?::TIMESTAMPTZ", [day_start])
+                con.execute("SET VARIABLE day_end = ?::TIMESTAMPTZ", [day_end])
+                seconds = {name: _build_local(con, _stage(name), config, scratch) for name in names}
+                reach = _beyond_window(con, names, gap, hi)
+                if reach is None:
+                    out = {}
+                    for name in names:
+                        start = time.perf_counter()
+                        rows = _write_owned(con, warehouse, generation, staging, name, day, partitioned.get(name))
+                        out[name] = {"rows": rows, "seconds": seconds[name] + time.perf_counter() - start}
+                    out["margin_s"] = margin
+                    return out
+            finally:
+                con.close()
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        if margin * 2 > config.dask.stage_day_margin_s * MAX_WIDENING:
+            raise StageMarginError(
+                f"{reach} goes on past {hi:%Y-%m-%d %H:%M:%S} UTC, {margin:g} s after the day {day:%Y-%m-%d}: raise "
+                f"dask.stage_day_margin_s (now {config.dask.stage_day_margin_s:g}) or build the stages without --scheduler")
+        margin *= 2
+
+
+def _beyond_window(con, names: list[str], gap: float, hi: datetime) -> str | None:
+    """What the day owns that may go on past its window's end ``hi`` (a description), or None.
+
+    Pass 1: an owned track ending within ``gap`` of the end with a plot of its key after it, within
+    ``gap`` and inside the nightly window: it goes on. Pass 3: an owned encounter whose last
+    track ends at or after the end (a track starting later could still join its island)."""
+    con.execute("SET VARIABLE reach_end = ?::TIMESTAMPTZ", [hi])
+    if FIRST[0] in names:
+        row = con.execute(
+            f"SELECT radar, aircraft_key, time_start FROM tracks AS t WHERE {OWNED['tracks']} "
+            f"AND epoch(getvariable('reach_end')) - epoch(t.time_end) <= {gap!r} "
+            "AND EXISTS (SELECT 1 FROM window_plots AS p WHERE p.radar = t.radar AND p.aircraft_key = t.aircraft_key "
+            f"AND p.time > t.time_end AND epoch(p.time) - epoch(t.time_end) <= {gap!r}) LIMIT 1"
+        ).fetchone()
+        return None if row is None else f"the track of {row[0]} {row[1]} from {row[2]:%Y-%m-%d %H:%M:%S}"
+    if "encounters" not in names:
+        return None
+    row = con.execute(
+        f"SELECT encounter_id, max(time_end) FROM encounters WHERE {OWNED['encounters']} GROUP BY encounter_id "
+        "HAVING max(time_end) >= getvariable('reach_end') LIMIT 1"
+    ).fetchone()
+    return None if row is None else f"encounter {row[0]} (to {row[1]:%Y-%m-%d %H:%M:%S})"
+
+
+def _whole_task(names: list[str], *, warehouse: Warehouse, config: Config, generation: str, staging: str, window,
+                partitioned: dict[str, str]) -> dict:
+    """The global stages ``names`` once over the whole span, into the generation (as the local build)."""
+    checkpoint("dask-task")
+    out = {}
+    with warehouse.connection() as con:
+        for name in [s.name for s in STAGES]:
+            con.execute(warehouse.stage_view(name, generation))
+        if window is not None:
+            from pipeline.stages.executor import restrict_plots
+
+            restrict_plots(con, *window)
+        for name in names:
+            start = time.perf_counter()
+            rows = build_stage(warehouse, con, _stage(name), config, generation)
+            out[name] = {"rows": rows, "seconds": time.perf_counter() - start}
+    return out
+
+
+_ORDER_BY = re.compile(r"\bORDER\s+BY\s+([^;()]+?)\s*;?\s*$", re.IGNORECASE | re.DOTALL)
+
+
+def order_columns(stage: Stage) -> str:
+    """The columns of the stage SQL's final ``ORDER BY``, without table aliases (``e.encounter_id`` ->
+    ``encounter_id``): the order its rows are written in."""
+    match = _ORDER_BY.search(stage.sql())
+    if match is None:
+        raise WarehouseError(f"{stage.sql_path}: a partitioned stage must end with ORDER BY (its rows' order)")
+    return ", ".join(re.sub(r"^\w+\.", "", c.strip()) for c in match.group(1).split(","))
+
+
+def _gather_part(warehouse: Warehouse, generation: str, staging: str, name: str, part: str) -> float:
+    """One partition of a partitioned stage: the days' files, in the stage's order, as one file."""
+    checkpoint("dask-task")
+    start = time.perf_counter()
+    files = sorted((Path(staging) / name / part).glob("*.parquet"))
+    target = warehouse.stage_dir(name, generation) / part
+    target.mkdir(parents=True, exist_ok=True)
+    listed = ", ".join(f"'{sql_str(str(f))}'" for f in files)
+    tmp = target / f".part-0.{os.getpid()}.tmp"
+    con = warehouse._duckdb(warehouse.memory_limit)
+    try:
+        con.execute(f"COPY (SELECT * FROM read_parquet([{listed}]) ORDER BY {order_columns(_stage(name))}) "
+                    f"TO '{sql_str(str(tmp))}' (FORMAT parquet)")
+    finally:
+        con.close()
+    os.replace(tmp, target / "part-0.parquet")
+    return time.perf_counter() - start
