@@ -288,8 +288,9 @@ def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt
     help="UTC date of the first record of raw ASTERIX files without one in their name (captures carry their own).",
 )
 @click.option("--scheduler", default=None,
-              help="Address of a running Dask scheduler: each file is converted as a task on its workers, which must "
-                   "see the same files and warehouse (default: threads in this process).")
+              help="Address of a running Dask scheduler: each file is converted as a task on its workers, and the SQL "
+                   "stages are built as one task per day (each its own DuckDB, the same tables); the workers must see "
+                   "the same files and warehouse (default: threads and one DuckDB in this process).")
 @warehouse_option
 @command
 def ingest(config: Config, paths, sites_file, asterix_date, scheduler):
@@ -689,7 +690,10 @@ def check_adsb(config: Config, version, json_path):
 @click.option("--window-days", type=int, default=3, show_default=True, help="Estimate over the last N days of plots.")
 @click.option("--algorithms", default="parametric,nonparametric", show_default=True,
               help="Estimators to run, comma-separated; each version published gets a report.")
-@click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
+@click.option("--scheduler", default=None,
+              help="Address of a running Dask scheduler: the new files are converted, the SQL stages built (one task "
+                   "per day) and the estimates fitted on its workers (default: ingest and stages in this process, "
+                   "the estimates on a local cluster).")
 @click.option("--dry-run", is_flag=True, help="Print the plan (files, days, estimators) and change nothing.")
 @click.option("--no-report", is_flag=True, help="Do not write the report (the estimates and the change alarm only).")
 @time_blocks_option

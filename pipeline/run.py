@@ -32,10 +32,11 @@ log = logging.getLogger(__name__)
 def run_ingest(paths, sites_file, warehouse: Warehouse, config: Config, progress=None, stage_progress=None,
                client=None):
     """Ingest paths with a sites file (each file a task on the Dask ``client`` if given, else in
-    threads here), rebuild the stages, record the run: (IngestResult, stage statistics or None)."""
+    threads here), rebuild the stages (with ``client``, one task per day on its workers), record
+    the run: (IngestResult, stage statistics or None)."""
     sites = load_sites(sites_file)
     result: IngestResult = ingest(paths, sites, warehouse, config, progress, client=client)
-    stats = run_stages(warehouse, config, stage_progress)
+    stats = run_stages(warehouse, config, stage_progress, client=client)
     warehouse.record_run(
         "ingest",
         config.to_json(),

@@ -119,19 +119,20 @@ def run_nightly(
         try:
             t = time.perf_counter()
             with contextlib.ExitStack() as stack:  # on the cluster when there is one, else in threads here
-                cluster = client or (stack.enter_context(dask_client(config, scheduler)) if scheduler and new else None)
+                # with --scheduler the files are converted and the stages built (per day) on its workers
+                cluster = client or (stack.enter_context(dask_client(config, scheduler)) if scheduler else None)
                 result = ingest([r.path for r in new], sites, warehouse, config, client=cluster) if new else None
-            timings["ingest_s"] = time.perf_counter() - t
-            record["ingested"] = [] if result is None else [
-                {"file": f.source, "status": f.status, "read": f.n_read, "accepted": f.n_accepted, "rejected": f.n_rejected}
-                for f in result.files
-            ]
-            checkpoint("nightly-after-ingest")
-            window = _window(warehouse, window_days)
-            record["window"] = None if window is None else [w.isoformat() for w in window]
-            t = time.perf_counter()
-            run_stages(warehouse, config, window=window)
-            timings["stages_s"] = time.perf_counter() - t
+                timings["ingest_s"] = time.perf_counter() - t
+                record["ingested"] = [] if result is None else [
+                    {"file": f.source, "status": f.status, "read": f.n_read, "accepted": f.n_accepted, "rejected": f.n_rejected}
+                    for f in result.files
+                ]
+                checkpoint("nightly-after-ingest")
+                window = _window(warehouse, window_days)
+                record["window"] = None if window is None else [w.isoformat() for w in window]
+                t = time.perf_counter()
+                run_stages(warehouse, config, window=window, client=cluster if scheduler else None)
+                timings["stages_s"] = time.perf_counter() - t
             checkpoint("nightly-after-stages")
             versions, changes = {}, []
             for algorithm in algorithms:

@@ -127,12 +127,16 @@ def execute_stages_by_day(warehouse: Warehouse, stages: tuple[Stage, ...], confi
                         stats[name]["rows"] += st["rows"]
                         stats[name]["seconds"] += st["seconds"]
                         stats[name]["tasks"] += 1
-            tasks = [(name, by, part) for name, by in partitioned.items()
-                     for part in sorted({p.name for p in (staging / name).glob(f"{by}=*")})]
-            for (name, _, _), seconds in zip(tasks, client.gather(
-                    [client.submit(_gather_part, warehouse, generation, str(staging), name, part, pure=False)
-                     for name, _, part in tasks])):
-                stats[name]["seconds"] += seconds
+            # one task per partition number, putting together that partition of every partitioned stage
+            parts: dict[str, list[str]] = {}
+            for name, by in partitioned.items():
+                for folder in sorted((staging / name).glob(f"{by}=*")):
+                    parts.setdefault(folder.name.split("=", 1)[1], []).append(name)
+            futures = [client.submit(_gather_part, warehouse, generation, str(staging), names_, part, pure=False)
+                       for part, names_ in sorted(parts.items())]
+            for seconds in client.gather(futures):
+                for name, st in seconds.items():
+                    stats[name]["seconds"] += st
             checkpoint("stages-before-publish")
         except BaseException:
             shutil.rmtree(warehouse.root / "stages" / generation, ignore_errors=True)
@@ -311,20 +315,25 @@ def order_columns(stage: Stage) -> str:
     return ", ".join(re.sub(r"^\w+\.", "", c.strip()) for c in match.group(1).split(","))
 
 
-def _gather_part(warehouse: Warehouse, generation: str, staging: str, name: str, part: str) -> float:
-    """One partition of a partitioned stage: the days' files, in the stage's order, as one file."""
+def _gather_part(warehouse: Warehouse, generation: str, staging: str, names: list[str], part: str) -> dict[str, float]:
+    """Partition ``part`` of the partitioned stages ``names``: the days' files of each, in the stage's
+    order, as one file; returns the seconds per stage."""
     checkpoint("dask-task")
-    start = time.perf_counter()
-    files = sorted((Path(staging) / name / part).glob("*.parquet"))
-    target = warehouse.stage_dir(name, generation) / part
-    target.mkdir(parents=True, exist_ok=True)
-    listed = ", ".join(f"'{sql_str(str(f))}'" for f in files)
-    tmp = target / f".part-0.{os.getpid()}.tmp"
+    out = {}
     con = warehouse._duckdb(warehouse.memory_limit)
     try:
-        con.execute(f"COPY (SELECT * FROM read_parquet([{listed}]) ORDER BY {order_columns(_stage(name))}) "
-                    f"TO '{sql_str(str(tmp))}' (FORMAT parquet)")
+        for name in names:
+            start = time.perf_counter()
+            by = _stage(name).partition_by
+            files = sorted((Path(staging) / name / f"{by}={part}").glob("*.parquet"))
+            target = warehouse.stage_dir(name, generation) / f"{by}={part}"
+            target.mkdir(parents=True, exist_ok=True)
+            listed = ", ".join(f"'{sql_str(str(f))}'" for f in files)
+            tmp = target / f".part-0.{os.getpid()}.tmp"
+            con.execute(f"COPY (SELECT * FROM read_parquet([{listed}]) ORDER BY {order_columns(_stage(name))}) "
+                        f"TO '{sql_str(str(tmp))}' (FORMAT parquet)")
+            os.replace(tmp, target / "part-0.parquet")
+            out[name] = time.perf_counter() - start
     finally:
         con.close()
-    os.replace(tmp, target / "part-0.parquet")
-    return time.perf_counter() - start
+    return out
