@@ -374,7 +374,9 @@ def _print_ingest(result, stats, warehouse: Warehouse) -> None:
               help="Constants to estimate (parametric): range,azimuth[,gain][,time].")
 @click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True,
               help="Parametric: Gauss-Newton rounds to the joint solution, or one linearised round.")
-@click.option("--scheduler", default=None, help="Address of a running Dask scheduler (default: a local cluster).")
+@click.option("--scheduler", default=None,
+              help="Address of a running Dask scheduler (default: a local cluster); SQL stages out of date are "
+                   "rebuilt on its workers too, one task per day.")
 @click.option("--met", type=click.Path(dir_okay=False), default=None,
               help="Weather table (CSV/Parquet: time, lat_deg, lon_deg, qnh_hpa, temperature_deviation_k) "
                    "as the prior mean of the aircraft's height offsets (README, 'Weather prior'); "

@@ -106,11 +106,16 @@ def run_estimate(
     window=None,
 ) -> EstimateOutcome:
     """Fit the estimator ``algorithm`` (on ``client``, a ``scheduler``, or a new local cluster) and
-    publish what its ``tables()`` return as a new version. ``terms`` and ``variant`` reach the
+    publish what its ``tables()`` return as a new version; stages out of date are rebuilt first
+    (with ``scheduler``, per day on its workers). ``terms`` and ``variant`` reach the
     estimators that take them; ``progress(step, total)`` hears its steps."""
     estimator = make_estimator(algorithm, config, terms=terms, variant=variant)
-    run_stages(warehouse, config, window=window)
     with contextlib.ExitStack() as stack:
+        if scheduler and client is None:  # stages that need a rebuild are built per day on its workers too
+            client = stack.enter_context(dask_client(config, scheduler))
+            run_stages(warehouse, config, window=window, client=client)
+        else:
+            run_stages(warehouse, config, window=window)
         if client is None:
             client = stack.enter_context(dask_client(config, scheduler))
         estimator.fit(stack.enter_context(contextlib.closing(WarehouseParts(warehouse, config, client, progress))))

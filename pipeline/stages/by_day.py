@@ -102,6 +102,7 @@ def execute_stages_by_day(warehouse: Warehouse, stages: tuple[Stage, ...], confi
         days = stage_days(warehouse, window)
         generation = warehouse.new_stage_generation()
         staging = warehouse.tmp_dir()
+        futures: list = []
         try:
             for name in names:  # the generation's SQL stage tables start empty (not the linked old ones)
                 shutil.rmtree(warehouse.stage_dir(name, generation), ignore_errors=True)
@@ -139,6 +140,8 @@ def execute_stages_by_day(warehouse: Warehouse, stages: tuple[Stage, ...], confi
                     stats[name]["seconds"] += st
             checkpoint("stages-before-publish")
         except BaseException:
+            if futures:
+                client.cancel(futures)  # the other days' tasks stop writing into a generation never published
             shutil.rmtree(warehouse.root / "stages" / generation, ignore_errors=True)
             raise
         finally:

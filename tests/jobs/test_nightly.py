@@ -153,7 +153,7 @@ def test_separate_scheduler_gives_the_same_tables(days, tmp_path):
                                  "--no-dashboard", "--local-directory", str(tmp_path)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for _ in range(2)]
     try:
-        tables, plots = {}, {}
+        tables, plots, stages = {}, {}, {}
         for name, extra in (("local", ()), ("remote", ("--scheduler", address))):
             archive, wh = tmp_path / name / "archive", tmp_path / name / "wh"
             shutil.copytree(days[0]["logs"], archive / "day1")
@@ -164,6 +164,7 @@ def test_separate_scheduler_gives_the_same_tables(days, tmp_path):
                 "SELECT range_bias_m, azimuth_bias_deg, range_bias_sd_m, azimuth_bias_sd_deg FROM radar_bias ORDER BY radar"
             ).fetchall()
             plots[name] = con.sql("SELECT * FROM plots ORDER BY plot_id").pl()
+            stages[name] = {s.name: (lambda f: f.sort(f.columns))(con.sql(f"SELECT * FROM {s.name}").pl()) for s in STAGES}
             con.close()
         np.testing.assert_allclose(np.array(tables["remote"]), np.array(tables["local"]), rtol=0, atol=1e-9)
         # the files were converted on the workers (one task each), into the same plots
@@ -172,6 +173,11 @@ def test_separate_scheduler_gives_the_same_tables(days, tmp_path):
         assert "convert_on_worker" in prefixes  # (Dask drops the leading underscore)
         assert plots["remote"].height == plots["local"].height > 0
         assert plots["remote"].equals(plots["local"])
+        # and the SQL stages were built per day on the workers, into the same tables
+        assert {"day_task", "whole_task", "gather_part"} <= set(prefixes)
+        for name, local in stages["local"].items():
+            assert stages["remote"][name].equals(local), name
+        assert stages["local"]["encounter_plots"].height > 0
     finally:
         for p in [*workers, scheduler]:
             p.terminate()
