@@ -87,8 +87,8 @@ def execute_stages_by_day(warehouse: Warehouse, stages: tuple[Stage, ...], confi
 
     Same arguments and the same tables as ``execute_stages``; returns {stage: {"rows", "seconds",
     "tasks"}}, seconds being the tasks' time summed (over workers), and for the first stage of each
-    per-day pass (``tracks``, ``track_plots``) also ``margin_s``, the widest margin a day needed. The generation is published only when every
-    task is done; a failure publishes nothing."""
+    per-day pass also ``margin_s``, the widest margin a day of that pass needed. The generation is
+    published only when every task is done; a failure publishes nothing."""
     names = [s.name for s in stages]
     unknown = [n for n in names if n not in OWNED and n not in WHOLE]
     if unknown:
