@@ -64,6 +64,7 @@ OWNED: dict[str, str] = {
     "epochs": f"encounter_id IN ({_OWNED_ENCOUNTERS})",
     "segment_plots": f"encounter_id IN ({_OWNED_ENCOUNTERS})",
 }
+_READ_BY_RULES = ("tracks", "encounters")  # the stage tables OWNED and _beyond_window read
 FIRST = ("tracks",)  # pass 1: from the plots alone
 WHOLE = ("primary_plots",)  # pass 2: once over the whole span
 
@@ -187,27 +188,28 @@ def _build_local(con, stage: Stage, config: Config, scratch: Path) -> float:
 
 
 def _write_owned(con, warehouse: Warehouse, generation: str, staging: Path, name: str, day: datetime,
-                 partition_by: str | None) -> int:
-    """Write the day's own rows of ``name``: into the generation, or (partitioned) into ``staging``
-    by partition, to be put together by ``_gather_part``. Returns the rows written."""
-    query = f"SELECT * FROM {name} WHERE {OWNED[name]}"
+                 partition_by: str | None, made: str | None = None) -> int:
+    """Write the day's own rows of ``name`` (of its view, or of the SELECT ``made``): into the
+    generation, or (partitioned) into ``staging`` by partition, to be put together by
+    ``_gather_part``. Returns the rows written."""
+    query = f"SELECT * FROM {name if made is None else f'({made}) AS made'} WHERE {OWNED[name]}"
     stem = f"day-{day:%Y%m%d}"
     if partition_by is None:
         target = warehouse.stage_dir(name, generation) / f"{stem}.parquet"
         tmp = target.with_name(f".{stem}.{os.getpid()}.tmp")
-        con.execute(f"COPY ({query}) TO '{sql_str(str(tmp))}' (FORMAT parquet)")
+        [(rows,)] = con.execute(f"COPY ({query}) TO '{sql_str(str(tmp))}' (FORMAT parquet)").fetchall()
         os.replace(tmp, target)  # a task run again (a worker lost) replaces its own file
     else:
         built = staging / f".{name}-{stem}-{os.getpid()}"
         shutil.rmtree(built, ignore_errors=True)
-        con.execute(f"COPY ({query}) TO '{sql_str(str(built))}' "
-                    f"(FORMAT parquet, PARTITION_BY ({partition_by}), WRITE_PARTITION_COLUMNS true)")
+        [(rows,)] = con.execute(f"COPY ({query}) TO '{sql_str(str(built))}' "
+                                f"(FORMAT parquet, PARTITION_BY ({partition_by}), WRITE_PARTITION_COLUMNS true)").fetchall()
         for folder in built.glob(f"{partition_by}=*"):
             (staging / name / folder.name).mkdir(parents=True, exist_ok=True)
             for k, f in enumerate(sorted(folder.glob("*.parquet"))):
                 os.replace(f, staging / name / folder.name / f"{stem}-{k}.parquet")
         shutil.rmtree(built, ignore_errors=True)
-    return con.execute(f"SELECT count(*) FROM ({query})").fetchone()[0]
+    return rows
 
 
 def _day_task(names: list[str], day: datetime, *, warehouse: Warehouse, config: Config, generation: str,
@@ -242,14 +244,22 @@ def _day_task(names: list[str], day: datetime, *, warehouse: Warehouse, config: 
             try:
                 con.execute("SET VARIABLE day_start = ?::TIMESTAMPTZ", [day_start])
                 con.execute("SET VARIABLE day_end = ?::TIMESTAMPTZ", [day_end])
-                seconds = {name: _build_local(con, _stage(name), config, scratch) for name in names}
+                # the stages that no other stage of the pass, no ownership rule and no margin check
+                # reads are written at once, their owned rows only
+                leaves = [n for n in names if not any(n in _stage(o).inputs for o in names) and n not in _READ_BY_RULES]
+                seconds = {name: _build_local(con, _stage(name), config, scratch) for name in names if name not in leaves}
                 reach = _beyond_window(con, names, gap, hi)
                 if reach is None:
                     out = {}
                     for name in names:
                         start = time.perf_counter()
-                        rows = _write_owned(con, warehouse, generation, staging, name, day, partitioned.get(name))
-                        out[name] = {"rows": rows, "seconds": seconds[name] + time.perf_counter() - start}
+                        made = None
+                        if name in leaves:
+                            for key, value in _stage(name).parameters(config).items():
+                                con.execute(f"SET VARIABLE {key} = {value!r}")
+                            made = _stage(name).sql().strip().rstrip(";")
+                        rows = _write_owned(con, warehouse, generation, staging, name, day, partitioned.get(name), made)
+                        out[name] = {"rows": rows, "seconds": seconds.get(name, 0.0) + time.perf_counter() - start}
                     out["margin_s"] = margin
                     return out
             finally:
@@ -274,7 +284,10 @@ def _beyond_window(con, names: list[str], gap: float, hi: datetime) -> str | Non
         row = con.execute(
             f"SELECT radar, aircraft_key, time_start FROM tracks AS t WHERE {OWNED['tracks']} "
             f"AND epoch(getvariable('reach_end')) - epoch(t.time_end) <= {gap!r} "
-            "AND EXISTS (SELECT 1 FROM window_plots AS p WHERE p.radar = t.radar AND p.aircraft_key = t.aircraft_key "
+            # only plots past the window's end can go on with it (one inside would be in the track)
+            "AND EXISTS (SELECT 1 FROM window_plots AS p WHERE p.time >= getvariable('reach_end') "
+            f"AND p.time <= getvariable('reach_end') + to_microseconds({int(gap * 1e6) + 1}) "
+            "AND p.radar = t.radar AND p.aircraft_key = t.aircraft_key "
             f"AND p.time > t.time_end AND epoch(p.time) - epoch(t.time_end) <= {gap!r}) LIMIT 1"
         ).fetchone()
         return None if row is None else f"the track of {row[0]} {row[1]} from {row[2]:%Y-%m-%d %H:%M:%S}"
