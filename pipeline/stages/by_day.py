@@ -222,55 +222,53 @@ def _day_task(names: list[str], day: datetime, *, warehouse: Warehouse, config: 
     day_start, day_end = max(day, w0) if w0 else day, min(day + DAY, w1) if w1 else day + DAY
     margin = config.dask.stage_day_margin_s
     gap = config.tracks.gap_limit_s
-    while True:
-        scratch = warehouse.tmp_dir()
-        try:
+    scratch = warehouse.tmp_dir()
+    con = _open(warehouse, generation, window, day, day + DAY)  # the span is set for each margin tried
+    try:
+        con.execute("SET VARIABLE day_start = ?::TIMESTAMPTZ", [day_start])
+        con.execute("SET VARIABLE day_end = ?::TIMESTAMPTZ", [day_end])
+        if FIRST[0] not in names:  # pass 3: the whole tracks that reach the day's window
+            con.execute("ALTER VIEW tracks RENAME TO all_tracks")
+            con.execute("CREATE VIEW tracks AS SELECT * FROM all_tracks WHERE time_end >= getvariable('day_start') "
+                        "AND time_start < getvariable('reach_end')")
+        # the stages that no other stage of the pass, no ownership rule and no margin check reads
+        # are written at once, their owned rows only
+        leaves = [n for n in names if not any(n in _stage(o).inputs for o in names) and n not in _READ_BY_RULES]
+        while True:
             hi = day + DAY + timedelta(seconds=margin)
-            if FIRST[0] in names:
-                lo = day - timedelta(seconds=margin)
-                con = _open(warehouse, generation, window, lo, hi)
-            else:
-                con = _open(warehouse, generation, window, day, hi)  # the plots' span is set below
-                con.execute("ALTER VIEW tracks RENAME TO all_tracks")
-                con.execute("SET VARIABLE reach_start = ?::TIMESTAMPTZ", [day_start])
-                con.execute("SET VARIABLE reach_end = ?::TIMESTAMPTZ", [hi])
-                con.execute("CREATE VIEW tracks AS SELECT * FROM all_tracks WHERE time_end >= getvariable('reach_start') "
-                            "AND time_start < getvariable('reach_end')")
+            con.execute("SET VARIABLE reach_end = ?::TIMESTAMPTZ", [hi])
+            if FIRST[0] in names:  # pass 1: the plots of the window
+                lo, span_end = day - timedelta(seconds=margin), hi
+            else:  # pass 3: the plots of those tracks, and of the day
                 first, last = con.execute("SELECT min(time_start), max(time_end) FROM tracks").fetchone()
                 lo = min(day_start, first) if first is not None else day_start
                 span_end = max(day_end, last + timedelta(microseconds=1)) if last is not None else day_end
-                con.execute("SET VARIABLE span_start = ?::TIMESTAMPTZ", [lo])
-                con.execute("SET VARIABLE span_end = ?::TIMESTAMPTZ", [span_end])
-            try:
-                con.execute("SET VARIABLE day_start = ?::TIMESTAMPTZ", [day_start])
-                con.execute("SET VARIABLE day_end = ?::TIMESTAMPTZ", [day_end])
-                # the stages that no other stage of the pass, no ownership rule and no margin check
-                # reads are written at once, their owned rows only
-                leaves = [n for n in names if not any(n in _stage(o).inputs for o in names) and n not in _READ_BY_RULES]
-                seconds = {name: _build_local(con, _stage(name), config, scratch) for name in names if name not in leaves}
-                reach = _beyond_window(con, names, gap, hi)
-                if reach is None:
-                    out = {}
-                    for name in names:
-                        start = time.perf_counter()
-                        made = None
-                        if name in leaves:
-                            for key, value in _stage(name).parameters(config).items():
-                                con.execute(f"SET VARIABLE {key} = {value!r}")
-                            made = _stage(name).sql().strip().rstrip(";")
-                        rows = _write_owned(con, warehouse, generation, staging, name, day, partitioned.get(name), made)
-                        out[name] = {"rows": rows, "seconds": seconds.get(name, 0.0) + time.perf_counter() - start}
-                    out["margin_s"] = margin
-                    return out
-            finally:
-                con.close()
-        finally:
-            shutil.rmtree(scratch, ignore_errors=True)
-        if margin * 2 > config.dask.stage_day_margin_s * MAX_WIDENING:
-            raise StageMarginError(
-                f"{reach} goes on past {hi:%Y-%m-%d %H:%M:%S} UTC, {margin:g} s after the day {day:%Y-%m-%d}: raise "
-                f"dask.stage_day_margin_s (now {config.dask.stage_day_margin_s:g}) or build the stages without --scheduler")
-        margin *= 2
+            con.execute("SET VARIABLE span_start = ?::TIMESTAMPTZ", [lo])
+            con.execute("SET VARIABLE span_end = ?::TIMESTAMPTZ", [span_end])
+            seconds = {name: _build_local(con, _stage(name), config, scratch) for name in names if name not in leaves}
+            reach = _beyond_window(con, names, gap, hi)
+            if reach is None:
+                break
+            if margin * 2 > config.dask.stage_day_margin_s * MAX_WIDENING:
+                raise StageMarginError(
+                    f"{reach} goes on past {hi:%Y-%m-%d %H:%M:%S} UTC, {margin:g} s after the day {day:%Y-%m-%d}: "
+                    f"raise dask.stage_day_margin_s (now {config.dask.stage_day_margin_s:g}) or build the stages "
+                    "without --scheduler")
+            margin *= 2
+        out: dict = {"margin_s": margin}
+        for name in names:
+            start = time.perf_counter()
+            made = None
+            if name in leaves:
+                for key, value in _stage(name).parameters(config).items():
+                    con.execute(f"SET VARIABLE {key} = {value!r}")
+                made = _stage(name).sql().strip().rstrip(";")
+            rows = _write_owned(con, warehouse, generation, staging, name, day, partitioned.get(name), made)
+            out[name] = {"rows": rows, "seconds": seconds.get(name, 0.0) + time.perf_counter() - start}
+        return out
+    finally:
+        con.close()
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _beyond_window(con, names: list[str], gap: float, hi: datetime) -> str | None:

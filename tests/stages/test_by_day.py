@@ -90,3 +90,16 @@ def test_a_margin_shorter_than_the_tracks_is_widened_or_refused_never_cut(midnig
         run_stages(wh, midnight["config"].override(dask__stage_day_margin_s=60.0), force=True, client=dask_client)
     assert wh.stage_generation() == in_force  # nothing published
     assert_same_tables(midnight)
+
+
+def test_a_nightly_window_that_cuts_through_tracks_gives_the_local_tables(midnight, dask_client):
+    wh, cfg = midnight["warehouse"], midnight["config"]
+    # 23:50 to 00:05: tracks cut at both ends, by the window, the same way in both builds
+    window = (datetime(2026, 3, 1, 23, 50, tzinfo=timezone.utc), datetime(2026, 3, 2, 0, 5, tzinfo=timezone.utc))
+    local = run_stages(wh, cfg, force=True, window=window)
+    expected, files = tables(wh), part_files(wh)
+    assert expected["tracks"]["time_start"].min() >= window[0] and expected["tracks"]["time_end"].max() < window[1]
+    assert expected["encounters"].height > 0
+    by_day = run_stages(wh, cfg, force=True, window=window, client=dask_client)
+    assert {k: v["rows"] for k, v in by_day.items()} == {k: v["rows"] for k, v in local.items()}
+    assert_same_tables({**midnight, "tables": expected, "files": files})
