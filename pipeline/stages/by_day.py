@@ -17,6 +17,12 @@ start on it, and everything made from them. Three passes, each a set of tasks:
    the day of its first track's start; its island of overlapping tracks is whole when its last
    track ends before the window's end (else the margin is widened as in pass 1).
 
+Why three passes rather than every stage over one window per day: with the whole tracks of pass
+1, no later stage sees a track cut by its window (a partner, a primary link, a track of the same
+island at the edge), so one check of each pass is enough; in one pass each of those would need
+its own. Within a task the stages that others read are built into a scratch file of the task;
+the rest (``encounter_plots``, ``epochs``, ``segment_plots``) are written at once, owned rows only.
+
 Each task writes its owned rows into the new stage generation (unpublished: readers see the
 generation in force); the partitioned tables (``part``, read one partition per estimator task)
 are then put together, one task per partition, into one file per partition in the order of the
