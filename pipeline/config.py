@@ -137,6 +137,7 @@ class NonparametricConfig:
     lambda_method: str
     lambda_fallback: float
     sd_probes: int
+    gradient_radius_cells: int  # more solves: each tuple moved to its cell's centre by the field's gradient (0: not)
 
 
 @dataclass(frozen=True)
@@ -192,6 +193,8 @@ class DaskConfig:
     threads_per_worker: int
     memory_limit: str
     part_cache_mb: float = 1024.0
+    stage_day_margin_s: float = 10800.0  # the SQL stages per day on a cluster: plots read around each day
+
 
 
 @dataclass(frozen=True)
@@ -323,6 +326,9 @@ def _check(config: Config) -> None:
         raise ConfigError('gauge.kind = "reference" needs gauge.reference_radar')
     if config.encounters.partitions < 1 or config.dask.n_workers < 1:
         raise ConfigError("encounters.partitions and dask.n_workers must be at least 1")
+    if config.dask.stage_day_margin_s < config.tracks.gap_limit_s:
+        raise ConfigError(f"dask.stage_day_margin_s ({config.dask.stage_day_margin_s:g}) must be at least "
+                          f"tracks.gap_limit_s ({config.tracks.gap_limit_s:g})")
     if config.dask.part_cache_mb < 0:
         raise ConfigError(f"dask.part_cache_mb must be 0 (no cache) or more, not {config.dask.part_cache_mb}")
     unknown_heights = set(config.heights.term_tuple) - {"offset", "slope"}
@@ -333,9 +339,10 @@ def _check(config: Config) -> None:
         raise ConfigError("heights.met_length_km and heights.met_hours must be positive")
     if config.parametric.reject_sd <= 0:
         raise ConfigError("parametric.reject_sd must be positive (a plot beyond that many sds is left out)")
-    if config.time_robust.gradient_radius_cells < 0:
-        raise ConfigError("time_robust.gradient_radius_cells must be 0 (offsets taken at the cell's centre) or a "
-                          "positive number of cells")
+    for section in ("nonparametric", "time_robust"):
+        if getattr(config, section).gradient_radius_cells < 0:
+            raise ConfigError(f"{section}.gradient_radius_cells must be 0 (samples taken at the cell's centre) or a "
+                              "positive number of cells")
     if config.parametric.time_block_s < 0:
         raise ConfigError("parametric.time_block_s must be 0 (no time blocks) or a positive number of seconds")
     walks = {k: getattr(config.parametric, k) for k in ("block_walk_range_m", "block_walk_gain_ppm",
