@@ -36,6 +36,16 @@ from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr
 log = logging.getLogger(__name__)
 
 
+def supported_keys(keys: list[tuple[int, int]], cell_rows: list[dict], min_count: int) -> np.ndarray:
+    """Per solved (cell index, radar) of ``keys``: whether it has at least ``min_count`` samples in its
+    cell (``cell_rows``' ``n_by_radar``), i.e. whether the field is published there. What the field is
+    used for beyond publishing (the time-robust time biases and gradients) uses it only there too: a
+    thinly supported cell can have a direction no sample sees, held only by the solve's ridge, whose
+    value is rounding noise amplified by the ridge's inverse."""
+    return np.array([cell_rows[k]["n_by_radar"][cell_rows[k]["radar_idx"].index(r)] >= min_count for k, r in keys],
+                    dtype=bool)
+
+
 def cells_part(tuples: pa.Table, n_radars: int) -> list[dict]:
     """One group of cells (tuples with ``radar_idx``): the uncertainty set of each cell, as a dict
     of cell, cell_col, cell_row, radar_idx, a, b, c (the quadratic), n_tuples, n_by_radar, dof,
@@ -205,11 +215,12 @@ class NonparametricEstimator(Estimator):
     def _field_table(self) -> pl.DataFrame:
         geom, sol = self.geometry_, self.solution_
         rows = []
-        for (k, radar), shift, sd in zip(sol.keys, sol.shift, sol.sd):
+        for (k, radar), shift, sd, published in zip(sol.keys, sol.shift, sol.sd,
+                                                    supported_keys(sol.keys, self.cell_rows_, self.min_count_)):
+            if not published:
+                continue
             cs = self.cell_rows_[k]
             n = cs["n_by_radar"][cs["radar_idx"].index(radar)]
-            if n < self.min_count_:
-                continue
             rows.append((radar, cs["cell"], cs["cell_col"], cs["cell_row"], cs["mean_height_m"], shift, sd, n))
         if not rows:
             raise EstimationError("no grid cell has enough support (nonparametric.min_tuples, time_robust.min_pairs) for a field")

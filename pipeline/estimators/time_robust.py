@@ -24,7 +24,7 @@ from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
 from pipeline.estimators.field_solve import unknown_positions
-from pipeline.estimators.nonparametric import NonparametricEstimator
+from pipeline.estimators.nonparametric import NonparametricEstimator, supported_keys
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.trajectory import segment_line
 from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr, cell_index
@@ -238,9 +238,9 @@ class TimeRobustEstimator(NonparametricEstimator):
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         # the sds by encounter in every solve (the first one's are published when there is no second pass)
         solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
-        radius = self.time_robust.gradient_radius_cells
-        gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius) if radius > 0 else None
-        self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m)
+        radius, min_pairs = self.time_robust.gradient_radius_cells, self.time_robust.min_pairs
+        gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius, min_pairs) if radius > 0 else None
+        self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m, min_pairs)
         along = self.time_robust.use_along_track and np.isfinite(self.time_bias_).any()
         if along or gradients:
             # second pass: the along-track offsets, corrected for the time biases, as more information;
@@ -251,7 +251,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             for again in range(GRADIENT_PASSES if gradients else 1):
                 t3 = time.perf_counter()
                 if again:  # the gradient of the field solved from offsets already moved to the centres
-                    gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius)
+                    gradients = self._gradients(solution, cell_rows, source.cell_size_m, radius, min_pairs)
                 cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd,
                                                     gradients, source.cell_size_m),
                                    key=lambda r: r["cell"])
@@ -261,7 +261,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             t3 = time.perf_counter()
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
             self.timings_["along_track_pass_s"] = sets_s + time.perf_counter() - t3
-        self._store(source, solution, cell_rows, self.time_robust.min_pairs)
+        self._store(source, solution, cell_rows, min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
         self.n_encounters_ = int(pairs["encounter_id"].n_unique())
@@ -269,14 +269,22 @@ class TimeRobustEstimator(NonparametricEstimator):
         self.bias_field_ = self._field_table()
 
     @staticmethod
-    def _gradients(solution, cell_rows, cell_size_m: float, radius_cells: int) -> dict:
-        """The solved field's gradients of the shift differences, per (cell, radar a, radar b)."""
-        cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in solution.keys]
-        return difference_gradients(cells, [r for _, r in solution.keys], solution.shift, cell_size_m, radius_cells)
+    def _gradients(solution, cell_rows, cell_size_m: float, radius_cells: int, min_pairs: int) -> dict:
+        """The solved field's gradients of the shift differences, per (cell, radar a, radar b), from the
+        (cell, radar)s with at least ``min_pairs`` pairs (``nonparametric.supported_keys``)."""
+        keep = supported_keys(solution.keys, cell_rows, min_pairs)
+        keys = [key for key, k in zip(solution.keys, keep) if k]
+        cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in keys]
+        return difference_gradients(cells, [r for _, r in keys], solution.shift[keep], cell_size_m, radius_cells)
 
     def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference, gradients: dict | None = None,
-                     cell_size_m: float | None = None) -> None:
-        shift = {(cell_rows[k]["cell"], r): s for (k, r), s in zip(solution.keys, solution.shift)}
+                     cell_size_m: float | None = None, min_pairs: int = 0) -> None:
+        """The relative time biases from the pairs' along-track offsets and the field ``solution``, at
+        the pairs whose radars both have at least ``min_pairs`` pairs in the cell (``supported_keys``:
+        where the field is published; elsewhere a direction of the field can be held by the solve's
+        ridge alone, and the time biases would take its rounding noise for a shift)."""
+        keep = supported_keys(solution.keys, cell_rows, min_pairs)
+        shift = {(cell_rows[k]["cell"], r): s for ((k, r), s, ok) in zip(solution.keys, solution.shift, keep) if ok}
         index = {r: i for i, r in enumerate(geom.radars)}
         timed = pairs.filter(pl.col("along_m").is_not_null() & (pl.col("speed_mps") > 50.0))
         if gradients and timed.height:  # the field at each piece's middle, not at its cell's centre
@@ -297,7 +305,8 @@ class TimeRobustEstimator(NonparametricEstimator):
             diff.append((d @ (s_b - s_a + dc) - row["along_m"]) / v)  # tau_b - tau_a
             var.append(row["along_var_m2"] / v**2)
         if not diff:
-            self.warnings_.append("no segment pairs overlap in time: time biases not estimated")
+            self.warnings_.append("no segment pairs overlap in time in a cell with time_robust.min_pairs pairs of both "
+                                  "radars: time biases not estimated")
             self.time_residual_factor_ = float("nan")
             self.time_bias_, self.time_bias_sd_ = np.full(len(geom.radars), np.nan), np.full(len(geom.radars), np.nan)
             return
