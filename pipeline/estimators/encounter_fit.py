@@ -464,9 +464,10 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
     encounter, the fitted unknowns (``HeightProfile``, values). ``fitted_now``: if given, gets the
     fits of the encounters not in ``known`` (``height_batch.OwnHeights``, by encounter id).
 
-    The heights are fitted in batches (``height_batch.own_heights``: the plain numpy fit, bit for
-    bit) and every plot is placed in one ``measurement.raised`` call over all the encounters: per
-    plot the same arithmetic as a call per encounter (the same bits), without its per-call cost."""
+    The heights are fitted by ``height_batch.own_heights`` (compiled, or the plain numpy fit in
+    batches, as ``settings.compiled``) and every plot is placed in one ``measurement.raised`` call
+    over all the encounters: per plot the same arithmetic as a call per encounter (the same bits),
+    without its per-call cost."""
     if not settings.height_terms or not encounters:
         return encounters, []
     from pipeline.estimators.height_batch import own_heights  # it builds on this module

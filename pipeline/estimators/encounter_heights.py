@@ -3,7 +3,8 @@
 Reported altitudes are pressure altitudes (README, "Heights"). The field estimators place
 every plot at its encounter's fitted true height before they smooth tracks or fit segment
 lines. The height unknowns of an encounter (``trajectory.HeightProfile``) come from one
-linearised fit with the encounter's own constants free (``encounter_fit.fit_encounter``);
+linearised fit with the encounter's own constants free (``encounter_fit.fit_encounter``, compiled
+unless ``parametric.compiled_fits = false``: ``height_batch.own_heights``);
 both field estimators fit them with the same settings (``field_height_settings``), so the
 first to run keeps them in the stage table ``encounter_heights`` and the next takes them
 from there, encounter by encounter, as long as the encounter's plots and the settings are
@@ -71,7 +72,7 @@ def settings_key(settings: FitSettings, geom: NetworkGeometry) -> str:
     """A hash of everything the fitted heights depend on besides the plots: the fit settings, the
     sites (their sigmas weight the fit, their altitude reference says which plots get height
     unknowns) and the weather table (its source and observations)."""
-    fields = {k: v for k, v in settings.__dict__.items() if k not in ("met", "compiled")}  # always the plain fit
+    fields = {k: v for k, v in settings.__dict__.items() if k != "met"}  # compiled too: ~1e-13 apart
     fields["sites"] = [list(geom.radars), geom.sigma_range_m.tolist(), geom.sigma_azimuth_deg.tolist(),
                        np.asarray(geom.geometric_heights).tolist(), np.asarray(geom.position).tolist()]
     met = settings.met
@@ -90,9 +91,7 @@ def fit_heights(encounter_plots: pa.Table, geom: NetworkGeometry, frame: geometr
     if skip:
         encounter_plots = encounter_plots.filter(pc.invert(pc.is_in(encounter_plots["encounter_id"], pa.array(sorted(skip)))))
     encounters = encounters_from_table(encounter_plots, geom, frame)
-    # the plain numpy fit (in batches, bit for bit), as in at_fitted_heights: the time-robust lines
-    # amplify the compiled fit's ~1e-13 differences in these heights to ~1e-6 of its time biases
-    fits = own_heights(encounters, geom, settings) if encounters else []
+    fits = own_heights(encounters, geom, settings) if encounters else []  # compiled or plain: settings.compiled
     return [row for row in (heights_row(d.encounter_id, f) for d, f in zip(encounters, fits)) if row is not None]
 
 

@@ -1,17 +1,21 @@
-"""The field estimators' height fit over many encounters at once, bit for bit the plain one.
+"""The field estimators' height fit over many encounters: compiled, or in numpy batches bit for bit the plain fit.
 
 Each encounter's height unknowns come from one linearised fit at zero biases with the
 encounter's own constants free (``encounter_heights.fit_heights``,
-``encounter_fit.at_fitted_heights``): the plain numpy fit of ``fit_encounter(...,
-linearized=True, compiled=False)``. For one encounter that fit is a few hundred small numpy
-calls, and their per-call cost, not the arithmetic, was its time. Here the per-plot work of
-all the encounters with the same number of border unknowns is done in single calls over their
-plots put end to end, by the same code (``EncounterModel.evaluate`` and ``initial_equations`` on
-a model of the concatenation, whose spline numbers every encounter's coefficients apart); what
-sums over one encounter's plots or solves its equations is still one call per encounter, with
-the same operands. So every number is the plain fit's to the last bit
-(``tests/estimators/test_height_batch.py``). The compiled fit is not an option here: the
-time-robust estimator amplifies its ~1e-13 differences in the heights to ~1e-6 of its time biases.
+``encounter_fit.at_fitted_heights``): ``fit_encounter(..., linearized=True)``, in compiled
+loops or in plain numpy as ``settings.compiled`` says (``parametric.compiled_fits``, one
+setting for every encounter fit). The compiled fit is ``EncounterModel.compiled_fit`` and the
+height elimination of ``fit_encounter``, one encounter at a time (its numbers are
+``fit_encounter(..., compiled=True)``'s to the last bit, ~1e-13 from the plain fit's).
+
+The plain fit of one encounter is a few hundred small numpy calls, and their per-call cost,
+not the arithmetic, was its time. So here the per-plot work of all the encounters with the
+same number of border unknowns is done in single calls over their plots put end to end, by
+the same code (``EncounterModel.evaluate`` and ``initial_equations`` on a model of the
+concatenation, whose spline numbers every encounter's coefficients apart); what sums over one
+encounter's plots or solves its equations is still one call per encounter, with the same
+operands. So every number is the plain fit's to the last bit
+(``tests/estimators/test_height_batch.py``).
 """
 
 from __future__ import annotations
@@ -42,12 +46,15 @@ class OwnHeights:
 
 
 def own_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings) -> list[OwnHeights]:
-    """Every encounter's height unknowns as ``fit_encounter(d, geom, settings, zeros, linearized=True,
-    compiled=False)`` fits them (``height_own``, ``height_cov``, ``height_gain``, ``own_cov`` equal to its
-    bits), in batches of encounters with as many border unknowns; in the order of ``encounters``."""
+    """Every encounter's height unknowns as ``fit_encounter(d, geom, settings, zeros, linearized=True)``
+    fits them (``height_own``, ``height_cov``, ``height_gain``, ``own_cov`` equal to its bits), in the
+    order of ``encounters``: with ``settings.compiled`` one compiled fit per encounter, otherwise the
+    plain numpy fit in batches of encounters with as many border unknowns."""
     if not settings.height_terms:
         raise ValueError("own_heights needs height unknowns (heights.terms)")
     models = [EncounterModel(d, geom, settings) for d in encounters]
+    if settings.compiled:
+        return [_compiled_fit(m, settings) for m in models]
     out: list[OwnHeights | None] = [None] * len(models)
     groups: dict[int, list[list[int]]] = {}
     for i, m in enumerate(models):  # batches of about BATCH_PLOTS plots: their arrays stay in the cache
@@ -59,6 +66,20 @@ def own_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings
         for i, fitted in zip(idx, _fit_batch([models[i] for i in idx], geom, settings)):
             out[i] = fitted
     return out
+
+
+def _own_prior(model: EncounterModel, settings: FitSettings) -> np.ndarray:
+    """The weak priors (inverse variances) of the encounter's own constants, as ``fit_encounter``'s."""
+    return np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * model.radars.size)
+
+
+def _compiled_fit(model: EncounterModel, settings: FitSettings) -> OwnHeights:
+    """``fit_encounter(..., zeros, linearized=True, compiled=True)``'s heights: the compiled fit, then its
+    height elimination and own covariance (the same calls, so the same bits)."""
+    _, _, S, g, _, _, hpar = model.compiled_fit(np.zeros(model.nb), linearized=True)
+    prior = _own_prior(model, settings)
+    h = eliminate_heights(S, g, hpar, model.nh, prior)
+    return OwnHeights(model, h, np.linalg.inv(h.S + np.diag(prior)))
 
 
 class _Concatenated(Spline):
@@ -143,7 +164,7 @@ def _fit_batch(models: list[EncounterModel], geom: NetworkGeometry, settings: Fi
         h_xx[: m.nh, : m.nh] += np.diag(m.height_prior)
         g_x[: m.nh] -= m.height_prior * (hpar[i] - m.height_prior_mean)
         _, S, g = eliminate_spline(ab_i, g_c_i, h_cx[c], h_xx, g_x)
-        prior = np.array([1.0 / settings.prior_sd[t] ** 2 for t in settings.terms] * m.radars.size)
+        prior = _own_prior(m, settings)
         h = eliminate_heights(S, g, hpar[i], m.nh, prior)
         out.append(OwnHeights(m, h, np.linalg.inv(h.S + np.diag(prior))))
     return out

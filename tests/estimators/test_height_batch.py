@@ -1,10 +1,11 @@
-"""The field estimators' height fit in batches is the plain fit to the last bit.
+"""The field estimators' height fits: in numpy batches the plain fit to the last bit, compiled the compiled one.
 
-The time-robust estimator amplifies differences of 1e-13 in the fitted heights to 1e-6 of
-its time biases, so the batched fit (``height_batch.own_heights``), the plots placed in one
-call (``encounter_fit.at_fitted_heights``) and ``sum_by_base`` in pieces must give exactly
-the numbers of the one-encounter-at-a-time code they replace: every comparison here is
-equality, not a tolerance.
+``height_batch.own_heights`` fits every encounter's heights as ``fit_encounter(...,
+linearized=True)`` would, compiled or plain as ``settings.compiled`` says. The batched plain
+fit, the plots placed in one call (``encounter_fit.at_fitted_heights``) and ``sum_by_base`` in
+pieces must give exactly the numbers of the one-encounter-at-a-time code they replace, and
+the compiled path exactly ``fit_encounter(..., compiled=True)``'s: every comparison here is
+equality, not a tolerance, except between the two paths (their sums are ordered differently).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ def test_batched_height_fits_are_the_plain_fits_bit_for_bit(encounters, geometri
     if geometric_site:  # one site's altitudes are true heights: its plots get no height correction
         geom = dataclasses.replace(geom, geometric_heights=np.arange(len(geom.radars)) == 0)
     assert len(data) >= 10  # batches of many encounters
+    settings = dataclasses.replace(settings, compiled=False)
     zeros = np.zeros(len(geom.radars) * len(settings.terms))
     for d, f in zip(data, own_heights(data, geom, settings)):
         r = fit_encounter(d, geom, settings, zeros, linearized=True, compiled=False)
@@ -48,6 +50,21 @@ def test_batched_height_fits_are_the_plain_fits_bit_for_bit(encounters, geometri
         assert np.array_equal(f.heights.cov, r.height_cov) and np.array_equal(f.heights.gain, r.height_gain)
         assert np.array_equal(f.own_cov, r.own_cov)
         assert f.model.heights.reference_m == r.height_reference_m
+
+
+def test_compiled_height_fits_are_fit_encounters_compiled_fits_and_near_the_plain_ones(encounters):
+    geom, settings, data = encounters
+    assert settings.compiled  # the default (parametric.compiled_fits): the field estimators' heights are compiled
+    zeros = np.zeros(len(geom.radars) * len(settings.terms))
+    plain = own_heights(data, geom, dataclasses.replace(settings, compiled=False))
+    for d, f, p in zip(data, own_heights(data, geom, settings), plain):
+        r = fit_encounter(d, geom, settings, zeros, linearized=True, compiled=True)
+        assert np.array_equal(f.heights.own, r.height_own)
+        assert np.array_equal(f.heights.cov, r.height_cov) and np.array_equal(f.heights.gain, r.height_gain)
+        assert np.array_equal(f.own_cov, r.own_cov)
+        # the plain fit's numbers but for the order of the sums: metres of height, ~1e-13 relative
+        assert np.allclose(f.heights.own, p.heights.own, rtol=1e-9, atol=1e-9)
+        assert np.allclose(f.heights.cov, p.heights.cov, rtol=1e-9, atol=1e-12)
 
 
 def test_plots_placed_in_one_call_are_placed_as_one_encounter_at_a_time(encounters):
