@@ -1,6 +1,6 @@
 """How far the pipeline's tables are from the pinned golden tables, column by column.
 
-    PYTHONPATH=. python jobs/golden_close.py [--rtol 1e-9]
+    PYTHONPATH=. python jobs/golden_close.py [--rtol 1e-9] [--tables DIR] [--against DIR]
 
 tests/test_golden.py pins 16 tables bit for bit. A change that only reorders floating-point
 sums (the compiled encounter fits of issue 19) moves numbers by ~1e-13: before such a
@@ -8,7 +8,9 @@ change regenerates the golden tables, this job runs the pipeline on the pinned i
 (tests/fixtures/golden/input, one local Dask cluster) and checks every table against the
 pinned one: the same rows and columns, non-float columns equal, every float within
 ``rtol`` relative (of the column's largest magnitude). It prints the largest relative
-difference per table and exits 1 if any is beyond ``rtol``.
+difference per table and exits 1 if any is beyond ``rtol``. ``--against DIR`` compares with
+the tables another run kept (``--tables DIR``) instead of the pinned ones: how far one change
+moves them when another, meant to move them, is already in both.
 """
 
 from __future__ import annotations
@@ -85,7 +87,10 @@ def main() -> int:
     parser.add_argument("--rtol", type=float, default=1e-9)
     parser.add_argument("--tables", type=Path, default=None,
                         help="keep the run's tables here; if they are there already, compare them without a run")
+    parser.add_argument("--against", type=Path, default=None,
+                        help="compare with the tables another run kept here (--tables) instead of the pinned ones")
     args = parser.parse_args()
+    expected_dir = args.against or EXPECTED
     if args.tables and any(args.tables.glob("*.parquet")):
         tables = {p.stem: pl.read_parquet(p) for p in sorted(args.tables.glob("*.parquet"))}
     else:
@@ -98,7 +103,7 @@ def main() -> int:
                 frame.write_parquet(args.tables / f"{name}.parquet")
     bad = 0
     for name, actual in tables.items():
-        expected = pl.read_parquet(EXPECTED / f"{name}.parquet")
+        expected = pl.read_parquet(expected_dir / f"{name}.parquet")
         gap, where = table_gap(actual, expected)
         bad += gap > args.rtol
         print(f"{name:18s} largest relative difference {gap:.2e} {where}{'  BEYOND rtol' if gap > args.rtol else ''}")
