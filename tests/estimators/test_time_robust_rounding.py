@@ -28,7 +28,9 @@ from test_golden import INPUT  # noqa: E402
 
 @pytest.fixture(scope="module")
 def golden_warehouse(tmp_path_factory, config):
-    cfg = config.override(warehouse__path=str(tmp_path_factory.mktemp("rounding") / "warehouse"))
+    # lambda fixed near the one GCV picks here (1.5e-4): one factorisation per solve, not a search
+    cfg = config.override(warehouse__path=str(tmp_path_factory.mktemp("rounding") / "warehouse"),
+                          nonparametric__lambda_method="fixed", nonparametric__lambda_fallback=1.5e-4)
     warehouse = Warehouse.from_config(cfg, create=True)
     run_ingest([INPUT / "plots.parquet"], INPUT / "sites.toml", warehouse, cfg)
     run_stages(warehouse, cfg)
