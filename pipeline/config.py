@@ -121,7 +121,7 @@ class ParametricConfig:
     block_walk_gain_ppm: float
     block_walk_azimuth_deg: float
     block_walk_time_s: float
-    compiled_fits: bool  # encounter fits in compiled loops (encounter_kernels); False: plain numpy
+    compiled_fits: bool  # encounter fits (parametric, field heights) in compiled loops (encounter_kernels); False: plain numpy
 
 
 @dataclass(frozen=True)
