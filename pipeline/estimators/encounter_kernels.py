@@ -236,6 +236,30 @@ def corrected_xy(mxy, mup, slopes, lr, pos, rot, r_b, gain, a_b, iterations):
 
 
 @njit(cache=True, error_model="numpy")
+def raised_xy(mxy, mup, slopes, radar, pos, rot, dh, iterations):
+    """measurement.raised: each plot's horizontal position at true height ``dh`` above the height it
+    was placed at, with the same slant range and azimuth (Newton from the placed position, the
+    surface lifted by dh sqrt(1 + |slopes|^2); the 2x2 steps by Cramer's rule). ``radar``: each
+    plot's index into ``pos`` and ``rot``."""
+    n = mxy.shape[0]
+    xy = np.empty((n, 2))
+    for p in range(n):
+        r = radar[p]
+        x, y = mxy[p, 0], mxy[p, 1]
+        rho0, az0 = _predict(x, y, 0.0, mxy, mup, slopes, p, pos, rot, r)[:2]
+        lift = dh[p] * math.sqrt(1.0 + slopes[p, 0] * slopes[p, 0] + slopes[p, 1] * slopes[p, 1])
+        for _ in range(iterations):
+            rho, az, j00, j01, j10, j11 = _predict(x, y, lift, mxy, mup, slopes, p, pos, rot, r)[:6]
+            m0, m1 = rho0 - rho, _wrap_difference_deg(az0 - az)
+            det = j00 * j11 - j01 * j10
+            x += (m0 * j11 - j01 * m1) / det
+            y += (j00 * m1 - j10 * m0) / det
+        xy[p, 0] = x
+        xy[p, 1] = y
+    return xy
+
+
+@njit(cache=True, error_model="numpy")
 def normal_equations(t, rng, azm, lr, mxy, mup, slopes, hb, pos, rot, sig_r, sig_a, b_local, codes,
                      coef, hpar, h_prior, h_prior_mean, t0, h, k, n_coef, scale, huber, reject_sd, robust,
                      with_bias):

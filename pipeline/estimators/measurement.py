@@ -133,17 +133,28 @@ def predict(geom: NetworkGeometry, pts: PlotPoints, xy: np.ndarray, dh: np.ndarr
             RAD_TO_DEG * np.einsum("ni,ni->n", grad_az, up_dir))
 
 
-def raised(geom: NetworkGeometry, pts: PlotPoints, dh: np.ndarray, iterations: int = 3) -> PlotPoints:
+def raised(geom: NetworkGeometry, pts: PlotPoints, dh: np.ndarray, iterations: int = 3,
+           compiled: bool = True) -> PlotPoints:
     """The plots placed again at true heights ``dh`` above the heights they were placed at: the same
     slant range and azimuth, so the horizontal position moves (towards the radar as the height
     rises, by about dh tan(elevation)). Newton on (range, azimuth): three steps leave below a
-    centimetre where the first (linear) one leaves metres, at steep elevations near the radar."""
-    rho0, az0, _, _ = predict(geom, pts, pts.measured_xy)
-    xy = pts.measured_xy.copy()
-    for _ in range(iterations):
-        rho, az, d_rho, d_az = predict(geom, pts, xy, dh)
-        miss = np.stack([rho0 - rho, wrap_difference_deg(az0 - az)], axis=1)
-        xy = xy + np.linalg.solve(np.stack([d_rho, d_az], axis=1), miss[:, :, None])[:, :, 0]
+    centimetre where the first (linear) one leaves metres, at steep elevations near the radar.
+    ``compiled``: the Newton in a compiled loop over the plots (``encounter_kernels.raised_xy``,
+    ~1e-9 m from this numpy path, the reference it is tested against)."""
+    if compiled:
+        from pipeline.estimators import encounter_kernels as kernels
+
+        c = np.ascontiguousarray
+        xy = kernels.raised_xy(c(pts.measured_xy, float), c(pts.measured_up, float), c(pts.slopes, float),
+                               c(pts.radar, np.int64), c(geom.position, float), c(geom.rotation, float),
+                               c(np.broadcast_to(dh, pts.radar.shape), float), iterations)
+    else:
+        rho0, az0, _, _ = predict(geom, pts, pts.measured_xy)
+        xy = pts.measured_xy.copy()
+        for _ in range(iterations):
+            rho, az, d_rho, d_az = predict(geom, pts, xy, dh)
+            miss = np.stack([rho0 - rho, wrap_difference_deg(az0 - az)], axis=1)
+            xy = xy + np.linalg.solve(np.stack([d_rho, d_az], axis=1), miss[:, :, None])[:, :, 0]
     k = np.sqrt(1.0 + np.einsum("ij,ij->i", pts.slopes, pts.slopes))
     up = pts.measured_up + dh * k + np.einsum("ij,ij->i", pts.slopes, xy - pts.measured_xy)
     return PlotPoints(pts.radar, xy, up, pts.slopes)

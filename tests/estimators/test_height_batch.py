@@ -5,7 +5,8 @@ linearized=True)`` would, compiled or plain as ``settings.compiled`` says. The b
 fit, the plots placed in one call (``encounter_fit.at_fitted_heights``) and ``sum_by_base`` in
 pieces must give exactly the numbers of the one-encounter-at-a-time code they replace, and
 the compiled path exactly ``fit_encounter(..., compiled=True)``'s: every comparison here is
-equality, not a tolerance, except between the two paths (their sums are ordered differently).
+equality, not a tolerance, except between the compiled and numpy paths of the fit and of the
+placing (``measurement.raised``), whose sums are ordered differently.
 """
 
 from __future__ import annotations
@@ -80,6 +81,18 @@ def test_plots_placed_in_one_call_are_placed_as_one_encounter_at_a_time(encounte
         assert np.array_equal(p.points.measured_xy, one.measured_xy) and np.array_equal(p.points.measured_up, one.measured_up)
         assert np.array_equal(p.height_m, d.height_m + dh)
         assert np.array_equal(q.points.measured_xy, p.points.measured_xy) and np.array_equal(q.height_m, p.height_m)
+
+
+def test_compiled_placing_is_the_numpy_placing(encounters):
+    geom, _, data = encounters
+    rng = np.random.default_rng(2)
+    for d in data[:4]:
+        dh = rng.uniform(-200.0, 700.0, d.n_plots)  # true heights up to 700 m above the reports
+        fast, plain = raised(geom, d.points, dh), raised(geom, d.points, dh, compiled=False)
+        assert np.abs(plain.measured_xy - d.points.measured_xy).max() > 10.0  # the plots did move
+        # the same Newton steps, sums in another order: nanometres (the Newton stops at millimetres)
+        assert np.abs(fast.measured_xy - plain.measured_xy).max() < 1e-6
+        assert np.abs(fast.measured_up - plain.measured_up).max() < 1e-6
 
 
 def test_sums_by_base_in_pieces_are_one_reduceat():
