@@ -179,6 +179,16 @@ def unknown_positions(index: dict[tuple[int, int, int], int], col, row, radar) -
     return pos[order][at]
 
 
+def supported_keys(keys: list[tuple[int, int]], cell_rows: list[dict], min_count: int) -> np.ndarray:
+    """Per solved (cell index, radar) of ``keys``: whether it has at least ``min_count`` samples in its
+    cell (``cell_rows``' ``n_by_radar``), i.e. whether the field is published there. What the field is
+    used for beyond publishing (the time-robust time biases and gradients) uses it only there too: a
+    thinly supported cell can have a direction no sample sees, held only by the solve's ridge, whose
+    value is rounding noise amplified by the ridge's inverse."""
+    return np.array([cell_rows[k]["n_by_radar"][cell_rows[k]["radar_idx"].index(r)] >= min_count for k, r in keys],
+                    dtype=bool)
+
+
 EXACT_DIAGONAL_MAX = 8000  # unknowns up to which the diagonal of the inverse is computed exactly
 
 

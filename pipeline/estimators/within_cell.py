@@ -17,6 +17,7 @@ from typing import Callable
 
 import numpy as np
 
+from pipeline.estimators.field_solve import supported_keys
 from pipeline.grid import cell_centres
 
 
@@ -54,23 +55,28 @@ def difference_gradients(cells: list[tuple[int, int]], radars: list[int], shifts
     return out
 
 
-def field_gradients(solution, cell_rows: list[dict], cell_size_m: float, radius_cells: int) -> dict:
+def field_gradients(solution, cell_rows: list[dict], cell_size_m: float, radius_cells: int, min_count: int) -> dict:
     """``difference_gradients`` of a stage-2 solution (``field_solve.FieldSolution``, keys (cell
-    index into ``cell_rows``, radar)) over cells of ``cell_size_m``."""
-    cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in solution.keys]
-    return difference_gradients(cells, [r for _, r in solution.keys], solution.shift, cell_size_m, radius_cells)
+    index into ``cell_rows``, radar)) over cells of ``cell_size_m``, from the (cell, radar)s with at
+    least ``min_count`` samples only (``field_solve.supported_keys``: where the field is published;
+    a thinner cell can have a direction held by the solve's ridge alone, rounding noise that a
+    plane through it would spread to its neighbours)."""
+    keep = supported_keys(solution.keys, cell_rows, min_count)
+    keys = [key for key, ok in zip(solution.keys, keep) if ok]
+    cells = [(cell_rows[k]["cell_col"], cell_rows[k]["cell_row"]) for k, _ in keys]
+    return difference_gradients(cells, [r for _, r in keys], solution.shift[keep], cell_size_m, radius_cells)
 
 
-def recentred_solves(solution, cell_rows: list[dict], cell_size_m: float, radius_cells: int,
+def recentred_solves(solution, cell_rows: list[dict], cell_size_m: float, radius_cells: int, min_count: int,
                      build_sets: Callable[[dict], list[dict]], solve: Callable[[list[dict], dict], object],
                      passes: int):
     """``passes`` more stage-2 solves, each from the samples moved to their cells' centres by the
-    gradient of the field solved last (``field_gradients``): ``build_sets(gradients)`` makes the
-    cells' quadratics (rows as ``cell_rows``) from the moved samples, ``solve(cell_rows, gradients)``
-    solves them (its sandwich scores from the same moved samples). Returns the last solution and
-    its cell rows."""
+    gradient of the field solved last (``field_gradients``, from the cells with ``min_count``
+    samples): ``build_sets(gradients)`` makes the cells' quadratics (rows as ``cell_rows``) from
+    the moved samples, ``solve(cell_rows, gradients)`` solves them (its sandwich scores from the
+    same moved samples). Returns the last solution and its cell rows."""
     for _ in range(passes):
-        gradients = field_gradients(solution, cell_rows, cell_size_m, radius_cells)
+        gradients = field_gradients(solution, cell_rows, cell_size_m, radius_cells, min_count)
         cell_rows = build_sets(gradients)
         solution = solve(cell_rows, gradients)
     return solution, cell_rows
