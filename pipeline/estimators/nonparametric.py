@@ -27,7 +27,7 @@ from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import (
     FittedHeights, HeightCache, encounter_heights, field_height_settings, height_offset_rows, heights_row,
 )
-from pipeline.estimators.field_solve import CellSet, solve_field, unknown_positions
+from pipeline.estimators.field_solve import CellSet, solve_field, supported_keys, unknown_positions
 from pipeline.estimators.measurement import NetworkGeometry, local_view
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.synchronised import synchronised_positions
@@ -172,7 +172,7 @@ class NonparametricEstimator(Estimator):
             # sds by encounter from the same moved tuples)
             t3 = time.perf_counter()
             solution, cell_rows = recentred_solves(
-                solution, cell_rows, source.cell_size_m, cfg.gradient_radius_cells,
+                solution, cell_rows, source.cell_size_m, cfg.gradient_radius_cells, cfg.min_tuples,
                 lambda gradients: sorted(source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars),
                                                           gradients, source.cell_size_m), key=lambda r: r["cell"]),
                 lambda rows, gradients: self._solve(source, rows, reference, scores=_tuple_scores(
@@ -243,11 +243,12 @@ class NonparametricEstimator(Estimator):
     def _field_table(self) -> pl.DataFrame:
         geom, sol = self.geometry_, self.solution_
         rows = []
-        for (k, radar), shift, sd in zip(sol.keys, sol.shift, sol.sd):
+        for (k, radar), shift, sd, published in zip(sol.keys, sol.shift, sol.sd,
+                                                    supported_keys(sol.keys, self.cell_rows_, self.min_count_)):
+            if not published:
+                continue
             cs = self.cell_rows_[k]
             n = cs["n_by_radar"][cs["radar_idx"].index(radar)]
-            if n < self.min_count_:
-                continue
             rows.append((radar, cs["cell"], cs["cell_col"], cs["cell_row"], cs["mean_height_m"], shift, sd, n))
         if not rows:
             raise EstimationError("no grid cell has enough support (nonparametric.min_tuples, time_robust.min_pairs) for a field")

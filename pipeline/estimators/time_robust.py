@@ -22,7 +22,7 @@ from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, pair_s
 from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
-from pipeline.estimators.field_solve import unknown_positions
+from pipeline.estimators.field_solve import supported_keys, unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
 from pipeline.estimators import segment_kernels
 from pipeline.estimators.partitions import cell_sets_table
@@ -269,10 +269,10 @@ class TimeRobustEstimator(NonparametricEstimator):
         self.timings_["cell_sets_s"] = time.perf_counter() - t1
         # the sds by encounter of the published solve only: a field solved for its gradient or time
         # biases alone has none (the first one's are published when there is no second pass)
-        radius = self.time_robust.gradient_radius_cells
+        radius, min_pairs = self.time_robust.gradient_radius_cells, self.time_robust.min_pairs
         solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars), sds=radius == 0)
-        gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius) if radius > 0 else None
-        self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m)
+        gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius, min_pairs) if radius > 0 else None
+        self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m, min_pairs)
         along = self.time_robust.use_along_track and np.isfinite(self.time_bias_).any()
         if along or gradients:
             # second pass: the along-track offsets, corrected for the time biases, as more information;
@@ -284,7 +284,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             for again in range(passes):
                 t3 = time.perf_counter()
                 if again:  # the gradient of the field solved from offsets already moved to the centres
-                    gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius)
+                    gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius, min_pairs)
                 cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars, tau, tau_sd,
                                                     gradients, source.cell_size_m),
                                    key=lambda r: r["cell"])
@@ -297,7 +297,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             self.timings_["along_track_pass_s"] = sets_s + time.perf_counter() - t3
         elif radius > 0:  # no second pass after all (no gradient, no time biases): the first field's sds
             solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
-        self._store(source, solution, cell_rows, self.time_robust.min_pairs)
+        self._store(source, solution, cell_rows, min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
         self.n_encounters_ = int(pairs["encounter_id"].n_unique())
@@ -305,8 +305,13 @@ class TimeRobustEstimator(NonparametricEstimator):
         self.bias_field_ = self._field_table()
 
     def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference, gradients: dict | None = None,
-                     cell_size_m: float | None = None) -> None:
-        shift = {(cell_rows[k]["cell"], r): s for (k, r), s in zip(solution.keys, solution.shift)}
+                     cell_size_m: float | None = None, min_pairs: int = 0) -> None:
+        """The relative time biases from the pairs' along-track offsets and the field ``solution``, at
+        the pairs whose radars both have at least ``min_pairs`` pairs in the cell (``supported_keys``:
+        where the field is published; elsewhere a direction of the field can be held by the solve's
+        ridge alone, and the time biases would take its rounding noise for a shift)."""
+        keep = supported_keys(solution.keys, cell_rows, min_pairs)
+        shift = {(cell_rows[k]["cell"], r): s for ((k, r), s, ok) in zip(solution.keys, solution.shift, keep) if ok}
         index = {r: i for i, r in enumerate(geom.radars)}
         timed = pairs.filter(pl.col("along_m").is_not_null() & (pl.col("speed_mps") > 50.0))
         if gradients and timed.height:  # the field at each piece's middle, not at its cell's centre
@@ -327,7 +332,8 @@ class TimeRobustEstimator(NonparametricEstimator):
             diff.append((d @ (s_b - s_a + dc) - row["along_m"]) / v)  # tau_b - tau_a
             var.append(row["along_var_m2"] / v**2)
         if not diff:
-            self.warnings_.append("no segment pairs overlap in time: time biases not estimated")
+            self.warnings_.append("no segment pairs overlap in time in a cell with time_robust.min_pairs pairs of both "
+                                  "radars: time biases not estimated")
             self.time_residual_factor_ = float("nan")
             self.time_bias_, self.time_bias_sd_ = np.full(len(geom.radars), np.nan), np.full(len(geom.radars), np.nan)
             return

@@ -119,7 +119,7 @@ def test_the_gradient_passes_remove_the_offset_of_tuples_taken_off_centre(field,
     bare = solve_field(_sets(first_rows), gauge="mean", reference=None, method="fixed", fallback=1e-3, n_probes=8, sds=False)
     np.testing.assert_array_equal(bare.shift, first.shift)
     assert np.isnan(bare.sd).all()
-    moved, moved_rows = recentred_solves(first, first_rows, SIZE, 3,
+    moved, moved_rows = recentred_solves(first, first_rows, SIZE, 3, 0,
                                          lambda g: sorted(cells_part(table, 3, g, SIZE), key=lambda r: r["cell"]), solve,
                                          GRADIENT_PASSES)
 
