@@ -29,9 +29,10 @@ eligible AS (
     WHERE n_plots >= getvariable('min_plots_per_radar')
 ),
 
-candidate_pairs AS (
+candidate_pairs AS MATERIALIZED (
     SELECT
-        row_number() OVER () AS pair_id,  -- one integer key for the time alignment's joins
+        -- one integer key for the time alignment's joins (numbered in a fixed order, computed once)
+        row_number() OVER (ORDER BY a.track_id, b.track_id) AS pair_id,
         a.track_id AS track_a,
         b.track_id AS track_b,
         a.address IS NOT NULL AS by_address,
@@ -54,7 +55,7 @@ candidate_pairs AS (
 
 -- the placed plots of the tracks that may pair up
 pair_plots AS (
-    SELECT track_id, time, east_m, north_m
+    SELECT track_id, plot_id, time, east_m, north_m
     FROM track_plots
     WHERE track_id IN (SELECT track_a FROM candidate_pairs UNION SELECT track_b FROM candidate_pairs)
 ),
@@ -66,17 +67,23 @@ a_side AS (
     WHERE tp.time BETWEEN c.overlap_start AND c.overlap_end
 ),
 
--- track b's plots within gap_limit_s of the overlap (a plot further out brackets no plot of a
--- within the gap limit), each with the plot after it
-b_side AS (
-    SELECT c.pair_id, tp.time, tp.east_m, tp.north_m,
-        lead(tp.time) OVER next AS next_time, lead(tp.east_m) OVER next AS next_east_m,
-        lead(tp.north_m) OVER next AS next_north_m
+-- track b's positions within gap_limit_s of the overlap (a plot further out brackets no plot of
+-- a within the gap limit), one per instant (of two plots at one instant, the first by plot_id)
+b_instants AS (
+    SELECT c.pair_id, tp.time, arg_min(tp.east_m, tp.plot_id) AS east_m, arg_min(tp.north_m, tp.plot_id) AS north_m
     FROM candidate_pairs AS c
     JOIN pair_plots AS tp ON tp.track_id = c.track_b
     WHERE tp.time BETWEEN c.overlap_start - to_seconds(getvariable('gap_limit_s'))
                       AND c.overlap_end + to_seconds(getvariable('gap_limit_s'))
-    WINDOW next AS (PARTITION BY c.pair_id ORDER BY tp.time)
+    GROUP BY c.pair_id, tp.time
+),
+
+-- each with the one after it
+b_side AS (
+    SELECT pair_id, time, east_m, north_m,
+        lead(time) OVER next AS next_time, lead(east_m) OVER next AS next_east_m, lead(north_m) OVER next AS next_north_m
+    FROM b_instants
+    WINDOW next AS (PARTITION BY pair_id ORDER BY time)
 ),
 
 -- time alignment: track b's plots just before (or at) and just after each plot of track a; a

@@ -135,8 +135,10 @@ def test_segments_split_at_turns_and_ignore_the_north_wrap(tmp_path, config):
 
 def test_encounter_separation_brackets_match_a_brute_force(tmp_path, config):
     """The time alignment's median separation against a plain loop over track a's plots: b's
-    plot at or before and at or after each instant, a plot of b at the same instant taken as
-    both, gaps at the track limit bridged, and b's plots outside the overlap used."""
+    plot at or before and the next one at or after each instant, a plot of b at the same instant
+    taken as both, of two plots of b at one instant the first by plot_id, gaps at the track limit
+    bridged, and b's plots outside the overlap used. b flies a curve, so a wrong bracket
+    interpolates to another point."""
     gap = config.tracks.gap_limit_s
     # track a (BERZ: the pair's first radar by name): off b's instants, a gap at the limit, on b's
     # instants, a gap at the limit, off b's instants; track b (KOLT) every 6 s, from before a's start
@@ -144,8 +146,15 @@ def test_encounter_separation_brackets_match_a_brute_force(tmp_path, config):
     ta = np.concatenate([np.arange(31.0, 200.0, 7.0), np.arange(258.0, 481.0, 6.0), np.arange(540.0, 599.0, 5.0)])
     tb = np.arange(0.0, 601.0, 6.0)
     assert np.diff(ta).max() == gap
+
+    def b_path(t):
+        return 200.0 * t, 100.0 + 0.5 * t + 0.002 * t**2
+
     rows = plot_rows("BERZ", "S:ABCDEF", ta, 200.0 * ta, 0.0, address="ABCDEF")
-    rows += plot_rows("KOLT", "S:ABCDEF", tb, 200.0 * tb, 100.0 + 0.5 * tb, address="ABCDEF")
+    rows += plot_rows("KOLT", "S:ABCDEF", tb, *b_path(tb), address="ABCDEF")
+    # a second plot of b at each of its instants, 500 m off, later by plot_id (a median would not
+    # notice one wrong bracket)
+    rows += plot_rows("KOLT", "S:ABCDEF", tb, b_path(tb)[0], b_path(tb)[1] + 500.0, address="ABCDEF")
     wh = load(tmp_path, config, rows)
     (got,) = sql(wh, "SELECT DISTINCT median_separation_m FROM encounters")["median_separation_m"].to_list()
 
@@ -155,7 +164,7 @@ def test_encounter_separation_brackets_match_a_brute_force(tmp_path, config):
         t0, t1 = tb[tb <= t].max(), tb[tb >= t].min()
         if t1 - t0 <= gap:
             w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
-            at = t0 + w * (t1 - t0)
-            separations.append(np.hypot(200.0 * t - 200.0 * at, 100.0 + 0.5 * at))
+            (e0, n0), (e1, n1) = b_path(t0), b_path(t1)
+            separations.append(np.hypot(200.0 * t - (e0 + w * (e1 - e0)), n0 + w * (n1 - n0)))
     assert len(separations) == ((ta >= start) & (ta <= end)).sum() == ta.size
     assert got == pytest.approx(float(np.median(separations)), abs=1e-6)
