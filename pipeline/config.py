@@ -192,8 +192,8 @@ class DaskConfig:
     n_workers: int
     threads_per_worker: int
     memory_limit: str
-    part_cache_mb: float = 1024.0
-    stage_day_margin_s: float = 10800.0  # the SQL stages per day on a cluster: plots read around each day
+    part_cache_mb: float
+    stage_day_margin_s: float  # the SQL stages per day on a cluster: plots read around each day
 
 
 

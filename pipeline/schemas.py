@@ -320,7 +320,9 @@ TUPLES = _t(
 CELL_SETS = _t(
     "cell_sets",
     "one row per grid cell",
-    "Uncertainty sets: per cell the quadratic q(s) = s'As - 2b's + c in the stacked shifts of its radars.",
+    "Uncertainty sets: per cell the quadratic q(s) = s'As - 2b's + c in the stacked shifts of its radars. With "
+    "nonparametric.gradient_radius_cells > 0, from the tuples moved to their cell's centre by the first field's "
+    "gradient, so not rebuilt from tuples alone.",
     ("cell", pa.string(), "grid cell"),
     ("cell_col", pa.int64(), "column"),
     ("cell_row", pa.int64(), "row"),

@@ -270,7 +270,8 @@ class TimeRobustEstimator(NonparametricEstimator):
         # the sds by encounter of the published solve only: a field solved for its gradient or time
         # biases alone has none (the first one's are published when there is no second pass)
         radius, min_pairs = self.time_robust.gradient_radius_cells, self.time_robust.min_pairs
-        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars), sds=radius == 0)
+        last = radius == 0 and not self.time_robust.use_along_track  # no second pass can follow
+        solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars), sds=last)
         gradients = field_gradients(solution, cell_rows, source.cell_size_m, radius, min_pairs) if radius > 0 else None
         self._time_biases(pairs, solution, cell_rows, geom, reference, gradients, source.cell_size_m, min_pairs)
         along = self.time_robust.use_along_track and np.isfinite(self.time_bias_).any()
@@ -295,7 +296,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             t3 = time.perf_counter()
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
             self.timings_["along_track_pass_s"] = sets_s + time.perf_counter() - t3
-        elif radius > 0:  # no second pass after all (no gradient, no time biases): the first field's sds
+        elif not last:  # no second pass after all (no gradient, no time biases): the first field, with its sds
             solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
         self._store(source, solution, cell_rows, min_pairs)
         self.gauge_ += self._time_gauge

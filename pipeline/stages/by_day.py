@@ -40,12 +40,14 @@ import time
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
+import distributed
+
 from pipeline.config import Config
 from pipeline.faults import checkpoint
 from pipeline.stages.executor import build_stage
 from pipeline.stages.registry import STAGES, Stage
 from pipeline.warehouse import Warehouse, WarehouseError
-from pipeline.warehouse.layout import sql_str
+from pipeline.warehouse.layout import close_duckdb, sql_str
 
 DAY = timedelta(days=1)
 MAX_WIDENING = 8  # a day's margin doubles up to this many times the configured one
@@ -97,6 +99,9 @@ def execute_stages_by_day(warehouse: Warehouse, stages: tuple[Stage, ...], confi
     per-day pass also ``margin_s``, the widest margin a day of that pass needed. The generation is
     published only when every task is done; a failure publishes nothing."""
     names = [s.name for s in stages]
+    if any(s not in STAGES for s in stages):  # the tasks build the project's stages by name
+        raise WarehouseError("the per-day build runs the project's own SQL stages (sql/): build other stages "
+                             "without --scheduler")
     unknown = [n for n in names if n not in OWNED and n not in WHOLE]
     if unknown:
         raise WarehouseError(f"stage(s) {', '.join(unknown)} have no day-ownership rule in pipeline/stages/by_day.py "
@@ -146,9 +151,13 @@ def execute_stages_by_day(warehouse: Warehouse, stages: tuple[Stage, ...], confi
                 for name, st in seconds.items():
                     stats[name]["seconds"] += st
             checkpoint("stages-before-publish")
-        except BaseException:
-            if futures:
-                client.cancel(futures)  # the other days' tasks stop writing into a generation never published
+        except BaseException as failure:
+            if futures and isinstance(failure, Exception):
+                # the other tasks end before their folders go: cancelling does not stop a running
+                # task, which would write into a generation or staging folder removed under it
+                distributed.wait(futures)
+            elif futures:  # interrupted: the driver closes the cluster
+                client.cancel(futures)
             shutil.rmtree(warehouse.root / "stages" / generation, ignore_errors=True)
             raise
         finally:
@@ -165,6 +174,16 @@ def _open(warehouse: Warehouse, generation: str, window, lo: datetime, hi: datet
     """A DuckDB over the warehouse whose stage views are ``generation``'s and whose ``plots`` are
     those with lo <= time < hi (within ``window``); ``window_plots`` are all of the window's."""
     con = warehouse.connect()
+    try:
+        _restrict(con, warehouse, generation, window, lo, hi)
+    except BaseException:
+        close_duckdb(con)
+        raise
+    return con
+
+
+def _restrict(con, warehouse: Warehouse, generation: str, window, lo: datetime, hi: datetime) -> None:
+    """``_open``'s views on connection ``con``."""
     for name in [s.name for s in STAGES]:
         con.execute(warehouse.stage_view(name, generation))
     con.execute("ALTER VIEW plots RENAME TO all_plots")
@@ -178,7 +197,6 @@ def _open(warehouse: Warehouse, generation: str, window, lo: datetime, hi: datet
     con.execute("SET VARIABLE span_end = ?::TIMESTAMPTZ", [hi])
     con.execute("CREATE VIEW plots AS SELECT * FROM window_plots "
                 "WHERE time >= getvariable('span_start') AND time < getvariable('span_end')")
-    return con
 
 
 def _build_local(con, stage: Stage, config: Config, scratch: Path) -> float:
@@ -228,9 +246,9 @@ def _day_task(names: list[str], day: datetime, *, warehouse: Warehouse, config: 
     day_start, day_end = max(day, w0) if w0 else day, min(day + DAY, w1) if w1 else day + DAY
     margin = config.dask.stage_day_margin_s
     gap = config.tracks.gap_limit_s
-    scratch = warehouse.tmp_dir()
-    con = _open(warehouse, generation, window, day, day + DAY)  # the span is set for each margin tried
+    scratch, con = warehouse.tmp_dir(), None
     try:
+        con = _open(warehouse, generation, window, day, day + DAY)  # the span is set for each margin tried
         con.execute("SET VARIABLE day_start = ?::TIMESTAMPTZ", [day_start])
         con.execute("SET VARIABLE day_end = ?::TIMESTAMPTZ", [day_end])
         if FIRST[0] not in names:  # pass 3: the whole tracks that reach the day's window
@@ -273,7 +291,8 @@ def _day_task(names: list[str], day: datetime, *, warehouse: Warehouse, config: 
             out[name] = {"rows": rows, "seconds": seconds.get(name, 0.0) + time.perf_counter() - start}
         return out
     finally:
-        con.close()
+        if con is not None:
+            close_duckdb(con)
         shutil.rmtree(scratch, ignore_errors=True)
 
 
@@ -355,5 +374,5 @@ def _gather_part(warehouse: Warehouse, generation: str, staging: str, names: lis
             os.replace(tmp, target / "part-0.parquet")
             out[name] = time.perf_counter() - start
     finally:
-        con.close()
+        close_duckdb(con)
     return out

@@ -24,6 +24,7 @@ from pipeline.estimators.base import Prepare
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.faults import checkpoint
 from pipeline.warehouse import Warehouse, WarehouseError
+from pipeline.warehouse.layout import close_duckdb
 
 
 @contextlib.contextmanager
@@ -179,7 +180,7 @@ class WarehouseParts:
     def close(self) -> None:
         """Close the queries' connection (the next query opens another)."""
         if self._con is not None:
-            self._con.close()
+            close_duckdb(self._con)
             self._con = None
 
     def progress(self, step: int, total: int) -> None:

@@ -32,6 +32,7 @@ import contextlib
 import fcntl
 import json
 import os
+import shutil
 import time
 import uuid
 from datetime import datetime, timezone
@@ -52,6 +53,14 @@ RECORD_FILES = {"nightly": Path("nightly.jsonl")}
 def spill_dir(root: Path) -> Path:
     """This process's DuckDB spill folder under a warehouse ``root`` (removed when a command ends)."""
     return Path(root) / "_tmp" / f"duckdb-{os.getpid()}"
+
+
+def close_duckdb(con: duckdb.DuckDBPyConnection) -> None:
+    """Close a warehouse DuckDB (``Warehouse._duckdb``) and remove its spill folder."""
+    spill = con.execute("SELECT current_setting('temp_directory')").fetchone()[0]
+    con.close()
+    if spill and Path(spill).parent.name.startswith("duckdb-"):
+        shutil.rmtree(spill, ignore_errors=True)
 
 
 class WarehouseError(RuntimeError):
@@ -273,9 +282,11 @@ class Layout:
 
     # ---- DuckDB --------------------------------------------------------------
     def _duckdb(self, memory_limit: str) -> duckdb.DuckDBPyConnection:
-        """An in-memory DuckDB in UTC whose memory is bounded: beyond the limit it spills to _tmp/duckdb."""
+        """An in-memory DuckDB in UTC whose memory is bounded: beyond the limit it spills to a folder
+        of its own under this process's spill folder (``spill_dir``; DuckDBs sharing one clash over
+        their temporary files). Close it with ``close_duckdb``, which removes that folder."""
         con = duckdb.connect(":memory:")
-        spill = spill_dir(self.root)
+        spill = spill_dir(self.root) / uuid.uuid4().hex[:12]
         spill.mkdir(parents=True, exist_ok=True)
         con.execute("SET TimeZone = 'UTC'")
         con.execute(f"SET memory_limit = '{memory_limit}'")

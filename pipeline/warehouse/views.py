@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import schemas
-from pipeline.warehouse.layout import sql_str
+from pipeline.warehouse.layout import close_duckdb, sql_str
 
 
 # the reasons of rows rejected for a radar the sites file did not know (ingest, formats.asterix_input),
@@ -51,7 +51,7 @@ class Views:
         try:
             yield con
         finally:
-            con.close()
+            close_duckdb(con)
 
     def query(self, sql: str, params: list | dict | None = None) -> pl.DataFrame:
         """One read over the views: the result of ``sql`` (with ``?`` or ``$name`` parameters) as a frame."""

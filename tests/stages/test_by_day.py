@@ -86,9 +86,14 @@ def test_a_margin_shorter_than_the_tracks_is_widened_or_refused_never_cut(midnig
     assert stats["tracks"]["margin_s"] > 120.0  # widened, and the tables whole
     assert_same_tables(midnight)
     in_force = wh.stage_generation()
+    generations = sorted(p.name for p in (wh.root / "stages").glob("g-*"))
+    scratch = sorted(p.relative_to(wh.root) for p in (wh.root / "_tmp").rglob("*"))
     with pytest.raises(StageMarginError, match=r"goes on past 2026-03-02 00:08:00 UTC.*raise dask.stage_day_margin_s \(now 60\)"):
         run_stages(wh, midnight["config"].override(dask__stage_day_margin_s=60.0), force=True, client=dask_client)
     assert wh.stage_generation() == in_force  # nothing published
+    # and nothing left behind: no half-built generation, no staging or spill folder
+    assert sorted(p.name for p in (wh.root / "stages").glob("g-*")) == generations
+    assert sorted(p.relative_to(wh.root) for p in (wh.root / "_tmp").rglob("*")) == scratch
     assert_same_tables(midnight)
 
 
