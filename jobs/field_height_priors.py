@@ -1,0 +1,122 @@
+"""What the field estimators' height pass costs and gains, one of its settings changed at a time.
+
+    python jobs/field_height_priors.py --scenario position-b [--seed N] [--variants a,b]
+        [--algorithms nonparametric,time-robust] [--workdir DIR]
+
+One simulation, one warehouse; each variant is one field estimate on it (its own height pass:
+the kept heights are keyed by the fit settings), its relative-shift error against the truth
+(as `jobs/field_accuracy.py`), and what the pass fitted: the RMS and 5/50/95th percentiles of
+the encounters' height offsets and their median sd (site sigmas), from `encounter_heights`.
+The variants (`VARIANTS`): the default, no height unknowns, other constants left free beside
+the heights (`encounter_heights.FIELD_HEIGHT_TERMS`), the offset alone, tighter priors on the
+offset and slope, and the day's weather table (the simulator's `weather.csv`) as their prior
+mean; a scenario without weather has the standard atmosphere, so there the weather variants
+run with the prior centred on 0. The figures and what they say: README, "The field
+estimators' height pass under misfit".
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+from rich.console import Console
+from rich.table import Table
+
+from pipeline.config import load_config
+from pipeline.estimators import encounter_heights
+from pipeline.products.evaluation import CELL_HEIGHTS_SQL, field_truth, relative_shift_error
+from pipeline.run import run_estimate, simulate_and_ingest
+from pipeline.simulation.simulate import SCENARIOS
+from pipeline.warehouse.cluster import WarehouseParts, dask_client
+
+ALL_FREE = encounter_heights.FIELD_HEIGHT_TERMS
+MET = "the day's weather"  # stands for the simulation's weather.csv
+# name: (config overrides, constants left free beside the heights; None: the default)
+VARIANTS = {
+    "default": ({}, None),
+    "no-heights": ({"heights__terms": ""}, None),
+    "no-gain": ({}, ("range", "azimuth", "time")),
+    "no-time": ({}, ("range", "gain", "azimuth")),
+    "range-azimuth": ({}, ("range", "azimuth")),
+    "offset-only": ({"heights__terms": "offset"}, None),
+    "offset-300": ({"heights__prior_offset_m": 300.0}, None),
+    "offset-150": ({"heights__prior_offset_m": 150.0}, None),
+    "offset-300-slope-20": ({"heights__prior_offset_m": 300.0, "heights__prior_slope_m_per_km": 20.0}, None),
+    "offset-50-slope-20": ({"heights__prior_offset_m": 50.0, "heights__prior_slope_m_per_km": 20.0}, None),
+    "weather-150": ({"heights__prior_offset_m": 150.0, "heights__met_file": MET}, None),
+    "weather-50": ({"heights__prior_offset_m": 50.0, "heights__met_file": MET}, None),
+}
+
+
+def fitted_offsets(source, config) -> str:
+    """The height pass's offsets for ``config`` (kept in ``encounter_heights``): RMS, percentiles, median sd."""
+    settings = encounter_heights.field_height_settings(config)
+    if settings is None:
+        return ""
+    key = encounter_heights.settings_key(settings, source.geometry)
+    rows = source.query("SELECT * FROM encounter_heights").filter(pl.col("settings_key") == key)
+    off = np.array([v[0] for v in rows["values"].to_list()])
+    sd = np.array([np.sqrt(c[0]) for c in rows["cov"].to_list()])
+    p = np.percentile(off, [5, 50, 95])
+    return f"RMS {np.sqrt(np.mean(off**2)):.0f} m; {p[0]:.0f} / {p[1]:.0f} / {p[2]:.0f} m; sd {np.median(sd):.0f} m"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="position-b")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--variants", default="default,no-heights,offset-300,offset-150,weather-150",
+                        help=f"comma-separated, from {', '.join(VARIANTS)}")
+    parser.add_argument("--algorithms", default="nonparametric", help="comma-separated: nonparametric, time-robust")
+    parser.add_argument("--workdir", default=None)
+    args = parser.parse_args()
+    variants, algorithms = args.variants.split(","), args.algorithms.split(",")
+    if unknown := [v for v in variants if v not in VARIANTS]:
+        parser.error(f"unknown variant {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
+    if not set(algorithms) <= {"nonparametric", "time-robust"}:
+        parser.error("--algorithms: choose from nonparametric, time-robust")
+    if args.scenario not in SCENARIOS:
+        parser.error(f"unknown scenario {args.scenario}; choose from {', '.join(SCENARIOS)}")
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="radar-bias-heights-"))
+    console = Console(width=160)
+    config = load_config()
+    table = Table("scenario", "seed", "variant", "field", "relative-shift error", "fitted offsets", "seconds",
+                  title="field height pass variants", title_justify="left")
+    with dask_client(config) as client:
+        net = simulate_and_ingest(SCENARIOS[args.scenario], args.seed, work / args.scenario, config)
+        radars = {r.site.id: r for r in net.sim.scenario.radars}
+        source = WarehouseParts(net.warehouse, net.config)
+        heights = source.query(CELL_HEIGHTS_SQL)
+        met = net.files.get("weather")  # None: a scenario without weather (the standard atmosphere)
+        for variant in variants:
+            overrides, free = VARIANTS[variant]
+            # without a weather file the scenario's atmosphere is the standard one: the prior stays centred on 0
+            overrides = {k: str(met) if v == MET else v for k, v in overrides.items() if v != MET or met is not None}
+            # the constants left free are a module constant (not configuration): set for this variant
+            encounter_heights.FIELD_HEIGHT_TERMS = free or ALL_FREE
+            cfg = net.config.override(**overrides)
+            for algorithm in algorithms:
+                t0 = time.perf_counter()
+                outcome = run_estimate(net.warehouse, cfg, algorithm, client=client)
+                seconds = time.perf_counter() - t0
+                truth = field_truth(outcome.bias_field, radars, source.frame, source.cell_size_m, heights)
+                err = relative_shift_error(outcome.bias_field, truth[:, 0], truth[:, 1])
+                offsets = fitted_offsets(source, cfg)
+                line = (f"{100 * err['ratio']:.2f} % ({err['rms_error_m']:.1f} m of {err['rms_true_m']:.0f} m, "
+                        f"{err['n_cells']} cells)")
+                console.print(f"{args.scenario} seed {args.seed} {variant} {algorithm}: {line}; offsets {offsets}")
+                table.add_row(args.scenario, str(args.seed), variant, algorithm, line, offsets, f"{seconds:.0f}")
+    encounter_heights.FIELD_HEIGHT_TERMS = ALL_FREE
+    console.print(table)
+    console.print(f"files in {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
