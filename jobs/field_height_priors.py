@@ -54,13 +54,16 @@ VARIANTS = {
 }
 
 
-def fitted_offsets(source, config) -> str:
+def fitted_offsets(warehouse, config) -> str:
     """The height pass's offsets for ``config`` (kept in ``encounter_heights``): RMS, percentiles, median sd."""
     settings = encounter_heights.field_height_settings(config)
     if settings is None:
         return ""
+    source = WarehouseParts(warehouse, config)  # a new reader: the estimate has just written the stage
     key = encounter_heights.settings_key(settings, source.geometry)
     rows = source.query("SELECT * FROM encounter_heights").filter(pl.col("settings_key") == key)
+    if rows.is_empty():
+        return "none kept"
     off = np.array([v[0] for v in rows["values"].to_list()])
     sd = np.array([np.sqrt(c[0]) for c in rows["cov"].to_list()])
     p = np.percentile(off, [5, 50, 95])
@@ -107,7 +110,7 @@ def main() -> int:
                 seconds = time.perf_counter() - t0
                 truth = field_truth(outcome.bias_field, radars, source.frame, source.cell_size_m, heights)
                 err = relative_shift_error(outcome.bias_field, truth[:, 0], truth[:, 1])
-                offsets = fitted_offsets(source, cfg)
+                offsets = fitted_offsets(net.warehouse, cfg)
                 line = (f"{100 * err['ratio']:.2f} % ({err['rms_error_m']:.1f} m of {err['rms_true_m']:.0f} m, "
                         f"{err['n_cells']} cells)")
                 console.print(f"{args.scenario} seed {args.seed} {variant} {algorithm}: {line}; offsets {offsets}")
