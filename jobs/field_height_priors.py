@@ -11,7 +11,8 @@ The variants (`VARIANTS`): the default, no height unknowns, other constants left
 the heights (`encounter_heights.FIELD_HEIGHT_TERMS`), the offset alone, tighter priors on the
 offset and slope, and the day's weather table (the simulator's `weather.csv`) as their prior
 mean; a scenario without weather has the standard atmosphere, so there the weather variants
-run with the prior centred on 0. The figures and what they say: README, "The field
+run with the prior centred on 0. `pooled-150`: the default pass's own offsets pooled over the
+area (`pooled_weather`) as the prior mean, sd 150 m: a weather prior made from the data. The figures and what they say: README, "The field
 estimators' height pass under misfit".
 """
 
@@ -37,6 +38,7 @@ from pipeline.warehouse.cluster import WarehouseParts, dask_client
 
 ALL_FREE = encounter_heights.FIELD_HEIGHT_TERMS
 MET = "the day's weather"  # stands for the simulation's weather.csv
+POOLED = "the default pass's offsets"  # stands for them pooled over the area as a weather table (pooled_weather)
 # name: (config overrides, constants left free beside the heights; None: the default)
 VARIANTS = {
     "default": ({}, None),
@@ -51,7 +53,29 @@ VARIANTS = {
     "offset-50-slope-20": ({"heights__prior_offset_m": 50.0, "heights__prior_slope_m_per_km": 20.0}, None),
     "weather-150": ({"heights__prior_offset_m": 150.0, "heights__met_file": MET}, None),
     "weather-50": ({"heights__prior_offset_m": 50.0, "heights__met_file": MET}, None),
+    "pooled-150": ({"heights__prior_offset_m": 150.0, "heights__met_file": POOLED}, None),
 }
+
+
+def pooled_weather(warehouse, config, client, path: Path) -> Path:
+    """The default height pass's offsets (fitted first if not kept) pooled over the area: written
+    as a weather table (one row per encounter at its mean time and position, the QNH that makes
+    its offset in a standard-temperature atmosphere, about 8.3 m per hPa; clipped to 901-1099 hPa),
+    so that the weather prior's Gaussian weighting (``heights.met_length_km``, ``met_hours``)
+    makes each encounter's prior mean from its neighbours' offsets (its own among them)."""
+    settings = encounter_heights.field_height_settings(config)
+    key = encounter_heights.settings_key(settings, WarehouseParts(warehouse, config).geometry)
+    kept = lambda: WarehouseParts(warehouse, config).query(  # noqa: E731
+        "SELECT * FROM encounter_heights").filter(pl.col("settings_key") == key)
+    if kept().is_empty():
+        run_estimate(warehouse, config, "nonparametric", client=client)
+    source = WarehouseParts(warehouse, config)
+    rows = kept().select("encounter_id", pl.col("values").list.first().alias("offset_m")).join(
+        source.query(encounter_heights.ENCOUNTER_SPANS_SQL), on="encounter_id")
+    pl.DataFrame({"time": rows["mean_time_s"], "lat_deg": rows["mean_lat_deg"], "lon_deg": rows["mean_lon_deg"],
+                  "qnh_hpa": np.clip(1013.25 + rows["offset_m"].to_numpy() / 8.3, 901.0, 1099.0),
+                  "temperature_deviation_k": np.zeros(rows.height)}).write_csv(path)
+    return path
 
 
 def fitted_offsets(warehouse, config) -> str:
@@ -101,6 +125,9 @@ def main() -> int:
             overrides, free = VARIANTS[variant]
             # without a weather file the scenario's atmosphere is the standard one: the prior stays centred on 0
             overrides = {k: str(met) if v == MET else v for k, v in overrides.items() if v != MET or met is not None}
+            if POOLED in overrides.values():
+                pooled = pooled_weather(net.warehouse, net.config, client, work / args.scenario / "pooled_weather.csv")
+                overrides = {k: str(pooled) if v == POOLED else v for k, v in overrides.items()}
             # the constants left free are a module constant (not configuration): set for this variant
             encounter_heights.FIELD_HEIGHT_TERMS = free or ALL_FREE
             cfg = net.config.override(**overrides)
