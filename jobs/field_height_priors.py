@@ -125,11 +125,12 @@ def main() -> int:
             overrides, free = VARIANTS[variant]
             # without a weather file the scenario's atmosphere is the standard one: the prior stays centred on 0
             overrides = {k: str(met) if v == MET else v for k, v in overrides.items() if v != MET or met is not None}
+            # the constants left free are a module constant (not configuration): set for this variant
+            # (the pooled variant's, all free, are also the default pass's it pools)
+            encounter_heights.FIELD_HEIGHT_TERMS = free or ALL_FREE
             if POOLED in overrides.values():
                 pooled = pooled_weather(net.warehouse, net.config, client, work / args.scenario / "pooled_weather.csv")
                 overrides = {k: str(pooled) if v == POOLED else v for k, v in overrides.items()}
-            # the constants left free are a module constant (not configuration): set for this variant
-            encounter_heights.FIELD_HEIGHT_TERMS = free or ALL_FREE
             cfg = net.config.override(**overrides)
             for algorithm in algorithms:
                 t0 = time.perf_counter()
