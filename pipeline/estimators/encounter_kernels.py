@@ -223,16 +223,22 @@ def corrected_xy(mxy, mup, slopes, lr, pos, rot, r_b, gain, a_b, iterations):
         r = lr[p]
         x, y = mxy[p, 0], mxy[p, 1]
         rho0, az0 = _predict(x, y, 0.0, mxy, mup, slopes, p, pos, rot, r)[:2]
-        target_r, target_a = (rho0 - r_b[r]) / gain[r], az0 - a_b[r]
-        for _ in range(iterations):
-            rho, az, j00, j01, j10, j11 = _predict(x, y, 0.0, mxy, mup, slopes, p, pos, rot, r)[:6]
-            m0, m1 = target_r - rho, _wrap_difference_deg(target_a - az)
-            det = j00 * j11 - j01 * j10
-            x += (m0 * j11 - j01 * m1) / det
-            y += (j00 * m1 - j10 * m0) / det
-        xy[p, 0] = x
-        xy[p, 1] = y
+        xy[p, 0], xy[p, 1] = _newton_to((rho0 - r_b[r]) / gain[r], az0 - a_b[r], x, y, 0.0, mxy, mup, slopes, p, pos,
+                                        rot, r, iterations)
     return xy
+
+
+@njit(cache=True, error_model="numpy")
+def _newton_to(target_r, target_a, x, y, lift, mxy, mup, slopes, p, pos, rot, r, iterations):
+    """Plot ``p``'s horizontal position (from x, y; its surface lifted by ``lift``) whose range and
+    azimuth from radar ``r`` are ``target_r``, ``target_a``: Newton, the 2x2 steps by Cramer's rule."""
+    for _ in range(iterations):
+        rho, az, j00, j01, j10, j11 = _predict(x, y, lift, mxy, mup, slopes, p, pos, rot, r)[:6]
+        m0, m1 = target_r - rho, _wrap_difference_deg(target_a - az)
+        det = j00 * j11 - j01 * j10
+        x += (m0 * j11 - j01 * m1) / det
+        y += (j00 * m1 - j10 * m0) / det
+    return x, y
 
 
 @njit(cache=True, error_model="numpy")
@@ -248,14 +254,7 @@ def raised_xy(mxy, mup, slopes, radar, pos, rot, dh, iterations):
         x, y = mxy[p, 0], mxy[p, 1]
         rho0, az0 = _predict(x, y, 0.0, mxy, mup, slopes, p, pos, rot, r)[:2]
         lift = dh[p] * math.sqrt(1.0 + slopes[p, 0] * slopes[p, 0] + slopes[p, 1] * slopes[p, 1])
-        for _ in range(iterations):
-            rho, az, j00, j01, j10, j11 = _predict(x, y, lift, mxy, mup, slopes, p, pos, rot, r)[:6]
-            m0, m1 = rho0 - rho, _wrap_difference_deg(az0 - az)
-            det = j00 * j11 - j01 * j10
-            x += (m0 * j11 - j01 * m1) / det
-            y += (j00 * m1 - j10 * m0) / det
-        xy[p, 0] = x
-        xy[p, 1] = y
+        xy[p, 0], xy[p, 1] = _newton_to(rho0, az0, x, y, lift, mxy, mup, slopes, p, pos, rot, r, iterations)
     return xy
 
 
