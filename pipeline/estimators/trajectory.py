@@ -96,7 +96,9 @@ def sum_by_base(base: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.nd
         return sorted_base[starts], np.add.reduceat(sorted_values, starts, axis=0)
     # reduceat slows several times once its rows leave the cache (height_batch's many encounters):
     # in pieces cut at run starts, the same sums
-    cuts = np.unique(np.r_[starts[np.searchsorted(starts, np.arange(0, n, REDUCE_ROWS))], n])
+    # (a multiple past the last run's start cuts there: a long last run is one piece)
+    at = np.minimum(np.searchsorted(starts, np.arange(0, n, REDUCE_ROWS)), starts.size - 1)
+    cuts = np.unique(np.r_[starts[at], n])
     first = np.searchsorted(starts, cuts)
     sums = [np.add.reduceat(sorted_values[a:b], starts[i:j] - a, axis=0)
             for a, b, i, j in zip(cuts[:-1], cuts[1:], first[:-1], first[1:])]

@@ -103,3 +103,15 @@ def test_sums_by_base_in_pieces_are_one_reduceat():
     bases, sums = sum_by_base(base, values)
     starts = np.flatnonzero(np.r_[True, base[1:] != base[:-1]])
     assert np.array_equal(bases, base[starts]) and np.array_equal(sums, np.add.reduceat(values, starts, axis=0))
+
+
+def test_sums_by_base_with_a_last_run_past_a_piece_boundary():
+    # an encounter whose last knot holds the plots across a multiple of REDUCE_ROWS (a
+    # network-day's 2,050-plot encounter indexed past its run starts)
+    rng = np.random.default_rng(6)
+    n = 2 * REDUCE_ROWS + 2
+    base = np.r_[np.sort(rng.integers(0, 200, REDUCE_ROWS + 500)), np.full(n - REDUCE_ROWS - 500, 250)]
+    values = rng.normal(size=(n, 8, 3))
+    bases, sums = sum_by_base(base, values)
+    starts = np.flatnonzero(np.r_[True, base[1:] != base[:-1]])
+    assert np.array_equal(bases, base[starts]) and np.array_equal(sums, np.add.reduceat(values, starts, axis=0))
