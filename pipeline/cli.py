@@ -742,13 +742,15 @@ def demo(config: Config, keep, variant):
 @click.option("--variant", type=click.Choice(["nonlinear", "linearized"]), default="nonlinear", show_default=True)
 @click.option("--workdir", type=click.Path(file_okay=False), default=None, help="Where to put the files (default: a temporary folder).")
 @click.option("--parametric-only", is_flag=True, help="Of the estimates, time only the parametric one (beside its plain reference).")
+@click.option("--no-references", is_flag=True, help="Leave out the plain reference fit (it takes about 8x the estimate).")
 @command
-def benchmark(config: Config, scenario, scale, hours, variant, workdir, parametric_only):
+def benchmark(config: Config, scenario, scale, hours, variant, workdir, parametric_only, no_references):
     """Time every stage on a simulated network: wall and CPU time, plots/s, peak memory of all processes;
-    the parametric estimate beside a plain single-process reference fit of the same model."""
+    the parametric estimate beside a plain single-process reference fit of the same model. Days already
+    simulated in --workdir (same scenario and seed) are reused."""
     from pipeline.jobs.benchmark import run_benchmark
 
-    run_benchmark(config, scenario, scale, hours, variant, workdir, out, parametric_only)
+    run_benchmark(config, scenario, scale, hours, variant, workdir, out, parametric_only, not no_references)
 
 
 @main.command()

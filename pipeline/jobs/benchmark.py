@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import json
 import os
 import platform
+import shutil
 import tempfile
 import threading
 import time
@@ -148,14 +150,20 @@ def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12,
 
 
 def run_benchmark(config: Config, scenario_name: str, scale: float, hours, variant: str, workdir, out,
-                  parametric_only: bool = False) -> list[Measure]:
+                  parametric_only: bool = False, references: bool = True) -> list[Measure]:
     """Simulate a scenario at ``scale`` and time every pipeline step on it (in ``workdir``, or a temporary
-    folder); ``parametric_only``: of the estimates, only the parametric one and its reference."""
+    folder; a day already simulated there with the same scenario and seed is reused); ``parametric_only``:
+    of the estimates, only the parametric one and its reference; ``references``: False leaves the plain
+    reference fit out (it takes about 8x the estimate)."""
     base = scenario_by_name(scenario_name, hours)
     scenario = dataclasses.replace(base, n_flights=max(2, int(round(base.n_flights * scale))))
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="radar-bias-bench-"))
+    for left in ("warehouse", "floor"):  # a previous run's: every step is measured from the raw logs
+        if (work / left).exists():
+            out.print(f"removing {work / left} (a previous benchmark run's)")
+            shutil.rmtree(work / left)
     config = config.override(warehouse__path=str(work / "warehouse"))
-    bench = _Run(config, work, not parametric_only)
+    bench = _Run(config, work, not parametric_only, references)
     # a scale above 1 is more days (each a day of scale / days times the flights): an
     # archive grows by days, and each day's simulation fits in memory
     n_days = max(1, int(scale)) if scenario.hours >= 24 else 1
@@ -174,9 +182,9 @@ def run_benchmark(config: Config, scenario_name: str, scale: float, hours, varia
 class _Run:
     """One benchmark run: its measures in order, and the steps that add them."""
 
-    def __init__(self, config: Config, work: Path, all_estimators: bool = True):
+    def __init__(self, config: Config, work: Path, all_estimators: bool = True, references: bool = True):
         self.config, self.work = config, work
-        self.all_estimators = all_estimators
+        self.all_estimators, self.references = all_estimators, references
         self.rows: list[Measure] = []
         self.n = 0
 
@@ -188,18 +196,26 @@ class _Run:
         self.rows.append(Measure(stage, seconds, float("nan"), plots, float("nan"), note))
 
     def simulate(self, per_day, n_days: int):
-        """Simulate ``n_days`` days and write their raw logs; the simulation is freed before measuring on."""
+        """Simulate ``n_days`` days and write their raw logs; the simulation is freed before measuring on.
+        A day whose folder already holds the same scenario and seed (``simulated.json``) is reused."""
         logs = []
         with TreeMeter() as m:
             for day in range(n_days):
-                sim = simulate(dataclasses.replace(per_day, start=per_day.start + timedelta(days=day)), seed=1 + day)
-                files = write_simulation(sim, self.work / "sim" / f"day{day + 1}", truth_tables=False)
-                self.n += sim.plots.height
-                logs += sorted(Path(files["logs"]).glob("*.csv.gz"))
-                del sim  # what follows is measured without the simulation in memory
-                gc.collect()
+                scenario, seed = dataclasses.replace(per_day, start=per_day.start + timedelta(days=day)), 1 + day
+                folder = self.work / "sim" / f"day{day + 1}"
+                marker, key = folder / "simulated.json", {"scenario": repr(scenario), "seed": seed}
+                done = json.loads(marker.read_text()) if marker.exists() else {}
+                if {k: done.get(k) for k in key} != key:
+                    sim = simulate(scenario, seed=seed)
+                    write_simulation(sim, folder, truth_tables=False)
+                    done = {**key, "plots": sim.plots.height}
+                    marker.write_text(json.dumps(done))
+                    del sim  # what follows is measured without the simulation in memory
+                    gc.collect()
+                self.n += done["plots"]
+                logs += sorted((folder / "logs").glob("*.csv.gz"))
         self.record(f"simulate {n_days} day(s) (not part of the pipeline)", m, self.n)
-        return logs, files["sites"]
+        return logs, folder / "sites.toml"
 
     def ingest_and_stages(self, logs, sites) -> Warehouse:
         """Ingest and the SQL stages, each beside its DuckDB floor."""
@@ -247,7 +263,8 @@ class _Run:
             self.detail("  publish", outcome.timings["publish_s"], n_enc)
             self.record(f"estimate parametric {variant}", m, n_enc, f"version {outcome.version}")
             parametric_version = outcome.version
-            self.reference(warehouse, est, self.rows[-1])
+            if self.references:
+                self.reference(warehouse, est, self.rows[-1])
             if not self.all_estimators:
                 return parametric_version
 
