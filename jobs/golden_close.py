@@ -2,9 +2,9 @@
 
     PYTHONPATH=. python jobs/golden_close.py [--rtol 1e-9] [--tables DIR] [--against DIR]
 
-tests/test_golden.py pins 16 tables bit for bit. A change that only reorders floating-point
-sums (the compiled encounter fits of issue 19) moves numbers by ~1e-13: before such a
-change regenerates the golden tables, this job runs the pipeline on the pinned input
+tests/test_golden.py pins 16 tables to 1e-9 relative (``table_gap``). A change that only
+reorders floating-point sums (the compiled encounter fits of issue 19) moves numbers by ~1e-13:
+before such a change regenerates the golden tables, this job runs the pipeline on the pinned input
 (tests/fixtures/golden/input, one local Dask cluster) and checks every table against the
 pinned one: the same rows and columns, non-float columns equal, every float within
 ``rtol`` relative (of the column's largest magnitude). It prints the largest relative
@@ -16,7 +16,6 @@ moves them when another, meant to move them, is already in both.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -26,48 +25,10 @@ import polars as pl
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from test_golden import EXPECTED, golden_tables  # noqa: E402
+from test_golden import EXPECTED, golden_tables, table_gap  # noqa: E402
 
 from pipeline.config import load_config  # noqa: E402
 from pipeline.warehouse.cluster import dask_client  # noqa: E402
-
-
-def table_gap(actual: pl.DataFrame, expected: pl.DataFrame) -> tuple[float, str]:
-    """The largest relative difference over the float columns (inf: rows, columns or other values differ)
-    and the column where it is."""
-    if actual.columns != expected.columns or actual.height != expected.height:
-        return float("inf"), "shape"
-    worst, where = 0.0, ""
-    for name in actual.columns:
-        a, e = actual[name], expected[name]
-        if a.dtype == pl.String and a.str.starts_with("{").any():  # JSON of numbers (residual_rms_by_radar)
-            a, e = (pl.Series([v for text in col for v in _json_values(text)], dtype=pl.Float64) for col in (a, e))
-        while isinstance(a.dtype, pl.List):  # lists of floats (cell_sets.a, ...): their elements in turn
-            if not a.list.len().equals(e.list.len()):
-                return float("inf"), name
-            a, e = a.explode(), e.explode()
-        if a.dtype.is_float():
-            x, y = a.to_numpy().astype(float), e.to_numpy().astype(float)
-            if not np.array_equal(np.isnan(x), np.isnan(y)):
-                return float("inf"), name
-            ok = ~np.isnan(x)
-            scale = np.max(np.abs(y[ok])) if ok.any() else 0.0
-            gap = float(np.max(np.abs(x[ok] - y[ok])) / scale) if scale > 0 else float(np.any(x[ok] != y[ok]))
-            if gap > worst:
-                worst, where = gap, name
-        elif not a.equals(e):
-            return float("inf"), name
-    return worst, where
-
-
-def _json_values(text: str | None) -> list[float]:
-    def numbers(value):
-        if isinstance(value, dict):
-            return [x for _, v in sorted(value.items()) for x in numbers(v)]
-        if isinstance(value, list):
-            return [x for v in value for x in numbers(v)]
-        return [float(value)] if isinstance(value, (int, float)) else []
-    return numbers(json.loads(text)) if text else []
 
 
 def sd_gap(actual: pl.DataFrame, expected: pl.DataFrame) -> float:
