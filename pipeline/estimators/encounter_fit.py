@@ -455,7 +455,8 @@ def fit_encounter(
 
 
 def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings,
-                      known: dict[str, np.ndarray] | None = None, fitted_now: dict | None = None):
+                      known: dict[str, np.ndarray] | None = None, fitted_now: dict | None = None,
+                      compiled: bool = True):
     """Each encounter with its plots placed again at their fitted true heights: the height unknowns
     estimated with the encounter's own biases free (one linearised fit each), so that what is
     built from the positions (synchronised positions, segment lines) carries no height error.
@@ -467,7 +468,8 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
     The heights are fitted by ``height_batch.own_heights`` (compiled, or the plain numpy fit in
     batches, as ``settings.compiled``) and every plot is placed in one ``measurement.raised`` call
     over all the encounters: per plot the same arithmetic as a call per encounter (the same bits),
-    without its per-call cost."""
+    without its per-call cost. ``compiled``: that call in a compiled loop (False: its numpy reference;
+    the heights' fits follow ``settings.compiled``)."""
     if not settings.height_terms or not encounters:
         return encounters, []
     from pipeline.estimators.height_batch import own_heights  # it builds on this module
@@ -490,7 +492,7 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
     pts = [d.points for d in encounters]
     moved = raised(geom, PlotPoints(np.concatenate([p.radar for p in pts]), np.concatenate([p.measured_xy for p in pts]),
                                     np.concatenate([p.measured_up for p in pts]), np.concatenate([p.slopes for p in pts])),
-                   np.concatenate(dh))
+                   np.concatenate(dh), compiled=compiled)
     out, lo = [], 0
     for d, h in zip(encounters, dh):
         sl = slice(lo, lo + d.n_plots)

@@ -98,6 +98,10 @@ class NonparametricEstimator(Estimator):
     gauge : the ``[gauge]`` section (what fixes the shift shared by all radars of a cell).
     height_fit : how each encounter's height unknowns are fitted before its plots are smoothed
         (None: the reported altitudes are taken as true heights); ``encounter_heights``.
+    compiled : the per-encounter kernels (plots raised to their heights, tracks smoothed; the
+        time-robust segment pairs) in compiled loops; False: their numpy references (the
+        benchmark's plain reference, ``jobs/field_reference.py``). The heights' own fits follow
+        ``height_fit.compiled``.
 
     Attributes
     ----------
@@ -115,10 +119,12 @@ class NonparametricEstimator(Estimator):
 
     name = "nonparametric"
 
-    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, height_fit: FitSettings | None = None):
+    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, height_fit: FitSettings | None = None,
+                 compiled: bool = True):
         self.config = config
         self.gauge = gauge
         self.height_fit = height_fit
+        self.compiled = compiled
 
     @classmethod
     def from_config(cls, config) -> "NonparametricEstimator":
@@ -139,7 +145,7 @@ class NonparametricEstimator(Estimator):
         self.timings_["heights_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, frame, cfg, source.cell_size_m,
-                                   self.height_fit, None if cache is None else cache.known())
+                                   self.height_fit, None if cache is None else cache.known(), self.compiled)
         parts = [p for frames, _ in results for p in frames]
         t1 = time.perf_counter()
         if cache is None:
@@ -305,11 +311,11 @@ class NonparametricEstimator(Estimator):
 
 def _tuples_part(plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame,
                  cfg: NonparametricConfig, cell_size_m: float, height_fit: FitSettings | None,
-                 known: dict | None) -> list[tuple[list[pl.DataFrame], list[dict]]]:
-    """One encounter partition's tuples (``synchronised_positions``) and the ``encounter_heights`` rows
-    of the encounters whose heights it fitted (those not in ``known``)."""
+                 known: dict | None, compiled: bool = True) -> list[tuple[list[pl.DataFrame], list[dict]]]:
+    """One encounter partition's tuples (``synchronised_positions``, its kernels ``compiled`` or not) and
+    the ``encounter_heights`` rows of the encounters whose heights it fitted (those not in ``known``)."""
     fitted: dict = {}
-    frames = synchronised_positions(plots, epochs, geom, frame, cfg, cell_size_m, height_fit, known, fitted)
+    frames = synchronised_positions(plots, epochs, geom, frame, cfg, cell_size_m, height_fit, known, fitted, compiled)
     rows = [heights_row(e, f) for e, f in fitted.items()]
     return [(frames, [r for r in rows if r is not None])]
 

@@ -24,7 +24,7 @@ from pipeline.grid import cell_index_exprs
 def synchronised_positions(
     plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame, cfg: NonparametricConfig,
     cell_size_m: float, height_fit: FitSettings | None = None, known_heights: dict | None = None,
-    fitted_now: dict | None = None,
+    fitted_now: dict | None = None, compiled: bool = True,
 ) -> list[pl.DataFrame]:
     """One encounter partition: every radar's smoothed track evaluated at the encounter's epochs.
 
@@ -32,7 +32,8 @@ def synchronised_positions(
     encounter's fitted true heights (``encounter_fit.at_fitted_heights``; ``known_heights``:
     those already fitted, by encounter id; ``fitted_now`` gets the fits of the others, by
     encounter id): reported altitudes are pressure altitudes, and a height error moves each
-    radar's plots differently.
+    radar's plots differently. ``compiled``: the plots raised and the tracks smoothed in compiled
+    loops (False: the numpy references, as the benchmark's plain reference runs them).
 
     Returns (in a list, as a partition function does) one frame of tuples rows: encounter_id,
     epoch_s, radar, east_m, north_m (the synchronised position), w_ee, w_en, w_nn (its 2x2
@@ -44,7 +45,7 @@ def synchronised_positions(
     rows = []
     encounters = encounters_from_table(plots, geom, frame)
     if height_fit is not None:
-        encounters, _ = at_fitted_heights(encounters, geom, height_fit, known_heights, fitted_now)
+        encounters, _ = at_fitted_heights(encounters, geom, height_fit, known_heights, fitted_now, compiled)
     for enc in encounters:
         info = position_information(geom, enc.points)
         for radar_idx in np.unique(enc.points.radar):
@@ -57,7 +58,7 @@ def synchronised_positions(
                 continue
             knot = max(cfg.polyline_knot_s, 2.0 * float(geom.rotation_s[radar_idx]))
             z, W = smooth_track(cfg.smoothing, enc.time_s[sel], enc.points.measured_xy[sel], info[sel], epochs_s,
-                                knot, cfg.sigma_acceleration_mps2)
+                                knot, cfg.sigma_acceleration_mps2, compiled)
             rows.append((enc.encounter_id, radar, epochs_s, z, W, np.interp(epochs_s, enc.time_s, enc.height_m)))
     if not rows:
         return []

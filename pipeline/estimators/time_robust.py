@@ -40,8 +40,9 @@ def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cf
 
     With ``heights`` (each encounter's fitted heights, ``encounter_heights``), the segment plots
     are placed at their encounter's fitted true heights first. ``compiled``: the lines, pairs and
-    offsets in compiled loops (``segment_kernels.encounter_pieces``); False: the numpy reference
-    (``trajectory.segment_line``, ``cross_track.pair_lines``).
+    offsets in compiled loops (``segment_kernels.encounter_pieces``), and the plots raised in one
+    (``measurement.raised``); False: the numpy references (``trajectory.segment_line``,
+    ``cross_track.pair_lines``, ``raised``'s numpy Newton).
 
     Returns (in a list) one frame of segment_pairs rows: encounter_id, segment_a/b, radar_a/b,
     normal_east/north, cross_m, cross_var_m2, along_m, along_var_m2, direction_east/north,
@@ -49,7 +50,7 @@ def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cf
     cell_row (the cell of that middle)."""
     df = pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
     if heights is not None and df.height:
-        df = _at_fitted_heights(df, heights, geom, frame)
+        df = _at_fitted_heights(df, heights, geom, frame, compiled)
     if not df.height:
         return []
     cov = _position_covariances(df, geom, frame)
@@ -188,7 +189,7 @@ def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geomet
 
 
 def _at_fitted_heights(segment_plots: pl.DataFrame, heights: dict[str, FittedHeights], geom: NetworkGeometry,
-                       frame: geometry.Frame) -> pl.DataFrame:
+                       frame: geometry.Frame, compiled: bool = True) -> pl.DataFrame:
     """Segment plots (encounter_id, radar, east_m, north_m, height_m, ...; sorted by encounter) placed
     at their encounter's fitted true heights (``measurement.raised``), all in one pass; the plots of
     an encounter without fitted heights stay as they are."""
@@ -207,7 +208,7 @@ def _at_fitted_heights(segment_plots: pl.DataFrame, heights: dict[str, FittedHei
     east, north = segment_plots["east_m"].to_numpy()[fitted], segment_plots["north_m"].to_numpy()[fitted]
     ecef = geometry.horizontal_to_ecef(frame, east, north, h[fitted])
     lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-    pts = raised(geom, plot_points(frame, radar, east, north, frame.to_enu(ecef)[:, 2], lat, lon), dh)
+    pts = raised(geom, plot_points(frame, radar, east, north, frame.to_enu(ecef)[:, 2], lat, lon), dh, compiled=compiled)
     columns = {}
     for name, moved in (("east_m", pts.measured_xy[:, 0]), ("north_m", pts.measured_xy[:, 1]), ("height_m", h[fitted] + dh)):
         values = segment_plots[name].to_numpy().astype(float)
@@ -225,6 +226,7 @@ class TimeRobustEstimator(NonparametricEstimator):
     config : the ``[nonparametric]`` section (cell groups, lambda choice): stage 2 is shared.
     time_robust : the ``[time_robust]`` section (pairing of segments, support, along-track pass).
     gauge : the ``[gauge]`` section (the common shift of a cell; the common time offset).
+    height_fit, compiled : as the nonparametric estimator's (``compiled``: the segment pairs too).
 
     Attributes
     ----------
@@ -235,8 +237,8 @@ class TimeRobustEstimator(NonparametricEstimator):
     name = "time-robust"
 
     def __init__(self, *, config: NonparametricConfig, time_robust: TimeRobustConfig, gauge: GaugeConfig,
-                 height_fit: FitSettings | None = None):
-        super().__init__(config=config, gauge=gauge, height_fit=height_fit)
+                 height_fit: FitSettings | None = None, compiled: bool = True):
+        super().__init__(config=config, gauge=gauge, height_fit=height_fit, compiled=compiled)
         self.time_robust = time_robust
 
     @classmethod
@@ -253,7 +255,7 @@ class TimeRobustEstimator(NonparametricEstimator):
         self._fit_heights(source)
         t0 = time.perf_counter()  # the height pass has its own timing (heights_s)
         parts = source.map_parts("segment_plots", pairs_part, geom, source.frame, self.time_robust, source.cell_size_m,
-                                 self.fitted_heights_)
+                                 self.fitted_heights_, self.compiled)
         if not parts:
             raise EstimationError(
                 "no segment pairs: the time-robust estimator needs straight flight seen by at least two radars over "

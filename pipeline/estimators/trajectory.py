@@ -222,12 +222,14 @@ def smooth_spline(
 
 
 def smooth_track(kind: str, t: np.ndarray, xy: np.ndarray, info: np.ndarray, epochs: np.ndarray, knot_s: float,
-                 sigma_acc: float) -> tuple[np.ndarray, np.ndarray]:
+                 sigma_acc: float, compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """One radar's plots (t, xy, 2x2 information ``info``) smoothed by a ``kind`` ("cubic" or "linear")
     path with knots ``knot_s`` apart and an acceleration prior ``sigma_acc``; positions (n_e, 2)
-    and information matrices (n_e, 2, 2) of the path at ``epochs``."""
-    smoother = smooth_spline if kind == "cubic" else smooth_polyline
-    return smoother(t, xy, info, epochs, knot_s, sigma_acc)
+    and information matrices (n_e, 2, 2) of the path at ``epochs``. ``compiled``: the cubic one in
+    compiled loops (``smooth_spline``; False: its numpy reference; the polyline is numpy only)."""
+    if kind == "cubic":
+        return smooth_spline(t, xy, info, epochs, knot_s, sigma_acc, compiled=compiled)
+    return smooth_polyline(t, xy, info, epochs, knot_s, sigma_acc)
 
 
 @dataclass(frozen=True)

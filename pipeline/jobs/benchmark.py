@@ -3,9 +3,10 @@
 Per stage: wall time, CPU time of all processes (Dask workers included), plots per
 second, and peak resident memory of the whole process tree, sampled every 50 ms.
 Floors, measured in the same run on the same files: DuckDB's own read_csv -> Parquet
-copy (for ingest), a DuckDB scan of the plot Parquet (for any stage reading all plots) and,
-for the parametric estimate, a plain single-process joint Gauss-Newton of the same model
-(``reference_fit``) with as many passes.
+copy (for ingest), a DuckDB scan of the plot Parquet (for any stage reading all plots),
+for the parametric estimate a plain single-process joint Gauss-Newton of the same model
+(``reference_fit``) with as many passes, and for each field estimate the same estimator
+in one process without Dask and with its numpy kernels (``field_reference``).
 """
 
 from __future__ import annotations
@@ -263,6 +264,7 @@ class _Run:
             self.detail("  stage 2: lambda search + solve", est.timings_["solve_s"], n_enc,
                         f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s")
             self.record("estimate nonparametric", m, n_enc, f"version {outcome.version}")
+            self.field_reference(warehouse, "nonparametric", est, self.rows[-1])
 
             with TreeMeter() as m:
                 outcome = run_estimate(warehouse, config, "time-robust", client=client)
@@ -277,6 +279,7 @@ class _Run:
                         f"{len(est.cell_rows_):,} cells")
             self.detail("  stage 2 (two solves)", est.timings_["solve_s"], n_enc)
             self.record("estimate time-robust", m, n_enc, f"version {outcome.version}")
+            self.field_reference(warehouse, "time-robust", est, self.rows[-1])
         return parametric_version
 
     def reference(self, warehouse: Warehouse, est, estimate: Measure) -> None:
@@ -295,6 +298,22 @@ class _Run:
             apart = np.nanmax(np.abs(ref.bias - est.bias_[index]) / est.sd_[index])
         self.record(f"reference: plain joint Gauss-Newton, 1 process ({ref.passes} passes)", m, ref.n_plots,
                     f"its biases {apart:.2g} sd from the estimate's")
+        estimate.note += f"; {m.wall / estimate.wall_s:.2f}x as fast as the reference"
+
+    def field_reference(self, warehouse: Warehouse, algorithm: str, est, estimate: Measure) -> None:
+        """The same field estimator plain, in this process with its numpy kernels (``field_reference``),
+        beside the estimate: the ratio of their wall times and how far apart their fields are."""
+        from pipeline.jobs.field_reference import field_apart, field_reference
+
+        with TreeMeter() as m:
+            ref = field_reference(warehouse, self.config, algorithm)
+        apart = field_apart(ref.estimator, est)
+        note = f"its field {apart['shift']:.2g} sd from the estimate's"
+        if "time_bias" in apart:
+            note += f", its time biases {apart['time_bias']:.2g} sd"
+        if apart["cells_only_one"]:
+            note += f"; {int(apart['cells_only_one'])} (radar, cell) published by one of them only"
+        self.record(f"reference: plain {algorithm}, 1 process, numpy kernels (heights as kept)", m, estimate.plots, note)
         estimate.note += f"; {m.wall / estimate.wall_s:.2f}x as fast as the reference"
 
     def correct_and_solve(self, warehouse: Warehouse, version: int) -> None:
