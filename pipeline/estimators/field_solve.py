@@ -5,7 +5,8 @@ Minimise ``sum_k q_k(s_k) + lambda * sum_{k~l} sum_i |s_ki - s_li|^2 + gauge`` w
 ``k~l`` are cells sharing an edge and the gauge is a stiff penalty on what radar data
 cannot see: the shift averaged over the radars of a cell (default), or the reference
 radar's shift. The normal equations are one sparse symmetric positive definite system
-(scipy.sparse, factorised once per lambda by SuperLU).
+(scipy.sparse, factorised once per lambda by SuperLU without pivoting, every lambda in the one
+minimum-degree ordering of M + M' found for the first: M's pattern does not change with lambda).
 
 ``lambda`` is chosen by the discrepancy principle: the data misfit ``sum_k q_k`` at the
 solution equals its expected value at the true shifts (the tuples' degrees of freedom),
@@ -21,7 +22,8 @@ per-encounter scores ``g_e`` (the encounter's part of ``r - D s`` at the solutio
 right-hand side) D is replaced by the sandwich by encounter ``sum_e g_e g_e'``: the
 covariance is ``M^-1 (sum_e g_e g_e' + lambda L) M^-1``, floored at the model's variance (a
 sandwich from a cell's few encounters can come out small by chance). Exact up to 8000 unknowns
-(from the rows of M^-1, floored at its diagonal), above that a stochastic estimate
+(from the rows of M^-1, floored at its diagonal; M^-1's columns by compiled triangular solves
+through SuperLU's factors, ``solve_kernels``, 64 unit vectors at a time), above that a stochastic estimate
 ``mean((M^-1 (G w + sqrt(lambda) B u))^2)`` over random +-1 weights w of the encounters and u of
 the roughness edges (``L = B B'``), floored at ``1 / diag(M)`` (a lower bound of diag(M^-1)): the
 same number of solves as the plain ``mean(v * M^-1 v)`` without scores.
@@ -192,26 +194,70 @@ def supported_keys(keys: list[tuple[int, int]], cell_rows: list[dict], min_count
 EXACT_DIAGONAL_MAX = 8000  # unknowns up to which the diagonal of the inverse is computed exactly
 
 
-def _inverse_diagonal(lu, n: int, n_probes: int, seed: int) -> np.ndarray:
-    """diag(M^-1): exactly, by solves against blocks of unit vectors, up to EXACT_DIAGONAL_MAX
+class _Factor:
+    """M factorised by SuperLU without pivoting (M is symmetric positive definite): in the minimum-degree
+    ordering on M + M' (``p`` None; ``order`` then gives it), or in an order ``p`` found before
+    (``M[p][:, p] = L U``), so that the factorisations of one lambda search share one ordering."""
+
+    def __init__(self, matrix: sp.csc_matrix, p: np.ndarray | None = None):
+        options = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        if p is None:
+            self.lu = splu(matrix, permc_spec="MMD_AT_PLUS_A", **options)
+            p = np.empty(matrix.shape[0], np.int64)
+            p[self.lu.perm_c] = np.arange(matrix.shape[0])  # SuperLU's column order (no postorder in symmetric mode)
+            self.order, self.p = p, None
+        else:
+            self.lu = splu(sp.csc_matrix(matrix[p][:, p]), permc_spec="NATURAL", **options)
+            self.order, self.p = p, p
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """M^-1 b: a vector by SuperLU, a block of columns by compiled triangular solves through its
+        factors (``solve_kernels.solve_block``: SuperLU takes a block one column at a time)."""
+        if b.ndim == 2:
+            from pipeline.estimators.solve_kernels import _factors, solve_block
+
+            if not hasattr(self, "_factors"):
+                self._factors = _factors(self.lu)
+            solve = lambda rhs: solve_block(self.lu, rhs, self._factors)  # noqa: E731
+        else:
+            solve = self.lu.solve
+        if self.p is None:
+            return solve(b)
+        x = np.empty_like(b, dtype=float)
+        x[self.p] = solve(np.ascontiguousarray(b[self.p]))
+        return x
+
+    def inverse_columns(self):
+        """M^-1 a block of columns at a time (``solve_kernels.inverse_columns``): (columns, M^-1[:, columns])."""
+        from pipeline.estimators.solve_kernels import inverse_columns
+
+        if self.p is None:
+            yield from inverse_columns(self.lu)
+            return
+        back = np.empty_like(self.p)
+        back[self.p] = np.arange(self.p.size)
+        for cols, x in inverse_columns(self.lu):
+            yield self.p[cols], x[back]
+
+
+def _inverse_diagonal(lu: _Factor, n: int, n_probes: int, seed: int) -> np.ndarray:
+    """diag(M^-1): exactly, from M^-1's columns (``_Factor.inverse_columns``), up to EXACT_DIAGONAL_MAX
     unknowns; above, the stochastic estimate mean(v * M^-1 v) over +-1 probes (relative error
     about sqrt(2 / n_probes) where the inverse is nearly diagonal, worse where smoothing
     correlates the cells)."""
     if n <= EXACT_DIAGONAL_MAX:
         diag = np.empty(n)
-        for start in range(0, n, 512):
-            stop = min(n, start + 512)
-            block = np.zeros((n, stop - start))
-            block[np.arange(start, stop), np.arange(stop - start)] = 1.0
-            diag[start:stop] = lu.solve(block)[np.arange(start, stop), np.arange(stop - start)]
+        for cols, inv in lu.inverse_columns():
+            diag[cols] = inv[cols, np.arange(cols.size)]
         return diag
     probes = np.random.default_rng(seed).choice([-1.0, 1.0], size=(n, n_probes))
     return np.mean(probes * lu.solve(probes), axis=1)
 
 
-def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int, matrix_diagonal: np.ndarray) -> np.ndarray:
+def _sandwich_diagonal(lu: _Factor, factors: sp.csr_matrix, n_probes: int, seed: int,
+                       matrix_diagonal: np.ndarray) -> np.ndarray:
     """diag(M^-1 H H' M^-1) for a sparse H (n x k), floored at the model's variance: exactly up to
-    EXACT_DIAGONAL_MAX unknowns, from M^-1's rows (solves against blocks of unit vectors, M being
+    EXACT_DIAGONAL_MAX unknowns, from M^-1's rows (its columns, ``_Factor.inverse_columns``, M being
     symmetric) times H, a few thousand of H's columns at a time, floored at diag(M^-1) from the same
     rows; above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative error about
     sqrt(2 / n_probes)), floored at 1 / diag(M) (``matrix_diagonal``; a lower bound of diag(M^-1),
@@ -221,13 +267,9 @@ def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int, mat
     if n <= EXACT_DIAGONAL_MAX:
         ht = sp.csr_matrix(factors.T)
         diag = np.empty(n)
-        for start in range(0, n, 512):
-            stop = min(n, start + 512)
-            block = np.zeros((n, stop - start))
-            block[np.arange(start, stop), np.arange(stop - start)] = 1.0
-            inv = lu.solve(block)  # M^-1's columns start..stop, its rows by symmetry
+        for cols, inv in lu.inverse_columns():  # M^-1's columns, its rows by symmetry
             sandwich = sum(np.sum(np.asarray(ht[c0:c0 + 4096] @ inv) ** 2, axis=0) for c0 in range(0, ht.shape[0], 4096))
-            diag[start:stop] = np.maximum(sandwich, inv[np.arange(start, stop), np.arange(stop - start)])
+            diag[cols] = np.maximum(sandwich, inv[cols, np.arange(cols.size)])
         return diag
     w = np.random.default_rng(seed + 2).choice([-1.0, 1.0], size=(factors.shape[1], n_probes))
     return np.maximum(np.mean(lu.solve(np.asarray(factors @ w)) ** 2, axis=1), 1.0 / matrix_diagonal)
@@ -254,14 +296,18 @@ def solve_field(
     dof = sum(cs.dof for cs in sets)
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
 
+    order = []  # one minimum-degree ordering (on M + M') for every lambda: M's pattern does not change
+    last: dict = {}  # the last lambda solved (the discrepancy search ends on the one it returns)
+
     def solve(lam: float):
-        # minimum-degree ordering on A + A' and no pivoting: the system is symmetric positive definite
-        lu = splu(
-            sp.csc_matrix(data + lap * lam + fixed), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-            options={"SymmetricMode": True},
-        )
+        if last.get("lam") == lam:
+            return last["solved"]
+        lu = _Factor(sp.csc_matrix(data + lap * lam + fixed), order[0] if order else None)
+        if not order:
+            order.append(lu.order)
         s = lu.solve(rhs)
         misfit = float(s @ (data @ s) - 2 * rhs @ s + c_total)
+        last.update(lam=lam, solved=(lu, s, misfit))
         return lu, s, misfit
 
     lam, used, expected = fallback, "fixed", dof
