@@ -5,8 +5,7 @@ Minimise ``sum_k q_k(s_k) + lambda * sum_{k~l} sum_i |s_ki - s_li|^2 + gauge`` w
 ``k~l`` are cells sharing an edge and the gauge is a stiff penalty on what radar data
 cannot see: the shift averaged over the radars of a cell (default), or the reference
 radar's shift. The normal equations are one sparse symmetric positive definite system
-(scipy.sparse, factorised once per lambda by SuperLU without pivoting, every lambda in the one
-minimum-degree ordering of M + M' found for the first: M's pattern does not change with lambda).
+(scipy.sparse, factorised once per lambda by SuperLU, ``_Factor``).
 
 ``lambda`` is chosen by the discrepancy principle: the data misfit ``sum_k q_k`` at the
 solution equals its expected value at the true shifts (the tuples' degrees of freedom),
@@ -195,49 +194,34 @@ EXACT_DIAGONAL_MAX = 8000  # unknowns up to which the diagonal of the inverse is
 
 
 class _Factor:
-    """M factorised by SuperLU without pivoting (M is symmetric positive definite): in the minimum-degree
-    ordering on M + M' (``p`` None; ``order`` then gives it), or in an order ``p`` found before
-    (``M[p][:, p] = L U``), so that the factorisations of one lambda search share one ordering."""
+    """M factorised by SuperLU: minimum-degree ordering on M + M' and no pivoting (M is symmetric
+    positive definite). Vectors are solved by SuperLU, blocks of columns and M^-1's columns by
+    compiled triangular solves through its factors (``solve_kernels``: SuperLU solves a block one
+    column at a time, ~15 ms a column for the network-day's 7,374 unknowns).
 
-    def __init__(self, matrix: sp.csc_matrix, p: np.ndarray | None = None):
-        options = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        if p is None:
-            self.lu = splu(matrix, permc_spec="MMD_AT_PLUS_A", **options)
-            p = np.empty(matrix.shape[0], np.int64)
-            p[self.lu.perm_c] = np.arange(matrix.shape[0])  # SuperLU's column order (no postorder in symmetric mode)
-            self.order, self.p = p, None
-        else:
-            self.lu = splu(sp.csc_matrix(matrix[p][:, p]), permc_spec="NATURAL", **options)
-            self.order, self.p = p, p
+    (Keeping the first lambda's ordering for the others, ``permc_spec="NATURAL"`` on the permuted
+    matrix, was measured at 0.14 -> 0.15 s and 0.18 -> 0.14 s per factorisation on the network-day's
+    two systems, within this shared VM's spread, and moves the field by rounding, ~5e-10 sd: not kept.)"""
+
+    def __init__(self, matrix: sp.csc_matrix):
+        self.lu = splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self._factors = None
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        """M^-1 b: a vector by SuperLU, a block of columns by compiled triangular solves through its
-        factors (``solve_kernels.solve_block``: SuperLU takes a block one column at a time)."""
-        if b.ndim == 2:
-            from pipeline.estimators.solve_kernels import _factors, solve_block
+        """M^-1 b: a vector by SuperLU, a block of columns (n x m) by ``solve_kernels.solve_block``."""
+        if b.ndim == 1:
+            return self.lu.solve(b)
+        from pipeline.estimators.solve_kernels import factor_arrays, solve_block
 
-            if not hasattr(self, "_factors"):
-                self._factors = _factors(self.lu)
-            solve = lambda rhs: solve_block(self.lu, rhs, self._factors)  # noqa: E731
-        else:
-            solve = self.lu.solve
-        if self.p is None:
-            return solve(b)
-        x = np.empty_like(b, dtype=float)
-        x[self.p] = solve(np.ascontiguousarray(b[self.p]))
-        return x
+        if self._factors is None:
+            self._factors = factor_arrays(self.lu)
+        return solve_block(self.lu, b, self._factors)
 
     def inverse_columns(self):
         """M^-1 a block of columns at a time (``solve_kernels.inverse_columns``): (columns, M^-1[:, columns])."""
         from pipeline.estimators.solve_kernels import inverse_columns
 
-        if self.p is None:
-            yield from inverse_columns(self.lu)
-            return
-        back = np.empty_like(self.p)
-        back[self.p] = np.arange(self.p.size)
-        for cols, x in inverse_columns(self.lu):
-            yield self.p[cols], x[back]
+        return inverse_columns(self.lu)
 
 
 def _inverse_diagonal(lu: _Factor, n: int, n_probes: int, seed: int) -> np.ndarray:
@@ -296,15 +280,12 @@ def solve_field(
     dof = sum(cs.dof for cs in sets)
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
 
-    order = []  # one minimum-degree ordering (on M + M') for every lambda: M's pattern does not change
     last: dict = {}  # the last lambda solved (the discrepancy search ends on the one it returns)
 
     def solve(lam: float):
         if last.get("lam") == lam:
             return last["solved"]
-        lu = _Factor(sp.csc_matrix(data + lap * lam + fixed), order[0] if order else None)
-        if not order:
-            order.append(lu.order)
+        lu = _Factor(sp.csc_matrix(data + lap * lam + fixed))
         s = lu.solve(rhs)
         misfit = float(s @ (data @ s) - 2 * rhs @ s + c_total)
         last.update(lam=lam, solved=(lu, s, misfit))

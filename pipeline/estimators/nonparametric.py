@@ -222,8 +222,10 @@ class NonparametricEstimator(Estimator):
         solution = solve_field(sets, gauge=self.gauge.kind, reference=reference, method=cfg.lambda_method,
                                fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes, scores=scores, sds=sds)
         self.sd_method_ = solution.sd_method
-        self.timings_["solve_s"] = time.perf_counter() - t0
+        self.timings_["solve_s"] = time.perf_counter() - t0  # the last stage 2 (the published field's)
         self.timings_["final_solve_s"] = solution.solve_s
+        self.timings_["solves_s"] = self.timings_.get("solves_s", 0.0) + self.timings_["solve_s"]  # every stage 2
+        self.timings_["n_solves"] = self.timings_.get("n_solves", 0) + 1
         return solution
 
     def _store(self, source: PartSource, solution, cell_rows: list[dict], min_count: int) -> None:

@@ -58,7 +58,8 @@ def _solve_in_place(l_ptr, l_idx, l_val, u_ptr, u_idx, u_val, z, first):
                     z[i, r] -= v * z[c, r]
 
 
-def _factors(lu):
+def factor_arrays(lu):
+    """SuperLU's L and U as the kernels take them (compressed columns, 64-bit indices)."""
     L, U = lu.L.tocsc(), lu.U.tocsc()
     return (L.indptr.astype(np.int64), L.indices.astype(np.int64), L.data,
             U.indptr.astype(np.int64), U.indices.astype(np.int64), U.data)
@@ -66,8 +67,8 @@ def _factors(lu):
 
 def solve_block(lu, b: np.ndarray, factors=None) -> np.ndarray:
     """``A^-1 b`` for ``lu = splu(A)`` and a block of right-hand sides ``b`` (n x m), all the columns
-    through the factors together (``factors``: ``_factors(lu)``, kept by a caller solving again)."""
-    f = _factors(lu) if factors is None else factors
+    through the factors together (``factors``: ``factor_arrays(lu)``, kept by a caller solving again)."""
+    f = factor_arrays(lu) if factors is None else factors
     z = np.zeros((b.shape[0], b.shape[1]))
     z[lu.perm_r] = b  # Pr b
     _solve_in_place(*f, z, 0)
@@ -80,7 +81,7 @@ def inverse_columns(lu, block: int = 64):
     pivots (each block's unit vectors are consecutive pivots), so ``columns`` are not in order;
     together they are every column once."""
     n = lu.shape[0]
-    l_ptr, l_idx, l_val, u_ptr, u_idx, u_val = _factors(lu)
+    l_ptr, l_idx, l_val, u_ptr, u_idx, u_val = factor_arrays(lu)
     # Pr A Pc = L U: A^-1 e_j = Pc U^-1 L^-1 Pr e_j, and Pr e_j = e_{perm_r[j]}
     row_of_pivot = np.empty(n, np.int64)
     row_of_pivot[lu.perm_r] = np.arange(n)  # the column j of A^-1 whose unit vector lands at pivot k

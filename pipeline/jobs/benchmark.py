@@ -261,8 +261,9 @@ class _Run:
             self.detail("  stage 1: tuples (heights, smoothing, on Dask)", est.timings_["tuples_s"], n_enc,
                         f"{est.n_tuples_:,} tuples")
             self.detail("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], n_enc, f"{len(est.cell_rows_):,} cells")
-            self.detail("  stage 2: lambda search + solve", est.timings_["solve_s"], n_enc,
-                        f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s")
+            self.detail("  stage 2: lambda search + solve + sds", est.timings_["solve_s"], n_enc,
+                        f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s; "
+                        f"all {est.timings_['n_solves']} stage-2 solves {est.timings_['solves_s']:.2f} s")
             self.record("estimate nonparametric", m, n_enc, f"version {outcome.version}")
             self.field_reference(warehouse, "nonparametric", est, self.rows[-1])
 
@@ -277,7 +278,9 @@ class _Run:
             self.detail("  cross-track sets + along-track pass (on Dask)",
                         est.timings_["cell_sets_s"] + est.timings_.get("along_track_pass_s", 0.0), n_enc,
                         f"{len(est.cell_rows_):,} cells")
-            self.detail("  stage 2 (two solves)", est.timings_["solve_s"], n_enc)
+            self.detail("  stage 2: the last solve (lambda search, sds)", est.timings_["solve_s"], n_enc,
+                        f"{2 * len(est.solution_.keys):,} unknowns; all {est.timings_['n_solves']} stage-2 solves "
+                        f"{est.timings_['solves_s']:.2f} s")
             self.record("estimate time-robust", m, n_enc, f"version {outcome.version}")
             self.field_reference(warehouse, "time-robust", est, self.rows[-1])
         return parametric_version

@@ -34,14 +34,12 @@ def test_inverse_columns_and_block_solves_match_the_dense_inverse():
         np.testing.assert_allclose(solve_block(lu, b), dense_inverse @ b, rtol=1e-11, atol=1e-13)
 
 
-def test_a_factor_in_a_given_order_solves_the_same_system():
+def test_the_factor_solves_vectors_blocks_and_gives_the_inverse():
     m = _spd(100, 5)
-    first = _Factor(m)
-    again = _Factor(m * 2.0, first.order)  # the ordering kept for another matrix of the same pattern
+    factor = _Factor(m)
     b = np.random.default_rng(1).normal(size=(100, 3))
     dense_inverse = np.linalg.inv(m.toarray())
-    np.testing.assert_allclose(first.solve(b), dense_inverse @ b, rtol=1e-11, atol=1e-13)
-    np.testing.assert_allclose(again.solve(b[:, 0]), dense_inverse @ b[:, 0] / 2.0, rtol=1e-11, atol=1e-13)
-    np.testing.assert_allclose(again.solve(b), dense_inverse @ b / 2.0, rtol=1e-11, atol=1e-13)
-    for cols, x in again.inverse_columns():
-        np.testing.assert_allclose(x, dense_inverse[:, cols] / 2.0, rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(factor.solve(b[:, 0]), dense_inverse @ b[:, 0], rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(factor.solve(b), dense_inverse @ b, rtol=1e-11, atol=1e-13)
+    for cols, x in factor.inverse_columns():
+        np.testing.assert_allclose(x, dense_inverse[:, cols], rtol=1e-11, atol=1e-13)
