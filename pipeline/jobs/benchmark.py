@@ -111,14 +111,26 @@ class TreeMeter:
 
 def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12, seed: int = 0, sandwich: bool = True,
                     cells_per_encounter: int = 5):
-    """The stage-2 system of a 600 km x 600 km grid at 10 km cells with 8 radars (57,600 unknowns).
+    """The stage-2 solve of a 600 km x 600 km grid at 10 km cells with 8 radars (57,600 unknowns,
+    ``synthetic_system``): the unknowns, the solution and the solve's seconds (the cells not included)."""
+    from pipeline.estimators.field_solve import solve_field
 
-    ``sandwich``: with the sds by encounter the estimators use, each encounter's tuples crossing
-    ``cells_per_encounter`` cells of a row (one tuple index in each), 8,640 encounters."""
+    sets, scores = synthetic_system(n_cells_side, n_radars, tuples, seed, sandwich, cells_per_encounter)
+    t0 = time.perf_counter()
+    sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores)
+    return 2 * n_radars * len(sets), sol, time.perf_counter() - t0
+
+
+def synthetic_system(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12, seed: int = 0, sandwich: bool = True,
+                     cells_per_encounter: int = 5):
+    """The cells' quadratics (``CellSet``) of a 600 km x 600 km grid at 10 km cells with 8 radars, and
+    the sandwich's score function (None without ``sandwich``): each encounter's tuples cross
+    ``cells_per_encounter`` cells of a row (one tuple index in each), 8,640 encounters. What the
+    estimators' stage 1 makes; here random, only to time stage 2."""
     import numpy as np
 
     from pipeline.estimators.cell_sets import accumulate_cell, tuple_scores
-    from pipeline.estimators.field_solve import CellSet, solve_field, unknown_positions
+    from pipeline.estimators.field_solve import CellSet, unknown_positions
 
     rng = np.random.default_rng(seed)
     radar = np.tile(np.arange(n_radars), tuples)
@@ -143,9 +155,7 @@ def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12,
             return tuple_scores(z, W, unknown_positions(index, cols, rws, rad), tuple_id, shift, encounter,
                                 int(encounter.max()) + 1)
 
-    t0 = time.perf_counter()
-    sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores)
-    return 2 * n_radars * len(sets), sol, time.perf_counter() - t0
+    return sets, scores
 
 
 def run_benchmark(config: Config, scenario_name: str, scale: float, hours, variant: str, workdir, out,
@@ -324,11 +334,16 @@ class _Run:
         with TreeMeter() as m:
             _, stats = run_correct(warehouse, self.config, version)
         self.record("correct (parametric version)", m, stats["n_plots"], f"{stats['n_corrected']:,} corrected")
+        from pipeline.estimators.field_solve import solve_field
+
+        t0 = time.perf_counter()
+        sets, scores = synthetic_system()  # what stage 1 would make: not timed with the solve
+        built_s = time.perf_counter() - t0
         with TreeMeter() as m:
-            unknowns, sol, solve_s = synthetic_solve()
+            sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores)
         self.record("stage 2 alone: 600x600 km, 10 km cells, 8 radars", m, 0,
-                    f"{unknowns:,} unknowns: factorise + solve {sol.solve_s:.2f} s, with sd {solve_s:.2f} s (fixed lambda; "
-                    f"{sol.sd_method})")
+                    f"{2 * len(sol.keys):,} unknowns: factorise + solve {sol.solve_s:.2f} s, with the sds {m.wall:.2f} s "
+                    f"(fixed lambda; {sol.sd_method}); its synthetic cells built before in {built_s:.2f} s")
 
 
 def _print(rows: list[Measure], title: str, work: Path, out) -> None:
