@@ -37,6 +37,7 @@ def test_plain_reference_gives_the_estimates_field(algorithm, small_warehouse):
     # the compiled ones, against sds of metres: the same cells, and a field apart by far less than
     # 1e-6 sd; a different lambda, cell set or gauge would move it by a good part of an sd
     assert apart["cells_only_one"] == 0
+    assert apart["shift"] > 0  # the numpy kernels ran (measured 4e-12 and 1.5e-11 sd: not the compiled bits)
     assert estimate.bias_field_.height > 20
     assert apart["shift"] < 1e-6, apart
     if algorithm == "time-robust":
