@@ -745,7 +745,8 @@ def demo(config: Config, keep, variant):
 @command
 def benchmark(config: Config, scenario, scale, hours, variant, workdir, parametric_only):
     """Time every stage on a simulated network: wall and CPU time, plots/s, peak memory of all processes;
-    the parametric estimate beside a plain single-process reference fit of the same model."""
+    each estimate beside a plain single-process reference (the parametric one: a joint Gauss-Newton of the
+    same model; the field ones: the same estimator without Dask, with its numpy kernels)."""
     from pipeline.jobs.benchmark import run_benchmark
 
     run_benchmark(config, scenario, scale, hours, variant, workdir, out, parametric_only)

@@ -217,23 +217,21 @@ class _Factor:
             self._factors = factor_arrays(self.lu)
         return solve_block(self.lu, b, self._factors)
 
-    def inverse_columns(self):
-        """M^-1 a block of columns at a time (``solve_kernels.inverse_columns``): (columns, M^-1[:, columns])."""
-        from pipeline.estimators.solve_kernels import inverse_columns
+    def inverse_sums(self, h=None) -> tuple[np.ndarray, np.ndarray | None]:
+        """diag(M^-1) and, with a sparse H, diag(M^-1 H H' M^-1), from every column of M^-1
+        (``solve_kernels.inverse_diagonal_and_squares``)."""
+        from pipeline.estimators.solve_kernels import inverse_diagonal_and_squares
 
-        return inverse_columns(self.lu)
+        return inverse_diagonal_and_squares(self.lu, h)
 
 
 def _inverse_diagonal(lu: _Factor, n: int, n_probes: int, seed: int) -> np.ndarray:
-    """diag(M^-1): exactly, from M^-1's columns (``_Factor.inverse_columns``), up to EXACT_DIAGONAL_MAX
+    """diag(M^-1): exactly, from M^-1's columns (``_Factor.inverse_sums``), up to EXACT_DIAGONAL_MAX
     unknowns; above, the stochastic estimate mean(v * M^-1 v) over +-1 probes (relative error
     about sqrt(2 / n_probes) where the inverse is nearly diagonal, worse where smoothing
     correlates the cells)."""
     if n <= EXACT_DIAGONAL_MAX:
-        diag = np.empty(n)
-        for cols, inv in lu.inverse_columns():
-            diag[cols] = inv[cols, np.arange(cols.size)]
-        return diag
+        return lu.inverse_sums()[0]
     probes = np.random.default_rng(seed).choice([-1.0, 1.0], size=(n, n_probes))
     return np.mean(probes * lu.solve(probes), axis=1)
 
@@ -241,20 +239,15 @@ def _inverse_diagonal(lu: _Factor, n: int, n_probes: int, seed: int) -> np.ndarr
 def _sandwich_diagonal(lu: _Factor, factors: sp.csr_matrix, n_probes: int, seed: int,
                        matrix_diagonal: np.ndarray) -> np.ndarray:
     """diag(M^-1 H H' M^-1) for a sparse H (n x k), floored at the model's variance: exactly up to
-    EXACT_DIAGONAL_MAX unknowns, from M^-1's rows (its columns, ``_Factor.inverse_columns``, M being
-    symmetric) times H, a few thousand of H's columns at a time, floored at diag(M^-1) from the same
-    rows; above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative error about
+    EXACT_DIAGONAL_MAX unknowns, from M^-1's rows (its columns, M being symmetric) times H, floored at
+    diag(M^-1) from the same columns (``_Factor.inverse_sums``); above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative error about
     sqrt(2 / n_probes)), floored at 1 / diag(M) (``matrix_diagonal``; a lower bound of diag(M^-1),
     which would cost as many solves again). The floor keeps a sandwich from few encounters, which
     can come out small by chance, from reporting less than the model."""
     n = factors.shape[0]
     if n <= EXACT_DIAGONAL_MAX:
-        ht = sp.csr_matrix(factors.T)
-        diag = np.empty(n)
-        for cols, inv in lu.inverse_columns():  # M^-1's columns, its rows by symmetry
-            sandwich = sum(np.sum(np.asarray(ht[c0:c0 + 4096] @ inv) ** 2, axis=0) for c0 in range(0, ht.shape[0], 4096))
-            diag[cols] = np.maximum(sandwich, inv[cols, np.arange(cols.size)])
-        return diag
+        inverse, sandwich = lu.inverse_sums(factors)  # from M^-1's columns, its rows by symmetry
+        return np.maximum(sandwich, inverse)
     w = np.random.default_rng(seed + 2).choice([-1.0, 1.0], size=(factors.shape[1], n_probes))
     return np.maximum(np.mean(lu.solve(np.asarray(factors @ w)) ** 2, axis=1), 1.0 / matrix_diagonal)
 

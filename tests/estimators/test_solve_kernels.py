@@ -7,7 +7,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from pipeline.estimators.field_solve import _Factor
-from pipeline.estimators.solve_kernels import inverse_columns, solve_block
+from pipeline.estimators.solve_kernels import inverse_diagonal_and_squares, solve_block
 
 
 def _spd(n: int, seed: int) -> sp.csc_matrix:
@@ -21,15 +21,15 @@ def _spd(n: int, seed: int) -> sp.csc_matrix:
     return sp.csc_matrix(a + sp.diags(np.asarray(abs(a).sum(axis=1)).ravel() + rng.uniform(0.5, 2.0, side * side)))
 
 
-def test_inverse_columns_and_block_solves_match_the_dense_inverse():
+def test_inverse_sums_and_block_solves_match_the_dense_inverse():
     m = _spd(144, 2)
     dense_inverse = np.linalg.inv(m.toarray())
     for lu in (splu(m), splu(m, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})):
-        seen = np.zeros(m.shape[0], int)
-        for cols, x in inverse_columns(lu, block=10):  # 15 blocks, the last one short
-            np.testing.assert_allclose(x, dense_inverse[:, cols], rtol=1e-12, atol=1e-14)
-            seen[cols] += 1
-        assert np.all(seen == 1)
+        h = sp.random(m.shape[0], 30, density=0.05, random_state=4, format="csr")
+        diag, squares = inverse_diagonal_and_squares(lu, h, block=10)  # 15 blocks, the last short
+        np.testing.assert_allclose(diag, np.diag(dense_inverse), rtol=1e-12)
+        np.testing.assert_allclose(squares, np.diag(dense_inverse @ (h @ h.T).toarray() @ dense_inverse), rtol=1e-11)
+        assert inverse_diagonal_and_squares(lu)[1] is None
         b = np.random.default_rng(3).normal(size=(m.shape[0], 5))
         np.testing.assert_allclose(solve_block(lu, b), dense_inverse @ b, rtol=1e-11, atol=1e-13)
 
@@ -41,5 +41,5 @@ def test_the_factor_solves_vectors_blocks_and_gives_the_inverse():
     dense_inverse = np.linalg.inv(m.toarray())
     np.testing.assert_allclose(factor.solve(b[:, 0]), dense_inverse @ b[:, 0], rtol=1e-11, atol=1e-13)
     np.testing.assert_allclose(factor.solve(b), dense_inverse @ b, rtol=1e-11, atol=1e-13)
-    for cols, x in factor.inverse_columns():
-        np.testing.assert_allclose(x, dense_inverse[:, cols], rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(factor.inverse_sums()[0], np.diag(dense_inverse), rtol=1e-11)
+
