@@ -86,20 +86,43 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
 
 
 def _data_term(sets: list[CellSet], index: dict, n: int):
-    """sum_k q_k as a sparse matrix and right-hand side, and the median diagonal (the data's scale)."""
-    rows, cols, vals = [], [], []
+    """sum_k q_k as a sparse matrix and right-hand side, and the median diagonal (the data's scale).
+    A cell's unknowns are consecutive (``_assemble`` numbers them cell by cell), so the cells with
+    as many radars are placed together (``_cliques``); no two cells share an entry."""
+    first = _first_unknowns(sets, index)
+    rows, cols, vals, diag_scale = [], [], [], []
     rhs = np.zeros(n)
-    diag_scale = []
-    for k, cs in enumerate(sets):
-        idx = np.array([2 * index[(k, r)] + d for r in cs.radars for d in (0, 1)])
-        ii, jj = np.meshgrid(idx, idx, indexing="ij")
-        rows.append(ii.ravel())
-        cols.append(jj.ravel())
-        vals.append(cs.A.ravel())
-        rhs[idx] += cs.b
-        diag_scale.append(np.diag(cs.A))
+    for ks, base in _cliques(first, [2 * len(cs.radars) for cs in sets], step=1):
+        a = np.stack([sets[k].A for k in ks])  # (cells, q, q), row by row as the (row, col) pairs
+        r, c = _clique_entries(base)
+        rows.append(r)
+        cols.append(c)
+        vals.append(a.ravel())
+        rhs[base.ravel()] = np.concatenate([sets[k].b for k in ks])
+        diag_scale.append(np.diagonal(a, axis1=1, axis2=2).ravel())
     data = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
     return data, rhs, float(np.median(np.concatenate(diag_scale))) or 1.0
+
+
+def _first_unknowns(sets: list[CellSet], index: dict) -> np.ndarray:
+    """Each cell's first unknown (2 x its first radar's pair index)."""
+    return np.array([2 * index[(k, cs.radars[0])] for k, cs in enumerate(sets)], dtype=np.int64)
+
+
+def _cliques(first: np.ndarray, sizes: list[int], step: int):
+    """The cells grouped by their clique's size q: per size, the cells (indices) and their unknowns
+    ``first + step * arange(q)`` (cells x q)."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    for q in np.unique(sizes):
+        ks = np.flatnonzero(sizes == q)
+        yield ks, first[ks, None] + step * np.arange(q)
+
+
+def _clique_entries(base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every (row, col) of each row of ``base``'s unknowns with each other, row-major per cell (as
+    ``A.ravel()``): rows and cols, flat."""
+    q = base.shape[1]
+    return np.repeat(base, q, axis=1).ravel(), np.tile(base, (1, q)).ravel()
 
 
 def _neighbour_edges(sets: list[CellSet], index: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -147,16 +170,19 @@ def _edge_incidence(edges: tuple[np.ndarray, np.ndarray], n: int) -> sp.csr_matr
 
 def _gauge_penalty(sets: list[CellSet], index: dict, n: int, gauge: str, reference: int | None):
     """|sum_i s_ki|^2 per cell and coordinate (or |s_k,ref|^2 with a reference radar), unscaled."""
+    first = _first_unknowns(sets, index)
+    sizes = [len(cs.radars) for cs in sets]
+    if gauge == "reference":
+        for k, cs in enumerate(sets):
+            if reference in cs.radars:
+                first[k] += 2 * cs.radars.index(reference)
+                sizes[k] = 1
     g_rows, g_cols = [], []
-    for k, cs in enumerate(sets):
-        members = [index[(k, r)] for r in cs.radars]
-        if gauge == "reference" and reference in cs.radars:
-            members = [index[(k, reference)]]
+    for _, base in _cliques(first, sizes, step=2):
         for d in (0, 1):
-            m = 2 * np.array(members) + d
-            ii, jj = np.meshgrid(m, m, indexing="ij")
-            g_rows.append(ii.ravel())
-            g_cols.append(jj.ravel())
+            r, c = _clique_entries(base + d)
+            g_rows.append(r)
+            g_cols.append(c)
     g_r, g_c = np.concatenate(g_rows), np.concatenate(g_cols)
     return sp.csr_matrix((np.ones(g_r.size), (g_r, g_c)), shape=(n, n))
 

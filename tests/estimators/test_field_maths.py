@@ -147,3 +147,39 @@ def test_compiled_cubic_smoother_equals_the_numpy_one():
         z1, W1 = smooth_spline(t, xy, info, epochs, 60.0, 0.5, compiled=True)
         assert np.abs(z1 - z0).max() <= 1e-9 * np.abs(z0).max()
         assert np.abs(W1 - W0).max() <= 1e-9 * np.abs(W0).max()
+
+
+def test_assembled_data_and_gauge_terms_are_the_cells_quadratics():
+    """``_assemble`` (cells placed together by their number of radars) against the plain sum, cell by
+    cell, of each quadratic and gauge clique, on cells with 1 to 4 of 5 radars: exactly equal (no two
+    cells share an entry, so no sum is reordered)."""
+    from pipeline.estimators.field_solve import _assemble
+
+    rng = np.random.default_rng(11)
+    sets = []
+    for col in range(4):
+        for row in range(3):
+            radars = tuple(sorted(rng.choice(5, size=rng.integers(1, 5), replace=False).tolist()))
+            q = 2 * len(radars)
+            a = rng.normal(size=(q, q))
+            sets.append(CellSet(f"{col}_{row}", col, row, radars, a @ a.T + np.eye(q), rng.normal(size=q), 1.0,
+                                (3,) * len(radars), float(q)))
+    for gauge, reference in (("mean", None), ("reference", 2)):
+        keys, data, _, fixed, rhs, scale, _ = _assemble(sets, gauge, reference)
+        n = 2 * len(keys)
+        pair = {key: i for i, key in enumerate(keys)}
+        d_expected, g_expected, r_expected = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n)
+        for k, cs in enumerate(sets):
+            idx = np.array([2 * pair[(k, r)] + d for r in cs.radars for d in (0, 1)])
+            d_expected[np.ix_(idx, idx)] += cs.A
+            r_expected[idx] += cs.b
+            members = [reference] if gauge == "reference" and reference in cs.radars else list(cs.radars)
+            for d in (0, 1):
+                m = np.array([2 * pair[(k, r)] + d for r in members])
+                g_expected[np.ix_(m, m)] += 1.0
+        assert scale == np.median(np.concatenate([np.diag(cs.A) for cs in sets]))
+        np.testing.assert_array_equal(data.toarray(), d_expected)
+        np.testing.assert_array_equal(rhs, r_expected)
+        np.testing.assert_array_equal(fixed.toarray(), g_expected * (1e4 * scale) + np.eye(n) * (1e-9 * scale))
+        if gauge == "reference":  # the reference's cells hold one unknown pair per coordinate, the others all
+            assert g_expected.sum() < sum(2 * len(cs.radars) ** 2 for cs in sets)
