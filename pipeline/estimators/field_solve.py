@@ -5,7 +5,7 @@ Minimise ``sum_k q_k(s_k) + lambda * sum_{k~l} sum_i |s_ki - s_li|^2 + gauge`` w
 ``k~l`` are cells sharing an edge and the gauge is a stiff penalty on what radar data
 cannot see: the shift averaged over the radars of a cell (default), or the reference
 radar's shift. The normal equations are one sparse symmetric positive definite system
-(scipy.sparse, factorised once per lambda by SuperLU).
+(scipy.sparse, factorised once per lambda by SuperLU, ``_Factor``).
 
 ``lambda`` is chosen by the discrepancy principle: the data misfit ``sum_k q_k`` at the
 solution equals its expected value at the true shifts (the tuples' degrees of freedom),
@@ -21,7 +21,8 @@ per-encounter scores ``g_e`` (the encounter's part of ``r - D s`` at the solutio
 right-hand side) D is replaced by the sandwich by encounter ``sum_e g_e g_e'``: the
 covariance is ``M^-1 (sum_e g_e g_e' + lambda L) M^-1``, floored at the model's variance (a
 sandwich from a cell's few encounters can come out small by chance). Exact up to 8000 unknowns
-(from the rows of M^-1, floored at its diagonal), above that a stochastic estimate
+(from the rows of M^-1, floored at its diagonal; M^-1's columns by compiled triangular solves
+through SuperLU's factors, ``solve_kernels``, 64 unit vectors at a time), above that a stochastic estimate
 ``mean((M^-1 (G w + sqrt(lambda) B u))^2)`` over random +-1 weights w of the encounters and u of
 the roughness edges (``L = B B'``), floored at ``1 / diag(M)`` (a lower bound of diag(M^-1)): the
 same number of solves as the plain ``mean(v * M^-1 v)`` without scores.
@@ -85,20 +86,43 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
 
 
 def _data_term(sets: list[CellSet], index: dict, n: int):
-    """sum_k q_k as a sparse matrix and right-hand side, and the median diagonal (the data's scale)."""
-    rows, cols, vals = [], [], []
+    """sum_k q_k as a sparse matrix and right-hand side, and the median diagonal (the data's scale).
+    A cell's unknowns are consecutive (``_assemble`` numbers them cell by cell), so the cells with
+    as many radars are placed together (``_cliques``); no two cells share an entry."""
+    first = _first_unknowns(sets, index)
+    rows, cols, vals, diag_scale = [], [], [], []
     rhs = np.zeros(n)
-    diag_scale = []
-    for k, cs in enumerate(sets):
-        idx = np.array([2 * index[(k, r)] + d for r in cs.radars for d in (0, 1)])
-        ii, jj = np.meshgrid(idx, idx, indexing="ij")
-        rows.append(ii.ravel())
-        cols.append(jj.ravel())
-        vals.append(cs.A.ravel())
-        rhs[idx] += cs.b
-        diag_scale.append(np.diag(cs.A))
+    for ks, base in _cliques(first, [2 * len(cs.radars) for cs in sets], step=1):
+        a = np.stack([sets[k].A for k in ks])  # (cells, q, q), row by row as the (row, col) pairs
+        r, c = _clique_entries(base)
+        rows.append(r)
+        cols.append(c)
+        vals.append(a.ravel())
+        rhs[base.ravel()] = np.concatenate([sets[k].b for k in ks])
+        diag_scale.append(np.diagonal(a, axis1=1, axis2=2).ravel())
     data = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
     return data, rhs, float(np.median(np.concatenate(diag_scale))) or 1.0
+
+
+def _first_unknowns(sets: list[CellSet], index: dict) -> np.ndarray:
+    """Each cell's first unknown (2 x its first radar's pair index)."""
+    return np.array([2 * index[(k, cs.radars[0])] for k, cs in enumerate(sets)], dtype=np.int64)
+
+
+def _cliques(first: np.ndarray, sizes: list[int], step: int):
+    """The cells grouped by their clique's size q: per size, the cells (indices) and their unknowns
+    ``first + step * arange(q)`` (cells x q)."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    for q in np.unique(sizes):
+        ks = np.flatnonzero(sizes == q)
+        yield ks, first[ks, None] + step * np.arange(q)
+
+
+def _clique_entries(base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every (row, col) of each row of ``base``'s unknowns with each other, row-major per cell (as
+    ``A.ravel()``): rows and cols, flat."""
+    q = base.shape[1]
+    return np.repeat(base, q, axis=1).ravel(), np.tile(base, (1, q)).ravel()
 
 
 def _neighbour_edges(sets: list[CellSet], index: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -146,16 +170,19 @@ def _edge_incidence(edges: tuple[np.ndarray, np.ndarray], n: int) -> sp.csr_matr
 
 def _gauge_penalty(sets: list[CellSet], index: dict, n: int, gauge: str, reference: int | None):
     """|sum_i s_ki|^2 per cell and coordinate (or |s_k,ref|^2 with a reference radar), unscaled."""
+    first = _first_unknowns(sets, index)
+    sizes = [len(cs.radars) for cs in sets]
+    if gauge == "reference":
+        for k, cs in enumerate(sets):
+            if reference in cs.radars:
+                first[k] += 2 * cs.radars.index(reference)
+                sizes[k] = 1
     g_rows, g_cols = [], []
-    for k, cs in enumerate(sets):
-        members = [index[(k, r)] for r in cs.radars]
-        if gauge == "reference" and reference in cs.radars:
-            members = [index[(k, reference)]]
+    for _, base in _cliques(first, sizes, step=2):
         for d in (0, 1):
-            m = 2 * np.array(members) + d
-            ii, jj = np.meshgrid(m, m, indexing="ij")
-            g_rows.append(ii.ravel())
-            g_cols.append(jj.ravel())
+            r, c = _clique_entries(base + d)
+            g_rows.append(r)
+            g_cols.append(c)
     g_r, g_c = np.concatenate(g_rows), np.concatenate(g_cols)
     return sp.csr_matrix((np.ones(g_r.size), (g_r, g_c)), shape=(n, n))
 
@@ -192,43 +219,61 @@ def supported_keys(keys: list[tuple[int, int]], cell_rows: list[dict], min_count
 EXACT_DIAGONAL_MAX = 8000  # unknowns up to which the diagonal of the inverse is computed exactly
 
 
-def _inverse_diagonal(lu, n: int, n_probes: int, seed: int) -> np.ndarray:
-    """diag(M^-1): exactly, by solves against blocks of unit vectors, up to EXACT_DIAGONAL_MAX
+class _Factor:
+    """M factorised by SuperLU: minimum-degree ordering on M + M' and no pivoting (M is symmetric
+    positive definite). Vectors are solved by SuperLU, blocks of columns and M^-1's columns by
+    compiled triangular solves through its factors (``solve_kernels``: SuperLU solves a block one
+    column at a time, ~15 ms a column for the network-day's 7,374 unknowns).
+
+    (Keeping the first lambda's ordering for the others, ``permc_spec="NATURAL"`` on the permuted
+    matrix, was measured at 0.14 -> 0.15 s and 0.18 -> 0.14 s per factorisation on the network-day's
+    two systems, within this shared VM's spread, and moves the field by rounding, ~5e-10 sd: not kept.)"""
+
+    def __init__(self, matrix: sp.csc_matrix):
+        self.lu = splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self._factors = None
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """M^-1 b: a vector by SuperLU, a block of columns (n x m) by ``solve_kernels.solve_block``."""
+        if b.ndim == 1:
+            return self.lu.solve(b)
+        from pipeline.estimators.solve_kernels import factor_arrays, solve_block
+
+        if self._factors is None:
+            self._factors = factor_arrays(self.lu)
+        return solve_block(self.lu, b, self._factors)
+
+    def inverse_sums(self, h=None) -> tuple[np.ndarray, np.ndarray | None]:
+        """diag(M^-1) and, with a sparse H, diag(M^-1 H H' M^-1), from every column of M^-1
+        (``solve_kernels.inverse_diagonal_and_squares``)."""
+        from pipeline.estimators.solve_kernels import inverse_diagonal_and_squares
+
+        return inverse_diagonal_and_squares(self.lu, h)
+
+
+def _inverse_diagonal(lu: _Factor, n: int, n_probes: int, seed: int) -> np.ndarray:
+    """diag(M^-1): exactly, from M^-1's columns (``_Factor.inverse_sums``), up to EXACT_DIAGONAL_MAX
     unknowns; above, the stochastic estimate mean(v * M^-1 v) over +-1 probes (relative error
     about sqrt(2 / n_probes) where the inverse is nearly diagonal, worse where smoothing
     correlates the cells)."""
     if n <= EXACT_DIAGONAL_MAX:
-        diag = np.empty(n)
-        for start in range(0, n, 512):
-            stop = min(n, start + 512)
-            block = np.zeros((n, stop - start))
-            block[np.arange(start, stop), np.arange(stop - start)] = 1.0
-            diag[start:stop] = lu.solve(block)[np.arange(start, stop), np.arange(stop - start)]
-        return diag
+        return lu.inverse_sums()[0]
     probes = np.random.default_rng(seed).choice([-1.0, 1.0], size=(n, n_probes))
     return np.mean(probes * lu.solve(probes), axis=1)
 
 
-def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int, matrix_diagonal: np.ndarray) -> np.ndarray:
+def _sandwich_diagonal(lu: _Factor, factors: sp.csr_matrix, n_probes: int, seed: int,
+                       matrix_diagonal: np.ndarray) -> np.ndarray:
     """diag(M^-1 H H' M^-1) for a sparse H (n x k), floored at the model's variance: exactly up to
-    EXACT_DIAGONAL_MAX unknowns, from M^-1's rows (solves against blocks of unit vectors, M being
-    symmetric) times H, a few thousand of H's columns at a time, floored at diag(M^-1) from the same
-    rows; above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative error about
+    EXACT_DIAGONAL_MAX unknowns, from M^-1's rows (its columns, M being symmetric) times H, floored at
+    diag(M^-1) from the same columns (``_Factor.inverse_sums``); above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative error about
     sqrt(2 / n_probes)), floored at 1 / diag(M) (``matrix_diagonal``; a lower bound of diag(M^-1),
     which would cost as many solves again). The floor keeps a sandwich from few encounters, which
     can come out small by chance, from reporting less than the model."""
     n = factors.shape[0]
     if n <= EXACT_DIAGONAL_MAX:
-        ht = sp.csr_matrix(factors.T)
-        diag = np.empty(n)
-        for start in range(0, n, 512):
-            stop = min(n, start + 512)
-            block = np.zeros((n, stop - start))
-            block[np.arange(start, stop), np.arange(stop - start)] = 1.0
-            inv = lu.solve(block)  # M^-1's columns start..stop, its rows by symmetry
-            sandwich = sum(np.sum(np.asarray(ht[c0:c0 + 4096] @ inv) ** 2, axis=0) for c0 in range(0, ht.shape[0], 4096))
-            diag[start:stop] = np.maximum(sandwich, inv[np.arange(start, stop), np.arange(stop - start)])
-        return diag
+        inverse, sandwich = lu.inverse_sums(factors)  # from M^-1's columns, its rows by symmetry
+        return np.maximum(sandwich, inverse)
     w = np.random.default_rng(seed + 2).choice([-1.0, 1.0], size=(factors.shape[1], n_probes))
     return np.maximum(np.mean(lu.solve(np.asarray(factors @ w)) ** 2, axis=1), 1.0 / matrix_diagonal)
 
@@ -254,14 +299,15 @@ def solve_field(
     dof = sum(cs.dof for cs in sets)
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
 
+    last: dict = {}  # the last lambda solved (the discrepancy search ends on the one it returns)
+
     def solve(lam: float):
-        # minimum-degree ordering on A + A' and no pivoting: the system is symmetric positive definite
-        lu = splu(
-            sp.csc_matrix(data + lap * lam + fixed), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-            options={"SymmetricMode": True},
-        )
+        if last.get("lam") == lam:
+            return last["solved"]
+        lu = _Factor(sp.csc_matrix(data + lap * lam + fixed))
         s = lu.solve(rhs)
         misfit = float(s @ (data @ s) - 2 * rhs @ s + c_total)
+        last.update(lam=lam, solved=(lu, s, misfit))
         return lu, s, misfit
 
     lam, used, expected = fallback, "fixed", dof

@@ -3,9 +3,10 @@
 Per stage: wall time, CPU time of all processes (Dask workers included), plots per
 second, and peak resident memory of the whole process tree, sampled every 50 ms.
 Floors, measured in the same run on the same files: DuckDB's own read_csv -> Parquet
-copy (for ingest), a DuckDB scan of the plot Parquet (for any stage reading all plots) and,
-for the parametric estimate, a plain single-process joint Gauss-Newton of the same model
-(``reference_fit``) with as many passes.
+copy (for ingest), a DuckDB scan of the plot Parquet (for any stage reading all plots),
+for the parametric estimate a plain single-process joint Gauss-Newton of the same model
+(``reference_fit``) with as many passes, and for each field estimate the same estimator
+in one process without Dask and with its numpy kernels (``field_reference``).
 """
 
 from __future__ import annotations
@@ -112,14 +113,26 @@ class TreeMeter:
 
 def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12, seed: int = 0, sandwich: bool = True,
                     cells_per_encounter: int = 5):
-    """The stage-2 system of a 600 km x 600 km grid at 10 km cells with 8 radars (57,600 unknowns).
+    """The stage-2 solve of a 600 km x 600 km grid at 10 km cells with 8 radars (57,600 unknowns,
+    ``synthetic_system``): the unknowns, the solution and the solve's seconds (the cells not included)."""
+    from pipeline.estimators.field_solve import solve_field
 
-    ``sandwich``: with the sds by encounter the estimators use, each encounter's tuples crossing
-    ``cells_per_encounter`` cells of a row (one tuple index in each), 8,640 encounters."""
+    sets, scores = synthetic_system(n_cells_side, n_radars, tuples, seed, sandwich, cells_per_encounter)
+    t0 = time.perf_counter()
+    sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores)
+    return 2 * n_radars * len(sets), sol, time.perf_counter() - t0
+
+
+def synthetic_system(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12, seed: int = 0, sandwich: bool = True,
+                     cells_per_encounter: int = 5):
+    """The cells' quadratics (``CellSet``) of a 600 km x 600 km grid at 10 km cells with 8 radars, and
+    the sandwich's score function (None without ``sandwich``): each encounter's tuples cross
+    ``cells_per_encounter`` cells of a row (one tuple index in each), 8,640 encounters. What the
+    estimators' stage 1 makes; here random, only to time stage 2."""
     import numpy as np
 
     from pipeline.estimators.cell_sets import accumulate_cell, tuple_scores
-    from pipeline.estimators.field_solve import CellSet, solve_field, unknown_positions
+    from pipeline.estimators.field_solve import CellSet, unknown_positions
 
     rng = np.random.default_rng(seed)
     radar = np.tile(np.arange(n_radars), tuples)
@@ -144,9 +157,7 @@ def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12,
             return tuple_scores(z, W, unknown_positions(index, cols, rws, rad), tuple_id, shift, encounter,
                                 int(encounter.max()) + 1)
 
-    t0 = time.perf_counter()
-    sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores)
-    return 2 * n_radars * len(sets), sol, time.perf_counter() - t0
+    return sets, scores
 
 
 def run_benchmark(config: Config, scenario_name: str, scale: float, hours, variant: str, workdir, out,
@@ -277,9 +288,12 @@ class _Run:
             self.detail("  stage 1: tuples (heights, smoothing, on Dask)", est.timings_["tuples_s"], n_enc,
                         f"{est.n_tuples_:,} tuples")
             self.detail("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], n_enc, f"{len(est.cell_rows_):,} cells")
-            self.detail("  stage 2: lambda search + solve", est.timings_["solve_s"], n_enc,
-                        f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s")
+            self.detail("  stage 2: lambda search + solve + sds", est.timings_["solve_s"], n_enc,
+                        f"{2 * len(est.solution_.keys):,} unknowns, final solve {est.timings_['final_solve_s']:.2f} s; "
+                        f"all {est.timings_['n_solves']} stage-2 solves {est.timings_['solves_s']:.2f} s")
             self.record("estimate nonparametric", m, n_enc, f"version {outcome.version}")
+            if self.references:
+                self.field_reference(warehouse, "nonparametric", est, self.rows[-1])
 
             with TreeMeter() as m:
                 outcome = run_estimate(warehouse, config, "time-robust", client=client)
@@ -292,8 +306,12 @@ class _Run:
             self.detail("  cross-track sets + along-track pass (on Dask)",
                         est.timings_["cell_sets_s"] + est.timings_.get("along_track_pass_s", 0.0), n_enc,
                         f"{len(est.cell_rows_):,} cells")
-            self.detail("  stage 2 (two solves)", est.timings_["solve_s"], n_enc)
+            self.detail("  stage 2: the last solve (lambda search, sds)", est.timings_["solve_s"], n_enc,
+                        f"{2 * len(est.solution_.keys):,} unknowns; all {est.timings_['n_solves']} stage-2 solves "
+                        f"{est.timings_['solves_s']:.2f} s")
             self.record("estimate time-robust", m, n_enc, f"version {outcome.version}")
+            if self.references:
+                self.field_reference(warehouse, "time-robust", est, self.rows[-1])
         return parametric_version
 
     def reference(self, warehouse: Warehouse, est, estimate: Measure) -> None:
@@ -314,16 +332,37 @@ class _Run:
                     f"its biases {apart:.2g} sd from the estimate's")
         estimate.note += f"; {m.wall / estimate.wall_s:.2f}x as fast as the reference"
 
+    def field_reference(self, warehouse: Warehouse, algorithm: str, est, estimate: Measure) -> None:
+        """The same field estimator plain, in this process with its numpy kernels (``field_reference``),
+        beside the estimate: the ratio of their wall times and how far apart their fields are."""
+        from pipeline.jobs.field_reference import field_apart, field_reference
+
+        with TreeMeter() as m:
+            ref = field_reference(warehouse, self.config, algorithm)
+        apart = field_apart(ref.estimator, est)
+        note = f"its field {apart['shift']:.2g} sd from the estimate's"
+        if "time_bias" in apart:
+            note += f", its time biases {apart['time_bias']:.2g} sd"
+        if apart["cells_only_one"]:
+            note += f"; {int(apart['cells_only_one'])} (radar, cell) published by one of them only"
+        self.record(f"reference: plain {algorithm}, 1 process, numpy kernels (heights as kept)", m, estimate.plots, note)
+        estimate.note += f"; {m.wall / estimate.wall_s:.2f}x as fast as the reference"
+
     def correct_and_solve(self, warehouse: Warehouse, version: int) -> None:
         """Correction of a version, and stage 2 alone on a network-sized synthetic system."""
         with TreeMeter() as m:
             _, stats = run_correct(warehouse, self.config, version)
         self.record("correct (parametric version)", m, stats["n_plots"], f"{stats['n_corrected']:,} corrected")
+        from pipeline.estimators.field_solve import solve_field
+
+        t0 = time.perf_counter()
+        sets, scores = synthetic_system()  # what stage 1 would make: not timed with the solve
+        built_s = time.perf_counter() - t0
         with TreeMeter() as m:
-            unknowns, sol, solve_s = synthetic_solve()
+            sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores)
         self.record("stage 2 alone: 600x600 km, 10 km cells, 8 radars", m, 0,
-                    f"{unknowns:,} unknowns: factorise + solve {sol.solve_s:.2f} s, with sd {solve_s:.2f} s (fixed lambda; "
-                    f"{sol.sd_method})")
+                    f"{2 * len(sol.keys):,} unknowns: factorise + solve {sol.solve_s:.2f} s, with the sds {m.wall:.2f} s "
+                    f"(fixed lambda; {sol.sd_method}); its synthetic cells built before in {built_s:.2f} s")
 
 
 def _print(rows: list[Measure], title: str, work: Path, out) -> None:
