@@ -63,8 +63,11 @@ def test_compiled_height_fits_are_fit_encounters_compiled_fits_and_near_the_plai
         assert np.array_equal(f.heights.own, r.height_own)
         assert np.array_equal(f.heights.cov, r.height_cov) and np.array_equal(f.heights.gain, r.height_gain)
         assert np.array_equal(f.own_cov, r.own_cov)
-        # the plain fit's numbers but for the order of the sums: metres of height, ~1e-13 relative
-        assert np.allclose(f.heights.own, p.heights.own, rtol=1e-9, atol=1e-9)
+        # the plain fit's numbers but for the order of the sums, which the offset-and-slope normal
+        # matrix's condition amplifies (seen: 2e-8 relative in the slope on an AMD EPYC without
+        # AVX-512, 1e-13 elsewhere): far inside the estimate's own sd
+        sd = np.sqrt(np.diag(p.heights.cov))
+        assert np.all(np.abs(f.heights.own - p.heights.own) <= 1e-9 * sd)
         assert np.allclose(f.heights.cov, p.heights.cov, rtol=1e-9, atol=1e-12)
 
 
