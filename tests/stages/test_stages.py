@@ -73,6 +73,19 @@ def test_tracks_gap_at_the_limit_and_across_midnight(tmp_path, config):
     assert days == ["day=2026-03-01", "day=2026-03-02"]  # stored by day, one track all the same
 
 
+def test_tracks_take_the_first_mode3a_code_of_the_track_itself(tmp_path, config):
+    # codes come and go within one key: each track's code is its own first (the plots between are
+    # what tracks.sql looks at: a track's first plot, or a plot with a code after one without)
+    codes = [None, "1000", None, "2000", "3000"] + [None, None, "4000", "5000"] + ["6000"] + [None]
+    times = [0, 10, 20, 30, 40] + [200, 210, 220, 230] + [400] + [600]  # gaps of 160, 170 and 200 s: four tracks
+    rows = [dict(r, mode3a=c) for r, c in zip(plot_rows("KOLT", "S:CCCCCC", times, 0, 0, address="CCCCCC"), codes)]
+    wh = load(tmp_path, config, rows)
+    tracks = sql(wh, "SELECT n_plots, mode3a, address, epoch(time_end) - epoch(time_start) AS span_s "
+                     "FROM tracks ORDER BY time_start")
+    assert tracks.rows() == [(5, "1000", "CCCCCC", 40.0), (4, "4000", "CCCCCC", 30.0), (1, "6000", "CCCCCC", 0.0),
+                             (1, None, "CCCCCC", 0.0)]
+
+
 def test_grid_cells_floor_negative_coordinates(tmp_path, config):
     rows = plot_rows("KOLT", "S:AAAAAA", [0, 1, 2, 3], [-1.0, 0.0, 19999.9, 20000.0], [5.0, -5.0, 0.0, 40000.0], address="AAAAAA")
     wh = load(tmp_path, config, rows)
