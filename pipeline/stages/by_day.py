@@ -1,6 +1,7 @@
 """The SQL stages per day partition, as Dask tasks, each with its own DuckDB (``--scheduler``).
 
-The same ``sql/*.sql`` files as the local build (``executor``), unchanged; each task runs them
+The same ``sql/*.sql`` files as the local build (``executor``; a partitioned stage's day pieces
+without their final ``ORDER BY``, as they are sorted once when put together); each task runs them
 over the plots of one UTC day and of ``dask.stage_day_margin_s`` either side, and keeps the rows
 the day **owns** (``OWNED``): tracks and encounters cross midnight, so a day keeps those that
 start on it, and everything made from them. Three passes, each a set of tasks:
@@ -34,7 +35,6 @@ and start time): ``tests/stages/test_by_day.py``.
 from __future__ import annotations
 
 import os
-import re
 import shutil
 import time
 from datetime import datetime, timedelta, timezone
@@ -286,7 +286,8 @@ def _day_task(names: list[str], day: datetime, *, warehouse: Warehouse, config: 
             if name in leaves:
                 for key, value in _stage(name).parameters(config).items():
                     con.execute(f"SET VARIABLE {key} = {value!r}")
-                made = _stage(name).sql().strip().rstrip(";")
+                # a partitioned table's rows are sorted when its partitions are put together
+                made = _stage(name).unordered_sql() if name in partitioned else _stage(name).sql().strip().rstrip(";")
             rows = _write_owned(con, warehouse, generation, staging, name, day, partitioned.get(name), made)
             out[name] = {"rows": rows, "seconds": seconds.get(name, 0.0) + time.perf_counter() - start}
         return out
@@ -342,16 +343,12 @@ def _whole_task(names: list[str], *, warehouse: Warehouse, config: Config, gener
     return out
 
 
-_ORDER_BY = re.compile(r"\bORDER\s+BY\s+([^;()]+?)\s*;?\s*$", re.IGNORECASE | re.DOTALL)
-
-
-def order_columns(stage: Stage) -> str:
-    """The columns of the stage SQL's final ``ORDER BY``, without table aliases (``e.encounter_id`` ->
-    ``encounter_id``): the order its rows are written in."""
-    match = _ORDER_BY.search(stage.sql())
-    if match is None:
+def _order(name: str) -> str:
+    """The order a partitioned stage's rows are written in (its SQL's final ``ORDER BY``)."""
+    stage = _stage(name)
+    if stage.order_by() is None:
         raise WarehouseError(f"{stage.sql_path}: a partitioned stage must end with ORDER BY (its rows' order)")
-    return ", ".join(re.sub(r"^\w+\.", "", c.strip()) for c in match.group(1).split(","))
+    return stage.order_by()
 
 
 def _gather_part(warehouse: Warehouse, generation: str, staging: str, names: list[str], part: str) -> dict[str, float]:
@@ -369,7 +366,7 @@ def _gather_part(warehouse: Warehouse, generation: str, staging: str, names: lis
             target.mkdir(parents=True, exist_ok=True)
             listed = ", ".join(f"'{sql_str(str(f))}'" for f in files)
             tmp = target / f".part-0.{os.getpid()}.tmp"
-            con.execute(f"COPY (SELECT * FROM read_parquet([{listed}]) ORDER BY {order_columns(_stage(name))}) "
+            con.execute(f"COPY (SELECT * FROM read_parquet([{listed}]) ORDER BY {_order(name)}) "
                         f"TO '{sql_str(str(tmp))}' (FORMAT parquet)")
             os.replace(tmp, target / "part-0.parquet")
             out[name] = time.perf_counter() - start

@@ -12,6 +12,7 @@ from __future__ import annotations
 import shutil
 import time
 from datetime import datetime
+from pathlib import Path
 
 from pipeline.config import Config
 from pipeline.faults import checkpoint
@@ -70,22 +71,41 @@ def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config, generat
     force) and redefine its view; returns its rows."""
     for key, value in stage.parameters(config).items():
         con.execute(f"SET VARIABLE {key} = {value!r}")
-    options = "FORMAT parquet"
+    query = stage.sql().strip().rstrip(";")
     with warehouse.building_stage(stage.name) as built:
-        target = built
-        if stage.partition_by:
-            options += f", PARTITION_BY ({stage.partition_by}), WRITE_PARTITION_COLUMNS true"
-        else:
-            target = built / "part-0.parquet"
-        query = stage.sql().strip().rstrip(";")
         if stage.transform is not None:  # a stage in two steps: its SELECT's rows through its Python step
             made = stage.transform(con.sql(query).pl(), warehouse, config)
             con.register("_stage_made", made.to_arrow())
             query = "SELECT * FROM _stage_made"
-        con.execute(f"COPY ({query}) TO '{sql_str(str(target))}' ({options})")
+        if stage.partition_by:
+            write_partitions(con, query, stage.partition_by, built)
+        else:
+            con.execute(f"COPY ({query}) TO '{sql_str(str(built / 'part-0.parquet'))}' (FORMAT parquet)")
         if stage.transform is not None:
             con.unregister("_stage_made")
         checkpoint(f"stage-{stage.name}-before-swap")
         warehouse.replace_stage(stage.name, built, generation)
     con.execute(warehouse.stage_view(stage.name, generation))
     return con.execute(f"SELECT count(*) FROM {stage.name}").fetchone()[0]
+
+
+def write_partitions(con, query: str, partition_by: str, folder: Path) -> None:
+    """The rows of ``query``, in its order, as one file per value of ``partition_by``
+    (``folder/<column>=<value>/data_0.parquet``, the column kept in the files).
+
+    Not ``COPY ... PARTITION_BY``: its threads write a file's row groups in whatever order they
+    finish them, so a sorted query's partitions come out unsorted (duckdb/duckdb#14349; on a 6-hour
+    network, 101,256 of encounter_plots' 718,982 rows out of place), and the per-day build, which
+    sorts each partition, wrote other files than the local one. The rows are kept in a temporary
+    table instead, in the query's order, and each partition copied from it (its rows stay in order)."""
+    con.execute(f"CREATE OR REPLACE TEMP TABLE _stage_rows AS {query}")
+    try:
+        values = [v for (v,) in con.execute(f"SELECT DISTINCT {partition_by} FROM _stage_rows ORDER BY 1").fetchall()]
+        for value in values:
+            literal = f"'{sql_str(value)}'" if isinstance(value, str) else repr(value)
+            target = folder / f"{partition_by}={value}"
+            target.mkdir()
+            con.execute(f"COPY (SELECT * FROM _stage_rows WHERE {partition_by} = {literal}) "
+                        f"TO '{sql_str(str(target / 'data_0.parquet'))}' (FORMAT parquet)")
+    finally:
+        con.execute("DROP TABLE IF EXISTS _stage_rows")

@@ -52,6 +52,19 @@ class Stage:
         """The stage's SELECT, as its file holds it."""
         return self.sql_path.read_text()
 
+    def order_by(self) -> str | None:
+        """The columns of the SELECT's final ``ORDER BY`` without table aliases (``e.encounter_id``
+        -> ``encounter_id``): the order its rows are written in; None without one."""
+        match = _ORDER_BY.search(self.sql())
+        if match is None:
+            return None
+        return ", ".join(re.sub(r"^\w+\.", "", c.strip()) for c in match.group(1).split(","))
+
+    def unordered_sql(self) -> str:
+        """The stage's SELECT without its final ``ORDER BY``: for the days' pieces of a partitioned
+        stage, which are sorted when they are put together (``by_day``)."""
+        return _ORDER_BY.sub("", self.sql().strip().rstrip(";")).rstrip()
+
 
 _ASSOCIATION_KEYS = ("gate_m", "ambiguity_ratio", "min_common_plots", "search_range_m", "search_azimuth_deg", "iterations")
 
@@ -114,6 +127,8 @@ TRANSFORMS: dict[str, tuple[Transform, tuple[str, ...]]] = {
 }
 
 _VARIABLE = re.compile(r"getvariable\('([a-z_][a-z0-9_]*)'\)")
+# a SELECT's final ORDER BY: plain columns after the last parenthesis
+_ORDER_BY = re.compile(r"\bORDER\s+BY\s+([^;()]+?)\s*;?\s*$", re.IGNORECASE | re.DOTALL)
 
 
 def load_stages(sql_dir: Path | None = None, settings: dict[str, tuple[Parameters, str | None]] = SETTINGS,
