@@ -2,8 +2,9 @@
 
 A cell is ``(col, row) = (floor(east_m / size), floor(north_m / size))``; its id is
 ``'<size>_E<col>_N<row>'`` (the size as a whole number of metres), so ids are stable for
-a given grid configuration. ``sql/grid.sql`` writes the same ids in SQL; this module is
-the one place in Python that makes, parses or centres them.
+a given grid configuration. This module is the one place that makes, parses or centres
+them: in Python, and in SQL as the DuckDB macros ``SQL_MACROS`` (every warehouse connection
+has them), which ``sql/grid.sql`` and ``sql/encounter_plots.sql`` call.
 """
 
 from __future__ import annotations
@@ -12,6 +13,13 @@ import numpy as np
 import polars as pl
 
 CELL_PATTERN = r"_E(-?\d+)_N(-?\d+)"  # what follows the size in a cell id
+
+# the same in SQL: grid_index(x, size) a column or row, grid_cell(east, north, size) the id
+SQL_MACROS = (
+    "CREATE OR REPLACE MACRO grid_index(x, size) AS floor(x / size)::BIGINT",
+    "CREATE OR REPLACE MACRO grid_cell(east, north, size) AS "
+    "concat(size::BIGINT, '_E', grid_index(east, size), '_N', grid_index(north, size))",
+)
 
 
 def cell_index(east_m, north_m, size_m: float) -> tuple[np.ndarray, np.ndarray]:

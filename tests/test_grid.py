@@ -7,7 +7,7 @@ import numpy as np
 import polars as pl
 
 from pipeline import resource_dir
-from pipeline.grid import cell_centres, cell_id_expr, cell_index, parse_cells
+from pipeline.grid import SQL_MACROS, cell_centres, cell_id_expr, cell_index, parse_cells
 
 
 def test_python_and_sql_make_the_same_cell_ids_and_parse_them_back():
@@ -18,6 +18,8 @@ def test_python_and_sql_make_the_same_cell_ids_and_parse_them_back():
     col, row = cell_index(east, north, size)
     ids = pl.DataFrame({"cell_col": col, "cell_row": row}).select(cell_id_expr(size))["cell"]
     con = duckdb.connect()
+    for macro in SQL_MACROS:  # as every warehouse connection has them
+        con.execute(macro)
     con.register("plots", pl.DataFrame({"plot_id": np.arange(500), "east_m": east, "north_m": north}).to_arrow())
     con.register("primary_plots", pl.DataFrame(schema={"plot_id": pl.Int64, "east_m": pl.Float64, "north_m": pl.Float64,
                                                        "status": pl.Utf8}).to_arrow())  # no linked primary plots

@@ -83,7 +83,7 @@ SETTINGS: dict[str, tuple[Parameters, str | None]] = {
         },
         None,
     ),
-    "encounter_plots": (lambda c: {"partitions": c.encounters.partitions}, "part"),
+    "encounter_plots": (lambda c: {"partitions": c.encounters.partitions, "cell_size_m": c.grid.cell_size_m}, "part"),
     "epochs": (
         lambda c: {
             "epoch_spacing_s": c.nonparametric.epoch_spacing_s,

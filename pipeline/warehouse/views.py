@@ -18,6 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import schemas
+from pipeline.grid import SQL_MACROS
 from pipeline.warehouse.layout import close_duckdb, sql_str
 
 
@@ -64,6 +65,8 @@ class Views:
         # the time alignment's ASOF joins: always the ASOF operator; the nested-loop rewrite that
         # DuckDB picks when it expects a small left side costs O(n m) when the estimate is wrong
         con.execute("SET asof_loop_join_threshold = 0")
+        for macro in SQL_MACROS:  # the grid's cell ids (pipeline/grid.py), for the stages' SQL
+            con.execute(macro)
         manifest, catalog = self.read_manifest(), self.read_catalog()
         con.register("_manifest_snapshot", manifest)
         con.register("_catalog_snapshot", catalog)

@@ -77,6 +77,18 @@ def test_the_per_day_build_on_two_workers_equals_the_local_build(midnight, dask_
     assert {"day_task", "whole_task", "gather_part"} <= set(prefixes)  # built on the workers
 
 
+def test_encounter_plots_have_the_cells_of_grid(midnight):
+    # encounter_plots computes each plot's cell itself (the macro grid.sql uses), not by a join with grid:
+    # the same cell for every plot, the linked primary plots (placed by their link) among them
+    local = midnight["tables"]
+    cells = local["encounter_plots"].select("plot_id", "cell").join(local["grid"].select("plot_id", "cell"), on="plot_id",
+                                                                    how="left", suffix="_grid")
+    assert cells.height == local["encounter_plots"].height and cells["cell_grid"].null_count() == 0
+    assert (cells["cell"] == cells["cell_grid"]).all()
+    linked = local["primary_plots"].filter(local["primary_plots"]["status"] == "linked").select("plot_id")
+    assert cells.join(linked, on="plot_id").height > 100
+
+
 def test_a_margin_shorter_than_the_tracks_is_widened_or_refused_never_cut(midnight, dask_client):
     local = midnight["tables"]["tracks"]
     # tracks of the first day that go on more than 2 min past midnight: a 120 s margin cuts them
