@@ -1,7 +1,7 @@
 """Bias-field accuracy on the simulated scenarios of issues 4 and 5, against the truth.
 
     python jobs/field_accuracy.py [--workdir DIR] [--seed N] [--scenarios a,b] [--fields-only]
-        [--algorithms nonparametric,time-robust] [--nonparametric-radius 0,3]
+        [--algorithms nonparametric,time-robust] [--nonparametric-radius 0,3] [--pooled on,off]
 
 For the scenarios `position` (azimuth sinusoids of 0.15-0.25 deg, range errors growing
 with range to 200-300 m), `constant`, `time` (time-stamp biases of +1.5 s and -2 s) and
@@ -15,7 +15,8 @@ Any other scenario of the simulator runs too (`position-b`, `position-corridors`
 `position-sparse`: other field shapes and traffic; `pressure`). `--nonparametric-radius`
 estimates the nonparametric field once per within-cell gradient radius
 (`nonparametric.gradient_radius_cells`; 0: the tuples taken at their cell's centre) on the
-same simulation: the before and after in one run.
+same simulation: the before and after in one run. `--pooled on,off` estimates each field once per
+setting of the pooled height prior (`heights.pooled_prior`) on the same simulation.
 """
 
 from __future__ import annotations
@@ -69,8 +70,14 @@ def main() -> int:
     parser.add_argument("--nonparametric-radius", default=None,
                         help="comma-separated nonparametric.gradient_radius_cells, one nonparametric estimate each "
                              "(default: the configured one)")
+    parser.add_argument("--pooled", default=None,
+                        help="comma-separated on/off: each field estimated once per setting of heights.pooled_prior "
+                             "(default: the configured one)")
     args = parser.parse_args()
     wanted = args.algorithms.split(",")
+    pooled = None if args.pooled is None else args.pooled.split(",")
+    if pooled is not None and not set(pooled) <= {"on", "off"}:
+        parser.error("--pooled: comma-separated on, off")
     if not set(wanted) <= {"nonparametric", "time-robust"}:
         parser.error("--algorithms: choose from nonparametric, time-robust")
     unknown = [s for s in args.scenarios.split(",") if s not in SCENARIOS]
@@ -89,15 +96,19 @@ def main() -> int:
             source = WarehouseParts(warehouse, cfg)
             heights = source.query(CELL_HEIGHTS_SQL)
             outcomes = {}
-            if "nonparametric" in wanted:
-                radii = ([cfg.nonparametric.gradient_radius_cells] if args.nonparametric_radius is None
-                         else [int(r) for r in args.nonparametric_radius.split(",")])
-                for radius in radii:
-                    label = "nonparametric" if args.nonparametric_radius is None else f"nonparametric, radius {radius}"
-                    outcomes[label] = run_estimate(warehouse, cfg.override(nonparametric__gradient_radius_cells=radius),
-                                                   "nonparametric", client=client)
-            if "time-robust" in wanted:
-                outcomes["time-robust"] = run_estimate(warehouse, cfg, "time-robust", client=client)
+            for setting in pooled or [None]:
+                pcfg = cfg if setting is None else cfg.override(heights__pooled_prior=setting == "on")
+                tail = "" if setting is None else f", pooled {setting}"
+                if "nonparametric" in wanted:
+                    radii = ([cfg.nonparametric.gradient_radius_cells] if args.nonparametric_radius is None
+                             else [int(r) for r in args.nonparametric_radius.split(",")])
+                    for radius in radii:
+                        label = ("nonparametric" if args.nonparametric_radius is None
+                                 else f"nonparametric, radius {radius}") + tail
+                        outcomes[label] = run_estimate(warehouse, pcfg.override(
+                            nonparametric__gradient_radius_cells=radius), "nonparametric", client=client)
+                if "time-robust" in wanted:
+                    outcomes["time-robust" + tail] = run_estimate(warehouse, pcfg, "time-robust", client=client)
             if not args.fields_only:
                 outcomes["parametric"] = run_estimate(warehouse, cfg, "parametric", client=client)
             fields = {a: o.bias_field for a, o in outcomes.items() if a != "parametric"}
@@ -114,11 +125,11 @@ def main() -> int:
                 console.print(f"{name}: {label}: {100 * err['ratio']:.1f}% ({err['rms_error_m']:.1f} m of "
                               f"{err['rms_true_m']:.1f} m, {err['n_cells']:,} cells), RMS error / sd "
                               f"{error_over_sd(field, truth):.2f}")
-            tr = outcomes.get("time-robust")
-            if tr is not None:
+            for tr_label in [a for a in outcomes if a.startswith("time-robust")]:
+                tr = outcomes[tr_label]
                 true_tau = np.array([radars[r].time_bias_s for r in tr.radar_bias["radar"]])
                 est_tau = tr.radar_bias["time_bias_s"].to_numpy()
-                console.print(f"{name}: time-robust time biases {np.round(est_tau, 4).tolist()} "
+                console.print(f"{name}: {tr_label} time biases {np.round(est_tau, 4).tolist()} "
                               f"(sd {np.round(tr.radar_bias['time_bias_sd_s'].to_numpy(), 4).tolist()}), truth in the "
                               f"gauge {np.round(true_tau - true_tau.mean(), 4).tolist()}: largest error "
                               f"{np.max(np.abs(est_tau - (true_tau - true_tau.mean()))):.4f} s")

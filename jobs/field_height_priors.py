@@ -7,13 +7,16 @@ One simulation, one warehouse; each variant is one field estimate on it (its own
 the kept heights are keyed by the fit settings), its relative-shift error against the truth
 (as `jobs/field_accuracy.py`), and what the pass fitted: the RMS and 5/50/95th percentiles of
 the encounters' height offsets and their median sd (site sigmas), from `encounter_heights`.
-The variants (`VARIANTS`): the default, no height unknowns, other constants left free beside
+The variants (`VARIANTS`): the default (the pooled height prior, `heights.pooled_prior`),
+`first-pass` (the pooled prior off: the plots at the first pass's heights), no height unknowns,
+and, all with the pooled prior off, other constants left free beside
 the heights (`encounter_heights.FIELD_HEIGHT_TERMS`), the offset alone, tighter priors on the
 offset and slope, and the day's weather table (the simulator's `weather.csv`) as their prior
 mean; a scenario without weather has the standard atmosphere, so there the weather variants
-run with the prior centred on 0. `pooled-150`: the default pass's own offsets pooled over the
-area (`pooled_weather`) as the prior mean, sd 150 m: a weather prior made from the data. The figures and what they say: README, "The field
-estimators' height pass under misfit".
+run with the prior centred on 0. `pooled-150`: the first pass's own offsets pooled over the
+area (`pooled_weather`, the encounter's own among them) as the prior mean, sd 150 m: a weather
+prior made from the data, the measurement the built pooled prior came from. The figures and
+what they say: README, "The field estimators' height pass under misfit".
 """
 
 from __future__ import annotations
@@ -39,21 +42,23 @@ from pipeline.warehouse.cluster import WarehouseParts, dask_client
 ALL_FREE = encounter_heights.FIELD_HEIGHT_TERMS
 MET = "the day's weather"  # stands for the simulation's weather.csv
 POOLED = "the default pass's offsets"  # stands for them pooled over the area as a weather table (pooled_weather)
+OFF = {"heights__pooled_prior": False}  # the first pass's heights (the variants measured before it was built)
 # name: (config overrides, constants left free beside the heights; None: the default)
 VARIANTS = {
     "default": ({}, None),
+    "first-pass": (OFF, None),
     "no-heights": ({"heights__terms": ""}, None),
-    "no-gain": ({}, ("range", "azimuth", "time")),
-    "no-time": ({}, ("range", "gain", "azimuth")),
-    "range-azimuth": ({}, ("range", "azimuth")),
-    "offset-only": ({"heights__terms": "offset"}, None),
-    "offset-300": ({"heights__prior_offset_m": 300.0}, None),
-    "offset-150": ({"heights__prior_offset_m": 150.0}, None),
-    "offset-300-slope-20": ({"heights__prior_offset_m": 300.0, "heights__prior_slope_m_per_km": 20.0}, None),
-    "offset-50-slope-20": ({"heights__prior_offset_m": 50.0, "heights__prior_slope_m_per_km": 20.0}, None),
-    "weather-150": ({"heights__prior_offset_m": 150.0, "heights__met_file": MET}, None),
-    "weather-50": ({"heights__prior_offset_m": 50.0, "heights__met_file": MET}, None),
-    "pooled-150": ({"heights__prior_offset_m": 150.0, "heights__met_file": POOLED}, None),
+    "no-gain": (OFF, ("range", "azimuth", "time")),
+    "no-time": (OFF, ("range", "gain", "azimuth")),
+    "range-azimuth": (OFF, ("range", "azimuth")),
+    "offset-only": ({**OFF, "heights__terms": "offset"}, None),
+    "offset-300": ({**OFF, "heights__prior_offset_m": 300.0}, None),
+    "offset-150": ({**OFF, "heights__prior_offset_m": 150.0}, None),
+    "offset-300-slope-20": ({**OFF, "heights__prior_offset_m": 300.0, "heights__prior_slope_m_per_km": 20.0}, None),
+    "offset-50-slope-20": ({**OFF, "heights__prior_offset_m": 50.0, "heights__prior_slope_m_per_km": 20.0}, None),
+    "weather-150": ({**OFF, "heights__prior_offset_m": 150.0, "heights__met_file": MET}, None),
+    "weather-50": ({**OFF, "heights__prior_offset_m": 50.0, "heights__met_file": MET}, None),
+    "pooled-150": ({**OFF, "heights__prior_offset_m": 150.0, "heights__met_file": POOLED}, None),
 }
 
 
@@ -78,18 +83,14 @@ def pooled_weather(warehouse, config, client, path: Path) -> Path:
     return path
 
 
-def fitted_offsets(warehouse, config) -> str:
-    """The height pass's offsets for ``config`` (kept in ``encounter_heights``): RMS, percentiles, median sd."""
-    settings = encounter_heights.field_height_settings(config)
-    if settings is None:
+def fitted_offsets(estimator) -> str:
+    """The offsets the estimate placed its plots at (``fitted_heights_``: the pooled prior's second
+    pass when it is on): RMS, percentiles, median sd."""
+    heights = estimator.fitted_heights_
+    if not heights:
         return ""
-    source = WarehouseParts(warehouse, config)  # a new reader: the estimate has just written the stage
-    key = encounter_heights.settings_key(settings, source.geometry)
-    rows = source.query("SELECT * FROM encounter_heights").filter(pl.col("settings_key") == key)
-    if rows.is_empty():
-        return "none kept"
-    off = np.array([v[0] for v in rows["values"].to_list()])
-    sd = np.array([np.sqrt(c[0]) for c in rows["cov"].to_list()])
+    off = np.array([f.values[0] for f in heights.values()])
+    sd = np.array([np.sqrt(f.cov[0, 0]) for f in heights.values()])
     p = np.percentile(off, [5, 50, 95])
     return f"RMS {np.sqrt(np.mean(off**2)):.0f} m; {p[0]:.0f} / {p[1]:.0f} / {p[2]:.0f} m; sd {np.median(sd):.0f} m"
 
@@ -98,7 +99,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="position-b")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--variants", default="default,no-heights,offset-300,offset-150,weather-150",
+    parser.add_argument("--variants", default="default,first-pass,no-heights,offset-150,weather-150",
                         help=f"comma-separated, from {', '.join(VARIANTS)}")
     parser.add_argument("--algorithms", default="nonparametric", help="comma-separated: nonparametric, time-robust")
     parser.add_argument("--workdir", default=None)
@@ -138,7 +139,7 @@ def main() -> int:
                 seconds = time.perf_counter() - t0
                 truth = field_truth(outcome.bias_field, radars, source.frame, source.cell_size_m, heights)
                 err = relative_shift_error(outcome.bias_field, truth[:, 0], truth[:, 1])
-                offsets = fitted_offsets(net.warehouse, cfg)
+                offsets = fitted_offsets(outcome.estimator)
                 line = (f"{100 * err['ratio']:.2f} % ({err['rms_error_m']:.1f} m of {err['rms_true_m']:.0f} m, "
                         f"{err['n_cells']} cells)")
                 console.print(f"{args.scenario} seed {args.seed} {variant} {algorithm}: {line}; offsets {offsets}")

@@ -161,6 +161,10 @@ class HeightsConfig:
     met_file: str  # a weather table (pipeline.met): the prior mean of the offsets; "" centres them on 0
     met_length_km: float  # its observations' reach in space ...
     met_hours: float  # ... and in time (Gaussian scales)
+    pooled_prior: bool  # the field estimators' height pass: each offset held toward its neighbours' (pooled_heights)
+    pooled_offset_m: float  # the prior sd of an offset about its neighbours' leave-one-out mean
+    pooled_length_km: float  # the neighbours' reach in space ...
+    pooled_hours: float  # ... and in time (Gaussian scales, cut at three)
 
     @property
     def term_tuple(self) -> tuple[str, ...]:
@@ -337,6 +341,9 @@ def _check(config: Config) -> None:
                           '"offset" or "" (the reports are true heights)')
     if config.heights.met_length_km <= 0 or config.heights.met_hours <= 0:
         raise ConfigError("heights.met_length_km and heights.met_hours must be positive")
+    if min(config.heights.pooled_offset_m, config.heights.pooled_length_km, config.heights.pooled_hours) <= 0:
+        raise ConfigError("heights.pooled_offset_m, heights.pooled_length_km and heights.pooled_hours must be positive "
+                          "(heights.pooled_prior = false turns the pooled prior off)")
     if config.parametric.reject_sd <= 0:
         raise ConfigError("parametric.reject_sd must be positive (a plot beyond that many sds is left out)")
     for section in ("nonparametric", "time_robust"):

@@ -301,8 +301,9 @@ class ReportBase:
 
 def report_base(warehouse: Warehouse, config: Config) -> ReportBase:
     """The shared part of the reports over the warehouse's current input (see ``ReportBase``)."""
-    from pipeline.estimators.encounter_heights import HeightCache, field_height_settings
+    from pipeline.estimators.encounter_heights import HeightCache, encounter_heights, field_height_settings
     from pipeline.estimators.measurement import NetworkGeometry
+    from pipeline.estimators.pooled_heights import PoolSettings
     from pipeline.products.consistency import fitted_heights, synchronised_distances
 
     sites, frame = warehouse.read_sites(), warehouse.network_frame()
@@ -310,12 +311,16 @@ def report_base(warehouse: Warehouse, config: Config) -> ReportBase:
     with warehouse.connection() as con:
         plots = con.sql("SELECT * FROM encounter_plots ORDER BY encounter_id, time_s, plot_id").pl()
         epochs = con.sql("SELECT * FROM epochs ORDER BY encounter_id, epoch_s, radar").pl()
-    # the field estimators' height fit: what their height pass kept (stage encounter_heights) is reused
-    heights = field_height_settings(config)
+    # the field estimators' height fit: what their height pass kept (stage encounter_heights) is reused;
+    # with the pooled prior, the heights they place the plots at (every encounter's first pass, pooled)
+    heights, pool = field_height_settings(config), PoolSettings.from_config(config.heights)
     kept = None
     if heights is not None:
         with contextlib.closing(WarehouseParts(warehouse, config)) as source:
-            kept = HeightCache.read(source, heights).known()
+            if pool is None:
+                kept = HeightCache.read(source, heights).known()
+            else:
+                kept = {e: f.values for e, f in encounter_heights(source, heights, pool)[0].items()}
     known = fitted_heights(plots, geom, frame, heights, kept)
     before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, config.grid.cell_size_m, heights,
                                     known)

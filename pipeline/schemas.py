@@ -407,6 +407,7 @@ ENCOUNTER_HEIGHTS = _t(
     ("reference_m", pa.float64(), "mean reported height of its plots (the slope's origin), metres"),
     ("values", pa.list_(pa.float64()), "the height unknowns, in heights.terms order (offset m, slope m per km)"),
     ("cov", pa.list_(pa.float64()), "their covariance, row-major, in units of the site sigmas"),
+    ("prior_mean", pa.list_(pa.float64()), "the prior mean they were fitted under (0, or the weather table's), as values"),
     ("n_plots", pa.int64(), "plots of the encounter when fitted"),
     ("plots_checksum", pa.int64(), "xor of their plots' hashes (id, time, range, azimuth, position, height) when fitted"),
     ("settings_key", pa.string(), "hash of the fit settings and the weather table the heights were fitted with"),

@@ -10,6 +10,11 @@ first to run keeps them in the stage table ``encounter_heights`` and the next ta
 from there, encounter by encounter, as long as the encounter's plots and the settings are
 the ones they were fitted from.
 
+With ``heights.pooled_prior`` (the default) the field estimators place the plots at the
+second pass of the pooled height prior (``pooled_heights``, applied by ``pooled``): each
+encounter's offset held toward the leave-one-out mean of its neighbours' first-pass offsets.
+The kept rows stay the first pass's; the second follows from them in closed form, each estimate.
+
 ``height_offset_rows`` makes the published ``height_offsets`` rows of any estimator from its
 per-encounter heights (the parametric estimator's, fitted with the global constants, and
 the field estimators' of this pass).
@@ -31,6 +36,7 @@ from pipeline.estimators.encounter_fit import FitSettings, height_fit_settings
 from pipeline.estimators.height_batch import OwnHeights, own_heights
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.estimators.partitions import encounters_from_table
+from pipeline.estimators.pooled_heights import PoolSettings, pooled_offsets, replace_prior
 from pipeline.estimators.trajectory import HeightProfile
 from pipeline.grid import cell_id_expr, cell_index_exprs
 
@@ -52,11 +58,12 @@ ENCOUNTER_SPANS_SQL = """
 @dataclass(frozen=True)
 class FittedHeights:
     """One encounter's height unknowns: the profile (terms, the slope's origin), their values and
-    covariance (metres, metres per km)."""
+    covariance (metres, metres per km), and the prior mean they were fitted under (None: not known)."""
     encounter_id: str
     profile: HeightProfile
     values: np.ndarray
     cov: np.ndarray
+    prior_mean: np.ndarray | None = None
 
     def correction_m(self, reported_height_m: np.ndarray) -> np.ndarray:
         """True height minus reported altitude at each of ``reported_height_m``."""
@@ -106,7 +113,7 @@ def heights_row(encounter_id: str, fit: OwnHeights) -> dict | None:
         return None
     cov = h.cov + h.gain @ fit.own_cov @ h.gain.T
     return {"encounter_id": encounter_id, "reference_m": fit.model.heights.reference_m, "values": h.own.tolist(),
-            "cov": (0.5 * (cov + cov.T)).ravel().tolist()}
+            "cov": (0.5 * (cov + cov.T)).ravel().tolist(), "prior_mean": fit.model.height_prior_mean.tolist()}
 
 
 @dataclass
@@ -151,7 +158,8 @@ class HeightCache:
         same = self.same
         if new:
             fresh = pl.DataFrame(new, schema={"encounter_id": pl.Utf8, "reference_m": pl.Float64,
-                                              "values": pl.List(pl.Float64), "cov": pl.List(pl.Float64)})
+                                              "values": pl.List(pl.Float64), "cov": pl.List(pl.Float64),
+                                              "prior_mean": pl.List(pl.Float64)})
             fresh = fresh.join(self.spans.select("encounter_id", "n_plots", "plots_checksum"), on="encounter_id",
                                how="left").with_columns(pl.lit(self.key).alias("settings_key"))
             # other settings' rows only for the encounters still there: a nightly weather table changes
@@ -168,31 +176,70 @@ class HeightCache:
             profile = HeightProfile.of(terms, np.array([row["reference_m"]]))
             n = profile.n
             out[row["encounter_id"]] = FittedHeights(row["encounter_id"], profile, np.array(row["values"]),
-                                                     np.array(row["cov"]).reshape(n, n))
+                                                     np.array(row["cov"]).reshape(n, n), np.array(row["prior_mean"]))
         return out, len(new)
 
 
-def encounter_heights(source, settings: FitSettings | None) -> tuple[dict[str, FittedHeights] | None, int,
-                                                                     pl.DataFrame | None]:
+def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings | None = None
+                      ) -> tuple[dict[str, FittedHeights] | None, int, pl.DataFrame | None]:
     """Every encounter's fitted heights, by encounter id: those kept in ``encounter_heights`` for
     the same settings and plots, the others fitted now (one task per encounter_plots partition)
     and kept; how many were fitted now; and the encounters' spans (``ENCOUNTER_SPANS_SQL``).
-    (None, 0, None) without height unknowns. ``source`` is the estimator's PartSource."""
+    With ``pool``, the pooled prior's second pass of them (``pooled``; the first pass is what is
+    kept). (None, 0, None) without height unknowns. ``source`` is the estimator's PartSource."""
     if settings is None or not settings.height_terms:
         return None, 0, None
     cache = HeightCache.read(source, settings)
     new = [] if cache.complete else source.map_parts("encounter_plots", fit_heights, source.geometry, source.frame,
                                                       settings, cache.valid_ids)
     heights, n_new = cache.add(source, new)
+    if pool is not None:
+        heights = pooled(heights, cache.spans, settings, pool)
     return heights, n_new, cache.spans
 
 
+def pooled(heights: dict[str, FittedHeights], spans: pl.DataFrame, settings: FitSettings,
+           pool: PoolSettings) -> dict[str, FittedHeights]:
+    """The pooled height prior's second pass (``pooled_heights``) of the first pass's ``heights``:
+    each encounter's offset prior replaced by one centred on the leave-one-out mean of the other
+    encounters' offsets near it in space and time (their mean positions and times from ``spans``),
+    sd ``pool.offset_sd_m`` widened by that mean's own sd; the other unknowns' priors unchanged.
+    An encounter without neighbours, or without an offset unknown, keeps its first-pass heights."""
+    ids = sorted(e for e, f in heights.items() if "offset" in f.profile.terms and f.values.size)
+    if len(ids) < 2:
+        return heights
+    where = pl.DataFrame({"encounter_id": ids}).join(
+        spans.select("encounter_id", "mean_time_s", "mean_east_m", "mean_north_m"), on="encounter_id", how="left")
+    fitted = [heights[e] for e in ids]
+    at = [f.profile.terms.index("offset") for f in fitted]
+    offset = np.array([f.values[k] for f, k in zip(fitted, at)])
+    var = np.array([f.cov[k, k] for f, k in zip(fitted, at)])
+    mean, mean_var = pooled_offsets(offset, var, *(where[c].to_numpy() for c in ("mean_time_s", "mean_east_m",
+                                                                               "mean_north_m")),
+                                    pool.length_m, pool.time_scale_s)
+    out = dict(heights)
+    for f, k, m, v in zip(fitted, at, mean, mean_var):
+        if not np.isfinite(m):
+            continue
+        old_info = np.array([1.0 / settings.prior_height_sd[t] ** 2 for t in f.profile.terms])
+        old_mean = np.zeros(old_info.size) if f.prior_mean is None else f.prior_mean
+        new_info, new_mean = old_info.copy(), old_mean.copy()
+        new_info[k], new_mean[k] = 1.0 / (pool.offset_sd_m ** 2 + v), m
+        values, cov = replace_prior(f.values, f.cov, old_mean, old_info, new_mean, new_info)
+        out[f.encounter_id] = FittedHeights(f.encounter_id, f.profile, values, cov, new_mean)
+    return out
+
+
 def _kept(source) -> pl.DataFrame:
-    """The kept heights (the view is empty before the first height pass of the warehouse)."""
+    """The kept heights (the view is empty before the first height pass of the warehouse; rows kept
+    before the table had its ``prior_mean`` column count as none kept: they are fitted again)."""
     from pipeline import schemas
 
     empty = pl.from_arrow(schemas.ENCOUNTER_HEIGHTS.schema.empty_table())
-    return source.query("SELECT * FROM encounter_heights").select(empty.columns).cast(dict(empty.schema))
+    kept = source.query("SELECT * FROM encounter_heights")
+    if not set(empty.columns) <= set(kept.columns):
+        return empty
+    return kept.select(empty.columns).cast(dict(empty.schema))
 
 
 def height_offset_rows(algorithm: str, fitted: list[FittedHeights], spans: pl.DataFrame,

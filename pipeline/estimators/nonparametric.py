@@ -29,6 +29,7 @@ from pipeline.estimators.encounter_heights import (
 )
 from pipeline.estimators.field_solve import CellSet, solve_field, supported_keys, unknown_positions
 from pipeline.estimators.measurement import NetworkGeometry, local_view
+from pipeline.estimators.pooled_heights import PoolSettings
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.synchronised import synchronised_positions
 from pipeline.estimators.within_cell import recentred_solves, tuple_changes
@@ -98,6 +99,8 @@ class NonparametricEstimator(Estimator):
     gauge : the ``[gauge]`` section (what fixes the shift shared by all radars of a cell).
     height_fit : how each encounter's height unknowns are fitted before its plots are smoothed
         (None: the reported altitudes are taken as true heights); ``encounter_heights``.
+    height_pool : the pooled height prior (``pooled_heights``: the plots placed at the second pass,
+        each offset held toward its neighbours'); None: at the first pass's heights.
 
     Attributes
     ----------
@@ -115,16 +118,20 @@ class NonparametricEstimator(Estimator):
 
     name = "nonparametric"
 
-    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, height_fit: FitSettings | None = None):
+    def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, height_fit: FitSettings | None = None,
+                 height_pool: PoolSettings | None = None):
         self.config = config
         self.gauge = gauge
         self.height_fit = height_fit
+        self.height_pool = height_pool if height_fit is not None else None
 
     @classmethod
     def from_config(cls, config) -> "NonparametricEstimator":
         """From the ``[nonparametric]`` and ``[gauge]`` sections, and the ``[heights]`` unknowns fitted with
-        the ``[parametric]`` trajectory settings (``encounter_heights.field_height_settings``)."""
-        return cls(config=config.nonparametric, gauge=config.gauge, height_fit=field_height_settings(config))
+        the ``[parametric]`` trajectory settings (``encounter_heights.field_height_settings``), pooled as
+        ``heights.pooled_prior`` says."""
+        return cls(config=config.nonparametric, gauge=config.gauge, height_fit=field_height_settings(config),
+                   height_pool=PoolSettings.from_config(config.heights))
 
     def _fit(self, source: PartSource) -> None:
         geom, frame, cfg = source.geometry, source.frame, self.config
@@ -133,20 +140,27 @@ class NonparametricEstimator(Estimator):
         reference = gauge_reference(self.gauge, geom.radars)
         source.progress(0, 3)
         # the heights kept from the last height pass of these plots; the others are fitted in the
-        # tuples tasks, which read and split the same partitions (one pass over the plots, not two)
+        # tuples tasks, which read and split the same partitions (one pass over the plots, not two).
+        # The pooled prior needs every encounter's first pass before any plot is placed: its own
+        # height pass first (the partitions it reads and splits stay cached for the tuples tasks)
         t0 = time.perf_counter()
-        cache = None if self.height_fit is None else HeightCache.read(source, self.height_fit)
-        self.timings_["heights_s"] = time.perf_counter() - t0
+        if self.height_pool is not None:
+            self._fit_heights(source)
+            cache, known = None, {e: f.values for e, f in self.fitted_heights_.items()}
+        else:
+            cache = None if self.height_fit is None else HeightCache.read(source, self.height_fit)
+            known = None if cache is None else cache.known()
+            self.timings_["heights_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, frame, cfg, source.cell_size_m,
-                                   self.height_fit, None if cache is None else cache.known())
+                                   self.height_fit, known)
         parts = [p for frames, _ in results for p in frames]
         t1 = time.perf_counter()
-        if cache is None:
-            self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = None, 0, None
-        else:
+        if cache is not None:
             self.fitted_heights_, self.n_heights_fitted_ = cache.add(source, [r for _, rows in results for r in rows])
             self.encounter_spans_ = cache.spans
+        elif self.height_pool is None:
+            self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = None, 0, None
         self.timings_["heights_s"] += time.perf_counter() - t1
         t0 += time.perf_counter() - t1  # tuples_s: without keeping the heights
         if not parts:
@@ -187,10 +201,12 @@ class NonparametricEstimator(Estimator):
 
     def _fit_heights(self, source: PartSource) -> None:
         """Each encounter's heights (``fitted_heights_``), fitted or taken from the last height pass of
-        the same plots and settings (``n_heights_fitted_``: how many were fitted now); ``timings_["heights_s"]``.
-        (The time-robust estimator's height pass; this one fits them in its tuples tasks.)"""
+        the same plots and settings (``n_heights_fitted_``: how many were fitted now), pooled with
+        ``height_pool``; ``timings_["heights_s"]``. (The time-robust estimator's height pass; this one
+        uses it with the pooled prior, and otherwise fits the heights in its tuples tasks.)"""
         t0 = time.perf_counter()
-        self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = encounter_heights(source, self.height_fit)
+        self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = encounter_heights(
+            source, self.height_fit, self.height_pool)
         self.timings_["heights_s"] = time.perf_counter() - t0
 
     def _height_offsets(self) -> pl.DataFrame | None:

@@ -21,6 +21,7 @@ from pipeline.estimators.cell_sets import set_dimension
 from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, pair_scores, time_biases
 from pipeline.estimators.encounter_fit import FitSettings
 from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
+from pipeline.estimators.pooled_heights import PoolSettings
 from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
 from pipeline.estimators.field_solve import supported_keys, unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
@@ -225,6 +226,8 @@ class TimeRobustEstimator(NonparametricEstimator):
     config : the ``[nonparametric]`` section (cell groups, lambda choice): stage 2 is shared.
     time_robust : the ``[time_robust]`` section (pairing of segments, support, along-track pass).
     gauge : the ``[gauge]`` section (the common shift of a cell; the common time offset).
+    height_fit, height_pool : the height pass, as the nonparametric estimator's (the same heights:
+        the segment plots are placed at the pooled prior's second pass when it is on).
 
     Attributes
     ----------
@@ -235,15 +238,15 @@ class TimeRobustEstimator(NonparametricEstimator):
     name = "time-robust"
 
     def __init__(self, *, config: NonparametricConfig, time_robust: TimeRobustConfig, gauge: GaugeConfig,
-                 height_fit: FitSettings | None = None):
-        super().__init__(config=config, gauge=gauge, height_fit=height_fit)
+                 height_fit: FitSettings | None = None, height_pool: PoolSettings | None = None):
+        super().__init__(config=config, gauge=gauge, height_fit=height_fit, height_pool=height_pool)
         self.time_robust = time_robust
 
     @classmethod
     def from_config(cls, config) -> "TimeRobustEstimator":
-        """From the ``[nonparametric]``, ``[time_robust]`` and ``[gauge]`` sections."""
+        """From the ``[nonparametric]``, ``[time_robust]``, ``[gauge]`` and ``[heights]`` sections."""
         return cls(config=config.nonparametric, time_robust=config.time_robust, gauge=config.gauge,
-                   height_fit=field_height_settings(config))
+                   height_fit=field_height_settings(config), height_pool=PoolSettings.from_config(config.heights))
 
     def _fit(self, source: PartSource) -> None:
         geom, cfg = source.geometry, self.config
