@@ -47,6 +47,10 @@ OFF = {"heights__pooled_prior": False}  # the first pass's heights (the variants
 VARIANTS = {
     "default": ({}, None),
     "first-pass": (OFF, None),
+    "pooled-altitude-1.5": ({"heights__pooled_altitude_km": 1.5}, None),
+    "pooled-altitude-3": ({"heights__pooled_altitude_km": 3.0}, None),
+    "pooled-sd-100": ({"heights__pooled_offset_m": 100.0}, None),
+    "pooled-sd-250": ({"heights__pooled_offset_m": 250.0}, None),
     "no-heights": ({"heights__terms": ""}, None),
     "no-gain": (OFF, ("range", "azimuth", "time")),
     "no-time": (OFF, ("range", "gain", "azimuth")),

@@ -164,7 +164,8 @@ class HeightsConfig:
     pooled_prior: bool  # the field estimators' height pass: each offset held toward its neighbours' (pooled_heights)
     pooled_offset_m: float  # the prior sd of an offset about its neighbours' leave-one-out mean
     pooled_length_km: float  # the neighbours' reach in space ...
-    pooled_hours: float  # ... and in time (Gaussian scales, cut at three)
+    pooled_hours: float  # ... and in time (Gaussian scales, cut at three) ...
+    pooled_altitude_km: float  # ... and in altitude flown (0: not in the kernel)
 
     @property
     def term_tuple(self) -> tuple[str, ...]:
@@ -341,6 +342,8 @@ def _check(config: Config) -> None:
                           '"offset" or "" (the reports are true heights)')
     if config.heights.met_length_km <= 0 or config.heights.met_hours <= 0:
         raise ConfigError("heights.met_length_km and heights.met_hours must be positive")
+    if config.heights.pooled_altitude_km < 0:
+        raise ConfigError("heights.pooled_altitude_km must be 0 (altitude not in the kernel) or positive")
     if min(config.heights.pooled_offset_m, config.heights.pooled_length_km, config.heights.pooled_hours) <= 0:
         raise ConfigError("heights.pooled_offset_m, heights.pooled_length_km and heights.pooled_hours must be positive "
                           "(heights.pooled_prior = false turns the pooled prior off)")

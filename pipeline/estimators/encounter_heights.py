@@ -28,11 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import polars as pl
-import pyarrow as pa
-import pyarrow.compute as pc
 
 from pipeline import geometry
-from pipeline.estimators.encounter_fit import FitSettings, height_fit_settings
+from pipeline.estimators.base import Prepare
+from pipeline.estimators.encounter_fit import EncounterData, FitSettings, height_fit_settings
 from pipeline.estimators.height_batch import OwnHeights, own_heights
 from pipeline.estimators.measurement import NetworkGeometry
 from pipeline.estimators.partitions import encounters_from_table
@@ -90,14 +89,13 @@ def settings_key(settings: FitSettings, geom: NetworkGeometry) -> str:
     return hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def fit_heights(encounter_plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, settings: FitSettings,
+def fit_heights(encounters: list[EncounterData], geom: NetworkGeometry, settings: FitSettings,
                 skip: frozenset[str] = frozenset()) -> list[dict]:
-    """One encounter_plots partition: each encounter's height unknowns (except those in ``skip``),
-    from one linearised fit at zero biases with the encounter's own constants free under their weak
-    priors, as ``encounter_heights`` rows (without the key columns): ``heights_row``."""
-    if skip:
-        encounter_plots = encounter_plots.filter(pc.invert(pc.is_in(encounter_plots["encounter_id"], pa.array(sorted(skip)))))
-    encounters = encounters_from_table(encounter_plots, geom, frame)
+    """One encounter_plots partition, split into encounters (``partitions.encounters_from_table``):
+    each encounter's height unknowns (except those in ``skip``), from one linearised fit at zero
+    biases with the encounter's own constants free under their weak priors, as ``encounter_heights``
+    rows (without the key columns): ``heights_row``."""
+    encounters = [d for d in encounters if d.encounter_id not in skip]
     fits = own_heights(encounters, geom, settings) if encounters else []  # compiled or plain: settings.compiled
     return [row for row in (heights_row(d.encounter_id, f) for d, f in zip(encounters, fits)) if row is not None]
 
@@ -190,8 +188,10 @@ def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings |
     if settings is None or not settings.height_terms:
         return None, 0, None
     cache = HeightCache.read(source, settings)
-    new = [] if cache.complete else source.map_parts("encounter_plots", fit_heights, source.geometry, source.frame,
-                                                      settings, cache.valid_ids)
+    # the partitions split into encounters once per process and kept (the nonparametric tuples' next pass)
+    new = [] if cache.complete else source.map_parts(
+        "encounter_plots", fit_heights, source.geometry, settings, cache.valid_ids,
+        prepare=Prepare.of(encounters_from_table, source.geometry, source.frame))
     heights, n_new = cache.add(source, new)
     if pool is not None:
         heights = pooled(heights, cache.spans, settings, pool)
@@ -202,7 +202,8 @@ def pooled(heights: dict[str, FittedHeights], spans: pl.DataFrame, settings: Fit
            pool: PoolSettings) -> dict[str, FittedHeights]:
     """The pooled height prior's second pass (``pooled_heights``) of the first pass's ``heights``:
     each encounter's offset prior replaced by one centred on the leave-one-out mean of the other
-    encounters' offsets near it in space and time (their mean positions and times from ``spans``),
+    encounters' offsets near it in space, time and altitude flown (their mean positions and times from
+    ``spans``, their mean reported heights),
     sd ``pool.offset_sd_m`` widened by that mean's own sd; the other unknowns' priors unchanged.
     An encounter without neighbours, or without an offset unknown, keeps its first-pass heights."""
     ids = sorted(e for e, f in heights.items() if "offset" in f.profile.terms and f.values.size)
@@ -216,7 +217,8 @@ def pooled(heights: dict[str, FittedHeights], spans: pl.DataFrame, settings: Fit
     var = np.array([f.cov[k, k] for f, k in zip(fitted, at)])
     mean, mean_var = pooled_offsets(offset, var, *(where[c].to_numpy() for c in ("mean_time_s", "mean_east_m",
                                                                                "mean_north_m")),
-                                    pool.length_m, pool.time_scale_s)
+                                    pool.length_m, pool.time_scale_s,
+                                    np.array([f.profile.reference_m for f in fitted]), pool.altitude_m)
     out = dict(heights)
     for f, k, m, v in zip(fitted, at, mean, mean_var):
         if not np.isfinite(m):

@@ -19,18 +19,17 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig
-from pipeline.estimators.base import EstimationError, Estimator, PartSource, gauge_reference, register
+from pipeline.estimators.base import EstimationError, Estimator, PartSource, Prepare, gauge_reference, register
 from pipeline.estimators.cell_sets import accumulate_cell, set_dimension, tuple_scores
-from pipeline.estimators.encounter_fit import FitSettings
+from pipeline.estimators.encounter_fit import EncounterData, FitSettings
 from pipeline.estimators.encounter_heights import (
     FittedHeights, HeightCache, encounter_heights, field_height_settings, height_offset_rows, heights_row,
 )
 from pipeline.estimators.field_solve import CellSet, solve_field, supported_keys, unknown_positions
 from pipeline.estimators.measurement import NetworkGeometry, local_view
 from pipeline.estimators.pooled_heights import PoolSettings
-from pipeline.estimators.partitions import cell_sets_table
+from pipeline.estimators.partitions import cell_sets_table, encounters_from_table
 from pipeline.estimators.synchronised import synchronised_positions
 from pipeline.estimators.within_cell import recentred_solves, tuple_changes
 from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr
@@ -152,8 +151,8 @@ class NonparametricEstimator(Estimator):
             known = None if cache is None else cache.known()
             self.timings_["heights_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, frame, cfg, source.cell_size_m,
-                                   self.height_fit, known)
+        results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, cfg, source.cell_size_m,
+                                   self.height_fit, known, prepare=Prepare.of(encounters_from_table, geom, frame))
         parts = [p for frames, _ in results for p in frames]
         t1 = time.perf_counter()
         if cache is not None:
@@ -319,13 +318,14 @@ class NonparametricEstimator(Estimator):
         return self.bias_field_.drop("_d_rho_e", "_d_rho_n", "_d_az_e", "_d_az_n")
 
 
-def _tuples_part(plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame,
+def _tuples_part(encounters: list[EncounterData], epochs: pa.Table | None, geom: NetworkGeometry,
                  cfg: NonparametricConfig, cell_size_m: float, height_fit: FitSettings | None,
                  known: dict | None) -> list[tuple[list[pl.DataFrame], list[dict]]]:
-    """One encounter partition's tuples (``synchronised_positions``) and the ``encounter_heights`` rows
-    of the encounters whose heights it fitted (those not in ``known``)."""
+    """One encounter partition's tuples (``synchronised_positions``; its plots split into encounters,
+    prepared once per process and kept for the height pass's map, or the next estimate's) and the
+    ``encounter_heights`` rows of the encounters whose heights it fitted (those not in ``known``)."""
     fitted: dict = {}
-    frames = synchronised_positions(plots, epochs, geom, frame, cfg, cell_size_m, height_fit, known, fitted)
+    frames = synchronised_positions(encounters, epochs, geom, cfg, cell_size_m, height_fit, known, fitted)
     rows = [heights_row(e, f) for e, f in fitted.items()]
     return [(frames, [r for r in rows if r is not None])]
 

@@ -9,9 +9,12 @@ is. The pooled prior is a second pass over the first pass's results:
 
 1. the first pass: every encounter's heights under the ``[heights]`` priors (kept as today);
 2. per encounter, the **leave-one-out pooled offset**: the mean of the *other* encounters'
-   first-pass offsets, each weighted by a Gaussian kernel in distance and time (``pooled_length_km``,
-   ``pooled_hours``; cut at three scales) over its variance, so that an offset the data hardly
-   hold counts little; the encounter's own offset is left out, so it is not its own prior;
+   first-pass offsets, each weighted by a Gaussian kernel in distance, time and, with
+   ``pooled_altitude_km`` > 0, the altitude flown (``pooled_length_km``, ``pooled_hours``; cut at
+   three scales) over its variance, so that an offset the data hardly hold counts little (a warm
+   day's offset grows with altitude, ~35 m per km at ISA+10: the altitude scale keeps a high
+   flight's prior from the low ones'); the encounter's own offset is left out, so it is not its
+   own prior;
 3. the second pass: the same linearised fit with the offset's prior replaced by a normal one
    centred on the pooled offset, of variance ``pooled_offset_m**2`` (how far the true offset may
    stand from its neighbours' mean) plus the pooled mean's own variance. The fit is a linear
@@ -40,26 +43,32 @@ REACH = 3.0  # kernel scales beyond which an encounter is no neighbour
 @dataclass(frozen=True)
 class PoolSettings:
     """The pooled height prior: the offset's prior sd about its neighbours' mean (m) and the
-    kernel's length (m) and time (s) scales."""
+    kernel's length (m), time (s) and altitude (m; 0: not in the kernel) scales."""
     offset_sd_m: float
     length_m: float
     time_scale_s: float
+    altitude_m: float = 0.0
 
     @classmethod
     def from_config(cls, heights) -> "PoolSettings | None":
         """From ``[heights]``; None when ``pooled_prior`` is off or the offset is not an unknown."""
         if not heights.pooled_prior or "offset" not in heights.term_tuple:
             return None
-        return cls(heights.pooled_offset_m, heights.pooled_length_km * 1000.0, heights.pooled_hours * 3600.0)
+        return cls(heights.pooled_offset_m, heights.pooled_length_km * 1000.0, heights.pooled_hours * 3600.0,
+                   heights.pooled_altitude_km * 1000.0)
 
 
 def neighbour_pairs(time_s: np.ndarray, east_m: np.ndarray, north_m: np.ndarray, length_m: float,
-                    time_scale_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    time_scale_s: float, altitude_m: np.ndarray | None = None,
+                    altitude_scale_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every ordered pair (i, j), i != j, of encounters within ``REACH`` kernel scales of each other
-    (distance over ``length_m`` and time over ``time_scale_s`` combined), sorted by (i, j), with its
-    kernel weight exp(-z^2 / 2)."""
-    points = np.column_stack([np.asarray(east_m, float) / length_m, np.asarray(north_m, float) / length_m,
-                              np.asarray(time_s, float) / time_scale_s])
+    (distance over ``length_m``, time over ``time_scale_s`` and, with ``altitude_scale_m`` > 0,
+    altitude over it, combined), sorted by (i, j), with its kernel weight exp(-z^2 / 2)."""
+    columns = [np.asarray(east_m, float) / length_m, np.asarray(north_m, float) / length_m,
+               np.asarray(time_s, float) / time_scale_s]
+    if altitude_scale_m > 0:
+        columns.append(np.asarray(altitude_m, float) / altitude_scale_m)
+    points = np.column_stack(columns)
     if points.shape[0] < 2:
         empty = np.zeros(0, np.int64)
         return empty, empty, np.zeros(0)
@@ -73,14 +82,15 @@ def neighbour_pairs(time_s: np.ndarray, east_m: np.ndarray, north_m: np.ndarray,
 
 
 def pooled_offsets(offset_m: np.ndarray, var_m2: np.ndarray, time_s: np.ndarray, east_m: np.ndarray,
-                   north_m: np.ndarray, length_m: float, time_scale_s: float) -> tuple[np.ndarray, np.ndarray]:
+                   north_m: np.ndarray, length_m: float, time_scale_s: float, altitude_m: np.ndarray | None = None,
+                   altitude_scale_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Per encounter, the leave-one-out pooled offset and its variance: the mean of the other
     encounters' offsets with weights kernel / variance (``neighbour_pairs``), and the variance of
     that mean taking the offsets as independent, sum(w^2 var) / sum(w)^2. NaN for an encounter
     with no neighbour."""
     offset_m, var_m2 = np.asarray(offset_m, float), np.asarray(var_m2, float)
     n = offset_m.size
-    i, j, k = neighbour_pairs(time_s, east_m, north_m, length_m, time_scale_s)
+    i, j, k = neighbour_pairs(time_s, east_m, north_m, length_m, time_scale_s, altitude_m, altitude_scale_m)
     w = k / var_m2[j]
     total = np.bincount(i, weights=w, minlength=n)
     mean = np.full(n, np.nan)

@@ -12,21 +12,20 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from pipeline import geometry
 from pipeline.config import NonparametricConfig
-from pipeline.estimators.encounter_fit import FitSettings, at_fitted_heights
+from pipeline.estimators.encounter_fit import EncounterData, FitSettings, at_fitted_heights
 from pipeline.estimators.measurement import NetworkGeometry, position_information
-from pipeline.estimators.partitions import encounters_from_table
 from pipeline.estimators.trajectory import smooth_track
 from pipeline.grid import cell_index_exprs
 
 
 def synchronised_positions(
-    plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame, cfg: NonparametricConfig,
+    encounters: list[EncounterData], epochs: pa.Table | None, geom: NetworkGeometry, cfg: NonparametricConfig,
     cell_size_m: float, height_fit: FitSettings | None = None, known_heights: dict | None = None,
     fitted_now: dict | None = None,
 ) -> list[pl.DataFrame]:
-    """One encounter partition: every radar's smoothed track evaluated at the encounter's epochs.
+    """One encounter partition (split into encounters, ``partitions.encounters_from_table``): every
+    radar's smoothed track evaluated at the encounter's epochs.
 
     With ``height_fit`` (settings with height unknowns) the plots are first placed at each
     encounter's fitted true heights (``encounter_fit.at_fitted_heights``; ``known_heights``:
@@ -42,7 +41,6 @@ def synchronised_positions(
     ep = pl.from_arrow(epochs)
     wanted = {(e, r): g["epoch_s"].to_numpy() for (e, r), g in ep.group_by(["encounter_id", "radar"], maintain_order=True)}
     rows = []
-    encounters = encounters_from_table(plots, geom, frame)
     if height_fit is not None:
         encounters, _ = at_fitted_heights(encounters, geom, height_fit, known_heights, fitted_now)
     for enc in encounters:

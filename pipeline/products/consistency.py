@@ -23,8 +23,8 @@ def synchronised_distances(encounter_plots: pl.DataFrame, epochs: pl.DataFrame, 
     """One row per epoch and pair of radars: the distance between their synchronised positions
     (with ``height_fit``, at each encounter's fitted true heights; ``known_heights`` by encounter
     id where they are fitted already)."""
-    parts = synchronised_positions(encounter_plots.to_arrow(), epochs.to_arrow(), geom, frame, cfg, cell_size_m,
-                                   height_fit, known_heights)
+    parts = synchronised_positions(encounters_from_table(encounter_plots.to_arrow(), geom, frame), epochs.to_arrow(),
+                                   geom, cfg, cell_size_m, height_fit, known_heights)
     if not parts:
         return pl.DataFrame(schema={"radar_a": pl.Utf8, "radar_b": pl.Utf8, "distance_m": pl.Float64, "cell_col": pl.Int64,
                                     "cell_row": pl.Int64})
