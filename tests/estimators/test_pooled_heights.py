@@ -62,7 +62,7 @@ def test_replacing_the_prior_is_the_fit_under_the_other_prior(tiny_network):
     heights fitted with the 150 m prior, values and covariance."""
     source = WarehouseParts(tiny_network["warehouse"], tiny_network["config"], None)
     data = encounters_from_table(pq.read_table(source.part_files("encounter_plots")[0]), source.geometry, source.frame)
-    data = data[:5]
+    assert len(data) >= 3
     settings = field_height_settings(tiny_network["config"])
     tight = dataclasses.replace(settings, prior_height_sd={**settings.prior_height_sd, "offset": 150.0})
     old_info = np.array([1 / settings.prior_height_sd[t] ** 2 for t in settings.height_terms])
@@ -72,8 +72,8 @@ def test_replacing_the_prior_is_the_fit_under_the_other_prior(tiny_network):
         zero = np.zeros(old_info.size)
         values, new_cov = replace_prior(wide.heights.own, cov(wide), zero, old_info, zero, new_info)
         assert abs(narrow.heights.own[0] - wide.heights.own[0]) > 1.0  # the prior matters here
-        np.testing.assert_allclose(values, narrow.heights.own, rtol=0, atol=1e-6 * (1 + np.abs(values)))
-        np.testing.assert_allclose(new_cov, cov(narrow), rtol=1e-6)
+        np.testing.assert_allclose(values, narrow.heights.own, rtol=0, atol=1e-6)  # metres, m per km
+        np.testing.assert_allclose(new_cov, cov(narrow), rtol=1e-6, atol=1e-9)
 
 
 def test_the_second_pass_holds_an_offset_toward_its_neighbours(config):
