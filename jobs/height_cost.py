@@ -104,8 +104,8 @@ def main() -> int:
             ratios = sorted(b / a - 1 for a, b in zip(off, bare))
             pool = sorted(b / a - 1 for a, b in zip(bare, on))
             print(f"{algorithm}: heights on, pooled prior off {statistics.median(bare):.2f} s CPU (median); cost "
-                  f"+{100 * statistics.median(ratios):.0f} % ({100 * ratios[0]:+.0f} to {100 * ratios[-1]:+.0f} %); "
-                  f"the pooled prior's own: +{100 * statistics.median(pool):.0f} % "
+                  f"{100 * statistics.median(ratios):+.0f} % ({100 * ratios[0]:+.0f} to {100 * ratios[-1]:+.0f} %); "
+                  f"the pooled prior's own: {100 * statistics.median(pool):+.0f} % "
                   f"({100 * pool[0]:+.0f} to {100 * pool[-1]:+.0f} %)")
     print(f"warehouse in {work}")
     return 0
