@@ -19,17 +19,17 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig
-from pipeline.estimators.base import EstimationError, Estimator, PartSource, gauge_reference, register
+from pipeline.estimators.base import EstimationError, Estimator, PartSource, Prepare, gauge_reference, register
 from pipeline.estimators.cell_sets import accumulate_cell, set_dimension, tuple_scores
-from pipeline.estimators.encounter_fit import FitSettings
+from pipeline.estimators.encounter_fit import EncounterData, FitSettings
 from pipeline.estimators.encounter_heights import (
     FittedHeights, HeightCache, encounter_heights, field_height_settings, height_offset_rows, heights_row,
 )
 from pipeline.estimators.field_solve import CellSet, solve_field, supported_keys, unknown_positions
 from pipeline.estimators.measurement import NetworkGeometry, local_view
-from pipeline.estimators.partitions import cell_sets_table
+from pipeline.estimators.pooled_heights import PoolSettings
+from pipeline.estimators.partitions import cell_sets_table, encounters_from_table
 from pipeline.estimators.synchronised import synchronised_positions
 from pipeline.estimators.within_cell import recentred_solves, tuple_changes
 from pipeline.grid import cell_centres, cell_group_expr, cell_id_expr
@@ -102,6 +102,8 @@ class NonparametricEstimator(Estimator):
         time-robust segment pairs) in compiled loops; False: their numpy references (the
         benchmark's plain reference, ``jobs/field_reference.py``). The heights' own fits follow
         ``height_fit.compiled``.
+    height_pool : the pooled height prior (``pooled_heights``: the plots placed at the second pass,
+        each offset held toward its neighbours'); None: at the first pass's heights.
 
     Attributes
     ----------
@@ -120,17 +122,20 @@ class NonparametricEstimator(Estimator):
     name = "nonparametric"
 
     def __init__(self, *, config: NonparametricConfig, gauge: GaugeConfig, height_fit: FitSettings | None = None,
-                 compiled: bool = True):
+                 height_pool: PoolSettings | None = None, compiled: bool = True):
         self.config = config
         self.gauge = gauge
         self.height_fit = height_fit
+        self.height_pool = height_pool if height_fit is not None else None
         self.compiled = compiled
 
     @classmethod
     def from_config(cls, config) -> "NonparametricEstimator":
         """From the ``[nonparametric]`` and ``[gauge]`` sections, and the ``[heights]`` unknowns fitted with
-        the ``[parametric]`` trajectory settings (``encounter_heights.field_height_settings``)."""
-        return cls(config=config.nonparametric, gauge=config.gauge, height_fit=field_height_settings(config))
+        the ``[parametric]`` trajectory settings (``encounter_heights.field_height_settings``), pooled as
+        ``heights.pooled_prior`` says."""
+        return cls(config=config.nonparametric, gauge=config.gauge, height_fit=field_height_settings(config),
+                   height_pool=PoolSettings.from_config(config.heights))
 
     def _fit(self, source: PartSource) -> None:
         geom, frame, cfg = source.geometry, source.frame, self.config
@@ -139,20 +144,27 @@ class NonparametricEstimator(Estimator):
         reference = gauge_reference(self.gauge, geom.radars)
         source.progress(0, 3)
         # the heights kept from the last height pass of these plots; the others are fitted in the
-        # tuples tasks, which read and split the same partitions (one pass over the plots, not two)
+        # tuples tasks, which read and split the same partitions (one pass over the plots, not two).
+        # The pooled prior needs every encounter's first pass before any plot is placed: its own
+        # height pass first (the partitions it reads and splits stay cached for the tuples tasks)
         t0 = time.perf_counter()
-        cache = None if self.height_fit is None else HeightCache.read(source, self.height_fit)
-        self.timings_["heights_s"] = time.perf_counter() - t0
+        if self.height_pool is not None:
+            self._fit_heights(source)
+            cache, known = None, {e: f.values for e, f in self.fitted_heights_.items()}
+        else:
+            cache = None if self.height_fit is None else HeightCache.read(source, self.height_fit)
+            known = None if cache is None else cache.known()
+            self.timings_["heights_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, frame, cfg, source.cell_size_m,
-                                   self.height_fit, None if cache is None else cache.known(), self.compiled)
+        results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, cfg, source.cell_size_m,
+                                   self.height_fit, known, self.compiled, prepare=Prepare.of(encounters_from_table, geom, frame))
         parts = [p for frames, _ in results for p in frames]
         t1 = time.perf_counter()
-        if cache is None:
-            self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = None, 0, None
-        else:
+        if cache is not None:
             self.fitted_heights_, self.n_heights_fitted_ = cache.add(source, [r for _, rows in results for r in rows])
             self.encounter_spans_ = cache.spans
+        elif self.height_pool is None:
+            self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = None, 0, None
         self.timings_["heights_s"] += time.perf_counter() - t1
         t0 += time.perf_counter() - t1  # tuples_s: without keeping the heights
         if not parts:
@@ -193,10 +205,12 @@ class NonparametricEstimator(Estimator):
 
     def _fit_heights(self, source: PartSource) -> None:
         """Each encounter's heights (``fitted_heights_``), fitted or taken from the last height pass of
-        the same plots and settings (``n_heights_fitted_``: how many were fitted now); ``timings_["heights_s"]``.
-        (The time-robust estimator's height pass; this one fits them in its tuples tasks.)"""
+        the same plots and settings (``n_heights_fitted_``: how many were fitted now), pooled with
+        ``height_pool``; ``timings_["heights_s"]``. (The time-robust estimator's height pass; this one
+        uses it with the pooled prior, and otherwise fits the heights in its tuples tasks.)"""
         t0 = time.perf_counter()
-        self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = encounter_heights(source, self.height_fit)
+        self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = encounter_heights(
+            source, self.height_fit, self.height_pool)
         self.timings_["heights_s"] = time.perf_counter() - t0
 
     def _height_offsets(self) -> pl.DataFrame | None:
@@ -311,13 +325,15 @@ class NonparametricEstimator(Estimator):
         return self.bias_field_.drop("_d_rho_e", "_d_rho_n", "_d_az_e", "_d_az_n")
 
 
-def _tuples_part(plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame,
+def _tuples_part(encounters: list[EncounterData], epochs: pa.Table | None, geom: NetworkGeometry,
                  cfg: NonparametricConfig, cell_size_m: float, height_fit: FitSettings | None,
                  known: dict | None, compiled: bool = True) -> list[tuple[list[pl.DataFrame], list[dict]]]:
-    """One encounter partition's tuples (``synchronised_positions``, its kernels ``compiled`` or not) and
-    the ``encounter_heights`` rows of the encounters whose heights it fitted (those not in ``known``)."""
+    """One encounter partition's tuples (``synchronised_positions``, its kernels ``compiled`` or not;
+    its plots split into encounters, prepared once per process and kept for the height pass's map,
+    or the next estimate's) and the ``encounter_heights`` rows of the encounters whose heights it
+    fitted (those not in ``known``)."""
     fitted: dict = {}
-    frames = synchronised_positions(plots, epochs, geom, frame, cfg, cell_size_m, height_fit, known, fitted, compiled)
+    frames = synchronised_positions(encounters, epochs, geom, cfg, cell_size_m, height_fit, known, fitted, compiled)
     rows = [heights_row(e, f) for e, f in fitted.items()]
     return [(frames, [r for r in rows if r is not None])]
 
