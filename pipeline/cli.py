@@ -227,7 +227,18 @@ def _progress() -> Progress:
 
 
 # ---- simulate ---------------------------------------------------------------
-@main.command()
+class _SimulateCommand(click.Command):
+    """`simulate`, whose help lists the scenarios from ``simulation.simulate.SCENARIOS`` itself."""
+
+    def format_epilog(self, ctx, formatter):
+        from pipeline.simulation.simulate import SCENARIOS
+
+        with formatter.section("Scenarios"):
+            formatter.write_dl([(s.name, s.description) for s in SCENARIOS.values()])
+        super().format_epilog(ctx, formatter)
+
+
+@main.command(cls=_SimulateCommand)
 @click.argument("scenario")
 @click.argument("out_dir", type=click.Path(file_okay=False))
 @click.option("--seed", type=int, default=1, show_default=True, help="Random seed; the same seed gives the same files.")
@@ -247,13 +258,11 @@ def _progress() -> Progress:
 def simulate(config: Config, scenario, out_dir, seed, hours, flights, start, fmt, adsb, steps, drifts):
     """Simulate a radar network with known biases: raw logs, a sites file and the truth.
 
-    SCENARIO is one of: constant, gain, time, time-oneway, outliers, position, position-b, position-corridors, position-sparse, demo, tiny, network, pressure, pressure-tiny, primary, primary-large, primary-tiny, psr-ssr.
+    SCENARIO is one of the scenarios listed below.
     """
-    from pipeline.simulation.simulate import SCENARIOS, scenario_by_name, simulate as run_simulation
+    from pipeline.simulation.simulate import scenario_by_name, simulate as run_simulation
     from pipeline.simulation.files import write_simulation
 
-    if scenario not in SCENARIOS:
-        raise KeyError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
     spec = scenario_by_name(scenario, hours, flights, adsb)
     if start is not None:
         import dataclasses

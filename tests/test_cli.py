@@ -23,6 +23,15 @@ def test_every_command_has_help(name):
     assert result.exit_code == 0 and "Usage:" in result.output
 
 
+def test_simulate_help_lists_every_scenario_from_the_one_list():
+    from pipeline.simulation.simulate import SCENARIOS
+
+    result = CliRunner().invoke(main, ["simulate", "--help"], terminal_width=200)
+    listed = result.output.split("Scenarios:")[1].splitlines()
+    names = [line.split()[0] for line in listed if line.startswith("  ") and not line.startswith("    ")]
+    assert result.exit_code == 0 and names == list(SCENARIOS)
+
+
 def test_simulate_is_reproducible(tmp_path):
     runner = CliRunner()
     for d in ("a", "b"):
