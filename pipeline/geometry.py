@@ -194,11 +194,15 @@ def plot_to_geodetic(
 def ecef_to_plot(site_ecef, site_rotation, ecef) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Slant range (m), azimuth (deg, [0, 360)) and ellipsoidal height (m) of a point."""
     ecef = np.asarray(ecef, float)
-    enu = _apply(site_rotation, ecef - site_ecef)
-    range_m = np.linalg.norm(enu, axis=-1)
-    azimuth = wrap_azimuth_deg(np.degrees(np.arctan2(enu[..., 0], enu[..., 1])))
+    range_m, azimuth = enu_to_range_azimuth(_apply(site_rotation, ecef - site_ecef))
     _, _, h = ecef_to_geodetic(ecef)
     return range_m, azimuth, h
+
+
+def enu_to_range_azimuth(enu) -> tuple[np.ndarray, np.ndarray]:
+    """Slant range (m) and azimuth (deg, [0, 360)) of points (..., 3) in a site's East-North-Up."""
+    enu = np.asarray(enu, float)
+    return np.linalg.norm(enu, axis=-1), wrap_azimuth_deg(np.degrees(np.arctan2(enu[..., 0], enu[..., 1])))
 
 
 def height_slopes(frame: Frame, lat_deg, lon_deg) -> np.ndarray:
@@ -212,11 +216,20 @@ def height_slopes(frame: Frame, lat_deg, lon_deg) -> np.ndarray:
     return -normal[..., :2] / normal[..., 2:3]
 
 
+SOLVE_BLOCK = 1 << 18  # points per block of a large horizontal_to_ecef: its temporaries stay some 50 MB
+
+
 def horizontal_to_ecef(frame: Frame, east_m, north_m, height_m, iterations: int = 4) -> np.ndarray:
-    """ECEF of the point at horizontal (east, north) in ``frame`` with the given ellipsoidal height."""
+    """ECEF of the point at horizontal (east, north) in ``frame`` with the given ellipsoidal height.
+
+    Newton on the frame's up coordinate until every point's height is within 1e-6 m. More than
+    ``SOLVE_BLOCK`` points (1-D) are solved a block at a time with the iterations of the whole
+    (the same arithmetic per point: the same bits as solving them at once, in a tenth the memory)."""
     east_m = np.asarray(east_m, float)
     north_m = np.asarray(north_m, float)
     height_m = np.asarray(height_m, float)
+    if east_m.ndim == 1 and east_m.size > SOLVE_BLOCK and east_m.shape == north_m.shape == height_m.shape:
+        return _horizontal_to_ecef_blocks(frame, east_m, north_m, height_m, iterations)
     r = _MEAN_EARTH_RADIUS_M + frame.height_m
     up = np.sqrt(np.maximum((r + height_m - frame.height_m) ** 2 - east_m**2 - north_m**2, 0.0)) - r
     for _ in range(iterations):
@@ -225,9 +238,37 @@ def horizontal_to_ecef(frame: Frame, east_m, north_m, height_m, iterations: int 
         error = h - height_m
         if np.all(np.abs(error) < 1e-6):
             break
-        normal_in_frame = _apply(frame.rotation, enu_rotation(lat, lon)[..., 2, :])
+        normal_in_frame = _apply(frame.rotation, enu_up(lat, lon))  # the up row alone: no (n, 3, 3) rotations
         up = up - error / normal_in_frame[..., 2]
     return frame.from_enu(np.stack([east_m, north_m, up], axis=-1))
+
+
+def _horizontal_to_ecef_blocks(frame: Frame, east_m, north_m, height_m, iterations: int) -> np.ndarray:
+    """``horizontal_to_ecef`` of many points a block at a time: each iteration's next up is made for
+    every block, and taken unless every point had converged (the whole's stopping rule). No block is
+    shorter than ``SOLVE_BLOCK`` (the remainder joins the last), as a one-row matrix product is
+    computed otherwise."""
+    n = east_m.size
+    starts = list(range(0, n - SOLVE_BLOCK, SOLVE_BLOCK)) if n % SOLVE_BLOCK else list(range(0, n, SOLVE_BLOCK))
+    blocks = [slice(a, b) for a, b in zip(starts, starts[1:] + [n])]
+    r = _MEAN_EARTH_RADIUS_M + frame.height_m
+    up, next_up = np.empty(n), np.empty(n)
+    for b in blocks:
+        up[b] = np.sqrt(np.maximum((r + height_m[b] - frame.height_m) ** 2 - east_m[b] ** 2 - north_m[b] ** 2, 0.0)) - r
+    for _ in range(iterations):
+        converged = True
+        for b in blocks:
+            lat, lon, h = ecef_to_geodetic(frame.from_enu(np.stack([east_m[b], north_m[b], up[b]], axis=-1)))
+            error = h - height_m[b]
+            converged = converged and bool(np.all(np.abs(error) < 1e-6))
+            next_up[b] = up[b] - error / _apply(frame.rotation, enu_up(lat, lon))[..., 2]
+        if converged:
+            break
+        up, next_up = next_up, up
+    out = np.empty((n, 3))
+    for b in blocks:
+        out[b] = frame.from_enu(np.stack([east_m[b], north_m[b], up[b]], axis=-1))
+    return out
 
 
 def network_frame(site_lats, site_lons) -> Frame:

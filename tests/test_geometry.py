@@ -117,3 +117,22 @@ def test_round_trip_property(lat, lon, rng_km, az, h):
     assert abs(r2[0] - range_m) < 1e-3
     assert abs(g.wrap_difference_deg(az2[0] - az)) < 1e-7
     assert abs(h2[0] - h) < 1e-3
+
+
+
+def test_horizontal_to_ecef_in_blocks_gives_the_bits_of_the_whole(monkeypatch):
+    # 10-300 km out the Newton stops after one step; the last 1,003 points, 1,000-1,200 km out, need
+    # two, which the whole then takes for every point: blocks solved on their own would differ
+    rng = np.random.default_rng(3)
+    frame = g.Frame(57.0, 60.5, 0.0)
+    distance = np.r_[rng.uniform(1e4, 3e5, 4_000), rng.uniform(1e6, 1.2e6, 1_003)]
+    bearing = rng.uniform(0, 2 * np.pi, distance.size)
+    east, north, h = distance * np.sin(bearing), distance * np.cos(bearing), rng.uniform(0.0, 20_000.0, distance.size)
+    whole = g.horizontal_to_ecef(frame, east, north, h)
+    own = g.horizontal_to_ecef(frame, east[:1000], north[:1000], h[:1000])
+    assert not np.array_equal(own, whole[:1000])  # a block alone stops a step earlier
+    monkeypatch.setattr(g, "SOLVE_BLOCK", 1_000)  # five blocks, the last of 1,003 points
+    blocks = g.horizontal_to_ecef(frame, east, north, h)
+    assert np.array_equal(blocks, whole)
+    _, _, back = g.ecef_to_geodetic(blocks)
+    assert np.abs(back - h).max() < 1e-6

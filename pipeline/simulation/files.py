@@ -77,7 +77,8 @@ def write_logs(sim: Simulation, logs: Path, fmt: str = "csv") -> None:
     sites = {r.site.id: r.site for r in sim.scenario.radars}
     day = sim.scenario.start.date().isoformat()
     captured = []
-    for (radar,), part in sim.plots.partition_by("radar", as_dict=True, maintain_order=True).items():
+    for radar in sim.plots["radar"].unique(maintain_order=True):  # one radar's plots at a time, in time order
+        part = sim.plots.filter(pl.col("radar") == radar)
         if fmt == "csv":
             with gzip.open(logs / f"{radar}.csv.gz", "wb", compresslevel=3) as fh:
                 raw_log(part).write_csv(fh)

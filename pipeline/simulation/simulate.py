@@ -428,9 +428,7 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
     with tempfile.TemporaryDirectory(prefix="radar-bias-sim-") as folder:
         ecef = _ChunkEcef(frame, None if traffic.held else Path(folder))
         tables = [_radar_plots(rng, scenario, radar, traffic, ecef, identity) for radar in scenario.radars]
-    plots = pl.concat(tables)
-    del tables  # a network-day's plots are held once, then once sorted
-    plots = plots.sort("time_s")
+    plots = _in_time_order(tables)
     adsb = None
     if scenario.adsb is not None:  # its own generator: the radar plots are those of the scenario without ADS-B
         def pressure(height_m, east_m, north_m, t_s):
@@ -439,6 +437,22 @@ def simulate(scenario: Scenario, seed: int = 1) -> Simulation:
         adsb = adsb_reports(np.random.default_rng([seed, 21]), scenario.adsb, frame, traffic.samples(), addresses,
                             mode_s, scenario.start.timestamp(), pressure, _hermite)
     return Simulation(scenario, seed, plots, traffic, frame, adsb)
+
+
+def _in_time_order(tables: list[pl.DataFrame]) -> pl.DataFrame:
+    """The radars' plot tables as one, in time order: the rows of ``pl.concat(tables).sort("time_s")``
+    (the same order, ties included: a sort by one column is its arg_sort then a gather), gathered a
+    column at a time and each source column freed once gathered, so that a network-day's plots
+    (some 500 MB) are held about once rather than twice. Empties ``tables``."""
+    whole = pl.concat(tables)  # not rechunked: the tables' own buffers
+    tables.clear()
+    order = whole["time_s"].arg_sort()
+    columns = whole.get_columns()
+    del whole
+    gathered = []
+    while columns:
+        gathered.append(columns.pop(0).gather(order))
+    return pl.DataFrame(gathered)
 
 
 @dataclass(frozen=True)
@@ -570,7 +584,7 @@ def _beam_crossings(rng: np.random.Generator, site, traffic: Traffic, ecef_of: _
         for key, vkey in (("east_m", "v_east_mps"), ("north_m", "v_north_mps"), ("height_m", "v_up_mps")):
             part[key] = _hermite(traj[key][i0], traj[vkey][i0], traj[key][i0 + 1], traj[vkey][i0 + 1], frac)
         parts.append(part)
-    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return {key: np.concatenate([p.pop(key) for p in parts]) for key in list(parts[0])}  # each key's parts freed once joined
 
 
 def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth, traffic: Traffic,
@@ -579,14 +593,15 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     and noise (and the scenario's outliers), with the contract's columns and the truth."""
     site = radar.site
     pos = _beam_crossings(rng, site, traffic, ecef_of)
-    frame = ecef_of.frame
-    t_true = pos["t_s"]
-    ecef = geometry.horizontal_to_ecef(frame, pos["east_m"], pos["north_m"], pos["height_m"])
-    sframe = site.frame
-    true_range, true_az, _ = geometry.ecef_to_plot(sframe.origin_ecef, sframe.rotation, ecef)
-    local = sframe.to_enu(ecef)
+    # every crossing solved to ECEF at once (the solve stops when all have converged, so which
+    # points are solved together sets the last bits), then seen from the radar
+    ecef = geometry.horizontal_to_ecef(ecef_of.frame, pos["east_m"], pos["north_m"], pos["height_m"])
+    local = site.frame.to_enu(ecef)
+    del ecef  # a network-day radar crosses some 4M samples: its arrays are freed as soon as used
+    true_range, true_az = geometry.enu_to_range_azimuth(local)
     ground = np.hypot(local[:, 0], local[:, 1])
     elevation = np.degrees(np.arcsin(local[:, 2] / true_range))
+    del local
     mode_s, addresses, mode3a, transponder = identity
     seen = (
         (true_range <= radar.max_range_m)
@@ -597,12 +612,13 @@ def _radar_plots(rng: np.random.Generator, scenario: Scenario, radar: RadarTruth
     if radar.sensor == "ssr":  # a secondary radar sees transponders only
         seen &= transponder[pos["flight"]]
     n = int(seen.sum())
-    true_range, true_az, ground, t_true = true_range[seen], true_az[seen], ground[seen], t_true[seen]
-    flight = pos["flight"][seen]
+    true_range, true_az, ground = true_range[seen], true_az[seen], ground[seen]
+    del elevation
+    pos = {key: v[seen] for key, v in pos.items()}  # the plots' crossings alone
+    t_true, flight, height = pos["t_s"], pos["flight"], pos["height_m"]
     sensor = _plot_sensors(rng, radar, transponder[flight])
     psr = sensor == "psr"
-    height = pos["height_m"][seen]
-    report = reported_altitude_m(scenario, height, pos["east_m"][seen], pos["north_m"][seen], t_true)
+    report = reported_altitude_m(scenario, height, pos["east_m"], pos["north_m"], t_true)
     epoch = scenario.start.timestamp()
     moves = bool(radar.steps or radar.drifts)
     t_abs = epoch + t_true if moves else None
