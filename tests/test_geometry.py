@@ -119,7 +119,6 @@ def test_round_trip_property(lat, lon, rng_km, az, h):
     assert abs(h2[0] - h) < 1e-3
 
 
-
 def test_horizontal_to_ecef_in_blocks_gives_the_bits_of_the_whole(monkeypatch):
     # 10-300 km out the Newton stops after one step; the last 1,003 points, 1,000-1,200 km out, need
     # two, which the whole then takes for every point: blocks solved on their own would differ
