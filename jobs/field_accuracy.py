@@ -15,7 +15,9 @@ Any other scenario of the simulator runs too (`position-b`, `position-corridors`
 `position-sparse`: other field shapes and traffic; `pressure`). `--nonparametric-radius`
 estimates the nonparametric field once per within-cell gradient radius
 (`nonparametric.gradient_radius_cells`; 0: the tuples taken at their cell's centre) on the
-same simulation: the before and after in one run.
+same simulation: the before and after in one run. `--constant-terms "none;range,azimuth"` does
+the same for the split stage 2 (`nonparametric.constant_terms`, both field estimators), and on
+`constant` compares every field with the parametric estimate per (cell, radar).
 """
 
 from __future__ import annotations
@@ -69,6 +71,9 @@ def main() -> int:
     parser.add_argument("--nonparametric-radius", default=None,
                         help="comma-separated nonparametric.gradient_radius_cells, one nonparametric estimate each "
                              "(default: the configured one)")
+    parser.add_argument("--constant-terms", default=None,
+                        help='";"-separated nonparametric.constant_terms ("none": the plain stage 2), one estimate '
+                             'of each field estimator each, e.g. "none;range,azimuth" (default: the configured one)')
     args = parser.parse_args()
     wanted = args.algorithms.split(",")
     if not set(wanted) <= {"nonparametric", "time-robust"}:
@@ -89,15 +94,22 @@ def main() -> int:
             source = WarehouseParts(warehouse, cfg)
             heights = source.query(CELL_HEIGHTS_SQL)
             outcomes = {}
-            if "nonparametric" in wanted:
-                radii = ([cfg.nonparametric.gradient_radius_cells] if args.nonparametric_radius is None
-                         else [int(r) for r in args.nonparametric_radius.split(",")])
-                for radius in radii:
-                    label = "nonparametric" if args.nonparametric_radius is None else f"nonparametric, radius {radius}"
-                    outcomes[label] = run_estimate(warehouse, cfg.override(nonparametric__gradient_radius_cells=radius),
-                                                   "nonparametric", client=client)
-            if "time-robust" in wanted:
-                outcomes["time-robust"] = run_estimate(warehouse, cfg, "time-robust", client=client)
+            splits = ([cfg.nonparametric.constant_terms] if args.constant_terms is None
+                      else ["" if v.strip() == "none" else v.strip() for v in args.constant_terms.split(";")])
+            for terms in splits:
+                tag = "" if args.constant_terms is None else f", constants {terms or 'none'}"
+                split_cfg = cfg.override(nonparametric__constant_terms=terms)
+                if "nonparametric" in wanted:
+                    radii = ([cfg.nonparametric.gradient_radius_cells] if args.nonparametric_radius is None
+                             else [int(r) for r in args.nonparametric_radius.split(",")])
+                    for radius in radii:
+                        label = ("nonparametric" if args.nonparametric_radius is None
+                                 else f"nonparametric, radius {radius}") + tag
+                        outcomes[label] = run_estimate(
+                            warehouse, split_cfg.override(nonparametric__gradient_radius_cells=radius), "nonparametric",
+                            client=client)
+                if "time-robust" in wanted:
+                    outcomes["time-robust" + tag] = run_estimate(warehouse, split_cfg, "time-robust", client=client)
             if not args.fields_only:
                 outcomes["parametric"] = run_estimate(warehouse, cfg, "parametric", client=client)
             fields = {a: o.bias_field for a, o in outcomes.items() if a != "parametric"}
@@ -114,11 +126,11 @@ def main() -> int:
                 console.print(f"{name}: {label}: {100 * err['ratio']:.1f}% ({err['rms_error_m']:.1f} m of "
                               f"{err['rms_true_m']:.1f} m, {err['n_cells']:,} cells), RMS error / sd "
                               f"{error_over_sd(field, truth):.2f}")
-            tr = outcomes.get("time-robust")
-            if tr is not None:
+            for tr_label in [a for a in outcomes if a.startswith("time-robust")]:
+                tr = outcomes[tr_label]
                 true_tau = np.array([radars[r].time_bias_s for r in tr.radar_bias["radar"]])
                 est_tau = tr.radar_bias["time_bias_s"].to_numpy()
-                console.print(f"{name}: time-robust time biases {np.round(est_tau, 4).tolist()} "
+                console.print(f"{name}: {tr_label} time biases {np.round(est_tau, 4).tolist()} "
                               f"(sd {np.round(tr.radar_bias['time_bias_sd_s'].to_numpy(), 4).tolist()}), truth in the "
                               f"gauge {np.round(true_tau - true_tau.mean(), 4).tolist()}: largest error "
                               f"{np.max(np.abs(est_tau - (true_tau - true_tau.mean()))):.4f} s")
@@ -129,20 +141,25 @@ def main() -> int:
                                                       azimuth_bias_deg=row["azimuth_bias_deg"])
                     for row in par.radar_bias.iter_rows(named=True)
                 }
-                for label in [a for a in fields if a.startswith("nonparametric")]:
-                    nonpar_field = fields[label]
-                    model = field_truth(nonpar_field, fitted, source.frame, source.cell_size_m, heights)
+                for label in [a for a in fields if a.startswith(("nonparametric", "time-robust"))]:
+                    field = fields[label]
+                    model = field_truth(field, fitted, source.frame, source.cell_size_m, heights)
                     console.print(f"constant: {label} vs parametric constants, per (cell, radar): "
-                                  + agreement(nonpar_field, model[:, 0], model[:, 1]))
-                    if "time-robust" in fields:
-                        joined = fields["time-robust"].join(
-                            nonpar_field.select("cell", "radar", pl.col("shift_east_m").alias("np_e"),
-                                                pl.col("shift_north_m").alias("np_n")), on=["cell", "radar"], how="inner")
-                        console.print(f"constant: time-robust vs {label} field, per (cell, radar) published by both: "
+                                  + agreement(field, model[:, 0], model[:, 1]))
+                    tr_label = "time-robust" + (label[label.index(", constants"):] if ", constants" in label else "")
+                    if label.startswith("nonparametric") and tr_label in fields:
+                        joined = fields[tr_label].join(
+                            field.select("cell", "radar", pl.col("shift_east_m").alias("np_e"),
+                                         pl.col("shift_north_m").alias("np_n")), on=["cell", "radar"], how="inner")
+                        console.print(f"constant: {tr_label} vs {label} field, per (cell, radar) published by both: "
                                       + agreement(joined, joined["np_e"].to_numpy(), joined["np_n"].to_numpy()))
             for a, o in outcomes.items():
                 if a != "parametric":
                     console.print(f"{name}: {a} timings {o.estimator.timings_}; lambda: {o.estimator.lambda_method_}")
+                    if getattr(o.estimator, "constants_", None) is not None:
+                        c = o.estimator.constants_
+                        console.print(f"{name}: {a} split constants {c['terms']}: "
+                                      f"{np.round(c['value'], 4).tolist()} (sd {np.round(c['sd'], 4).tolist()})")
     console.print(table)
     console.print(f"files in {work}")
     return 0

@@ -138,6 +138,13 @@ class NonparametricConfig:
     lambda_fallback: float
     sd_probes: int
     gradient_radius_cells: int  # more solves: each tuple moved to its cell's centre by the field's gradient (0: not)
+    constant_terms: str  # stage 2 split: each radar's constants of these terms plus a smooth residual ("": not)
+
+    @property
+    def constant_term_tuple(self) -> tuple[str, ...]:
+        """The split's constants in canonical order (range, gain, azimuth); empty: the plain stage 2."""
+        items = {t.strip() for t in self.constant_terms.split(",") if t.strip()}
+        return tuple(t for t in ("range", "gain", "azimuth") if t in items)
 
 
 @dataclass(frozen=True)
@@ -354,6 +361,11 @@ def _check(config: Config) -> None:
         raise ConfigError('parametric.combined_plots must be "ssr" or "psr"')
     if config.nonparametric.smoothing not in ("cubic", "polyline"):
         raise ConfigError('nonparametric.smoothing must be "cubic" or "polyline"')
+    unknown_constants = {t.strip() for t in config.nonparametric.constant_terms.split(",") if t.strip()} - {
+        "range", "gain", "azimuth"}
+    if unknown_constants:
+        raise ConfigError(f'nonparametric.constant_terms: unknown {", ".join(sorted(unknown_constants))}; use '
+                          '"range,azimuth", "range,gain,azimuth" or "" (no split; a time bias has no fixed local shift)')
     if config.nonparametric.lambda_method not in ("gcv", "discrepancy", "fixed"):
         raise ConfigError('nonparametric.lambda_method must be "gcv", "discrepancy" or "fixed"')
     if config.ingest.mode3a_codes not in ("validated", "extracted", "any"):

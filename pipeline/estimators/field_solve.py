@@ -25,6 +25,24 @@ sandwich from a cell's few encounters can come out small by chance). Exact up to
 ``mean((M^-1 (G w + sqrt(lambda) B u))^2)`` over random +-1 weights w of the encounters and u of
 the roughness edges (``L = B B'``), floored at ``1 / diag(M)`` (a lower bound of diag(M^-1)): the
 same number of solves as the plain ``mean(v * M^-1 v)`` without scores.
+
+The split (sets with a ``shift_map``: ``nonparametric.constant_terms``). Each radar's field is its
+constants plus a smooth residual: ``s_ki = P_ki c_i + t_k + u_ki``, with ``P_ki`` how radar i's
+constants c_i (range bias, azimuth bias, range gain) move its shift at cell k's centre, ``t_k`` a
+common shift of the cell (what the data cannot see: it only moves the gauge) and ``u`` the residual.
+The data and the gauge act on s as before; the roughness and the ridge act on ``u`` only, so the
+constants are unpenalised and a direction no sample of a thin cell sees takes the constants' value
+(plus the residual smoothed from the neighbours), not a value pulled toward the neighbours' shifts.
+The common shifts keep the roughness from penalising the gauge: the mean over a cell's radars
+jumps where the set of radars changes, and with constants that differ between radars it varies
+from cell to cell even where it does not. Unknowns ``y = (s, t, c)``: one sparse SPD system, the
+constants a few dense columns per radar (``_split_system``). What the constants and the common
+shifts add to the null space: a shift common to every residual and cell (``u + a``, ``t - a``: s
+unchanged), held by the weak ridge on u (the residual averaging to zero); the constants are seen
+by the data wherever a radar's cells see it from more than one bearing, as the parametric fit's
+are (elsewhere the ridge holds them too). The misfit, its expected value and the discrepancy's
+rank are those of s, unchanged; the sds are those of the shifts within the whole inverse, the
+sandwich's prior part ``lambda E' L E`` (E the map from y to u).
 """
 
 from __future__ import annotations
@@ -49,6 +67,9 @@ class CellSet:
     c: float
     n_by_radar: tuple[int, ...]
     dof: float
+    # per radar of ``radars``, (2, n_terms): how its constants move its shift at the cell's centre
+    # (``measurement.constant_shift_map``); given on every set: the split solve (module docstring)
+    shift_map: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -64,6 +85,10 @@ class FieldSolution:
     expected_misfit: float
     solve_s: float
     sd_method: str = "inverse diagonal"
+    # the split solve's constants per radar and term of the sets' ``shift_map`` (n_radars, n_terms),
+    # and their sds (NaN: a radar without cells, or no sds); None without the split
+    constants: np.ndarray | None = None
+    constants_sd: np.ndarray | None = None
 
 
 def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
@@ -82,6 +107,61 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
     gauge_m = _gauge_penalty(sets, index, n, gauge, reference)
     ridge = sp.identity(n, format="csr") * (1e-9 * scale)
     return keys, data, lap, gauge_m * (1e4 * scale) + ridge, rhs, scale, edges
+
+
+def _split_system(sets: list[CellSet], keys: list[tuple[int, int]], data, lap, fixed, rhs: np.ndarray, scale: float,
+                  incidence):
+    """The split solve's system from the plain one (``_assemble``; ``incidence``: B of its Laplacian
+    B B'): over all the unknowns ``y = (s, t, c)`` of ``_split_unknowns``, the data and the gauge on
+    the shifts s as before, the roughness and the ridge on the residual ``u = E y`` in place of s
+    (Laplacian E' L E, incidence E' B, ridge E' E). Returns the data matrix, the Laplacian, the gauge
+    plus ridge, the right-hand side, the incidence and the constants' columns."""
+    E, columns = _split_unknowns(sets, keys)
+    n_s, n = E.shape
+    Et = sp.csr_matrix(E.T)
+    pad = sp.csr_matrix((n - n_s, n - n_s))
+    # the plain ridge (1e-9 scale on s) is the s-block of E' E's: add the rest
+    ridge = sp.csr_matrix(Et @ E) - sp.block_diag([sp.identity(n_s), pad], format="csr")
+    fixed = sp.block_diag([fixed, pad], format="csr") + ridge * (1e-9 * scale)
+    return (sp.block_diag([data, pad], format="csr"), sp.csr_matrix(Et @ lap @ E), fixed, np.r_[rhs, np.zeros(n - n_s)],
+            sp.csr_matrix(Et @ incidence), columns)
+
+
+def _split_unknowns(sets: list[CellSet], keys: list[tuple[int, int]]):
+    """The split solve's unknowns ``y = (s, t, c)``: the shifts s (2 per key), a common shift t per
+    cell (2 per set) and the constants c (the sets' ``shift_map`` terms of every radar present), and
+    the residual the roughness and the ridge act on, ``u = E y = s - t_cell - P c`` (P the keys'
+    shift maps). The constants' columns are scaled to unit RMS over their radar's cells (a degree of
+    azimuth moves a shift by kilometres, a ppm of gain by a decimetre), so the unknown is the
+    constant times that scale. Returns E (sparse, 2 keys x all unknowns) and the columns as
+    (radar, term, scale) per constant."""
+    n_s, n_t = 2 * len(keys), 2 * len(sets)
+    n_terms = sets[0].shift_map.shape[2]
+    radars = sorted({r for cs in sets for r in cs.radars})
+    where = {r: i for i, r in enumerate(radars)}
+    maps = np.stack([cs.shift_map[cs.radars.index(r)] for k, r in keys]) if keys else np.zeros((0, 2, n_terms))
+    radar = np.array([where[r] for _, r in keys], dtype=np.int64)
+    cell = np.array([k for k, _ in keys], dtype=np.int64)
+    power = np.zeros((len(radars), n_terms))
+    np.add.at(power, radar, np.sum(maps**2, axis=1))
+    scale = np.sqrt(power / np.maximum(np.bincount(radar, minlength=len(radars)), 1)[:, None])
+    scale = np.where(scale > 0, scale, 1.0)
+    pairs = np.arange(len(keys))
+    rows = [np.arange(n_s)]
+    cols = [np.arange(n_s)]
+    vals = [np.ones(n_s)]
+    for d in (0, 1):
+        rows.append(2 * pairs + d)
+        cols.append(n_s + 2 * cell + d)
+        vals.append(-np.ones(pairs.size))
+        for j in range(n_terms):
+            rows.append(2 * pairs + d)
+            cols.append(n_s + n_t + radar * n_terms + j)
+            vals.append(-maps[:, d, j] / scale[radar, j])
+    n = n_s + n_t + len(radars) * n_terms
+    E = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_s, n))
+    columns = [(r, j, float(scale[i, j])) for i, r in enumerate(radars) for j in range(n_terms)]
+    return E, columns
 
 
 def _data_term(sets: list[CellSet], index: dict, n: int):
@@ -250,6 +330,9 @@ def solve_field(
     import time
 
     keys, data, lap, fixed, rhs, scale, edges = _assemble(sets, gauge, reference)
+    n_shift, incidence, columns = 2 * len(keys), _edge_incidence(edges, 2 * len(keys)), None
+    if sets and sets[0].shift_map is not None:  # the shifts stay the first unknowns, then t and c
+        data, lap, fixed, rhs, incidence, columns = _split_system(sets, keys, data, lap, fixed, rhs, scale, incidence)
     c_total = sum(cs.c for cs in sets)
     dof = sum(cs.dof for cs in sets)
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
@@ -277,13 +360,32 @@ def solve_field(
     elif scores is None:
         var, sd_method = _inverse_diagonal(lu, s.size, n_probes, seed), "inverse diagonal"
     else:
-        g = scores(s.reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
-        var = _sandwich_diagonal(lu, sp.hstack([g, _edge_incidence(edges, s.size) * np.sqrt(lam)], format="csr"),
+        g = scores(s[:n_shift].reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
+        g = sp.vstack([g, sp.csr_matrix((s.size - n_shift, g.shape[1]))]) if s.size > n_shift else g
+        var = _sandwich_diagonal(lu, sp.hstack([g, incidence * np.sqrt(lam)], format="csr"),
                                  n_probes, seed, data.diagonal() + lam * lap.diagonal() + fixed.diagonal())
         sd_method = (f"sandwich by encounter ({g.shape[1]} encounters) with the smoothing prior, floored at the model's "
                      + ("inverse diagonal" if s.size <= EXACT_DIAGONAL_MAX else "1 / diagonal"))
     sd = np.sqrt(np.maximum(var, 0.0)) if sds else var
-    return FieldSolution(s.reshape(-1, 2), sd.reshape(-1, 2), keys, lam, used, misfit, expected, solve_s, sd_method)
+    constants = constants_sd = None
+    if columns is not None:
+        constants, constants_sd = _constants(columns, s, sd, max(r for cs in sets for r in cs.radars) + 1)
+        sd_method += ("; split: the radars' constants (unpenalised) plus a smooth residual, "
+                      f"{len(columns)} constant unknowns")
+    return FieldSolution(s[:n_shift].reshape(-1, 2), sd[:n_shift].reshape(-1, 2), keys, lam, used, misfit, expected,
+                         solve_s, sd_method, constants, constants_sd)
+
+
+def _constants(columns: list[tuple[int, int, float]], y: np.ndarray, sd: np.ndarray, n_radars: int):
+    """The split's constants and their sds (n_radars, n_terms) from the last unknowns of the solution
+    ``y`` and its sds (``_split_unknowns``: each divided by its column's scale); NaN where a radar
+    has no cells."""
+    n_terms = 1 + max(j for _, j, _ in columns)
+    value, value_sd = np.full((n_radars, n_terms), np.nan), np.full((n_radars, n_terms), np.nan)
+    start = y.size - len(columns)
+    for i, (r, j, scale) in enumerate(columns):
+        value[r, j], value_sd[r, j] = y[start + i] / scale, sd[start + i] / scale
+    return value, value_sd
 
 
 def _gcv_lambda(solve, data, n: int, dof: float, scale: float, seed: int) -> tuple[float, str]:

@@ -195,3 +195,30 @@ def local_view(geom: NetworkGeometry, frame: Frame, radar_index, east_m, north_m
     pts = plot_points(frame, np.asarray(radar_index), east, north, frame.to_enu(ecef)[:, 2], lat, lon)
     rho, az, d_rho, d_az = predict(geom, pts, pts.measured_xy)
     return LocalView(lat, lon, rho, az, d_rho, d_az)
+
+
+def term_jacobian(range_m: np.ndarray, terms: tuple[str, ...]) -> np.ndarray:
+    """(n, 2, n_terms): d(range bias m, azimuth bias deg)/d(constants ``terms``) at slant ranges
+    ``range_m``: ``range`` (m) and ``azimuth`` (deg) one to one, ``gain`` (ppm) range x 1e-6, ``time``
+    nothing (a time bias moves a plot along its aircraft's track: no fixed local bias)."""
+    unknown = set(terms) - {"range", "azimuth", "gain", "time"}
+    if unknown:
+        raise ValueError(f"unknown term(s) {', '.join(sorted(unknown))}: use range, gain, azimuth, time")
+    rho = np.asarray(range_m, float)
+    J = np.zeros((rho.size, 2, len(terms)))
+    for j, term in enumerate(terms):
+        if term == "range":
+            J[:, 0, j] = 1.0
+        elif term == "gain":
+            J[:, 0, j] = rho * 1e-6
+        elif term == "azimuth":
+            J[:, 1, j] = 1.0
+    return J
+
+
+def constant_shift_map(view: LocalView, terms: tuple[str, ...]) -> np.ndarray:
+    """(n, 2, n_terms): how a radar's constants ``terms`` move its measured horizontal position
+    (east, north) at the view's points: the inverse of the view's Jacobian times ``term_jacobian``
+    (a range bias of 1 m moves it 1 m away from the radar along the ground, over the cosine of the
+    elevation; an azimuth bias of 1 deg moves it clockwise by range x pi / 180)."""
+    return np.einsum("kij,kjt->kit", np.linalg.inv(view.jacobian), term_jacobian(view.range_m, terms))

@@ -28,7 +28,7 @@ from pipeline.estimators.encounter_heights import (
     FittedHeights, HeightCache, encounter_heights, field_height_settings, height_offset_rows, heights_row,
 )
 from pipeline.estimators.field_solve import CellSet, solve_field, supported_keys, unknown_positions
-from pipeline.estimators.measurement import NetworkGeometry, local_view
+from pipeline.estimators.measurement import NetworkGeometry, constant_shift_map, local_view
 from pipeline.estimators.partitions import cell_sets_table
 from pipeline.estimators.synchronised import synchronised_positions
 from pipeline.estimators.within_cell import recentred_solves, tuple_changes
@@ -110,6 +110,8 @@ class NonparametricEstimator(Estimator):
     residual_sd_ : sqrt(misfit / expected misfit) of stage 2.
     sd_method_ : how the field's sds were computed (``field_solve.solve_field``: the sandwich by
         encounter with the smoothing prior, floored at the model's variance).
+    constants_ : with ``constant_terms`` (the split stage 2), the radars' constants it solved for:
+        terms, value and sd (n_radars, n_terms; not published); None without.
     warnings_, gauge_, timings_ : as every estimator.
     """
 
@@ -206,16 +208,21 @@ class NonparametricEstimator(Estimator):
         for a field used only for its gradient)."""
         t0 = time.perf_counter()
         source.progress(2, 3)
+        cfg = self.config
+        terms = cfg.constant_term_tuple
+        maps = (cell_shift_maps(cell_rows, source.geometry, source.frame, source.cell_size_m, terms) if terms
+                else [None] * len(cell_rows))
         sets = [
             CellSet(r["cell"], r["cell_col"], r["cell_row"], tuple(r["radar_idx"]),
                     np.array(r["a"]).reshape(2 * len(r["radar_idx"]), -1), np.array(r["b"]), r["c"],
-                    tuple(r["n_by_radar"]), r["dof"])
-            for r in cell_rows
+                    tuple(r["n_by_radar"]), r["dof"], m)
+            for r, m in zip(cell_rows, maps)
         ]
-        cfg = self.config
         solution = solve_field(sets, gauge=self.gauge.kind, reference=reference, method=cfg.lambda_method,
                                fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes, scores=scores, sds=sds)
         self.sd_method_ = solution.sd_method
+        self.constants_ = (None if solution.constants is None else
+                           {"terms": terms, "value": solution.constants, "sd": solution.constants_sd})
         self.timings_["solve_s"] = time.perf_counter() - t0
         self.timings_["final_solve_s"] = solution.solve_s
         return solution
@@ -301,6 +308,23 @@ class NonparametricEstimator(Estimator):
     def _bias_field(self) -> pl.DataFrame:
         """The published field: bias_field_ without its Jacobian columns."""
         return self.bias_field_.drop("_d_rho_e", "_d_rho_n", "_d_az_e", "_d_az_n")
+
+
+def cell_shift_maps(cell_rows: list[dict], geom: NetworkGeometry, frame: geometry.Frame, cell_size_m: float,
+                    terms: tuple[str, ...]) -> list[np.ndarray]:
+    """Per cell row (cell_col, cell_row, radar_idx, mean_height_m), (n radars, 2, n terms): how each
+    radar's constants ``terms`` move its shift at the cell's centre, at the cell's mean height
+    (``measurement.constant_shift_map`` of the radar's ``local_view`` there, the view the field's
+    rows are published with): the split stage 2's maps (``field_solve.CellSet.shift_map``)."""
+    if not cell_rows:
+        return []
+    counts = np.array([len(r["radar_idx"]) for r in cell_rows])
+    radar = np.concatenate([r["radar_idx"] for r in cell_rows]).astype(np.int64)
+    col = np.repeat([r["cell_col"] for r in cell_rows], counts)
+    row = np.repeat([r["cell_row"] for r in cell_rows], counts)
+    east, north = cell_centres(col, row, cell_size_m)
+    view = local_view(geom, frame, radar, east, north, np.repeat([r["mean_height_m"] for r in cell_rows], counts))
+    return np.split(constant_shift_map(view, terms), np.cumsum(counts)[:-1])
 
 
 def _tuples_part(plots: pa.Table, epochs: pa.Table | None, geom: NetworkGeometry, frame: geometry.Frame,

@@ -25,7 +25,7 @@ from pipeline.estimators.encounter_fit import TERMS, EncounterData, EncounterRes
 from pipeline.estimators.encounter_heights import ENCOUNTER_SPANS_SQL, FittedHeights, height_offset_rows
 from pipeline.estimators.fusion import Fusion, fuse, gauge_matrix
 from pipeline.estimators.time_blocks import own_spread2, search_steps, solve_blocks
-from pipeline.estimators.measurement import PSR_SUFFIX, NetworkGeometry, local_view
+from pipeline.estimators.measurement import PSR_SUFFIX, NetworkGeometry, local_view, term_jacobian
 from pipeline.estimators.partitions import encounters_from_table
 from pipeline.estimators.trajectory import HeightProfile
 from pipeline.grid import cell_centres
@@ -530,11 +530,7 @@ class ParametricEstimator(Estimator):
         d_range = mean[:, t["range"]] + view.range_m * gain * 1e-6
         d_azimuth = mean[:, t["azimuth"]]
         # covariance of (d_range, d_azimuth): J cov J^T, with J from the terms
-        J = np.zeros((cells.height, 2, nt))
-        J[:, 0, t["range"]] = 1.0
-        if "gain" in t:
-            J[:, 0, t["gain"]] = view.range_m * 1e-6
-        J[:, 1, t["azimuth"]] = 1.0
+        J = term_jacobian(view.range_m, self.terms)
         cov_ra = np.einsum("kat,kts,kbs->kab", J, cov, J)
         H_inv = np.linalg.inv(view.jacobian)  # d(east, north)/d(range, azimuth)
         shift = np.einsum("kij,kj->ki", H_inv, np.stack([d_range, d_azimuth], axis=1))

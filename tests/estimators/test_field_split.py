@@ -1,0 +1,169 @@
+"""The split stage 2 (radars' constants plus a smooth residual): the constants' map against the exact
+geometry, thin cells that keep the constant part, and sandwich sds coherent with the new unknowns."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline import geometry
+from pipeline.estimators.cell_sets import accumulate_cell, tuple_scores
+from pipeline.estimators.field_solve import CellSet, solve_field, unknown_positions
+from pipeline.estimators.measurement import NetworkGeometry, constant_shift_map, local_view
+from pipeline.sites import Site
+
+
+def test_constant_shift_map_moves_the_position_by_the_bias_seen_from_the_radar():
+    frame = geometry.Frame(57.0, 60.0, 0.0)
+    sites = [Site("A", 56.9, 59.3, 310.0, 6.0, 40.0, 0.05), Site("B", 57.7, 60.9, 250.0, 4.8, 55.0, 0.07)]
+    geom = NetworkGeometry.from_sites(sites, frame)
+    rng = np.random.default_rng(3)
+    east, north = rng.uniform(-120e3, 120e3, (2, 12))
+    height = rng.uniform(3000, 11000, 12)
+    radar = rng.integers(0, 2, 12)
+    view = local_view(geom, frame, radar, east, north, height)
+    P = constant_shift_map(view, ("range", "gain", "azimuth"))
+    # each constant alone, moved along its column at the same height: the exact geometry's range and
+    # azimuth change by the bias (10 m; 500 ppm of the range; 0.05 deg), up to second order (a move
+    # of at most ~150 m at >= 20 km: below 0.6 m in range and 5e-4 deg in azimuth)
+    for j, bias in enumerate((10.0, 500.0, 0.05)):
+        moved_e, moved_n = east + bias * P[:, 0, j], north + bias * P[:, 1, j]
+        for k, site in enumerate(sites):
+            sel = radar == k
+            r0, a0, _ = geometry.ecef_to_plot(site.frame.origin_ecef, site.frame.rotation,
+                                              geometry.horizontal_to_ecef(frame, east[sel], north[sel], height[sel]))
+            r1, a1, _ = geometry.ecef_to_plot(site.frame.origin_ecef, site.frame.rotation,
+                                              geometry.horizontal_to_ecef(frame, moved_e[sel], moved_n[sel], height[sel]))
+            want_r = {0: 10.0, 1: view.range_m[sel] * 500e-6, 2: 0.0}[j]
+            want_a = 0.05 if j == 2 else 0.0
+            np.testing.assert_allclose(r1 - r0, want_r, atol=0.6)
+            np.testing.assert_allclose(geometry.wrap_difference_deg(a1 - a0), want_a, atol=5e-4)
+
+
+CELL_M = 20e3
+SITES = np.array([[-30e3, -20e3], [170e3, 10e3], [70e3, 170e3]])
+RANGE_BIAS = np.array([120.0, -80.0, 40.0])
+AZIMUTH_BIAS = np.array([0.10, -0.06, 0.04])
+THIN = {(0, 0), (6, 6), (0, 6), (6, 0), (3, 3), (2, 5), (5, 2), (1, 3)}
+
+
+def _planar_map(col: int, row: int, radar: int) -> np.ndarray:
+    """(2, 2): a flat-earth radar's view of a cell centre: a metre of range bias moves the position a
+    metre away from the radar, a degree of azimuth bias range x pi / 180 clockwise."""
+    d = (np.array([col, row]) + 0.5) * CELL_M - SITES[radar]
+    rho = np.hypot(*d)
+    az = np.arctan2(d[0], d[1])
+    return np.stack([[np.sin(az), np.cos(az)], rho * np.pi / 180 * np.array([np.cos(az), -np.sin(az)])], axis=1)
+
+
+def _constant_bias_sets(seed: int, n: int = 7):
+    """Cells of constant range and azimuth biases, their quadratics from tuples of white noise (15 m):
+    40 tuples per cell, but in the THIN cells 3 tuples that see east to 15 m and north to 3 km
+    only; radar 2 absent from the bottom row (the mean over a cell's radars jumps there)."""
+    rng = np.random.default_rng(seed)
+    sets, truth = [], {}
+    for col in range(n):
+        for row in range(n):
+            radars = (0, 1) if row == 0 else (0, 1, 2)
+            maps = np.stack([_planar_map(col, row, i) for i in radars])
+            shift = np.einsum("ijt,it->ij", maps, np.stack([RANGE_BIAS, AZIMUTH_BIAS], axis=1)[list(radars)])
+            thin = (col, row) in THIN
+            tuples, sd = (3, np.array([15.0, 3000.0])) if thin else (40, np.array([15.0, 15.0]))
+            local = np.tile(np.arange(len(radars)), tuples)
+            tid = np.repeat(np.arange(tuples), len(radars))
+            x = rng.uniform(-1e4, 1e4, (tuples, 2))
+            W = np.broadcast_to(np.diag(1.0 / sd**2), (local.size, 2, 2)).copy()
+            z = x[tid] + shift[local] + rng.normal(0.0, 1.0, (local.size, 2)) * sd
+            A, b, c, dof = accumulate_cell(z, W, local, tid, len(radars))
+            sets.append(CellSet(f"{col}_{row}", col, row, radars, A, b, c, (tuples,) * len(radars), dof, maps))
+            truth[(col, row)] = shift - shift.mean(axis=0)  # in the mean gauge
+    return sets, truth
+
+
+def test_split_solve_keeps_the_constant_shift_in_thin_cells_where_the_plain_solve_is_pulled_away():
+    sets, truth = _constant_bias_sets(seed=4)
+    kwargs = dict(gauge="mean", reference=None, method="discrepancy", fallback=1e-3, n_probes=8)
+    split = solve_field(sets, **kwargs)
+    plain = solve_field([CellSet(*(getattr(cs, f) for f in ("cell", "col", "row", "radars", "A", "b", "c", "n_by_radar",
+                                                            "dof"))) for cs in sets], **kwargs)
+    assert plain.constants is None and split.constants.shape == (3, 2)
+    errors = {}
+    for name, sol in (("split", split), ("plain", plain)):
+        err, sd, thin = [], [], []
+        for (k, i), s, d in zip(sol.keys, sol.shift, sol.sd):
+            cs = sets[k]
+            err.append(s - truth[(cs.col, cs.row)][cs.radars.index(i)])
+            sd.append(d)
+            thin.append((cs.col, cs.row) in THIN)
+        errors[name] = (np.array(err), np.array(sd), np.array(thin))
+        # the gauge holds: the shifts of every cell's radars sum to zero
+        by_cell = {}
+        for (k, _), s in zip(sol.keys, sol.shift):
+            by_cell[k] = by_cell.get(k, 0.0) + s
+        assert max(np.abs(v).max() for v in by_cell.values()) < 1e-3
+    err, sd, thin = errors["split"]
+    plain_err = errors["plain"][0]
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    # north in the thin cells: 3 tuples at 3 km see nothing of it, so the plain solve takes it from
+    # the neighbours (a field rotating by metres per cell, pulled toward its neighbours' mean, and
+    # toward the inside at the edges), the split one from the constants of 41 well-supported cells
+    # (their sds ~1 m). Honest sds in the thin cells: within 4 of them.
+    assert rms(err[thin, 1]) < 3.0, rms(err[thin, 1])
+    assert rms(plain_err[thin, 1]) > 3 * rms(err[thin, 1]), (rms(plain_err[thin, 1]), rms(err[thin, 1]))
+    assert np.all(np.abs(err[thin]) < 4 * sd[thin])
+    # and no worse than the plain solve where support is good (each cell's ~2.4 m of noise)
+    assert rms(err[~thin]) < 1.1 * rms(plain_err[~thin]) and rms(err[~thin]) < 4.0
+    # the constants themselves, absolute (seen from three sites), within 4 of their sds, which are small
+    truth_c = np.stack([RANGE_BIAS, AZIMUTH_BIAS], axis=1)
+    assert np.all(np.abs(split.constants - truth_c) < 4 * split.constants_sd)
+    assert np.all(split.constants_sd < [2.0, 0.002])
+
+
+def _correlated_split_sets(rng, shared: float, noise: float = 5.0):
+    """2 x 2 cells of 3 radars with random shift maps; 100 encounters of 8 tuples each, every
+    encounter's errors sharing a per-radar offset of sd ``shared`` (the correlation one smoothed
+    track gives), and scores by encounter for the sandwich."""
+    cells = [(c, r) for c in range(2) for r in range(2)]
+    maps = {cell: rng.normal(0, 1, (3, 2, 2)) * [1.0, 300.0] for cell in cells}
+    const = np.array([[20.0, 0.05], [-10.0, -0.02], [5.0, 0.03]])
+    rows = []
+    for e in range(100):
+        offset = rng.normal(0, shared, (3, 2))
+        for j in range(8):
+            cell = cells[rng.integers(4)]
+            x = rng.uniform(-1e3, 1e3, 2)
+            shift = np.einsum("ijt,it->ij", maps[cell], const) + 3.0 * cell[0]
+            for i in range(3):
+                rows.append((e, e * 8 + j, *cell, i, *(x + shift[i] + offset[i] + rng.normal(0, noise, 2))))
+    a = np.array(rows)
+    enc, tid, col, row, radar = (a[:, k].astype(int) for k in range(5))
+    z = a[:, 5:7]
+    W = np.broadcast_to(np.eye(2) / noise**2, (radar.size, 2, 2)).copy()
+    sets = []
+    for c, r in cells:
+        sel = (col == c) & (row == r)
+        A, b, cc, dof = accumulate_cell(z[sel], W[sel], radar[sel], tid[sel], 3)
+        sets.append(CellSet(f"{c}_{r}", c, r, (0, 1, 2), A, b, cc, (int(sel.sum()) // 3,) * 3, dof, maps[(c, r)]))
+
+    def scores(shift, index):
+        return tuple_scores(z, W, unknown_positions(index, col, row, radar), tid, shift, enc, int(enc.max()) + 1)
+
+    return sets, scores
+
+
+def test_split_sandwich_with_the_prior_is_the_inverse_where_samples_are_independent():
+    # with the split, the sandwich's prior part is lambda E' L E over the shifts, the cells' common
+    # shifts and the constants: where the encounters' samples are independent it comes back to the
+    # posterior covariance M^-1 (as the plain one does, test_field_sds), at a weight where the prior
+    # matters; a prior part on the wrong unknowns would not
+    ratios = []
+    for k in range(4):
+        sets, scores = _correlated_split_sets(np.random.default_rng(20 + k), shared=0.0)
+        kwargs = dict(gauge="mean", reference=None, method="fixed", fallback=2.0, n_probes=8)
+        model, sandwich = solve_field(sets, **kwargs), solve_field(sets, **kwargs, scores=scores)
+        np.testing.assert_array_equal(model.shift, sandwich.shift)
+        assert "split" in sandwich.sd_method
+        ratios.append(sandwich.sd / model.sd)
+    ratio = np.concatenate(ratios)
+    # each variance from 100 encounters scatters by ~14%, its sd by 7%: the mean of 96 within a few %
+    assert 0.9 < float(np.mean(ratio)) < 1.1
+    assert np.all((ratio > 0.6) & (ratio < 1.4))
