@@ -38,9 +38,13 @@ jumps where the set of radars changes, and with constants that differ between ra
 from cell to cell even where it does not. Unknowns ``y = (s, t, c)``: one sparse SPD system, the
 constants a few dense columns per radar (``_split_system``). What the constants and the common
 shifts add to the null space: a shift common to every residual and cell (``u + a``, ``t - a``: s
-unchanged), held by the weak ridge on u (the residual averaging to zero); the constants are seen
-by the data wherever a radar's cells see it from more than one bearing, as the parametric fit's
-are (elsewhere the ridge holds them too). The misfit, its expected value and the discrepancy's
+unchanged), held by the weak ridge on u (the residual averaging to zero); an azimuth bias common to
+all radars (a rotation of the network: ``delta R (x - p_i)``, a part common to the cell plus a
+constant per radar, which t and u take) and a common gain (a scaling, likewise), null on a flat
+network and nearly so on the spheroid, gauged by a stiff penalty on their mean over the radars
+(``common_constants``; the shifts do not depend on it). A radar's own range, azimuth and gain are
+seen wherever its cells see it from more than one bearing, as the parametric fit's are
+(elsewhere the ridge holds them too). The misfit, its expected value and the discrepancy's
 rank are those of s, unchanged; the sds are those of the shifts within the whole inverse, the
 sandwich's prior part ``lambda E' L E`` (E the map from y to u).
 """
@@ -110,12 +114,14 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
 
 
 def _split_system(sets: list[CellSet], keys: list[tuple[int, int]], data, lap, fixed, rhs: np.ndarray, scale: float,
-                  incidence):
+                  incidence, common: tuple[int, ...]):
     """The split solve's system from the plain one (``_assemble``; ``incidence``: B of its Laplacian
     B B'): over all the unknowns ``y = (s, t, c)`` of ``_split_unknowns``, the data and the gauge on
     the shifts s as before, the roughness and the ridge on the residual ``u = E y`` in place of s
-    (Laplacian E' L E, incidence E' B, ridge E' E). Returns the data matrix, the Laplacian, the gauge
-    plus ridge, the right-hand side, the incidence and the constants' columns."""
+    (Laplacian E' L E, incidence E' B, ridge E' E), and for each term in ``common`` a gauge as stiff
+    as the cells' on the mean of its constants over the radars (``solve_field``). Returns the data
+    matrix, the Laplacian, the gauge plus ridge, the right-hand side, the incidence and the
+    constants' columns."""
     E, columns = _split_unknowns(sets, keys)
     n_s, n = E.shape
     Et = sp.csr_matrix(E.T)
@@ -123,6 +129,13 @@ def _split_system(sets: list[CellSet], keys: list[tuple[int, int]], data, lap, f
     # the plain ridge (1e-9 scale on s) is the s-block of E' E's: add the rest
     ridge = sp.csr_matrix(Et @ E) - sp.block_diag([sp.identity(n_s), pad], format="csr")
     fixed = sp.block_diag([fixed, pad], format="csr") + ridge * (1e-9 * scale)
+    first = n - len(columns)
+    for j in common:  # the sum of term j's constants (in their units), a unit row over the scaled unknowns
+        at = np.array([first + i for i, (_, term, _) in enumerate(columns) if term == j], dtype=np.int64)
+        w = np.array([1.0 / c_scale for _, term, c_scale in columns if term == j])
+        w /= np.linalg.norm(w)
+        fixed = fixed + sp.csr_matrix((np.outer(w, w).ravel() * (1e4 * scale), (np.repeat(at, at.size), np.tile(at, at.size))),
+                                      shape=(n, n))
     return (sp.block_diag([data, pad], format="csr"), sp.csr_matrix(Et @ lap @ E), fixed, np.r_[rhs, np.zeros(n - n_s)],
             sp.csr_matrix(Et @ incidence), columns)
 
@@ -139,7 +152,7 @@ def _split_unknowns(sets: list[CellSet], keys: list[tuple[int, int]]):
     n_terms = sets[0].shift_map.shape[2]
     radars = sorted({r for cs in sets for r in cs.radars})
     where = {r: i for i, r in enumerate(radars)}
-    maps = np.stack([cs.shift_map[cs.radars.index(r)] for k, r in keys]) if keys else np.zeros((0, 2, n_terms))
+    maps = np.stack([sets[k].shift_map[sets[k].radars.index(r)] for k, r in keys]) if keys else np.zeros((0, 2, n_terms))
     radar = np.array([where[r] for _, r in keys], dtype=np.int64)
     cell = np.array([k for k, _ in keys], dtype=np.int64)
     power = np.zeros((len(radars), n_terms))
@@ -315,7 +328,7 @@ def _sandwich_diagonal(lu, factors: sp.csr_matrix, n_probes: int, seed: int, mat
 
 def solve_field(
     sets: list[CellSet], *, gauge: str, reference: int | None, method: str, fallback: float, n_probes: int, seed: int = 0,
-    scores=None, sds: bool = True,
+    scores=None, sds: bool = True, common_constants: tuple[int, ...] = (),
 ) -> FieldSolution:
     """The field minimising data misfit + lambda * roughness + gauge, lambda chosen by ``method``
     (``discrepancy``, ``gcv`` or ``fixed`` at ``fallback``).
@@ -326,13 +339,21 @@ def solve_field(
     scores G (sparse, 2 n_unknown_pairs x encounters), ``diag(M^-1 (G G' + lambda L) M^-1)``: the
     sandwich by encounter for the data, with the smoothing prior's part, floored at the model's
     variance (``_sandwich_diagonal``, module docstring). ``sds=False``: none (NaN; an intermediate
-    solve whose field alone is used: the sds cost more than the lambda search)."""
+    solve whose field alone is used: the sds cost more than the lambda search).
+
+    The split (the sets' ``shift_map``, module docstring): ``common_constants``, the terms (indices
+    into the maps' last axis) whose mean over the radars is gauged to zero, those of which a value
+    common to all radars moves each radar's shift by a part common to each cell (the cells' common
+    shifts take it) plus a constant per radar (the residual takes it, unpenalised by the roughness):
+    azimuth (a common rotation) and gain (a common scale) on a flat network, nearly so on the
+    spheroid. The shifts do not depend on that gauge; only the split between constants and residual does."""
     import time
 
     keys, data, lap, fixed, rhs, scale, edges = _assemble(sets, gauge, reference)
     n_shift, incidence, columns = 2 * len(keys), _edge_incidence(edges, 2 * len(keys)), None
     if sets and sets[0].shift_map is not None:  # the shifts stay the first unknowns, then t and c
-        data, lap, fixed, rhs, incidence, columns = _split_system(sets, keys, data, lap, fixed, rhs, scale, incidence)
+        data, lap, fixed, rhs, incidence, columns = _split_system(sets, keys, data, lap, fixed, rhs, scale, incidence,
+                                                                  common_constants)
     c_total = sum(cs.c for cs in sets)
     dof = sum(cs.dof for cs in sets)
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb

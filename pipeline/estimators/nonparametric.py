@@ -219,7 +219,8 @@ class NonparametricEstimator(Estimator):
             for r, m in zip(cell_rows, maps)
         ]
         solution = solve_field(sets, gauge=self.gauge.kind, reference=reference, method=cfg.lambda_method,
-                               fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes, scores=scores, sds=sds)
+                               fallback=cfg.lambda_fallback, n_probes=cfg.sd_probes, scores=scores, sds=sds,
+                               common_constants=tuple(j for j, t in enumerate(terms) if t in ("azimuth", "gain")))
         self.sd_method_ = solution.sd_method
         self.constants_ = (None if solution.constants is None else
                            {"terms": terms, "value": solution.constants, "sd": solution.constants_sd})

@@ -82,7 +82,7 @@ def _constant_bias_sets(seed: int, n: int = 7):
 def test_split_solve_keeps_the_constant_shift_in_thin_cells_where_the_plain_solve_is_pulled_away():
     sets, truth = _constant_bias_sets(seed=4)
     kwargs = dict(gauge="mean", reference=None, method="discrepancy", fallback=1e-3, n_probes=8)
-    split = solve_field(sets, **kwargs)
+    split = solve_field(sets, **kwargs, common_constants=(1,))  # a common azimuth bias: a rotation, unseen
     plain = solve_field([CellSet(*(getattr(cs, f) for f in ("cell", "col", "row", "radars", "A", "b", "c", "n_by_radar",
                                                             "dof"))) for cs in sets], **kwargs)
     assert plain.constants is None and split.constants.shape == (3, 2)
@@ -95,11 +95,12 @@ def test_split_solve_keeps_the_constant_shift_in_thin_cells_where_the_plain_solv
             sd.append(d)
             thin.append((cs.col, cs.row) in THIN)
         errors[name] = (np.array(err), np.array(sd), np.array(thin))
-        # the gauge holds: the shifts of every cell's radars sum to zero
+        # the gauge holds: the shifts of every cell's radars sum to zero (the plain solve's stiff
+        # penalty leaves ~1e-3 m; the split's common shifts take what it would resist)
         by_cell = {}
         for (k, _), s in zip(sol.keys, sol.shift):
             by_cell[k] = by_cell.get(k, 0.0) + s
-        assert max(np.abs(v).max() for v in by_cell.values()) < 1e-3
+        assert max(np.abs(v).max() for v in by_cell.values()) < (1e-6 if name == "split" else 1e-2)
     err, sd, thin = errors["split"]
     plain_err = errors["plain"][0]
     rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
@@ -112,10 +113,17 @@ def test_split_solve_keeps_the_constant_shift_in_thin_cells_where_the_plain_solv
     assert np.all(np.abs(err[thin]) < 4 * sd[thin])
     # and no worse than the plain solve where support is good (each cell's ~2.4 m of noise)
     assert rms(err[~thin]) < 1.1 * rms(plain_err[~thin]) and rms(err[~thin]) < 4.0
-    # the constants themselves, absolute (seen from three sites), within 4 of their sds, which are small
-    truth_c = np.stack([RANGE_BIAS, AZIMUTH_BIAS], axis=1)
-    assert np.all(np.abs(split.constants - truth_c) < 4 * split.constants_sd)
-    assert np.all(split.constants_sd < [2.0, 0.002])
+    # the constants themselves, within 4 of their sds, which are small: the range biases absolute
+    # (seen from three sites), the azimuth biases relative to their mean (the gauge)
+    truth_c = np.stack([RANGE_BIAS, AZIMUTH_BIAS - AZIMUTH_BIAS.mean()], axis=1)
+    np.testing.assert_allclose(split.constants[:, 1].sum(), 0.0, atol=1e-6)
+    assert np.all(np.abs(split.constants - truth_c) < 4 * split.constants_sd), (split.constants, split.constants_sd)
+    assert np.all(split.constants_sd < [3.0, 0.003]), split.constants_sd
+    # without that gauge, the common azimuth bias is held by the ridge alone (its sd is the ridge's
+    # prior, degrees), and the shifts are the same
+    free = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=split.lam, n_probes=8)
+    assert np.all(free.constants_sd[:, 1] > 0.1)
+    np.testing.assert_allclose(free.shift, split.shift, atol=1e-3)
 
 
 def _correlated_split_sets(rng, shared: float, noise: float = 5.0):
@@ -160,6 +168,7 @@ def test_split_sandwich_with_the_prior_is_the_inverse_where_samples_are_independ
         sets, scores = _correlated_split_sets(np.random.default_rng(20 + k), shared=0.0)
         kwargs = dict(gauge="mean", reference=None, method="fixed", fallback=2.0, n_probes=8)
         model, sandwich = solve_field(sets, **kwargs), solve_field(sets, **kwargs, scores=scores)
+        assert np.all(np.isfinite(sandwich.constants_sd))
         np.testing.assert_array_equal(model.shift, sandwich.shift)
         assert "split" in sandwich.sd_method
         ratios.append(sandwich.sd / model.sd)
