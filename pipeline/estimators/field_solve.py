@@ -55,6 +55,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse.linalg import splu
 
 
@@ -360,10 +361,7 @@ def solve_field(
 
     def solve(lam: float):
         # minimum-degree ordering on A + A' and no pivoting: the system is symmetric positive definite
-        lu = splu(
-            sp.csc_matrix(data + lap * lam + fixed), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-            options={"SymmetricMode": True},
-        )
+        lu = _factorise(data + lap * lam + fixed, 0 if columns is None else len(columns))
         s = lu.solve(rhs)
         misfit = float(s @ (data @ s) - 2 * rhs @ s + c_total)
         return lu, s, misfit
@@ -395,6 +393,36 @@ def solve_field(
                       f"{len(columns)} constant unknowns")
     return FieldSolution(s[:n_shift].reshape(-1, 2), sd[:n_shift].reshape(-1, 2), keys, lam, used, misfit, expected,
                          solve_s, sd_method, constants, constants_sd)
+
+
+class _BorderedLU:
+    """The factorisation of a symmetric positive definite ``[[A, B], [B', C]]`` with a sparse A and a
+    few dense last columns B (the split's constants): A by SuperLU, the rest by its Schur complement
+    ``C - B' A^-1 B`` (Cholesky), so the dense columns do not fill A's factors. ``solve`` as SuperLU's."""
+
+    def __init__(self, matrix, n_dense: int):
+        m = matrix.shape[0] - n_dense
+        matrix = sp.csc_matrix(matrix)
+        self.m = m
+        self.lu = _factorise(matrix[:m, :m], 0)
+        self.B = matrix[:m, m:].toarray()
+        self.AiB = self.lu.solve(self.B)
+        schur = matrix[m:, m:].toarray() - self.B.T @ self.AiB
+        self.chol = cho_factor(0.5 * (schur + schur.T))
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        top = self.lu.solve(np.ascontiguousarray(rhs[: self.m]))
+        bottom = cho_solve(self.chol, rhs[self.m:] - self.B.T @ top)
+        return np.concatenate([top - self.AiB @ bottom, bottom], axis=0)
+
+
+def _factorise(matrix, n_dense: int):
+    """SuperLU of the symmetric positive definite ``matrix`` (minimum-degree ordering on A + A', no
+    pivoting), or with ``n_dense`` dense last columns, ``_BorderedLU``; either has ``solve(rhs)``."""
+    if n_dense:
+        return _BorderedLU(matrix, n_dense)
+    return splu(sp.csc_matrix(matrix), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True})
 
 
 def _constants(columns: list[tuple[int, int, float]], y: np.ndarray, sd: np.ndarray, n_radars: int):
