@@ -17,6 +17,9 @@ estimates the nonparametric field once per within-cell gradient radius
 (`nonparametric.gradient_radius_cells`; 0: the tuples taken at their cell's centre) on the
 same simulation: the before and after in one run. `--pooled on,off` estimates each field once per
 setting of the pooled height prior (`heights.pooled_prior`) on the same simulation.
+`--constant-terms "none;range,azimuth"` does the same for the split stage 2
+(`nonparametric.constant_terms`, both field estimators), and on `constant` compares every field
+with the parametric estimate per (cell, radar).
 """
 
 from __future__ import annotations
@@ -73,6 +76,9 @@ def main() -> int:
     parser.add_argument("--pooled", default=None,
                         help="comma-separated on/off: each field estimated once per setting of heights.pooled_prior "
                              "(default: the configured one)")
+    parser.add_argument("--constant-terms", default=None,
+                        help='";"-separated nonparametric.constant_terms ("none": the plain stage 2), one estimate '
+                             'of each field estimator each, e.g. "none;range,azimuth" (default: the configured one)')
     args = parser.parse_args()
     wanted = args.algorithms.split(",")
     pooled = None if args.pooled is None else args.pooled.split(",")
@@ -96,9 +102,13 @@ def main() -> int:
             source = WarehouseParts(warehouse, cfg)
             heights = source.query(CELL_HEIGHTS_SQL)
             outcomes = {}
-            for setting in pooled or [None]:
-                pcfg = cfg if setting is None else cfg.override(heights__pooled_prior=setting == "on")
-                tail = "" if setting is None else f", pooled {setting}"
+            splits = ([cfg.nonparametric.constant_terms] if args.constant_terms is None
+                      else ["" if v.strip() == "none" else v.strip() for v in args.constant_terms.split(";")])
+            for setting, terms in [(p, t) for p in pooled or [None] for t in splits]:
+                pcfg = cfg.override(nonparametric__constant_terms=terms)
+                pcfg = pcfg if setting is None else pcfg.override(heights__pooled_prior=setting == "on")
+                tail = ("" if setting is None else f", pooled {setting}") + (
+                    "" if args.constant_terms is None else f", constants {terms or 'none'}")
                 if "nonparametric" in wanted:
                     radii = ([cfg.nonparametric.gradient_radius_cells] if args.nonparametric_radius is None
                              else [int(r) for r in args.nonparametric_radius.split(",")])
@@ -140,20 +150,25 @@ def main() -> int:
                                                       azimuth_bias_deg=row["azimuth_bias_deg"])
                     for row in par.radar_bias.iter_rows(named=True)
                 }
-                for label in [a for a in fields if a.startswith("nonparametric")]:
-                    nonpar_field = fields[label]
-                    model = field_truth(nonpar_field, fitted, source.frame, source.cell_size_m, heights)
+                for label in [a for a in fields if a.startswith(("nonparametric", "time-robust"))]:
+                    field = fields[label]
+                    model = field_truth(field, fitted, source.frame, source.cell_size_m, heights)
                     console.print(f"constant: {label} vs parametric constants, per (cell, radar): "
-                                  + agreement(nonpar_field, model[:, 0], model[:, 1]))
-                    if "time-robust" in fields:
-                        joined = fields["time-robust"].join(
-                            nonpar_field.select("cell", "radar", pl.col("shift_east_m").alias("np_e"),
-                                                pl.col("shift_north_m").alias("np_n")), on=["cell", "radar"], how="inner")
-                        console.print(f"constant: time-robust vs {label} field, per (cell, radar) published by both: "
+                                  + agreement(field, model[:, 0], model[:, 1]))
+                    tr_label = "time-robust" + (label[label.index(", constants"):] if ", constants" in label else "")
+                    if label.startswith("nonparametric") and tr_label in fields:
+                        joined = fields[tr_label].join(
+                            field.select("cell", "radar", pl.col("shift_east_m").alias("np_e"),
+                                         pl.col("shift_north_m").alias("np_n")), on=["cell", "radar"], how="inner")
+                        console.print(f"constant: {tr_label} vs {label} field, per (cell, radar) published by both: "
                                       + agreement(joined, joined["np_e"].to_numpy(), joined["np_n"].to_numpy()))
             for a, o in outcomes.items():
                 if a != "parametric":
                     console.print(f"{name}: {a} timings {o.estimator.timings_}; lambda: {o.estimator.lambda_method_}")
+                    if getattr(o.estimator, "constants_", None) is not None:
+                        c = o.estimator.constants_
+                        console.print(f"{name}: {a} split constants {c['terms']}: "
+                                      f"{np.round(c['value'], 4).tolist()} (sd {np.round(c['sd'], 4).tolist()})")
     console.print(table)
     console.print(f"files in {work}")
     return 0
