@@ -283,8 +283,10 @@ class _Run:
                 outcome = run_estimate(warehouse, config, "nonparametric", client=client)
             est = outcome.estimator
             if est.fitted_heights_ is not None:
-                self.detail("  heights kept: read, then keep the new", est.timings_["heights_s"], n_enc,
-                            f"{est.n_heights_fitted_:,} encounters fitted in the tuples tasks, the others kept")
+                where = ("in a map of its own (the pooled prior's two passes)" if est.height_pool is not None
+                         else "in the tuples tasks")
+                self.detail("  height pass (kept heights read, new ones kept)", est.timings_["heights_s"], n_enc,
+                            f"{est.n_heights_fitted_:,} encounters fitted {where}, the others kept")
             self.detail("  stage 1: tuples (heights, smoothing, on Dask)", est.timings_["tuples_s"], n_enc,
                         f"{est.n_tuples_:,} tuples")
             self.detail("  stage 1: cell sets (on Dask)", est.timings_["cell_sets_s"], n_enc, f"{len(est.cell_rows_):,} cells")
