@@ -69,13 +69,18 @@ def cells_part(tuples: pa.Table, n_radars: int, gradients: dict | None = None,
     set_dim, mean_height_m; with ``gradients``, from the tuples moved to their cells' centres
     (``tuple_measurements``)."""
     df = pl.from_arrow(tuples).sort(["cell", "encounter_id", "epoch_s", "radar"])
+    if gradients is not None:
+        # the tuples moved once for the whole group (each tuple's change is its own: the same as cell by cell)
+        tuple_id = df.select(pl.struct("cell", "encounter_id", "epoch_s").rank("dense"))[:, 0].to_numpy()
+        z, _ = tuple_measurements(df, tuple_id, gradients, cell_size_m)
+        df = df.with_columns(pl.Series("east_m", z[:, 0]), pl.Series("north_m", z[:, 1]))
     out = []
     for (cell,), g in df.group_by(["cell"], maintain_order=True):
         radar_idx = g["radar_idx"].to_numpy()
         present = np.unique(radar_idx)
         local = np.searchsorted(present, radar_idx)
         tuple_id = g.select(pl.struct("encounter_id", "epoch_s").rank("dense"))[:, 0].to_numpy()
-        z, W = tuple_measurements(g, tuple_id, gradients, cell_size_m)
+        z, W = tuple_measurements(g, tuple_id)
         A, b, c, dof = accumulate_cell(z, W, local, tuple_id, present.size)
         out.append(
             {

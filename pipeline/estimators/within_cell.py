@@ -96,24 +96,45 @@ def centre_offsets(col: np.ndarray, row: np.ndarray, east_m: np.ndarray, north_m
     return np.stack([np.asarray(east_m) - ce, np.asarray(north_m) - cn], axis=1)
 
 
+# a (cell col, cell row, radar a, radar b) packed into one int64: col and row offset into 21 bits
+# each, radars 10 bits each (62 bits); the gradients' keys and the rows' looked up by one sort
+_CELL_BITS, _RADAR_BITS = 21, 10
+
+
+def _pair_keys(col: np.ndarray, row: np.ndarray, radar_a: np.ndarray, radar_b: np.ndarray) -> np.ndarray:
+    """(n,) int64: each (cell col, cell row, radar a, radar b) as one integer (``_CELL_BITS``, ``_RADAR_BITS``)."""
+    half = 1 << (_CELL_BITS - 1)
+    col, row = np.asarray(col, np.int64) + half, np.asarray(row, np.int64) + half
+    radar_a, radar_b = np.asarray(radar_a, np.int64), np.asarray(radar_b, np.int64)
+    for v, bits in ((col, _CELL_BITS), (row, _CELL_BITS), (radar_a, _RADAR_BITS), (radar_b, _RADAR_BITS)):
+        if v.size and (v.min() < 0 or v.max() >= 1 << bits):
+            raise ValueError(f"cell or radar index beyond the {bits} bits of a gradient key")
+    return (((col << _CELL_BITS | row) << _RADAR_BITS | radar_a) << _RADAR_BITS) | radar_b
+
+
 def _gradient_table(gradients: dict, col: np.ndarray, row: np.ndarray, radar_a: np.ndarray,
                     radar_b: np.ndarray) -> np.ndarray:
     """(n, 2, 2): the gradient of ``s_b - s_a`` per row (either order of the radars; zero where the
-    cell has none, and for a == b), looked up once per distinct (cell, a, b)."""
-    if col.size == 0:
-        return np.zeros((0, 2, 2))
-    keys = np.stack([col, row, radar_a, radar_b], axis=1).astype(np.int64)
-    distinct, inverse = np.unique(keys, axis=0, return_inverse=True)
-    zero = np.zeros((2, 2))
-    table = np.empty((distinct.shape[0], 2, 2))
-    for i, (c, r, a, b) in enumerate(distinct.tolist()):
-        if a < b:
-            table[i] = gradients.get(((c, r), a, b), zero)
-        elif a > b:
-            table[i] = -gradients.get(((c, r), b, a), zero)
-        else:
-            table[i] = zero
-    return table[inverse.ravel()]
+    cell has none, and for a == b), by one sorted search of the rows' keys among the gradients'."""
+    n = np.asarray(col).size
+    table = np.zeros((n, 2, 2))
+    if n == 0 or not gradients:
+        return table
+    known = list(gradients)
+    keys = _pair_keys([k[0][0] for k in known], [k[0][1] for k in known], [k[1] for k in known],
+                      [k[2] for k in known])
+    order = np.argsort(keys)
+    keys = keys[order]
+    values = np.array([gradients[k] for k in known], dtype=float).reshape(-1, 2, 2)[order]
+    radar_a, radar_b = np.asarray(radar_a), np.asarray(radar_b)
+    wanted = _pair_keys(col, row, np.minimum(radar_a, radar_b), np.maximum(radar_a, radar_b))
+    at = np.minimum(np.searchsorted(keys, wanted), keys.size - 1)
+    found = (keys[at] == wanted) & (radar_a != radar_b)
+    ahead = found & (radar_a < radar_b)
+    behind = found & (radar_a > radar_b)
+    table[ahead] = values[at[ahead]]
+    table[behind] = -values[at[behind]]
+    return table
 
 
 def pair_changes(col: np.ndarray, row: np.ndarray, east_m: np.ndarray, north_m: np.ndarray, radar_a: np.ndarray,
