@@ -31,27 +31,56 @@ def difference_gradients(cells: list[tuple[int, int]], radars: list[int], shifts
     ``radius_cells`` of the cell (a square of 2 radius + 1 cells a side) where both radars are
     solved; none (left out) where those cells do not span a plane. Keys have a < b. Differences
     only, so any per-cell gauge (the mean over the radars of a cell) cancels.
+
+    All the (cell, a, b) at once: the plane's normal equations in cell units (their sums over the
+    square, offset by offset), solved per key; a plane is spanned where their integer Gram matrix
+    is regular (the cells not all on one line).
     """
-    by_cell: dict[tuple[int, int], dict[int, np.ndarray]] = {}
-    for cell, r, s in zip(cells, radars, shifts):
-        by_cell.setdefault(tuple(cell), {})[int(r)] = np.asarray(s, float)
+    cells = np.asarray(cells, np.int64).reshape(-1, 2)
+    radars = np.asarray(radars, np.int64)
+    shifts = np.asarray(shifts, float).reshape(-1, 2)
+    if radars.size == 0:
+        return {}
+    # the solved (cell, radar)s on a padded grid: index of each distinct cell, its radars' shifts
+    distinct, cell_of = np.unique(cells, axis=0, return_inverse=True)
+    cell_of = cell_of.ravel()
+    n_radars = int(radars.max()) + 1
+    present = np.zeros((distinct.shape[0], n_radars), bool)
+    value = np.zeros((distinct.shape[0], n_radars, 2))
+    present[cell_of, radars] = True
+    value[cell_of, radars] = shifts
+    low = distinct.min(axis=0) - radius_cells
+    extent = distinct.max(axis=0) + radius_cells - low + 1
+    grid = np.full((extent[0], extent[1]), -1, np.int64)
+    grid[distinct[:, 0] - low[0], distinct[:, 1] - low[1]] = np.arange(distinct.shape[0])
+    # every (cell, a < b) with both radars solved there
+    a_idx, b_idx = np.triu_indices(n_radars, 1)
+    key_cell, key_pair = np.nonzero(present[:, a_idx] & present[:, b_idx])
+    a, b = a_idx[key_pair], b_idx[key_pair]
+    n = key_cell.size
+    gram = np.zeros((n, 3, 3), np.int64)  # sums of (1, dc, dr)(1, dc, dr)' over the cells used
+    moment = np.zeros((n, 3, 2))  # sums of (1, dc, dr) (s_b - s_a)'
+    for dc in range(-radius_cells, radius_cells + 1):
+        for dr in range(-radius_cells, radius_cells + 1):
+            other = grid[distinct[key_cell, 0] + dc - low[0], distinct[key_cell, 1] + dr - low[1]]
+            used = other >= 0
+            used[used] = present[other[used], a[used]] & present[other[used], b[used]]
+            x = np.array([1, dc, dr], np.int64)
+            gram[used] += np.outer(x, x)
+            difference = value[other[used], b[used]] - value[other[used], a[used]]
+            moment[used] += x[None, :, None] * difference[:, None, :]
+    g = gram.astype(float)
+    # the integer Gram determinant, exactly: zero where the cells used lie on one line (or are < 3)
+    det = (gram[:, 0, 0] * (gram[:, 1, 1] * gram[:, 2, 2] - gram[:, 1, 2] * gram[:, 2, 1])
+           - gram[:, 0, 1] * (gram[:, 1, 0] * gram[:, 2, 2] - gram[:, 1, 2] * gram[:, 2, 0])
+           + gram[:, 0, 2] * (gram[:, 1, 0] * gram[:, 2, 1] - gram[:, 1, 1] * gram[:, 2, 0]))
+    ok = det != 0
+    if not ok.any():
+        return {}
+    coef = np.linalg.solve(g[ok], moment[ok])  # (k, 3, 2): offset, d/d col, d/d row
     out = {}
-    for (col, row), present in by_cell.items():
-        ids = sorted(present)
-        for i, a in enumerate(ids):
-            for b in ids[i + 1:]:
-                design, values = [], []
-                for dc in range(-radius_cells, radius_cells + 1):
-                    for dr in range(-radius_cells, radius_cells + 1):
-                        other = by_cell.get((col + dc, row + dr))
-                        if other is not None and a in other and b in other:
-                            design.append((1.0, dc * size_m, dr * size_m))
-                            values.append(other[b] - other[a])
-                X = np.array(design)
-                if X.shape[0] < 3 or np.linalg.matrix_rank(X) < 3:
-                    continue
-                coef, *_ = np.linalg.lstsq(X, np.array(values), rcond=None)  # (3, 2): offset, d/de, d/dn
-                out[((col, row), a, b)] = coef[1:3].T
+    for (col, row), ka, kb, c in zip(distinct[key_cell[ok]].tolist(), a[ok].tolist(), b[ok].tolist(), coef):
+        out[((col, row), ka, kb)] = c[1:3].T / size_m
     return out
 
 
@@ -171,6 +200,7 @@ def tuple_changes(col: np.ndarray, row: np.ndarray, z: np.ndarray, radar: np.nda
     i_rows = np.repeat(np.arange(n), k[t])
     j_rows = order[start[t][i_rows] + (np.arange(i_rows.size) - np.repeat(np.cumsum(k[t]) - k[t], k[t]))]
     grad = _gradient_table(gradients, col[i_rows], row[i_rows], radar[j_rows], radar[i_rows])  # of s_i - s_j
-    total = np.zeros((n, 2, 2))
-    np.add.at(total, i_rows, grad)
+    # summed per row in the order of its pairs (as np.add.at would, without its per-element cost)
+    total = np.stack([np.bincount(i_rows, weights=grad[:, p, q], minlength=n) for p in (0, 1) for q in (0, 1)],
+                     axis=1).reshape(n, 2, 2)
     return to_cell_centre(total / k[t][:, None, None], offset)

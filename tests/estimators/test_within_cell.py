@@ -150,3 +150,49 @@ def test_the_gradient_passes_remove_the_offset_of_tuples_taken_off_centre(field,
     # (measured 0.65 m and 1.26 here, 0.56-0.66 m and 1.09-1.26 over five other seeds)
     assert rms_moved < left * rms_first
     assert 0.7 < z_moved < z_max
+
+
+def _lstsq_gradients(cells, radars, shifts, size_m, radius):
+    """The plane through each (cell, a < b)'s differences over the square around it, one lstsq each (in metres)."""
+    by_cell: dict = {}
+    for cell, r, s in zip(cells, radars, shifts):
+        by_cell.setdefault(tuple(cell), {})[r] = s
+    out = {}
+    for (col, row), present in by_cell.items():
+        for a in sorted(present):
+            for b in sorted(present):
+                if b <= a:
+                    continue
+                design, values = [], []
+                for dc in range(-radius, radius + 1):
+                    for dr in range(-radius, radius + 1):
+                        other = by_cell.get((col + dc, row + dr), {})
+                        if a in other and b in other:
+                            design.append((1.0, dc * size_m, dr * size_m))
+                            values.append(other[b] - other[a])
+                if len(design) >= 3 and np.linalg.matrix_rank(np.array(design)) == 3:
+                    out[((col, row), a, b)] = np.linalg.lstsq(np.array(design), np.array(values), rcond=None)[0][1:3].T
+    return out
+
+
+def test_difference_gradients_are_each_keys_least_squares_plane():
+    """On a random field over a sparse grid (radars missing at random, a row of cells alone, so that
+    some squares hold their cells on one line and span no plane): the same keys as one lstsq per
+    (cell, a, b), and the same planes to rounding (the normal equations in cell units: ~1e-14)."""
+    rng = np.random.default_rng(3)
+    cells, radars, shifts = [], [], []
+    for col in range(-4, 5):
+        for row in range(-3, 4):
+            for r in range(4):
+                if rng.random() < 0.6:
+                    cells.append((col, row)), radars.append(r), shifts.append(rng.normal(0.0, 30.0, 2))
+    for col in range(20, 26):  # a line of cells: their squares span no plane
+        for r in (0, 1):
+            cells.append((col, 10)), radars.append(r), shifts.append(rng.normal(0.0, 30.0, 2))
+    got = difference_gradients(cells, radars, np.array(shifts), SIZE, radius_cells=1)
+    want = _lstsq_gradients(cells, radars, shifts, SIZE, 1)
+    assert set(got) == set(want)
+    assert not any(k[0][1] == 10 for k in got)
+    assert len(got) > 50
+    for k, w in want.items():
+        np.testing.assert_allclose(got[k], w, rtol=1e-11, atol=1e-12 * np.abs(w).max())
