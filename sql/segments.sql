@@ -6,14 +6,15 @@
 --                         to average the measurement noise
 --   max_turn_rate_deg_s   a plot where the heading turns faster than this ends a segment
 --   min_duration_s, min_plots  a segment must last this long and hold this many plots
-WITH timed AS (
-    SELECT track_id, radar, aircraft_key, plot_id, time, epoch(time) AS time_s, east_m, north_m
-    FROM track_plots
-),
-
-headings AS (
+-- A segment is a run of plots that do not turn, between turning plots (or its track's ends),
+-- numbered by the turning plots before it. One sort of the plots: each plot's place k in its
+-- track, whether it turns, and its neighbours' time and position; the runs are then told by the
+-- turning plots and the track's ends alone (a run lies between two of them, its first and last
+-- plots are their neighbours), not by a running count over every plot (a second sort of all).
+WITH headings AS (
     SELECT
-        *,
+        track_id, radar, aircraft_key, time, east_m, north_m,
+        row_number() OVER along AS k,
         degrees(atan2(
             east_m - lag(east_m, getvariable('heading_window_plots')) OVER along,
             north_m - lag(north_m, getvariable('heading_window_plots')) OVER along
@@ -22,13 +23,19 @@ headings AS (
             lead(east_m, getvariable('heading_window_plots')) OVER along - east_m,
             lead(north_m, getvariable('heading_window_plots')) OVER along - north_m
         )) AS heading_out_deg,
-        lead(time_s, getvariable('heading_window_plots')) OVER along
-            - lag(time_s, getvariable('heading_window_plots')) OVER along AS span_s
-    FROM timed
+        lead(epoch(time), getvariable('heading_window_plots')) OVER along
+            - lag(epoch(time), getvariable('heading_window_plots')) OVER along AS span_s,
+        lag(time) OVER along AS prev_time,
+        lag(east_m) OVER along AS prev_east_m,
+        lag(north_m) OVER along AS prev_north_m,
+        lead(time) OVER along AS next_time,
+        lead(east_m) OVER along AS next_east_m,
+        lead(north_m) OVER along AS next_north_m
+    FROM track_plots
     WINDOW along AS (PARTITION BY track_id ORDER BY time, plot_id)
 ),
 
-flagged AS (
+flagged AS MATERIALIZED (
     SELECT
         *,
         coalesce(
@@ -37,32 +44,45 @@ flagged AS (
             false
         ) AS turning
     FROM headings
+    WHERE prev_time IS NULL OR next_time IS NULL
+        OR coalesce(
+            abs(((heading_out_deg - heading_in_deg + 540) % 360) - 180) / (span_s / 2)
+                > getvariable('max_turn_rate_deg_s'),
+            false
+        )
 ),
 
-runs AS (
-    SELECT
-        *,
-        sum(CASE WHEN turning THEN 1 ELSE 0 END)
-            OVER (PARTITION BY track_id ORDER BY time, plot_id ROWS UNBOUNDED PRECEDING) AS run
+-- the ends of the runs: each turning plot, with its neighbours' time and position, and a mark
+-- before a track's first plot and after its last (their neighbour: that plot)
+marks AS (
+    SELECT track_id, radar, aircraft_key, k, true AS turning, prev_time, prev_east_m, prev_north_m,
+        next_time, next_east_m, next_north_m
     FROM flagged
+    WHERE turning
+    UNION ALL
+    SELECT track_id, radar, aircraft_key, 0, false, NULL, NULL, NULL, time, east_m, north_m
+    FROM flagged
+    WHERE prev_time IS NULL
+    UNION ALL
+    SELECT track_id, radar, aircraft_key, k + 1, false, time, east_m, north_m, NULL, NULL, NULL
+    FROM flagged
+    WHERE next_time IS NULL
 ),
 
+-- the run after each mark, to the next mark of its track
 pieces AS (
     SELECT
         track_id,
-        run,
-        any_value(radar) AS radar,
-        any_value(aircraft_key) AS aircraft_key,
-        min(time) AS time_start,
-        max(time) AS time_end,
-        count(*) AS n_plots,
-        arg_max(east_m, time) - arg_min(east_m, time) AS delta_east_m,
-        arg_max(north_m, time) - arg_min(north_m, time) AS delta_north_m
-    FROM runs
-    WHERE NOT turning
-    GROUP BY track_id, run
-    HAVING count(*) >= getvariable('min_plots')
-        AND epoch(max(time)) - epoch(min(time)) >= getvariable('min_duration_s')
+        radar,
+        aircraft_key,
+        sum(CASE WHEN turning THEN 1 ELSE 0 END) OVER (PARTITION BY track_id ORDER BY k ROWS UNBOUNDED PRECEDING) AS run,
+        next_time AS time_start,
+        lead(prev_time) OVER by_k AS time_end,
+        lead(k) OVER by_k - k - 1 AS n_plots,
+        lead(prev_east_m) OVER by_k - next_east_m AS delta_east_m,
+        lead(prev_north_m) OVER by_k - next_north_m AS delta_north_m
+    FROM marks
+    WINDOW by_k AS (PARTITION BY track_id ORDER BY k)
 )
 
 SELECT
@@ -76,4 +96,6 @@ SELECT
     (degrees(atan2(delta_east_m, delta_north_m)) + 360) % 360 AS heading_deg,
     sqrt(delta_east_m ^ 2 + delta_north_m ^ 2) AS length_m
 FROM pieces
+WHERE n_plots > 0 AND n_plots >= getvariable('min_plots')  -- (two marks side by side: no run)
+    AND epoch(time_end) - epoch(time_start) >= getvariable('min_duration_s')
 ORDER BY track_id, time_start
