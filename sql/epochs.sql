@@ -20,25 +20,23 @@ instants AS (
         unnest(range(0, CAST(floor((s.end_s - s.start_s) / getvariable('epoch_spacing_s')) AS BIGINT) + 1)) AS r(k)
 ),
 
+-- each epoch's radars (a radar once, however many of its tracks cover it), kept where two or
+-- more cover it: one group-by, not a DISTINCT and then a window over its rows
 covered AS (
-    SELECT DISTINCT i.encounter_id, i.part, i.epoch_s, e.radar
+    SELECT i.encounter_id, i.part, i.epoch_s, list(DISTINCT e.radar) AS radars
     FROM instants AS i
     JOIN encounters AS e
         ON e.encounter_id = i.encounter_id
         AND i.epoch_s BETWEEN epoch(e.time_start) + getvariable('epoch_margin_s')
                           AND epoch(e.time_end) - getvariable('epoch_margin_s')
-),
-
-counted AS (
-    SELECT *, count(*) OVER (PARTITION BY encounter_id, epoch_s) AS n_radars
-    FROM covered
+    GROUP BY i.encounter_id, i.part, i.epoch_s
+    HAVING count(DISTINCT e.radar) >= 2
 )
 
 SELECT
     encounter_id,
     part,
     epoch_s,
-    radar
-FROM counted
-WHERE n_radars >= 2
+    unnest(radars) AS radar
+FROM covered
 ORDER BY part, encounter_id, epoch_s, radar
