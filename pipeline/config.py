@@ -139,6 +139,7 @@ class NonparametricConfig:
     sd_probes: int
     gradient_radius_cells: int  # more solves: each tuple moved to its cell's centre by the field's gradient (0: not)
     constant_terms: str  # stage 2 split: each radar's constants of these terms plus a smooth residual ("": not)
+    height_refits: int  # heights fitted again on the plots corrected by the field, the field again (0: not)
 
     @property
     def constant_term_tuple(self) -> tuple[str, ...]:

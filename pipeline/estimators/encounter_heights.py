@@ -168,14 +168,20 @@ class HeightCache:
             table = pl.concat([others, same, fresh.select(kept.columns)], how="vertical")
             source.write_stage("encounter_heights", table.to_arrow())
             same = pl.concat([same, fresh.select(kept.columns)])
-        terms = tuple(t for t in self.settings.height_terms)
-        out = {}
-        for row in same.iter_rows(named=True):
-            profile = HeightProfile.of(terms, np.array([row["reference_m"]]))
-            n = profile.n
-            out[row["encounter_id"]] = FittedHeights(row["encounter_id"], profile, np.array(row["values"]),
-                                                     np.array(row["cov"]).reshape(n, n), np.array(row["prior_mean"]))
-        return out, len(new)
+        return fitted_from_rows(same.iter_rows(named=True), self.settings), len(new)
+
+
+def fitted_from_rows(rows, settings: FitSettings) -> dict[str, FittedHeights]:
+    """``encounter_heights`` rows (dicts: encounter_id, reference_m, values, cov, prior_mean) of
+    ``settings``' height unknowns as FittedHeights, by encounter id."""
+    terms = tuple(settings.height_terms)
+    out = {}
+    for row in rows:
+        profile = HeightProfile.of(terms, np.array([row["reference_m"]]))
+        n = profile.n
+        out[row["encounter_id"]] = FittedHeights(row["encounter_id"], profile, np.array(row["values"]),
+                                                 np.array(row["cov"]).reshape(n, n), np.array(row["prior_mean"]))
+    return out
 
 
 def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings | None = None

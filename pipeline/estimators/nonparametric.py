@@ -25,8 +25,10 @@ from pipeline.estimators.base import EstimationError, Estimator, PartSource, Pre
 from pipeline.estimators.cell_sets import accumulate_cell, set_dimension, tuple_scores
 from pipeline.estimators.encounter_fit import EncounterData, FitSettings
 from pipeline.estimators.encounter_heights import (
-    FittedHeights, HeightCache, encounter_heights, field_height_settings, height_offset_rows, heights_row,
+    FittedHeights, HeightCache, encounter_heights, field_height_settings, fitted_from_rows, height_offset_rows,
+    heights_row, pooled,
 )
+from pipeline.estimators.field_heights import fit_corrected_heights
 from pipeline.estimators.field_solve import CellSet, solve_field, supported_keys, unknown_positions
 from pipeline.estimators.measurement import NetworkGeometry, constant_shift_map, local_view
 from pipeline.estimators.pooled_heights import PoolSettings
@@ -158,6 +160,29 @@ class NonparametricEstimator(Estimator):
             cache = None if self.height_fit is None else HeightCache.read(source, self.height_fit)
             known = None if cache is None else cache.known()
             self.timings_["heights_s"] = time.perf_counter() - t0
+        solution, cell_rows, tuples = self._field(source, known, reference, cache)
+        for _ in range(cfg.height_refits if self.height_fit is not None else 0):
+            # the heights fitted again on the plots corrected by this field, the field again from them
+            t3 = time.perf_counter()
+            warnings = list(self.warnings_)
+            self._store(source, solution, cell_rows, cfg.min_tuples)
+            self._refit_heights(source, self._field_table())
+            self.warnings_ = warnings  # the published solve's lambda warns, not this one's
+            self.timings_["height_refit_s"] = self.timings_.get("height_refit_s", 0.0) + time.perf_counter() - t3
+            known = {e: f.values for e, f in self.fitted_heights_.items()}
+            solution, cell_rows, tuples = self._field(source, known, reference, None)
+        source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
+        self._store(source, solution, cell_rows, cfg.min_tuples)
+        self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
+        self.n_encounters_ = int(tuples["encounter_id"].n_unique())
+        self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
+        self.bias_field_ = self._field_table()
+
+    def _field(self, source: PartSource, known: dict | None, reference: int | None, cache: HeightCache | None):
+        """The tuples of the plots placed at the heights ``known`` (the others fitted in the tuples
+        tasks and kept in ``cache``), their cells' quadratics and stage 2 (with the within-cell
+        gradient's solves): (solution, cell rows, tuples); the tuples written as the stage table."""
+        geom, frame, cfg = source.geometry, source.frame, self.config
         t0 = time.perf_counter()
         results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, cfg, source.cell_size_m,
                                    self.height_fit, known, self.compiled, prepare=Prepare.of(encounters_from_table, geom, frame))
@@ -166,9 +191,9 @@ class NonparametricEstimator(Estimator):
         if cache is not None:
             self.fitted_heights_, self.n_heights_fitted_ = cache.add(source, [r for _, rows in results for r in rows])
             self.encounter_spans_ = cache.spans
-        elif self.height_pool is None:
+        elif self.height_pool is None and self.height_fit is None:
             self.fitted_heights_, self.n_heights_fitted_, self.encounter_spans_ = None, 0, None
-        self.timings_["heights_s"] += time.perf_counter() - t1
+        self.timings_["heights_s"] = self.timings_.get("heights_s", 0.0) + time.perf_counter() - t1
         t0 += time.perf_counter() - t1  # tuples_s: without keeping the heights
         if not parts:
             raise EstimationError(
@@ -178,11 +203,11 @@ class NonparametricEstimator(Estimator):
         tuples = pl.concat(parts).with_columns(cell_id_expr(source.cell_size_m))
         tuples = tuples.with_columns(cell_group_expr(cfg.cell_groups))
         source.write_stage("tuples", tuples.to_arrow(), partition_by="cell_group")
-        self.timings_["tuples_s"] = time.perf_counter() - t0
+        self.timings_["tuples_s"] = self.timings_.get("tuples_s", 0.0) + time.perf_counter() - t0
         t1 = time.perf_counter()
         source.progress(1, 3)
         sets = source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars))
-        self.timings_["cell_sets_s"] = time.perf_counter() - t1
+        self.timings_["cell_sets_s"] = self.timings_.get("cell_sets_s", 0.0) + time.perf_counter() - t1
         cell_rows = sorted(sets, key=lambda r: r["cell"])
         # with a gradient pass to follow, the first field is only its gradient: no sds
         plain = cfg.gradient_radius_cells == 0
@@ -198,13 +223,22 @@ class NonparametricEstimator(Estimator):
                                                           gradients, source.cell_size_m), key=lambda r: r["cell"]),
                 lambda rows, gradients: self._solve(source, rows, reference, scores=_tuple_scores(
                     tuples, geom.radars, gradients, source.cell_size_m)), GRADIENT_PASSES)
-            self.timings_["gradient_passes_s"] = time.perf_counter() - t3  # their cell sets and solves
-        source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
-        self._store(source, solution, cell_rows, cfg.min_tuples)
-        self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
-        self.n_encounters_ = int(tuples["encounter_id"].n_unique())
-        self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
-        self.bias_field_ = self._field_table()
+            self.timings_["gradient_passes_s"] = (self.timings_.get("gradient_passes_s", 0.0)
+                                                  + time.perf_counter() - t3)  # their cell sets and solves
+        return solution, cell_rows, tuples
+
+    def _refit_heights(self, source: PartSource, field: pl.DataFrame) -> None:
+        """Every encounter's heights fitted again on its plots corrected by ``field`` (``field_heights``;
+        not kept: the kept rows stay the first pass's), pooled with ``height_pool``: ``fitted_heights_``."""
+        settings, geom = self.height_fit, source.geometry
+        rows = source.map_parts("encounter_plots", fit_corrected_heights, geom, settings,
+                                field.select("radar", "cell", "shift_east_m", "shift_north_m"), source.cell_size_m,
+                                prepare=Prepare.of(encounters_from_table, geom, source.frame))
+        heights = fitted_from_rows(rows, settings)
+        if self.height_pool is not None:
+            heights = pooled(heights, self.encounter_spans_, settings, self.height_pool)
+        self.fitted_heights_ = heights
+        self.n_heights_fitted_ = len(rows)
 
     def _fit_heights(self, source: PartSource) -> None:
         """Each encounter's heights (``fitted_heights_``), fitted or taken from the last height pass of
