@@ -2,6 +2,7 @@
 
     python jobs/field_accuracy.py [--workdir DIR] [--seed N] [--scenarios a,b] [--fields-only]
         [--algorithms nonparametric,time-robust] [--nonparametric-radius 0,3] [--pooled on,off]
+        [--height-refits 0,1]
 
 For the scenarios `position` (azimuth sinusoids of 0.15-0.25 deg, range errors growing
 with range to 200-300 m), `constant`, `time` (time-stamp biases of +1.5 s and -2 s) and
@@ -17,6 +18,8 @@ estimates the nonparametric field once per within-cell gradient radius
 (`nonparametric.gradient_radius_cells`; 0: the tuples taken at their cell's centre) on the
 same simulation: the before and after in one run. `--pooled on,off` estimates each field once per
 setting of the pooled height prior (`heights.pooled_prior`) on the same simulation.
+`--height-refits 0,1` does the same for the field height refit (`nonparametric.height_refits`,
+both field estimators: the heights fitted again on the plots corrected by the first field).
 `--constant-terms "none;range,azimuth"` does the same for the split stage 2
 (`nonparametric.constant_terms`, both field estimators), and on `constant` compares every field
 with the parametric estimate per (cell, radar).
@@ -76,6 +79,9 @@ def main() -> int:
     parser.add_argument("--pooled", default=None,
                         help="comma-separated on/off: each field estimated once per setting of heights.pooled_prior "
                              "(default: the configured one)")
+    parser.add_argument("--height-refits", default=None,
+                        help="comma-separated nonparametric.height_refits (both field estimators), one estimate of each field "
+                             "estimator each, e.g. 0,1 (default: the configured one)")
     parser.add_argument("--constant-terms", default=None,
                         help='";"-separated nonparametric.constant_terms ("none": the plain stage 2), one estimate '
                              'of each field estimator each, e.g. "none;range,azimuth" (default: the configured one)')
@@ -104,11 +110,14 @@ def main() -> int:
             outcomes = {}
             splits = ([cfg.nonparametric.constant_terms] if args.constant_terms is None
                       else ["" if v.strip() == "none" else v.strip() for v in args.constant_terms.split(";")])
-            for setting, terms in [(p, t) for p in pooled or [None] for t in splits]:
-                pcfg = cfg.override(nonparametric__constant_terms=terms)
+            refits = ([cfg.nonparametric.height_refits] if args.height_refits is None
+                      else [int(r) for r in args.height_refits.split(",")])
+            for setting, terms, refit in [(p, t, r) for p in pooled or [None] for t in splits for r in refits]:
+                pcfg = cfg.override(nonparametric__constant_terms=terms, nonparametric__height_refits=refit)
                 pcfg = pcfg if setting is None else pcfg.override(heights__pooled_prior=setting == "on")
                 tail = ("" if setting is None else f", pooled {setting}") + (
-                    "" if args.constant_terms is None else f", constants {terms or 'none'}")
+                    "" if args.constant_terms is None else f", constants {terms or 'none'}") + (
+                    "" if args.height_refits is None else f", height refits {refit}")
                 if "nonparametric" in wanted:
                     radii = ([cfg.nonparametric.gradient_radius_cells] if args.nonparametric_radius is None
                              else [int(r) for r in args.nonparametric_radius.split(",")])

@@ -143,7 +143,7 @@ class NonparametricEstimator(Estimator):
                    height_pool=PoolSettings.from_config(config.heights))
 
     def _fit(self, source: PartSource) -> None:
-        geom, frame, cfg = source.geometry, source.frame, self.config
+        geom, cfg = source.geometry, self.config
         self.timings_ = {}
         self.warnings_: list[str] = []
         reference = gauge_reference(self.gauge, geom.radars)

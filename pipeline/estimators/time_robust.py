@@ -251,11 +251,34 @@ class TimeRobustEstimator(NonparametricEstimator):
                    height_fit=field_height_settings(config), height_pool=PoolSettings.from_config(config.heights))
 
     def _fit(self, source: PartSource) -> None:
-        geom, cfg = source.geometry, self.config
+        geom = source.geometry
         self.timings_, self.warnings_ = {}, []
         reference = gauge_reference(self.gauge, geom.radars)
         source.progress(0, 3)
         self._fit_heights(source)
+        min_pairs = self.time_robust.min_pairs
+        solution, cell_rows, pairs = self._pairs_field(source, reference)
+        for _ in range(self.config.height_refits if self.height_fit is not None else 0):
+            # the heights fitted again on the plots corrected by this field, the field again from them
+            t3 = time.perf_counter()
+            warnings = list(self.warnings_)
+            self._store(source, solution, cell_rows, min_pairs)
+            self._refit_heights(source, self._field_table())
+            self.warnings_ = warnings  # the published solve's lambda warns, not this one's
+            self.timings_["height_refit_s"] = self.timings_.get("height_refit_s", 0.0) + time.perf_counter() - t3
+            solution, cell_rows, pairs = self._pairs_field(source, reference)
+        self._store(source, solution, cell_rows, min_pairs)
+        self.gauge_ += self._time_gauge
+        self.n_pairs_ = pairs.height
+        self.n_encounters_ = int(pairs["encounter_id"].n_unique())
+        self.used_encounters_ = pairs["encounter_id"].unique().sort().to_list()
+        self.bias_field_ = self._field_table()
+
+    def _pairs_field(self, source: PartSource, reference: int | None):
+        """The segment pairs of the plots placed at ``fitted_heights_``, their cells' quadratics,
+        stage 2 with the time biases and the second pass: (solution, cell rows, pairs); the pairs and
+        the cells' quadratics written as the stage tables."""
+        geom, cfg = source.geometry, self.config
         t0 = time.perf_counter()  # the height pass has its own timing (heights_s)
         parts = source.map_parts("segment_plots", pairs_part, geom, source.frame, self.time_robust, source.cell_size_m,
                                  self.fitted_heights_, self.compiled)
@@ -266,12 +289,12 @@ class TimeRobustEstimator(NonparametricEstimator):
             )
         pairs = pl.concat(parts).with_columns(cell_id_expr(source.cell_size_m), cell_group_expr(cfg.cell_groups))
         source.write_stage("segment_pairs", pairs.to_arrow(), partition_by="cell_group")
-        self.timings_["pairs_s"] = time.perf_counter() - t0
+        self.timings_["pairs_s"] = self.timings_.get("pairs_s", 0.0) + time.perf_counter() - t0
         t1 = time.perf_counter()
         source.progress(1, 3)
         cell_rows = sorted(source.map_parts("segment_pairs", cross_sets_part, geom.radars), key=lambda r: r["cell"])
         source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
-        self.timings_["cell_sets_s"] = time.perf_counter() - t1
+        self.timings_["cell_sets_s"] = self.timings_.get("cell_sets_s", 0.0) + time.perf_counter() - t1
         # the sds by encounter of the published solve only: a field solved for its gradient or time
         # biases alone has none (the first one's are published when there is no second pass)
         radius, min_pairs = self.time_robust.gradient_radius_cells, self.time_robust.min_pairs
@@ -300,15 +323,11 @@ class TimeRobustEstimator(NonparametricEstimator):
                                        sds=again == passes - 1)
             t3 = time.perf_counter()
             source.write_stage("cross_track_sets", cell_sets_table(cell_rows, geom))
-            self.timings_["along_track_pass_s"] = sets_s + time.perf_counter() - t3
+            self.timings_["along_track_pass_s"] = (self.timings_.get("along_track_pass_s", 0.0) + sets_s
+                                                   + time.perf_counter() - t3)
         elif not last:  # no second pass after all (no gradient, no time biases): the first field, with its sds
             solution = self._solve(source, cell_rows, reference, scores=_pair_scores(pairs, geom.radars))
-        self._store(source, solution, cell_rows, min_pairs)
-        self.gauge_ += self._time_gauge
-        self.n_pairs_ = pairs.height
-        self.n_encounters_ = int(pairs["encounter_id"].n_unique())
-        self.used_encounters_ = pairs["encounter_id"].unique().sort().to_list()
-        self.bias_field_ = self._field_table()
+        return solution, cell_rows, pairs
 
     def _time_biases(self, pairs: pl.DataFrame, solution, cell_rows, geom, reference, gradients: dict | None = None,
                      cell_size_m: float | None = None, min_pairs: int = 0) -> None:
