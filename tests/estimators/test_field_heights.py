@@ -79,3 +79,25 @@ def test_a_radar_without_field_rows_is_left_as_it_was(tiny_network):
     geom, size = source.geometry, source.cell_size_m
     d = encounters_from_table(pq.read_table(source.part_files("encounter_plots")[0]), geom, source.frame)[0]
     assert corrected_encounter(d, geom, {}, size) is d
+
+
+def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
+    """Both field estimators with ``height_refits = 1`` on the tiny network (constant biases, true
+    heights reported): the heights fitted again (every encounter with height unknowns, none kept
+    from the first pass), the same published (cell, radar)s, and a field that moved. How far is not
+    bounded here: measured 0.95 sd RMS (7 sd at most) nonparametric and 1.9 sd RMS (13 sd)
+    time-robust on this thin network, the cost on constant biases the README's table shows
+    ("The field height refit"), why the refit is off by default."""
+    from pipeline.estimators import make_estimator
+
+    cfg = tiny_network["config"]
+    for algorithm in ("nonparametric", "time-robust"):
+        fits = [make_estimator(algorithm, cfg.override(nonparametric__height_refits=n)).fit(
+            WarehouseParts(tiny_network["warehouse"], cfg, None)) for n in (0, 1)]
+        plain, refit = (f.bias_field_.sort("cell", "radar") for f in fits)
+        assert fits[1].timings_["height_refit_s"] > 0 and "height_refit_s" not in fits[0].timings_
+        assert fits[1].n_heights_fitted_ == len(fits[1].fitted_heights_) > 0
+        assert plain.select("cell", "radar").equals(refit.select("cell", "radar"))
+        z = np.concatenate([(refit[c] - plain[c]).to_numpy() / plain[s].to_numpy()
+                            for c, s in (("shift_east_m", "sd_east_m"), ("shift_north_m", "sd_north_m"))])
+        assert np.all(np.isfinite(z)) and np.sqrt(np.mean(z ** 2)) > 0
