@@ -74,7 +74,7 @@ class FitSettings:
 @dataclass(frozen=True)
 class EncounterData:
     """One encounter's plots in time order: measured time, range, azimuth, the plot points (radar
-    index, measured position, height surface) and the reported heights."""
+    index, measured position, height surface), the reported heights and the plot ids."""
     encounter_id: str
     time_s: np.ndarray  # measured plot times
     range_m: np.ndarray
@@ -82,6 +82,7 @@ class EncounterData:
     points: PlotPoints  # radar index, measured position, height surface
     height_m: np.ndarray | None = None  # reported height of each plot
     lat_lon_deg: tuple[float, float] | None = None  # mean position (for the weather prior)
+    plot_id: np.ndarray | None = None  # each plot's id (which plot another table's row is: the segment plots)
 
     @property
     def n_plots(self) -> int:
@@ -467,8 +468,7 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
 
     The heights are fitted by ``height_batch.own_heights`` (compiled, or the plain numpy fit in
     batches, as ``settings.compiled``) and every plot is placed in one ``measurement.raised`` call
-    over all the encounters: per plot the same arithmetic as a call per encounter (the same bits),
-    without its per-call cost. ``compiled``: that call in a compiled loop (False: its numpy reference;
+    over all the encounters (``raised_plots``). ``compiled``: that call in a compiled loop (False: its numpy reference;
     the heights' fits follow ``settings.compiled``)."""
     if not settings.height_terms or not encounters:
         return encounters, []
@@ -482,17 +482,14 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
     for d in encounters:
         if d.encounter_id in fits:
             f = fits[d.encounter_id]
-            profile, basis, values = f.model.heights, f.model.height_basis, f.heights.own
+            profile, values = f.model.heights, f.heights.own
+            dh.append(f.model.height_basis @ values)
         else:
             values = known[d.encounter_id]
-            profile = HeightProfile.of(settings.height_terms, d.height_m)
-            basis = height_basis(profile, d.height_m, geom, d.points.radar)
-        dh.append(basis @ values)
+            profile, correction = height_correction(d, geom, settings.height_terms, values)
+            dh.append(correction)
         fitted.append((profile, values))
-    pts = [d.points for d in encounters]
-    moved = raised(geom, PlotPoints(np.concatenate([p.radar for p in pts]), np.concatenate([p.measured_xy for p in pts]),
-                                    np.concatenate([p.measured_up for p in pts]), np.concatenate([p.slopes for p in pts])),
-                   np.concatenate(dh), compiled=compiled)
+    moved = raised_plots(encounters, geom, dh, compiled=compiled)
     out, lo = [], 0
     for d, h in zip(encounters, dh):
         sl = slice(lo, lo + d.n_plots)
@@ -500,6 +497,28 @@ def at_fitted_heights(encounters: list[EncounterData], geom: NetworkGeometry, se
         placed = PlotPoints(d.points.radar, moved.measured_xy[sl], moved.measured_up[sl], d.points.slopes)
         out.append(dataclasses.replace(d, points=placed, height_m=d.height_m + h))
     return out, fitted
+
+
+def height_correction(d: EncounterData, geom: NetworkGeometry, terms: tuple[str, ...],
+                      values: np.ndarray) -> tuple[HeightProfile, np.ndarray]:
+    """One encounter's height profile (of ``terms``) and, from its fitted height unknowns ``values``,
+    each of its plots' true height minus reported altitude (zero at a site whose altitudes are geometric)."""
+    profile = HeightProfile.of(terms, d.height_m)
+    return profile, height_basis(profile, d.height_m, geom, d.points.radar) @ values
+
+
+def raised_plots(encounters: list[EncounterData], geom: NetworkGeometry, dh: list[np.ndarray],
+                 rows: list[np.ndarray] | None = None, compiled: bool = True) -> PlotPoints:
+    """The plots of ``encounters`` (``rows``: of each, only these) placed ``dh`` (per encounter, per
+    plot) above the heights they were placed at, end to end, in one ``measurement.raised`` call:
+    per plot the same arithmetic as a call per encounter (the same bits), without its per-call cost."""
+    pts = [d.points for d in encounters]
+    if rows is not None:
+        pts = [PlotPoints(p.radar[r], p.measured_xy[r], p.measured_up[r], p.slopes[r]) for p, r in zip(pts, rows)]
+        dh = [h[r] for h, r in zip(dh, rows)]
+    end_to_end = PlotPoints(*(np.concatenate([getattr(p, name) for p in pts])
+                              for name in ("radar", "measured_xy", "measured_up", "slopes")))
+    return raised(geom, end_to_end, np.concatenate(dh), compiled=compiled)
 
 
 def height_fit_settings(config, terms: tuple[str, ...] = ("range", "azimuth")) -> FitSettings | None:

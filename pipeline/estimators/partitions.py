@@ -33,7 +33,7 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
     ids = df["encounter_id"].to_numpy()
     starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [ids.size]])
     t, r, a = df["time_s"].to_numpy(), df["range_m"].to_numpy(), df["azimuth_deg"].to_numpy()
-    h = df["height_m"].to_numpy()
+    h, plot_id = df["height_m"].to_numpy(), df["plot_id"].to_numpy()
     lat, lon = df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy()
     out = []
     for lo, hi in zip(starts[:-1], starts[1:]):
@@ -42,7 +42,7 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
             EncounterData(
                 str(ids[lo]), t[sl], r[sl], a[sl],
                 type(pts)(pts.radar[sl], pts.measured_xy[sl], pts.measured_up[sl], pts.slopes[sl]),
-                h[sl], (float(np.nanmean(lat[sl])), float(np.nanmean(lon[sl]))),
+                h[sl], (float(np.nanmean(lat[sl])), float(np.nanmean(lon[sl]))), plot_id[sl],
             )
         )
     return out

@@ -16,17 +16,17 @@ import pyarrow as pa
 
 from pipeline import geometry
 from pipeline.config import GaugeConfig, NonparametricConfig, TimeRobustConfig
-from pipeline.estimators.base import EstimationError, PartSource, gauge_reference, register
+from pipeline.estimators.base import EstimationError, PartSource, Prepare, gauge_reference, register
 from pipeline.estimators.cell_sets import set_dimension
 from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, pair_scores, time_biases
-from pipeline.estimators.encounter_fit import FitSettings
-from pipeline.estimators.encounter_heights import FittedHeights, field_height_settings
+from pipeline.estimators.encounter_fit import EncounterData, FitSettings, height_correction, raised_plots
+from pipeline.estimators.encounter_heights import field_height_settings
 from pipeline.estimators.pooled_heights import PoolSettings
-from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information, raised
+from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information
 from pipeline.estimators.field_solve import supported_keys, unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
 from pipeline.estimators import segment_kernels
-from pipeline.estimators.partitions import cell_sets_table
+from pipeline.estimators.partitions import cell_sets_table, encounters_from_table
 from pipeline.estimators.trajectory import segment_line
 from pipeline.estimators.within_cell import field_gradients, pair_changes
 from pipeline.grid import cell_group_expr, cell_id_expr, cell_index
@@ -36,22 +36,41 @@ GRADIENT_PASSES = 2  # solves with the offsets moved to the centres: the first f
 
 
 def pairs_part(plots: pa.Table, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,
-               heights: dict[str, FittedHeights] | None = None, compiled: bool = True) -> list[pl.DataFrame]:
-    """One partition of segment_plots: the lines of its segments, paired within each encounter.
-
-    With ``heights`` (each encounter's fitted heights, ``encounter_heights``), the segment plots
-    are placed at their encounter's fitted true heights first. ``compiled``: the lines, pairs and
-    offsets in compiled loops (``segment_kernels.encounter_pieces``), and the plots raised in one
-    (``measurement.raised``); False: the numpy references (``trajectory.segment_line``,
-    ``cross_track.pair_lines``, ``raised``'s numpy Newton).
+               compiled: bool = True) -> list[pl.DataFrame]:
+    """One partition of segment_plots: the lines of its segments, paired within each encounter, at
+    the plots' reported heights (without height unknowns; ``placed_pairs_part`` with them).
+    ``compiled``: the lines, pairs and offsets in compiled loops (``segment_kernels.encounter_pieces``);
+    False: the numpy references (``trajectory.segment_line``, ``cross_track.pair_lines``).
 
     Returns (in a list) one frame of segment_pairs rows: encounter_id, segment_a/b, radar_a/b,
     normal_east/north, cross_m, cross_var_m2, along_m, along_var_m2, direction_east/north,
     speed_mps, height_m, middle_east_m, middle_north_m (where the offsets are measured), cell_col,
     cell_row (the cell of that middle)."""
-    df = pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
-    if heights is not None and df.height:
-        df = _at_fitted_heights(df, heights, geom, frame, compiled)
+    return _pairs(_sorted(plots), geom, frame, cfg, cell_size_m, compiled)
+
+
+def placed_pairs_part(encounters: list[EncounterData], plots: pa.Table | None, geom: NetworkGeometry,
+                      frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float, height_fit: FitSettings,
+                      known: dict[str, np.ndarray], compiled: bool = True) -> list[pl.DataFrame]:
+    """``pairs_part`` of one partition of segment_plots (``plots``; None: the partition has none) with
+    each plot placed at its encounter's fitted true heights first (``_at_fitted_heights``):
+    ``encounters`` is the same partition of encounter_plots split into encounters (as the height
+    pass prepared it), ``known`` the fitted height unknowns by encounter id (``height_fit``'s terms).
+    ``compiled``: the placing too (``measurement.raised``)."""
+    if plots is None:
+        return []
+    df = _at_fitted_heights(_sorted(plots), encounters, geom, height_fit, known, compiled)
+    return _pairs(df, geom, frame, cfg, cell_size_m, compiled)
+
+
+def _sorted(plots: pa.Table) -> pl.DataFrame:
+    """Segment plots in the order the pairs are built in: by encounter, segment, time."""
+    return pl.from_arrow(plots).sort(["encounter_id", "segment_id", "time_s", "plot_id"])
+
+
+def _pairs(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,
+           compiled: bool) -> list[pl.DataFrame]:
+    """``pairs_part`` of segment plots already sorted and placed (rows of ``df``)."""
     if not df.height:
         return []
     cov = _position_covariances(df, geom, frame)
@@ -189,32 +208,40 @@ def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geomet
     return np.linalg.inv(info)
 
 
-def _at_fitted_heights(segment_plots: pl.DataFrame, heights: dict[str, FittedHeights], geom: NetworkGeometry,
-                       frame: geometry.Frame, compiled: bool = True) -> pl.DataFrame:
-    """Segment plots (encounter_id, radar, east_m, north_m, height_m, ...; sorted by encounter) placed
-    at their encounter's fitted true heights (``measurement.raised``), all in one pass; the plots of
-    an encounter without fitted heights stay as they are."""
-    ids = segment_plots["encounter_id"].to_numpy()
+def _at_fitted_heights(segment_plots: pl.DataFrame, encounters: list[EncounterData], geom: NetworkGeometry,
+                       settings: FitSettings, known: dict[str, np.ndarray], compiled: bool = True) -> pl.DataFrame:
+    """Segment plots (encounter_id, plot_id, east_m, north_m, height_m, ...; sorted by encounter) placed
+    at their encounter's fitted true heights as the nonparametric estimator places its plots
+    (``encounter_fit.at_fitted_heights``): each encounter's corrections from its height unknowns
+    ``known`` (``height_correction``, over all its plots: ``encounters``, its encounter_plots, of which
+    the segment plots are some), and the segment plots' own plot points raised in one compiled call
+    (``raised_plots``). The plots of an encounter without fitted heights stay as they are."""
+    ids, plot_id = segment_plots["encounter_id"].to_numpy(), segment_plots["plot_id"].to_numpy()
     starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1], True])
-    h = segment_plots["height_m"].to_numpy().astype(float)
-    dh, fitted = np.zeros(h.size), np.zeros(h.size, bool)
+    by_id = {d.encounter_id: d for d in encounters}
+    chosen, rows, dh, at = [], [], [], []
     for a, b in zip(starts[:-1], starts[1:]):
-        found = heights.get(ids[a])
-        if found is not None:
-            dh[a:b], fitted[a:b] = found.correction_m(h[a:b]), True
-    if not fitted.any():
+        d, values = by_id.get(ids[a]), known.get(ids[a])
+        if d is None or values is None:
+            continue
+        order = np.argsort(d.plot_id, kind="stable")
+        k = order[np.minimum(np.searchsorted(d.plot_id, plot_id[a:b], sorter=order), order.size - 1)]
+        if not np.array_equal(d.plot_id[k], plot_id[a:b]):
+            raise EstimationError(f"segment plots of encounter {ids[a]} are not among its encounter_plots: run the "
+                                  "SQL stages again")
+        chosen.append(d)
+        rows.append(k)
+        dh.append(height_correction(d, geom, settings.height_terms, values)[1])
+        at.append(np.arange(a, b))
+    if not chosen:
         return segment_plots
-    radar = np.asarray(geom.index(segment_plots["radar"].to_list()))[fitted]
-    dh = dh[fitted] * ~geom.geometric_heights[radar]
-    east, north = segment_plots["east_m"].to_numpy()[fitted], segment_plots["north_m"].to_numpy()[fitted]
-    ecef = geometry.horizontal_to_ecef(frame, east, north, h[fitted])
-    lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-    pts = raised(geom, plot_points(frame, radar, east, north, frame.to_enu(ecef)[:, 2], lat, lon), dh, compiled=compiled)
+    moved, at = raised_plots(chosen, geom, dh, rows, compiled=compiled), np.concatenate(at)
     columns = {}
-    for name, moved in (("east_m", pts.measured_xy[:, 0]), ("north_m", pts.measured_xy[:, 1]), ("height_m", h[fitted] + dh)):
-        values = segment_plots[name].to_numpy().astype(float)
-        values[fitted] = moved
-        columns[name] = values
+    for name, value in (("east_m", moved.measured_xy[:, 0]), ("north_m", moved.measured_xy[:, 1]),
+                        ("height_m", np.concatenate([(d.height_m + h)[k] for d, h, k in zip(chosen, dh, rows)]))):
+        column = segment_plots[name].to_numpy().astype(float)  # a copy
+        column[at] = value
+        columns[name] = column
     return segment_plots.with_columns(**{k: pl.Series(k, v) for k, v in columns.items()})
 
 
@@ -257,8 +284,14 @@ class TimeRobustEstimator(NonparametricEstimator):
         source.progress(0, 3)
         self._fit_heights(source)
         t0 = time.perf_counter()  # the height pass has its own timing (heights_s)
-        parts = source.map_parts("segment_plots", pairs_part, geom, source.frame, self.time_robust, source.cell_size_m,
-                                 self.fitted_heights_, self.compiled)
+        if self.fitted_heights_ is None:
+            parts = source.map_parts("segment_plots", pairs_part, geom, source.frame, self.time_robust,
+                                     source.cell_size_m, self.compiled)
+        else:  # the encounter_plots partitions as the height pass split them (kept: not read again)
+            known = {e: f.values for e, f in self.fitted_heights_.items()}
+            parts = source.map_parts(("encounter_plots", "segment_plots"), placed_pairs_part, geom, source.frame,
+                                     self.time_robust, source.cell_size_m, self.height_fit, known, self.compiled,
+                                     prepare=Prepare.of(encounters_from_table, geom, source.frame))
         if not parts:
             raise EstimationError(
                 "no segment pairs: the time-robust estimator needs straight flight seen by at least two radars over "
