@@ -220,15 +220,22 @@ def pooled(heights: dict[str, FittedHeights], spans: pl.DataFrame, settings: Fit
                                     pool.length_m, pool.time_scale_s,
                                     np.array([f.profile.reference_m for f in fitted]), pool.altitude_m)
     out = dict(heights)
-    for f, k, m, v in zip(fitted, at, mean, mean_var):
-        if not np.isfinite(m):
-            continue
-        old_info = np.array([1.0 / settings.prior_height_sd[t] ** 2 for t in f.profile.terms])
-        old_mean = np.zeros(old_info.size) if f.prior_mean is None else f.prior_mean
+    groups: dict[tuple[str, ...], list[int]] = {}  # the encounters with neighbours, by their unknowns
+    for i, (f, m) in enumerate(zip(fitted, mean)):
+        if np.isfinite(m):
+            groups.setdefault(f.profile.terms, []).append(i)
+    for terms, idx in groups.items():  # every encounter's prior replaced at once (stacked arrays)
+        k = terms.index("offset")
+        old_info = np.tile([1.0 / settings.prior_height_sd[t] ** 2 for t in terms], (len(idx), 1))
+        old_mean = np.stack([np.zeros(len(terms)) if fitted[i].prior_mean is None else fitted[i].prior_mean
+                             for i in idx])
         new_info, new_mean = old_info.copy(), old_mean.copy()
-        new_info[k], new_mean[k] = 1.0 / (pool.offset_sd_m ** 2 + v), m
-        values, cov = replace_prior(f.values, f.cov, old_mean, old_info, new_mean, new_info)
-        out[f.encounter_id] = FittedHeights(f.encounter_id, f.profile, values, cov, new_mean)
+        new_info[:, k], new_mean[:, k] = 1.0 / (pool.offset_sd_m ** 2 + mean_var[idx]), mean[idx]
+        values, cov = replace_prior(np.stack([fitted[i].values for i in idx]), np.stack([fitted[i].cov for i in idx]),
+                                    old_mean, old_info, new_mean, new_info)
+        for j, i in enumerate(idx):
+            f = fitted[i]
+            out[f.encounter_id] = FittedHeights(f.encounter_id, f.profile, values[j], cov[j], new_mean[j])
     return out
 
 

@@ -30,19 +30,22 @@ def encounters_from_table(table: pa.Table, geom: NetworkGeometry, frame: geometr
         frame, radar, df["east_m"].to_numpy(), df["north_m"].to_numpy(), df["up_m"].to_numpy(),
         df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy(),
     )
-    ids = df["encounter_id"].to_numpy()
-    starts = np.concatenate([[0], np.nonzero(ids[1:] != ids[:-1])[0] + 1, [ids.size]])
+    run = df["encounter_id"].rle_id().to_numpy()  # the encounters' runs, without the ids as Python strings
+    starts = np.concatenate([[0], np.nonzero(run[1:] != run[:-1])[0] + 1, [run.size]])
+    ids = df["encounter_id"].gather(starts[:-1]).to_list()
     t, r, a = df["time_s"].to_numpy(), df["range_m"].to_numpy(), df["azimuth_deg"].to_numpy()
     h, plot_id = df["height_m"].to_numpy(), df["plot_id"].to_numpy()
     lat, lon = df["lat_deg"].to_numpy(), df["lon_deg"].to_numpy()
+    # without a NaN, np.mean is np.nanmean to the bit (the same sum over the same count), at less cost per call
+    mean = np.nanmean if np.isnan(lat).any() or np.isnan(lon).any() else np.mean
     out = []
-    for lo, hi in zip(starts[:-1], starts[1:]):
+    for e, lo, hi in zip(ids, starts[:-1], starts[1:]):
         sl = slice(lo, hi)
         out.append(
             EncounterData(
-                str(ids[lo]), t[sl], r[sl], a[sl],
+                e, t[sl], r[sl], a[sl],
                 type(pts)(pts.radar[sl], pts.measured_xy[sl], pts.measured_up[sl], pts.slopes[sl]),
-                h[sl], (float(np.nanmean(lat[sl])), float(np.nanmean(lon[sl]))), plot_id[sl],
+                h[sl], (float(mean(lat[sl])), float(mean(lon[sl]))), plot_id[sl],
             )
         )
     return out

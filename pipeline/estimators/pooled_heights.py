@@ -106,9 +106,11 @@ def replace_prior(values: np.ndarray, cov: np.ndarray, old_mean: np.ndarray, old
     """The posterior of a linear-Gaussian fit (``values``, ``cov``) fitted under the prior
     (``old_mean``, diagonal information ``old_info``) as it is under the prior (``new_mean``,
     ``new_info``) instead: the data's information C^-1 - P0 and vector C^-1 m - P0 mu0 are kept.
-    Returns the new values and covariance."""
+    Returns the new values and covariance. Many fits at once: every argument with the same leading
+    axes ((n, k) and (n, k, k)), each fit's numbers as alone (numpy's stacked inverses)."""
     info = np.linalg.inv(cov)
-    vector = info @ values - old_info * old_mean + new_info * new_mean
-    new_cov = np.linalg.inv(info - np.diag(old_info) + np.diag(new_info))
-    new_cov = 0.5 * (new_cov + new_cov.T)
-    return new_cov @ vector, new_cov
+    vector = (info @ values[..., None])[..., 0] - old_info * old_mean + new_info * new_mean
+    eye = np.eye(values.shape[-1])
+    new_cov = np.linalg.inv(info - old_info[..., None] * eye + new_info[..., None] * eye)
+    new_cov = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
+    return (new_cov @ vector[..., None])[..., 0], new_cov
