@@ -22,7 +22,7 @@ from pipeline.estimators.cross_track import accumulate_pairs, pair_lines, pair_s
 from pipeline.estimators.encounter_fit import EncounterData, FitSettings, height_correction, raised_plots
 from pipeline.estimators.encounter_heights import field_height_settings
 from pipeline.estimators.pooled_heights import PoolSettings
-from pipeline.estimators.measurement import NetworkGeometry, plot_points, position_information
+from pipeline.estimators.measurement import NetworkGeometry, PlotPoints, plot_points, position_information
 from pipeline.estimators.field_solve import supported_keys, unknown_positions
 from pipeline.estimators.nonparametric import NonparametricEstimator
 from pipeline.estimators import segment_kernels
@@ -59,8 +59,8 @@ def placed_pairs_part(encounters: list[EncounterData], plots: pa.Table | None, g
     ``compiled``: the placing too (``measurement.raised``)."""
     if plots is None:
         return []
-    df = _at_fitted_heights(_sorted(plots), encounters, geom, height_fit, known, compiled)
-    return _pairs(df, geom, frame, cfg, cell_size_m, compiled)
+    df, placed = _at_fitted_heights(_sorted(plots), encounters, geom, height_fit, known, compiled)
+    return _pairs(df, geom, frame, cfg, cell_size_m, compiled, placed)
 
 
 def _sorted(plots: pa.Table) -> pl.DataFrame:
@@ -69,11 +69,12 @@ def _sorted(plots: pa.Table) -> pl.DataFrame:
 
 
 def _pairs(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame, cfg: TimeRobustConfig, cell_size_m: float,
-           compiled: bool) -> list[pl.DataFrame]:
-    """``pairs_part`` of segment plots already sorted and placed (rows of ``df``)."""
+           compiled: bool, placed: tuple[np.ndarray, PlotPoints] | None = None) -> list[pl.DataFrame]:
+    """``pairs_part`` of segment plots already sorted and placed (rows of ``df``; ``placed``: the rows
+    placed at fitted heights and their plot points, ``_at_fitted_heights``)."""
     if not df.height:
         return []
-    cov = _position_covariances(df, geom, frame)
+    cov = _position_covariances(df, geom, frame, placed)
     radar = np.asarray(geom.index(df["radar"].to_list()), dtype=np.int64)
     segment_ids = df["segment_id"].to_numpy()
     encounter_ids = df["encounter_id"].to_numpy()
@@ -197,25 +198,39 @@ def centre_corrections(pairs: pl.DataFrame, radar_a: np.ndarray, radar_b: np.nda
                         pairs["middle_north_m"].to_numpy(), radar_a, radar_b, gradients, cell_size_m)
 
 
-def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame) -> np.ndarray:
+def _position_covariances(df: pl.DataFrame, geom: NetworkGeometry, frame: geometry.Frame,
+                          placed: tuple[np.ndarray, PlotPoints] | None = None) -> np.ndarray:
     """Per segment plot (rows of ``df``: radar, east_m, north_m, height_m), the 2x2 covariance of its
-    measured horizontal position from its site's range and azimuth sigmas."""
+    measured horizontal position from its site's range and azimuth sigmas (``measurement.position_information``).
+    ``placed``: rows placed at their fitted heights and their plot points as the placing left them (the
+    height surface at the reported position, raised): theirs from those points, as the nonparametric
+    estimator's tracks weigh its placed plots; the other rows' from their geodetic position."""
     radar = geom.index(df["radar"].to_list())
-    east, north, h = df["east_m"].to_numpy(), df["north_m"].to_numpy(), df["height_m"].to_numpy()
-    ecef = geometry.horizontal_to_ecef(frame, east, north, h)
-    lat, lon, _ = geometry.ecef_to_geodetic(ecef)
-    info = position_information(geom, plot_points(frame, radar, east, north, frame.to_enu(ecef)[:, 2], lat, lon))
-    return np.linalg.inv(info)
+    cov, rest = np.empty((df.height, 2, 2)), np.ones(df.height, bool)
+    if placed is not None:
+        rows, pts = placed
+        cov[rows] = np.linalg.inv(position_information(geom, PlotPoints(radar[rows], pts.measured_xy, pts.measured_up,
+                                                                        pts.slopes)))
+        rest[rows] = False
+    if rest.any():
+        east, north, h = (df[c].to_numpy()[rest] for c in ("east_m", "north_m", "height_m"))
+        ecef = geometry.horizontal_to_ecef(frame, east, north, h)
+        lat, lon, _ = geometry.ecef_to_geodetic(ecef)
+        info = position_information(geom, plot_points(frame, radar[rest], east, north, frame.to_enu(ecef)[:, 2], lat, lon))
+        cov[rest] = np.linalg.inv(info)
+    return cov
 
 
 def _at_fitted_heights(segment_plots: pl.DataFrame, encounters: list[EncounterData], geom: NetworkGeometry,
-                       settings: FitSettings, known: dict[str, np.ndarray], compiled: bool = True) -> pl.DataFrame:
+                       settings: FitSettings, known: dict[str, np.ndarray], compiled: bool = True
+                       ) -> tuple[pl.DataFrame, tuple[np.ndarray, PlotPoints] | None]:
     """Segment plots (encounter_id, plot_id, east_m, north_m, height_m, ...; sorted by encounter) placed
     at their encounter's fitted true heights as the nonparametric estimator places its plots
     (``encounter_fit.at_fitted_heights``): each encounter's corrections from its height unknowns
     ``known`` (``height_correction``, over all its plots: ``encounters``, its encounter_plots, of which
     the segment plots are some), and the segment plots' own plot points raised in one compiled call
-    (``raised_plots``). The plots of an encounter without fitted heights stay as they are."""
+    (``raised_plots``). The plots of an encounter without fitted heights stay as they are. Returns the
+    frame and the rows placed with their plot points (None: no row placed)."""
     ids, plot_id = segment_plots["encounter_id"].to_numpy(), segment_plots["plot_id"].to_numpy()
     starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1], True])
     by_id = {d.encounter_id: d for d in encounters}
@@ -234,7 +249,7 @@ def _at_fitted_heights(segment_plots: pl.DataFrame, encounters: list[EncounterDa
         dh.append(height_correction(d, geom, settings.height_terms, values)[1])
         at.append(np.arange(a, b))
     if not chosen:
-        return segment_plots
+        return segment_plots, None
     moved, at = raised_plots(chosen, geom, dh, rows, compiled=compiled), np.concatenate(at)
     columns = {}
     for name, value in (("east_m", moved.measured_xy[:, 0]), ("north_m", moved.measured_xy[:, 1]),
@@ -242,7 +257,7 @@ def _at_fitted_heights(segment_plots: pl.DataFrame, encounters: list[EncounterDa
         column = segment_plots[name].to_numpy().astype(float)  # a copy
         column[at] = value
         columns[name] = column
-    return segment_plots.with_columns(**{k: pl.Series(k, v) for k, v in columns.items()})
+    return segment_plots.with_columns(**{k: pl.Series(k, v) for k, v in columns.items()}), (at, moved)
 
 
 @register
