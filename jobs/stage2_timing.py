@@ -49,6 +49,9 @@ def main() -> None:
     parser.add_argument("--radars", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-sandwich", action="store_true", help="sds from the inverse diagonal, no encounter scores")
+    parser.add_argument("--split", action="store_true",
+                        help="the split stage 2 (a range and an azimuth constant per radar plus a smooth residual, "
+                             "nonparametric.constant_terms), its azimuth constants' mean gauged")
     args = parser.parse_args()
 
     import pipeline
@@ -57,7 +60,8 @@ def main() -> None:
 
     t0 = time.perf_counter()
     if hasattr(benchmark, "synthetic_system"):
-        sets, scores = benchmark.synthetic_system(args.side, args.radars, sandwich=not args.no_sandwich)
+        sets, scores = benchmark.synthetic_system(args.side, args.radars, sandwich=not args.no_sandwich,
+                                                  **({"split": True} if args.split else {}))
         print(f"{2 * args.radars * len(sets):,} unknowns, cells built in {time.perf_counter() - t0:.2f} s (not timed)")
     else:  # an older tree: its synthetic_solve builds the same cells (same seed) before timing the solve
         sets = scores = None
@@ -70,7 +74,8 @@ def main() -> None:
             _, sol, total = _timed_synthetic_solve(benchmark, args)
             cpu = _timed_synthetic_solve.cpu
         else:
-            sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores)
+            sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores,
+                              **({"common_constants": (1,)} if args.split else {}))
             total, cpu = time.perf_counter() - t0, time.process_time() - c0
         totals.append(total)
         cpus.append(cpu)

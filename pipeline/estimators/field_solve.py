@@ -95,6 +95,8 @@ class FieldSolution:
     # and their sds (NaN: a radar without cells, or no sds); None without the split
     constants: np.ndarray | None = None
     constants_sd: np.ndarray | None = None
+    # the smoothing prior's part of the sandwich sds scaled by this (``_prior_scale``; 1: not estimated)
+    prior_scale: float = 1.0
 
 
 def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
@@ -357,7 +359,7 @@ def _inverse_diagonal(lu: _Factor, n: int, n_probes: int, seed: int) -> np.ndarr
 
 
 def _sandwich_diagonal(lu: _Factor, factors: sp.csr_matrix, n_probes: int, seed: int,
-                       matrix_diagonal: np.ndarray) -> np.ndarray:
+                       matrix_diagonal: np.ndarray, floor_factor: float = 1.0) -> np.ndarray:
     """diag(M^-1 H H' M^-1) for a sparse H (n x k), floored at the model's variance: exactly up to
     EXACT_DIAGONAL_MAX unknowns, from M^-1's rows (its columns, M being symmetric) times H, floored at
     diag(M^-1) from the same columns (``_Factor.inverse_sums``); above, mean((M^-1 H w)^2) over +-1 weights w of H's columns (relative error about
@@ -367,14 +369,14 @@ def _sandwich_diagonal(lu: _Factor, factors: sp.csr_matrix, n_probes: int, seed:
     n = factors.shape[0]
     if n <= EXACT_DIAGONAL_MAX:
         inverse, sandwich = lu.inverse_sums(factors)  # from M^-1's columns, its rows by symmetry
-        return np.maximum(sandwich, inverse)
+        return np.maximum(sandwich, floor_factor * inverse)
     w = np.random.default_rng(seed + 2).choice([-1.0, 1.0], size=(factors.shape[1], n_probes))
-    return np.maximum(np.mean(lu.solve(np.asarray(factors @ w)) ** 2, axis=1), 1.0 / matrix_diagonal)
+    return np.maximum(np.mean(lu.solve(np.asarray(factors @ w)) ** 2, axis=1), floor_factor / matrix_diagonal)
 
 
 def solve_field(
     sets: list[CellSet], *, gauge: str, reference: int | None, method: str, fallback: float, n_probes: int, seed: int = 0,
-    scores=None, sds: bool = True, common_constants: tuple[int, ...] = (),
+    scores=None, sds: bool = True, common_constants: tuple[int, ...] = (), prior_scale: bool | None = None,
 ) -> FieldSolution:
     """The field minimising data misfit + lambda * roughness + gauge, lambda chosen by ``method``
     (``discrepancy``, ``gcv`` or ``fixed`` at ``fallback``).
@@ -423,6 +425,12 @@ def solve_field(
     t1 = time.perf_counter()
     lu, s, misfit = solve(lam)
     solve_s = time.perf_counter() - t1
+    kappa = 1.0
+    if (columns is not None if prior_scale is None else prior_scale) and sds and scores is not None:
+        unseen = 0 if columns is None else _unseen_directions(sets, len(columns), len(common_constants))
+        kappa = _prior_precision(lambda lam_p: solve(lam_p)[:2], lu, s, lam, scale,
+                                 lambda lu_p, y_p, lam_p: _prior_scale(lu_p, y_p, incidence, keys, edges, lam_p, n_probes,
+                                                                       seed, unseen))
     if not sds:
         var, sd_method = np.full(s.size, np.nan), "not computed"
     elif scores is None:
@@ -430,8 +438,9 @@ def solve_field(
     else:
         g = scores(s[:n_shift].reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
         g = sp.vstack([g, sp.csr_matrix((s.size - n_shift, g.shape[1]))]) if s.size > n_shift else g
-        var = _sandwich_diagonal(lu, sp.hstack([g, incidence * np.sqrt(lam)], format="csr"),
-                                 n_probes, seed, data.diagonal() + lam * lap.diagonal() + fixed.diagonal())
+        var = _sandwich_diagonal(lu, sp.hstack([g, incidence * np.sqrt(kappa * lam)], format="csr"),
+                                 n_probes, seed, data.diagonal() + lam * lap.diagonal() + fixed.diagonal(),
+                                 floor_factor=min(1.0, kappa))
         sd_method = (f"sandwich by encounter ({g.shape[1]} encounters) with the smoothing prior, floored at the model's "
                      + ("inverse diagonal" if s.size <= EXACT_DIAGONAL_MAX else "1 / diagonal"))
     sd = np.sqrt(np.maximum(var, 0.0)) if sds else var
@@ -440,8 +449,10 @@ def solve_field(
         constants, constants_sd = _constants(columns, s, sd, max(r for cs in sets for r in cs.radars) + 1)
         sd_method += ("; split: the radars' constants (unpenalised) plus a smooth residual, "
                       f"{len(columns)} constant unknowns")
+    if kappa != 1.0:
+        sd_method += f"; the prior's part scaled by {kappa:.3g}, the roughness the solution shows"
     return FieldSolution(s[:n_shift].reshape(-1, 2), sd[:n_shift].reshape(-1, 2), keys, lam, used, misfit, expected,
-                         solve_s, sd_method, constants, constants_sd)
+                         solve_s, sd_method, constants, constants_sd, kappa)
 
 
 class _BorderedLU:
@@ -481,6 +492,71 @@ class _BorderedLU:
         for start in range(0, h.shape[1], block):
             squares += np.sum(self.solve(h[:, start:start + block].toarray()) ** 2, axis=1)
         return diag, squares
+
+
+def _prior_precision(factor, lu, y: np.ndarray, lam: float, scale: float, step, tol: float = 0.01,
+                     max_steps: int = 12) -> float:
+    """kappa = lambda / lambda_p with lambda_p the fixed point of EM for the smoothing prior's precision
+    (``step(lu, y, lambda_p)``: its one-step factor at lambda_p, ``_prior_scale``; 1 at the fixed point,
+    the marginal likelihood's maximum over lambda_p), by the secant on log10 of both from lambda (the
+    estimate's weight), within the lambda searches' range, to ``tol`` decades of lambda_p;
+    ``factor(lambda_p)``: the factorisation and solution there. Where the data inform the roughness
+    little, one EM step moves lambda_p by a few % however far it is from the fixed point (the
+    posterior's trace gives back the prior's own roughness), so the first move is at least 0.3 decades
+    and the slope comes from the secant."""
+    lo, hi = np.log10(scale) - 8.0, np.log10(scale) + 3.0
+    x0, f0 = np.log10(lam), np.log10(max(step(lu, y, lam), 1e-12))
+    if f0 == 0.0:
+        return 1.0
+    x1 = float(np.clip(x0 - np.sign(f0) * max(abs(f0), 0.3), lo, hi))
+    for _ in range(max_steps):
+        f1 = np.log10(max(step(*factor(10**x1), 10**x1), 1e-12))
+        slope = (f1 - f0) / (x1 - x0)
+        x2 = x1 - f1 / slope if slope > 0 else x1 - np.sign(f1) * max(abs(f1), 0.3)  # no rise: an EM-like move
+        x0, f0, x1 = x1, f1, float(np.clip(x2, max(lo, x1 - 2.0), min(hi, x1 + 2.0)))
+        if abs(x1 - x0) < tol:
+            break
+    return lam / 10**x1
+
+
+def _unseen_directions(sets: list[CellSet], n_constants: int, n_gauged: int) -> int:
+    """The split's directions that move the residual but not the shifts, so the data do not see them
+    (the cells' common shifts and the constants, ``_split_unknowns``), less those held otherwise: the
+    gauged means of the constants ``common_constants`` and, per connected group of cells, the shift
+    common to every residual (which moves no roughness)."""
+    from scipy.sparse.csgraph import connected_components
+
+    where = {(cs.col, cs.row): k for k, cs in enumerate(sets)}
+    a, b = [], []
+    for k, cs in enumerate(sets):
+        for dc, dr in ((1, 0), (0, 1)):
+            if (cs.col + dc, cs.row + dr) in where:
+                a.append(k)
+                b.append(where[(cs.col + dc, cs.row + dr)])
+    groups = connected_components(sp.csr_matrix((np.ones(len(a)), (a, b)), shape=(len(sets), len(sets))),
+                                  directed=False)[0]
+    return 2 * len(sets) + n_constants - n_gauged - 2 * groups
+
+
+def _prior_scale(lu, y: np.ndarray, incidence, keys: list, edges: tuple[np.ndarray, np.ndarray], lam: float,
+                 n_probes: int, seed: int, unseen: int = 0) -> float:
+    """The smoothing prior's scale the solution shows, kappa = lambda / lambda_p (module docstring, the
+    sds): ``lambda_p = rank(L) / (u' L u + tr(L M^-1))``, the expectation step of EM for the prior's
+    precision at the solution ``y`` (u' L u = |incidence' y|^2, the residual's roughness with the split),
+    the trace by +-1 probes of the roughness edges (``tr(B' M^-1 B)``, max(n_probes, 48) solves), rank(L)
+    twice the keys less the components of each radar's graph of neighbouring cells."""
+    from scipy.sparse.csgraph import connected_components
+
+    n_keys = len(keys)
+    ia, ib = edges
+    graph = sp.csr_matrix((np.ones(ia.size), (ia, ib)), shape=(n_keys, n_keys))
+    n_comp = connected_components(graph, directed=False)[0]
+    rank_l = 2 * (n_keys - n_comp)
+    roughness = float(np.sum(np.asarray(incidence.T @ y) ** 2))
+    w = np.random.default_rng(seed + 3).choice([-1.0, 1.0], size=(incidence.shape[1], max(n_probes, 48)))
+    z = np.asarray(incidence @ w)
+    trace = float(np.mean(np.sum(z * lu.solve(z), axis=0)))
+    return max(lam * (roughness + trace) - unseen, 0.0) / max(rank_l - unseen, 1)
 
 
 def _factorise(matrix, n_dense: int):

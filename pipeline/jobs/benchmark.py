@@ -124,17 +124,21 @@ def synthetic_solve(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12,
 
 
 def synthetic_system(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12, seed: int = 0, sandwich: bool = True,
-                     cells_per_encounter: int = 5):
+                     cells_per_encounter: int = 5, split: bool = False):
     """The cells' quadratics (``CellSet``) of a 600 km x 600 km grid at 10 km cells with 8 radars, and
     the sandwich's score function (None without ``sandwich``): each encounter's tuples cross
     ``cells_per_encounter`` cells of a row (one tuple index in each), 8,640 encounters. What the
-    estimators' stage 1 makes; here random, only to time stage 2."""
+    estimators' stage 1 makes; here random, only to time stage 2. ``split``: each set with the shift
+    map of a range and an azimuth constant (the split stage 2, ``nonparametric.constant_terms``) of
+    radars at random sites of the grid, on a flat plane (a range bias of 1 m moves the shift 1 m away
+    from the site, an azimuth bias of 1 deg by range x pi / 180 clockwise)."""
     import numpy as np
 
     from pipeline.estimators.cell_sets import accumulate_cell, tuple_scores
     from pipeline.estimators.field_solve import CellSet, unknown_positions
 
     rng = np.random.default_rng(seed)
+    sites = rng.uniform(0, 10_000.0 * n_cells_side, (n_radars, 2))
     radar = np.tile(np.arange(n_radars), tuples)
     tid = np.repeat(np.arange(tuples), n_radars)
     sets, rows = [], []
@@ -144,7 +148,15 @@ def synthetic_system(n_cells_side: int = 60, n_radars: int = 8, tuples: int = 12
             L = rng.normal(0, 1, (radar.size, 2, 2))
             W = np.einsum("nij,nkj->nik", L, L) / 900 + np.eye(2) / 2500
             A, b, c, dof = accumulate_cell(z, W, radar, tid, n_radars)
-            sets.append(CellSet(f"{col}_{row}", col, row, tuple(range(n_radars)), A, b, c, (tuples,) * n_radars, dof))
+            shift_map = None
+            if split:
+                d = 10_000.0 * (np.array([col, row]) + 0.5) - sites
+                rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1.0)
+                away = d / rho[:, None]
+                clockwise = np.stack([away[:, 1], -away[:, 0]], axis=1) * (rho * np.pi / 180)[:, None]
+                shift_map = np.stack([away, clockwise], axis=2)  # (radars, 2, terms: range, azimuth)
+            sets.append(CellSet(f"{col}_{row}", col, row, tuple(range(n_radars)), A, b, c, (tuples,) * n_radars, dof,
+                                shift_map))
             if sandwich:
                 encounter = (row * (n_cells_side // cells_per_encounter) + col // cells_per_encounter) * tuples + tid
                 rows.append((z, W, np.full(radar.size, col), np.full(radar.size, row), radar,

@@ -167,7 +167,8 @@ def test_split_sandwich_with_the_prior_is_the_inverse_where_samples_are_independ
     for k in range(4):
         sets, scores = _correlated_split_sets(np.random.default_rng(20 + k), shared=0.0)
         kwargs = dict(gauge="mean", reference=None, method="fixed", fallback=2.0, n_probes=8)
-        model, sandwich = solve_field(sets, **kwargs), solve_field(sets, **kwargs, scores=scores)
+        # the prior's part at lambda itself (not the scale the residual shows: a test of its own, below)
+        model, sandwich = solve_field(sets, **kwargs), solve_field(sets, **kwargs, scores=scores, prior_scale=False)
         assert np.all(np.isfinite(sandwich.constants_sd))
         np.testing.assert_array_equal(model.shift, sandwich.shift)
         assert "split" in sandwich.sd_method
@@ -176,3 +177,66 @@ def test_split_sandwich_with_the_prior_is_the_inverse_where_samples_are_independ
     # each variance from 100 encounters scatters by ~14%, its sd by 7%: the mean of 96 within a few %
     assert 0.9 < float(np.mean(ratio)) < 1.1
     assert np.all((ratio > 0.6) & (ratio < 1.4))
+
+
+def _rough_residual_sets(seed: int, lam_prior: float, n: int = 12, tuples: int = 20, noise: float = 15.0):
+    """Cells of the planar radars' constant biases plus a residual per radar and coordinate drawn from
+    the roughness prior of precision ``lam_prior`` (``lam_prior |u_k - u_l|^2`` over neighbouring
+    cells, a Gaussian Markov field on the grid's Laplacian, its constant mode left out), seen by
+    ``tuples`` independent tuples of white noise per cell (each its own encounter); truth in the mean
+    gauge and the scores for the sandwich."""
+    rng = np.random.default_rng(seed)
+    cells = [(c, r) for c in range(n) for r in range(n)]
+    lap = np.zeros((len(cells), len(cells)))
+    for k, (c, r) in enumerate(cells):
+        for l, (c2, r2) in enumerate(cells):
+            if abs(c - c2) + abs(r - r2) == 1:
+                lap[k, l], lap[k, k] = -1.0, lap[k, k] + 1.0
+    w, v = np.linalg.eigh(lam_prior * lap)
+    draw = v[:, 1:] @ (rng.normal(size=(len(cells) - 1, 6)) / np.sqrt(w[1:, None]))  # (cells, radar x coordinate)
+    residual = draw.reshape(len(cells), 3, 2)
+    rows, sets, truth = [], [], {}
+    for k, (col, row) in enumerate(cells):
+        maps = np.stack([_planar_map(col, row, i) for i in range(3)])
+        shift = np.einsum("ijt,it->ij", maps, np.stack([RANGE_BIAS, AZIMUTH_BIAS], axis=1)) + residual[k]
+        local = np.tile(np.arange(3), tuples)
+        tid = np.repeat(np.arange(tuples), 3) + k * tuples
+        x = rng.uniform(-1e4, 1e4, (tuples, 2))
+        z = x[tid - k * tuples] + shift[local] + rng.normal(0.0, noise, (local.size, 2))
+        W = np.broadcast_to(np.eye(2) / noise**2, (local.size, 2, 2)).copy()
+        A, b, c, dof = accumulate_cell(z, W, local, tid - k * tuples, 3)
+        sets.append(CellSet(f"{col}_{row}", col, row, (0, 1, 2), A, b, c, (tuples,) * 3, dof, maps))
+        truth[(col, row)] = shift - shift.mean(axis=0)
+        rows.append((z, W, np.full(local.size, col), np.full(local.size, row), local, tid))
+    z, W, col, row, radar, tid = (np.concatenate(x) for x in zip(*rows))
+
+    def scores(shift, index):
+        return tuple_scores(z, W, unknown_positions(index, col, row, radar), tid, shift, tid, int(tid.max()) + 1)
+
+    return sets, truth, scores
+
+
+def test_split_sds_take_the_prior_scale_the_residual_shows_where_lambda_oversmooths():
+    # a residual of edge differences ~1/sqrt(lam_p) = 3 m against cells seen to ~2 m each, solved at
+    # 10 lam_p (as GCV's weight for the split was 3-8 times what the field's roughness shows): the
+    # bias of the over-smoothed residual is in the sds only through the prior's part, which at the
+    # solve's lambda says the residual is 10 times smoother than it is. The scale estimated by EM's
+    # fixed point (the marginal likelihood's lam_p, from ~400 visible roughness directions: a
+    # precision within ~10 %, the EM step's trace by 48 probes within a few % more) puts it back:
+    # RMS of error / sd within 0.8-1.25 over the 432 keys x 2 coordinates (the RMS of 864 unit
+    # normals scatters by ~2.4 %, the cells' errors being correlated by the smoothing, several times
+    # that), where the prior's part at lambda alone leaves it above 1.3.
+    lam_p = 1.0 / 9.0
+    for seed in (1, 2):
+        sets, truth, scores = _rough_residual_sets(seed, lam_p)
+        kwargs = dict(gauge="mean", reference=None, method="fixed", fallback=10 * lam_p, n_probes=48, scores=scores,
+                      common_constants=(1,))
+        scaled, fixed = solve_field(sets, **kwargs), solve_field(sets, **kwargs, prior_scale=False)
+        np.testing.assert_array_equal(scaled.shift, fixed.shift)
+        assert fixed.prior_scale == 1.0 and "prior's part scaled" in scaled.sd_method
+        assert 5.0 < scaled.prior_scale < 20.0, scaled.prior_scale
+        err = np.array([s - truth[(sets[k].col, sets[k].row)][sets[k].radars.index(i)]
+                        for (k, i), s in zip(scaled.keys, scaled.shift)])
+        z_scaled = float(np.sqrt(np.mean((err / scaled.sd) ** 2)))
+        z_fixed = float(np.sqrt(np.mean((err / fixed.sd) ** 2)))
+        assert 0.8 < z_scaled < 1.25 and z_fixed > 1.3, (seed, z_scaled, z_fixed, scaled.prior_scale)
