@@ -52,6 +52,9 @@ def main() -> None:
     parser.add_argument("--split", action="store_true",
                         help="the split stage 2 (a range and an azimuth constant per radar plus a smooth residual, "
                              "nonparametric.constant_terms), its azimuth constants' mean gauged")
+    parser.add_argument("--no-prior-scale", action="store_true",
+                        help="with --split: the sandwich's prior part at lambda itself, not the scale the residual "
+                             "shows (field_solve._prior_precision: EM's fixed point, a factorisation per step)")
     args = parser.parse_args()
 
     import pipeline
@@ -75,7 +78,8 @@ def main() -> None:
             cpu = _timed_synthetic_solve.cpu
         else:
             sol = solve_field(sets, gauge="mean", reference=None, method="fixed", fallback=1e-2, n_probes=48, scores=scores,
-                              **({"common_constants": (1,)} if args.split else {}))
+                              **({"common_constants": (1,)} if args.split else {}),
+                              **({"prior_scale": False} if args.no_prior_scale else {}))
             total, cpu = time.perf_counter() - t0, time.process_time() - c0
         totals.append(total)
         cpus.append(cpu)

@@ -48,6 +48,19 @@ seen wherever its cells see it from more than one bearing, as the parametric fit
 (elsewhere the ridge holds them too). The misfit, its expected value and the discrepancy's
 rank are those of s, unchanged; the sds are those of the shifts within the whole inverse, the
 sandwich's prior part ``lambda E' L E`` (E the map from y to u).
+
+The split's sds take the prior's scale the residual shows. The prior part ``lambda M^-1 L M^-1`` is the
+expected square of the smoothing's bias ``-M^-1 lambda L u`` only when u is as rough as the prior says,
+``u ~ N(0, (lambda L)^+)``; if it is a draw of precision lambda_p instead, that expectation is
+``(lambda^2 / lambda_p) M^-1 L M^-1``. GCV picks lambda for the estimate's error, and for the split 3-8x
+larger than for the plain field (the residual is smoother than the field), which as a prior says the
+residual is smoother than it is: its bias was in no sd (RMS error / sd 1.46-1.92 on the
+position-dependent scenarios). So the estimate keeps GCV's lambda and the prior part is scaled by
+``kappa = lambda / lambda_p``, lambda_p the marginal likelihood's (EM's fixed point, ``_prior_precision``:
+``lambda_p = (rank L - m) / (lambda_p (u' L u + tr(L M^-1)) - m)`` at lambda_p's own solution, m the
+directions the data cannot see that the residual's roughness takes, ``_unseen_directions``); the floor
+at the model's variance is scaled by min(1, kappa) with it. Only with the scores' sandwich (the
+estimators' case), on by default with the split (``prior_scale``).
 """
 
 from __future__ import annotations
@@ -394,7 +407,9 @@ def solve_field(
     common to all radars moves each radar's shift by a part common to each cell (the cells' common
     shifts take it) plus a constant per radar (the residual takes it, unpenalised by the roughness):
     azimuth (a common rotation) and gain (a common scale) on a flat network, nearly so on the
-    spheroid. The shifts do not depend on that gauge; only the split between constants and residual does."""
+    spheroid. The shifts do not depend on that gauge; only the split between constants and residual does.
+    ``prior_scale``: whether the sandwich's prior part takes the scale the residual shows (module
+    docstring; ``FieldSolution.prior_scale``); None: with the split."""
     import time
 
     keys, data, lap, fixed, rhs, scale, edges = _assemble(sets, gauge, reference)
@@ -544,7 +559,10 @@ def _prior_scale(lu, y: np.ndarray, incidence, keys: list, edges: tuple[np.ndarr
     sds): ``lambda_p = rank(L) / (u' L u + tr(L M^-1))``, the expectation step of EM for the prior's
     precision at the solution ``y`` (u' L u = |incidence' y|^2, the residual's roughness with the split),
     the trace by +-1 probes of the roughness edges (``tr(B' M^-1 B)``, max(n_probes, 48) solves), rank(L)
-    twice the keys less the components of each radar's graph of neighbouring cells."""
+    twice the keys less the components of each radar's graph of neighbouring cells; ``unseen`` of those
+    directions, which the data do not see (``_unseen_directions``: their posterior is the prior's, each
+    adding about 1 to lambda_p times the expectation whatever lambda_p), taken out of both: kappa =
+    (lambda (u' L u + tr) - unseen) / (rank - unseen)."""
     from scipy.sparse.csgraph import connected_components
 
     n_keys = len(keys)
