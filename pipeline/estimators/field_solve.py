@@ -465,7 +465,7 @@ def solve_field(
         sd_method += ("; split: the radars' constants (unpenalised) plus a smooth residual, "
                       f"{len(columns)} constant unknowns")
     if kappa != 1.0:
-        sd_method += f"; the prior's part scaled by {kappa:.3g}, the roughness the solution shows"
+        sd_method += f"; the prior's part scaled by {kappa:.3g} (the residual's roughness, EM's fixed point)"
     return FieldSolution(s[:n_shift].reshape(-1, 2), sd[:n_shift].reshape(-1, 2), keys, lam, used, misfit, expected,
                          solve_s, sd_method, constants, constants_sd, kappa)
 
