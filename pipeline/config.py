@@ -361,6 +361,9 @@ def _check(config: Config) -> None:
         if getattr(config, section).gradient_radius_cells < 0:
             raise ConfigError(f"{section}.gradient_radius_cells must be 0 (samples taken at the cell's centre) or a "
                               "positive number of cells")
+    if config.nonparametric.height_refits < 0:
+        raise ConfigError("nonparametric.height_refits must be 0 (the field from the first height pass) or a positive "
+                          "number of refits")
     if config.parametric.time_block_s < 0:
         raise ConfigError("parametric.time_block_s must be 0 (no time blocks) or a positive number of seconds")
     walks = {k: getattr(config.parametric, k) for k in ("block_walk_range_m", "block_walk_gain_ppm",

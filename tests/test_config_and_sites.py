@@ -40,6 +40,9 @@ def test_user_file_overrides_and_errors(tmp_path):
     user.write_text('[gauge]\nkind = "reference"\n')
     with pytest.raises(ConfigError, match="needs gauge.reference_radar"):
         load_config(user)
+    user.write_text("[nonparametric]\nheight_refits = -1\n")
+    with pytest.raises(ConfigError, match="nonparametric.height_refits must be 0"):
+        load_config(user)
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "missing.toml")
 
