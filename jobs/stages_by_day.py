@@ -74,7 +74,7 @@ def main() -> None:
         after = client.run(_cpu)
     day_cpu = sum(after[w] - before[w] for w in after)
     day_generation = wh.stage_generation()  # the local one is kept as the previous generation
-    print(f"| stage | rows | local s | per day: tasks' s (tasks) | equal |")
+    print("| stage | rows | local s | per day: tasks' s (tasks) | equal |")
     print("|---|---|---|---|---|")
     for stage in STAGES:
         ab, ba = differing_rows(wh, stage.name, local_generation, day_generation)

@@ -8,7 +8,6 @@ import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 
 from pipeline.geometry import Frame
 

@@ -8,7 +8,6 @@ amount of data allows, so that neither can pass by being loose.
 from __future__ import annotations
 
 import dataclasses
-import socket
 import subprocess
 import sys
 import time

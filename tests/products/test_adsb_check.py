@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import json
 
-import numpy as np
 import polars as pl
 import pytest
 from click.testing import CliRunner
