@@ -66,6 +66,12 @@ class PartSource(Protocol):
         (``prepare``: the part as ``prepare.fn(part_table, *prepare.args)``, kept for the next call)."""
         ...
 
+    def start_parts(self, table: str | tuple[str, ...], fn: Callable[..., list], *args: Any,
+                    prepare: Prepare | None = None) -> Callable[[], list]:
+        """``map_parts`` begun now where tasks run elsewhere (a cluster): the returned function gives
+        its result, so the estimator can work meanwhile; serial, the map runs when it is called."""
+        ...
+
     def query(self, sql: str, **frames: pl.DataFrame) -> pl.DataFrame:
         """A small aggregate over the stage tables (``frames`` registered as tables), as a polars frame."""
         ...

@@ -12,11 +12,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import pickle
 import signal
+import uuid
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable
 
+import cloudpickle
 import pyarrow.parquet as pq
 
 from pipeline.config import Config
@@ -108,6 +111,22 @@ def _run_part(paths: tuple[str | None, ...], fn: Callable[..., list], args: tupl
     return fn(_prepared(paths[0], prepare, budget_bytes), *[pq.read_table(p) if p else None for p in paths[1:]], *args)
 
 
+# per process: the arguments of the maps running here, unpickled once per map: token -> args
+_ARGS: OrderedDict[str, tuple] = OrderedDict()
+
+
+def _run_packed(paths: tuple[str | None, ...], fn: Callable[..., list], token: str, packed: bytes,
+                prepare: Prepare | None = None, budget_bytes: float = 0.0) -> list:
+    """``_run_part`` with the map's arguments as one pickle (``WarehouseParts.map_parts``), unpickled
+    once per process and map (``token``), not once per task."""
+    args = _ARGS.get(token)
+    if args is None:
+        args = _ARGS[token] = pickle.loads(packed)
+        while len(_ARGS) > 2:  # a map's tasks are done before the next map starts: two are plenty
+            _ARGS.popitem(last=False)
+    return _run_part(paths, fn, args, prepare, budget_bytes)
+
+
 class WarehouseParts:
     """A PartSource over the warehouse's stage tables: serial in-process, or one Dask task per partition."""
 
@@ -142,22 +161,36 @@ class WarehouseParts:
         partition number goes to the same worker every call (when it is still there), so that
         worker finds it prepared.
         """
+        return self.start_parts(table, fn, *args, prepare=prepare)()
+
+    def start_parts(self, table: str | tuple[str, ...], fn: Callable[..., list], *args: Any,
+                    prepare: Prepare | None = None) -> Callable[[], list]:
+        """``map_parts`` begun: on a cluster the tasks are submitted now and the returned function
+        waits for their results (the driver works meanwhile); serial, the returned function runs
+        them when called, in this process as ``map_parts`` does."""
         tables = (table,) if isinstance(table, str) else tuple(table)
         by_number = [{_part_number(Path(f)): f for f in self.part_files(t)} for t in tables]
         work = [tuple(parts.get(n) for parts in by_number) for n in sorted(by_number[0])]
         if self.client is None:
-            results = [_run_part(paths, fn, args, prepare, self.cache_bytes) for paths in work]
-        else:
-            # the arguments once to every worker, not inside each task: a large one (a network-day's
-            # fitted heights) embedded in a map of tasks broke the scheduler ("TaskState 'args'")
-            [shared] = self.client.scatter([args], broadcast=True, hash=False)
-            workers = sorted(self.client.scheduler_info()["workers"]) if prepare is not None else []
-            placed = [{"workers": [workers[k % len(workers)]], "allow_other_workers": True} if workers else {}
-                      for k in range(len(work))]
-            futures = [self.client.submit(_run_part, paths, fn, shared, prepare, self.cache_bytes, pure=False, **where)
-                       for paths, where in zip(work, placed)]
-            results = self.client.gather(futures)
-        return [item for part in results for item in part]
+            return lambda: [item for paths in work for item in _run_part(paths, fn, args, prepare, self.cache_bytes)]
+        # the arguments once to every worker, not inside each task: a large one (a network-day's
+        # fitted heights) embedded in a map of tasks broke the scheduler ("TaskState 'args'");
+        # as one pickle: scattered as they are, a dict of small arrays (the within-cell gradients,
+        # 20k 2x2 arrays on a network-day) goes as a frame per array, 0.2 s against 7-10 s measured
+        token = uuid.uuid4().hex
+        [shared] = self.client.scatter([cloudpickle.dumps(args, protocol=pickle.HIGHEST_PROTOCOL)], broadcast=True,
+                                       hash=False)
+        workers = sorted(self.client.scheduler_info()["workers"]) if prepare is not None else []
+        placed = [{"workers": [workers[k % len(workers)]], "allow_other_workers": True} if workers else {}
+                  for k in range(len(work))]
+        futures = [self.client.submit(_run_packed, paths, fn, token, shared, prepare, self.cache_bytes, pure=False,
+                                      **where)
+                   for paths, where in zip(work, placed)]
+
+        def gather() -> list:
+            return [item for part in self.client.gather(futures) for item in part]
+
+        return gather
 
     def write_stage(self, name: str, table, partition_by: str | None = None) -> None:
         """Replace a stage table computed by an estimator (tuples, cell_sets)."""
