@@ -73,11 +73,15 @@ def neighbour_pairs(time_s: np.ndarray, east_m: np.ndarray, north_m: np.ndarray,
         empty = np.zeros(0, np.int64)
         return empty, empty, np.zeros(0)
     tree = cKDTree(points)
-    pairs = tree.query_pairs(REACH, output_type="ndarray")  # i < j
-    i, j = np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]]
-    order = np.lexsort((j, i))
-    i, j = i[order].astype(np.int64), j[order].astype(np.int64)
-    z2 = np.sum((points[i] - points[j]) ** 2, axis=1)
+    pairs = tree.query_pairs(REACH, output_type="ndarray").astype(np.int64)  # i < j
+    # both orders, sorted by (i, j) as one int64 key i * n + j (a sort of one key, not a lexsort of two)
+    n = points.shape[0]
+    key = np.sort(np.r_[pairs[:, 0] * n + pairs[:, 1], pairs[:, 1] * n + pairs[:, 0]])
+    i, j = key // n, key % n
+    z2 = np.zeros(i.size)
+    for column in points.T:  # the squares summed column after column, as np.sum over a row sums them
+        d = column[i] - column[j]
+        z2 += d * d
     return i, j, np.exp(-0.5 * z2)
 
 
