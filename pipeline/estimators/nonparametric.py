@@ -165,7 +165,7 @@ class NonparametricEstimator(Estimator):
             cache = None if self.height_fit is None else HeightCache.read(source, self.height_fit)
             known = None if cache is None else cache.known()
             self.timings_["heights_s"] = time.perf_counter() - t0
-        solution, cell_rows, tuples = self._field(source, known, reference, cache)
+        solution, cell_rows, counts = self._field(source, known, reference, cache)
         for _ in range(cfg.height_refits if self.height_fit is not None else 0):
             # the heights fitted again on the plots corrected by this field, the field again from them
             t3 = time.perf_counter()
@@ -175,18 +175,17 @@ class NonparametricEstimator(Estimator):
             self.warnings_ = warnings  # the published solve's lambda warns, not this one's
             self.timings_["height_refit_s"] = self.timings_.get("height_refit_s", 0.0) + time.perf_counter() - t3
             known = {e: f.values for e, f in self.fitted_heights_.items()}
-            solution, cell_rows, tuples = self._field(source, known, reference, None)
+            solution, cell_rows, counts = self._field(source, known, reference, None)
         source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
         self._store(source, solution, cell_rows, cfg.min_tuples)
-        self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
-        self.n_encounters_ = int(tuples["encounter_id"].n_unique())
-        self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
+        self.n_tuples_, self.n_encounters_, self.used_encounters_ = counts
         self.bias_field_ = self._field_table()
 
     def _field(self, source: PartSource, known: dict | None, reference: int | None, cache: HeightCache | None):
         """The tuples of the plots placed at the heights ``known`` (the others fitted in the tuples
         tasks and kept in ``cache``), their cells' quadratics and stage 2 (with the within-cell
-        gradient's solves): (solution, cell rows, tuples); the tuples written as the stage table."""
+        gradient's solves): (solution, cell rows, the tuples' counts ``_tuple_counts``); the tuples
+        written as the stage table."""
         geom, frame, cfg = source.geometry, source.frame, self.config
         t0 = time.perf_counter()
         results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, cfg, source.cell_size_m,
@@ -205,32 +204,39 @@ class NonparametricEstimator(Estimator):
                 "no encounters: the nonparametric estimator needs aircraft seen by at least two radars over a "
                 "common span (run the stages after ingesting plots of two or more radars)"
             )
-        tuples = pl.concat(parts).with_columns(cell_id_expr(source.cell_size_m))
-        tuples = tuples.with_columns(cell_group_expr(cfg.cell_groups))
+        tuples = pl.concat(parts)  # with their cells and cell groups (``_tuples_part``)
         source.write_stage("tuples", tuples.to_arrow(), partition_by="cell_group")
         self.timings_["tuples_s"] = self.timings_.get("tuples_s", 0.0) + time.perf_counter() - t0
         t1 = time.perf_counter()
         source.progress(1, 3)
-        sets = source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars))
-        self.timings_["cell_sets_s"] = self.timings_.get("cell_sets_s", 0.0) + time.perf_counter() - t1
-        cell_rows = sorted(sets, key=lambda r: r["cell"])
-        # with a gradient pass to follow, the first field is only its gradient: no sds
+        cells = lambda *moved: source.start_parts("tuples", _cells_with_index, geom.radars, len(geom.radars), *moved)  # noqa: E731
+        gather = cells()
+        # with a gradient pass to follow, the first field is only its gradient: no sds. The tuples'
+        # score rows are made while the workers build the cells' sets
         plain = cfg.gradient_radius_cells == 0
-        solution = self._solve(source, cell_rows, reference, scores=_tuple_scores(tuples, geom.radars) if plain else None,
-                               sds=plain)
+        score_rows = _score_rows(tuples, geom.radars)
+        counts = _tuple_counts(tuples)
+        cell_rows = sorted(gather(), key=lambda r: r["cell"])
+        self.timings_["cell_sets_s"] = self.timings_.get("cell_sets_s", 0.0) + time.perf_counter() - t1
+        solution = self._solve(source, cell_rows, reference, scores=_scores_of(score_rows) if plain else None, sds=plain)
         if cfg.gradient_radius_cells > 0:
             # each tuple moved to its cell's centre by the first field's within-cell gradient (the
-            # sds by encounter from the same moved tuples)
+            # sds by encounter from the same moved tuples, moved here while the workers build the sets)
             t3 = time.perf_counter()
+            scores = {}
+
+            def moved_sets(gradients: dict) -> list[dict]:
+                gather = cells(gradients, source.cell_size_m)
+                scores[id(gradients)] = _scores_of(score_rows, gradients, source.cell_size_m)
+                return sorted(gather(), key=lambda r: r["cell"])
+
             solution, cell_rows = recentred_solves(
-                solution, cell_rows, source.cell_size_m, cfg.gradient_radius_cells, cfg.min_tuples,
-                lambda gradients: sorted(source.map_parts("tuples", _cells_with_index, geom.radars, len(geom.radars),
-                                                          gradients, source.cell_size_m), key=lambda r: r["cell"]),
-                lambda rows, gradients: self._solve(source, rows, reference, scores=_tuple_scores(
-                    tuples, geom.radars, gradients, source.cell_size_m)), GRADIENT_PASSES)
+                solution, cell_rows, source.cell_size_m, cfg.gradient_radius_cells, cfg.min_tuples, moved_sets,
+                lambda rows, gradients: self._solve(source, rows, reference, scores=scores.pop(id(gradients))),
+                GRADIENT_PASSES)
             self.timings_["gradient_passes_s"] = (self.timings_.get("gradient_passes_s", 0.0)
                                                   + time.perf_counter() - t3)  # their cell sets and solves
-        return solution, cell_rows, tuples
+        return solution, cell_rows, counts
 
     def _refit_heights(self, source: PartSource, field: pl.DataFrame) -> None:
         """Every encounter's heights fitted again on its plots corrected by ``field`` (``field_heights``;
@@ -394,11 +400,14 @@ def _tuples_part(encounters: list[EncounterData], epochs: pa.Table | None, geom:
                  cfg: NonparametricConfig, cell_size_m: float, height_fit: FitSettings | None,
                  known: dict | None, compiled: bool = True) -> list[tuple[list[pl.DataFrame], list[dict]]]:
     """One encounter partition's tuples (``synchronised_positions``, its kernels ``compiled`` or not;
+    with their ``cell`` and ``cell_group``;
     its plots split into encounters, prepared once per process and kept for the height pass's map,
     or the next estimate's) and the ``encounter_heights`` rows of the encounters whose heights it
     fitted (those not in ``known``)."""
     fitted: dict = {}
     frames = synchronised_positions(encounters, epochs, geom, cfg, cell_size_m, height_fit, known, fitted, compiled)
+    # each tuple's cell id and cell group here, in the tasks, not on the driver after them
+    frames = [f.with_columns(cell_id_expr(cell_size_m)).with_columns(cell_group_expr(cfg.cell_groups)) for f in frames]
     rows = [heights_row(e, f) for e, f in fitted.items()]
     return [(frames, [r for r in rows if r is not None])]
 
@@ -410,12 +419,15 @@ def _cells_with_index(tuples: pa.Table, radars: tuple[str, ...], n_radars: int, 
     return cells_part(df.to_arrow(), n_radars, gradients, cell_size_m)
 
 
-def _tuple_scores(tuples: pl.DataFrame, radars: tuple[str, ...], gradients: dict | None = None,
-                  cell_size_m: float | None = None):
-    """The per-encounter scores of the tuples (``cell_sets.tuple_scores``) as a function of the
-    solution's shifts and its unknown index keyed (cell col, cell row, radar), for the sandwich sds:
-    one tuple per (cell, encounter, epoch), as in ``cells_part``, from the same measurements
-    (``tuple_measurements``: with ``gradients``, moved to the cells' centres)."""
+def _tuple_counts(tuples: pl.DataFrame) -> tuple[int, int, list[str]]:
+    """The tuples' counts: tuples (encounter, epoch), encounters, and the encounter ids used (sorted)."""
+    return (int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item()),
+            int(tuples["encounter_id"].n_unique()), tuples["encounter_id"].unique().sort().to_list())
+
+
+def _score_rows(tuples: pl.DataFrame, radars: tuple[str, ...]) -> dict:
+    """The tuples' rows as ``_tuple_scores`` takes them: their columns (``tuple_measurements``), one
+    tuple id per (cell, encounter, epoch), as in ``cells_part``, and the encounter index."""
     index = {r: i for i, r in enumerate(radars)}
     t = tuples.select(
         "east_m", "north_m", "w_ee", "w_en", "w_nn", "cell_col", "cell_row",
@@ -423,9 +435,23 @@ def _tuple_scores(tuples: pl.DataFrame, radars: tuple[str, ...], gradients: dict
         pl.struct("cell", "encounter_id", "epoch_s").rank("dense").alias("tuple"),
         pl.col("encounter_id").rank("dense").alias("cluster"),
     )
-    tuple_id = t["tuple"].to_numpy().astype(np.int64)
+    return {"t": t, "tuple_id": t["tuple"].to_numpy().astype(np.int64),
+            "cluster": t["cluster"].to_numpy().astype(np.int64) - 1}
+
+
+def _tuple_scores(tuples: pl.DataFrame, radars: tuple[str, ...], gradients: dict | None = None,
+                  cell_size_m: float | None = None):
+    """The per-encounter scores of the tuples (``cell_sets.tuple_scores``) as a function of the
+    solution's shifts and its unknown index keyed (cell col, cell row, radar), for the sandwich sds:
+    one tuple per (cell, encounter, epoch), as in ``cells_part``, from the same measurements
+    (``tuple_measurements``: with ``gradients``, moved to the cells' centres)."""
+    return _scores_of(_score_rows(tuples, radars), gradients, cell_size_m)
+
+
+def _scores_of(rows: dict, gradients: dict | None = None, cell_size_m: float | None = None):
+    """``_tuple_scores`` of the rows of ``_score_rows`` (made once for the estimate's solves)."""
+    t, tuple_id, cluster = rows["t"], rows["tuple_id"], rows["cluster"]
     z, W = tuple_measurements(t, tuple_id, gradients, cell_size_m)
-    cluster = t["cluster"].to_numpy().astype(np.int64) - 1
     col, row, radar = (t[c].to_numpy() for c in ("cell_col", "cell_row", "radar_idx"))
 
     def scores(shift: np.ndarray, unknown_index: dict):
