@@ -126,11 +126,12 @@ class HeightCache:
     same: pl.DataFrame
 
     @classmethod
-    def read(cls, source, settings: FitSettings) -> "HeightCache":
-        """The kept heights of ``source`` (the estimator's PartSource) for ``settings``."""
+    def read(cls, source, settings: FitSettings, kept: pl.DataFrame | None = None) -> "HeightCache":
+        """The kept heights of ``source`` (the estimator's PartSource) for ``settings`` (``kept``: the
+        ``encounter_heights`` rows, if read already)."""
         key = settings_key(settings, source.geometry)
         spans = source.query(ENCOUNTER_SPANS_SQL)
-        kept = _kept(source)
+        kept = _kept(source) if kept is None else kept
         same = kept.filter(pl.col("settings_key") == key).join(
             spans.select("encounter_id", "n_plots", "plots_checksum"), on=["encounter_id", "n_plots", "plots_checksum"],
             how="semi")
@@ -193,11 +194,19 @@ def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings |
     kept). (None, 0, None) without height unknowns. ``source`` is the estimator's PartSource."""
     if settings is None or not settings.height_terms:
         return None, 0, None
-    cache = HeightCache.read(source, settings)
     # the partitions split into encounters once per process and kept (the nonparametric tuples' next pass)
-    new = [] if cache.complete else source.map_parts(
-        "encounter_plots", fit_heights, source.geometry, settings, cache.valid_ids,
-        prepare=Prepare.of(encounters_from_table, source.geometry, source.frame))
+    fit = lambda skip: source.start_parts("encounter_plots", fit_heights, source.geometry, settings, skip,  # noqa: E731
+                                          prepare=Prepare.of(encounters_from_table, source.geometry, source.frame))
+    kept = _kept(source)
+    if kept.filter(pl.col("settings_key") == settings_key(settings, source.geometry)).height == 0:
+        # none kept for these settings: every encounter is fitted, and the encounters' spans (to keep
+        # them by) are read while the workers fit
+        gather = fit(frozenset())
+        cache = HeightCache.read(source, settings, kept)
+        new = gather()
+    else:
+        cache = HeightCache.read(source, settings, kept)
+        new = [] if cache.complete else fit(cache.valid_ids)()
     heights, n_new = cache.add(source, new)
     if pool is not None:
         heights = pooled(heights, cache.spans, settings, pool)
