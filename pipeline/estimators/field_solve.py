@@ -47,7 +47,10 @@ network and nearly so on the spheroid, gauged by a stiff penalty on their mean o
 seen wherever its cells see it from more than one bearing, as the parametric fit's are
 (elsewhere the ridge holds them too). The misfit, its expected value and the discrepancy's
 rank are those of s, unchanged; the sds are those of the shifts within the whole inverse, the
-sandwich's prior part ``lambda E' L E`` (E the map from y to u).
+sandwich's prior part ``lambda E' L E`` (E the map from y to u). The system is factorised in ``z = (u, t, c)`` (``y = S z``, ``_split_reparametrised``),
+where a cell's common shift meets only its own cell: t's 2 x 2 blocks eliminated first, the rest has
+the plain system's pattern plus the constants' dense border, so the split factorises at the plain
+cost (``_Reparametrised``; in y, t sits in the roughness between cells and fills across them).
 
 The split's sds take the prior's scale the residual shows. The prior part ``lambda M^-1 L M^-1`` is the
 expected square of the smoothing's bias ``-M^-1 lambda L u`` only when u is as rough as the prior says,
@@ -60,7 +63,10 @@ position-dependent scenarios). So the estimate keeps GCV's lambda and the prior 
 ``lambda_p = (rank L - m) / (lambda_p (u' L u + tr(L M^-1)) - m)`` at lambda_p's own solution, m the
 directions the data cannot see that the residual's roughness takes, ``_unseen_directions``); the floor
 at the model's variance is scaled by min(1, kappa) with it. Only with the scores' sandwich (the
-estimators' case), on by default with the split (``prior_scale``).
+estimators' case), on by default with the split (``prior_scale``). The fixed point comes from the
+factor at lambda alone, by Lanczos on ``M^-1 L`` (``_prior_precision_lanczos``: ``M + (lambda_p -
+lambda) L`` for every lambda_p at once), a block solve of the probes per step (5 at 600 km); the
+factorising secant (``_prior_precision``) only where Lanczos does not settle.
 """
 
 from __future__ import annotations
@@ -115,6 +121,13 @@ class FieldSolution:
 def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
     """The pieces of the normal equations: unknown keys, the data matrix, the neighbour
     Laplacian, the gauge penalty plus a ridge, the right-hand side, and the data's scale."""
+    keys, data, lap, gauge_m, ridge, rhs, scale, edges = _assemble_parts(sets, gauge, reference)
+    return keys, data, lap, gauge_m + ridge, rhs, scale, edges
+
+
+def _assemble_parts(sets: list[CellSet], gauge: str, reference: int | None):
+    """As ``_assemble``, the stiff gauge penalty and the ridge apart (the split's reparametrised
+    system puts the ridge on the residual, ``_split_factor_system``)."""
     keys: list[tuple[int, int]] = []
     index: dict[tuple[int, int], int] = {}
     for k, cs in enumerate(sets):
@@ -127,7 +140,7 @@ def _assemble(sets: list[CellSet], gauge: str, reference: int | None):
     lap = _neighbour_laplacian(edges, n)
     gauge_m = _gauge_penalty(sets, index, n, gauge, reference)
     ridge = sp.identity(n, format="csr") * (1e-9 * scale)
-    return keys, data, lap, gauge_m * (1e4 * scale) + ridge, rhs, scale, edges
+    return keys, data, lap, gauge_m * (1e4 * scale), ridge, rhs, scale, edges
 
 
 def _split_system(sets: list[CellSet], keys: list[tuple[int, int]], data, lap, fixed, rhs: np.ndarray, scale: float,
@@ -137,8 +150,8 @@ def _split_system(sets: list[CellSet], keys: list[tuple[int, int]], data, lap, f
     the shifts s as before, the roughness and the ridge on the residual ``u = E y`` in place of s
     (Laplacian E' L E, incidence E' B, ridge E' E), and for each term in ``common`` a gauge as stiff
     as the cells' on the mean of its constants over the radars (``solve_field``). Returns the data
-    matrix, the Laplacian, the gauge plus ridge, the right-hand side, the incidence and the
-    constants' columns."""
+    matrix, the Laplacian, the gauge plus ridge, the right-hand side, the incidence, the
+    constants' columns, E and the constants' gauge alone (``_split_reparametrised``)."""
     E, columns = _split_unknowns(sets, keys)
     n_s, n = E.shape
     Et = sp.csr_matrix(E.T)
@@ -147,14 +160,85 @@ def _split_system(sets: list[CellSet], keys: list[tuple[int, int]], data, lap, f
     ridge = sp.csr_matrix(Et @ E) - sp.block_diag([sp.identity(n_s), pad], format="csr")
     fixed = sp.block_diag([fixed, pad], format="csr") + ridge * (1e-9 * scale)
     first = n - len(columns)
+    common_m = sp.csr_matrix((n, n))
     for j in common:  # the sum of term j's constants (in their units), a unit row over the scaled unknowns
         at = np.array([first + i for i, (_, term, _) in enumerate(columns) if term == j], dtype=np.int64)
         w = np.array([1.0 / c_scale for _, term, c_scale in columns if term == j])
         w /= np.linalg.norm(w)
-        fixed = fixed + sp.csr_matrix((np.outer(w, w).ravel() * (1e4 * scale), (np.repeat(at, at.size), np.tile(at, at.size))),
-                                      shape=(n, n))
+        gauge_j = sp.csr_matrix((np.outer(w, w).ravel() * (1e4 * scale), (np.repeat(at, at.size), np.tile(at, at.size))),
+                                shape=(n, n))
+        fixed, common_m = fixed + gauge_j, common_m + gauge_j
     return (sp.block_diag([data, pad], format="csr"), sp.csr_matrix(Et @ lap @ E), fixed, np.r_[rhs, np.zeros(n - n_s)],
-            sp.csr_matrix(Et @ incidence), columns)
+            sp.csr_matrix(Et @ incidence), columns, E, common_m)
+
+
+def _split_reparametrised(E, data, lap, gauge_m, ridge, common_m):
+    """The split's system (``_split_system``, unknowns ``y = (s, t, c)``) in the unknowns ``z = (u, t, c)``,
+    the residual in place of the shifts: ``y = S z`` with ``s = u + t_cell + P c`` (``S = [[I, -E_tc],
+    [0, I]]``, E_tc E's columns of t and c, so that ``E S = [I, 0]``), the matrix ``S' M_y S``. There the
+    roughness and the ridge act on u alone (``blockdiag(lambda L + ridge, 0)``, L the plain Laplacian),
+    and the data and the gauge on ``s = F z`` (F: S's shift rows) couple a cell's u, t and the constants
+    only: a cell's common shift t meets no other cell, so its elimination fills nothing outside the
+    cell's clique and the sparse block factorises at the plain system's cost (in y, t sits in the
+    roughness between neighbouring cells, which fills across them: 2x the plain factorisation at
+    600 km). The constants stay the few dense last columns (``_BorderedLU``). ``M_y^-1 = S M_z^-1 S'``
+    (``_Reparametrised``). Given the plain pieces (``_assemble_parts``), E and the constants' gauge
+    (``_split_system``); returns the data matrix, the Laplacian and the gauge plus ridge in z (M_z =
+    data + lambda lap + fixed) and S."""
+    n_s, n = E.shape
+    F = sp.hstack([sp.identity(n_s, format="csr"), -E[:, n_s:]], format="csr")
+    S = sp.vstack([F, sp.hstack([sp.csr_matrix((n - n_s, n_s)), sp.identity(n - n_s, format="csr")])], format="csr")
+    Ft = sp.csr_matrix(F.T)
+    pad = sp.csr_matrix((n - n_s, n - n_s))
+    fixed = sp.csr_matrix(Ft @ gauge_m @ F) + sp.block_diag([ridge, pad], format="csr") + common_m
+    return (sp.csr_matrix(Ft @ data @ F), sp.block_diag([lap, pad], format="csr"), sp.csr_matrix(fixed), S)
+
+
+class _Reparametrised:
+    """``M_y^-1`` through the factorisation of ``M_z = S' M_y S`` (``_split_reparametrised``), the cells'
+    common shifts t (``t_cols``) eliminated first and exactly: t's block is 2 x 2 per cell (a cell's t
+    meets only its own cell), so its Schur complement fills nothing outside the cells' cliques and
+    the rest, (u, c), has the plain system's pattern with the constants' dense border
+    (``_BorderedLU``; SuperLU's ordering left to itself on (u, t, c) fills more than the plain
+    factorisation). ``solve(b) = S M_z^-1 S' b``, so every use of the factor (the lambda search, the
+    sds, the prior's scale) sees the split's system in y unchanged."""
+
+    def __init__(self, matrix_z, S, t_cols: np.ndarray, n_dense: int):
+        M = sp.csr_matrix(matrix_z)
+        n = M.shape[0]
+        self.t = t_cols
+        self.keep = np.setdiff1d(np.arange(n), t_cols)
+        self.t_inv = _pair_block_inverse(M[t_cols][:, t_cols])
+        self.kt = sp.csr_matrix(M[self.keep][:, t_cols])
+        self.tk = sp.csr_matrix(self.kt.T)
+        self.lu = _factorise(M[self.keep][:, self.keep] - self.kt @ self.t_inv @ self.tk, n_dense)
+        self.S, self.St = S, sp.csr_matrix(S.T)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        b = self.St @ rhs
+        b_t = b[self.t]
+        x_keep = self.lu.solve(np.ascontiguousarray(b[self.keep] - self.kt @ (self.t_inv @ b_t)))
+        z = np.empty_like(b)
+        z[self.keep] = x_keep
+        z[self.t] = self.t_inv @ (b_t - self.tk @ x_keep)
+        return self.S @ z
+
+    def inverse_sums(self, h=None) -> tuple[np.ndarray, np.ndarray | None]:
+        """As ``_Factor.inverse_sums``, by block solves (``_inverse_sums_by_blocks``)."""
+        return _inverse_sums_by_blocks(self.solve, self.S.shape[0], h)
+
+
+def _pair_block_inverse(block) -> sp.csr_matrix:
+    """The inverse of a sparse matrix that is block diagonal in 2 x 2 blocks of consecutive unknowns
+    (an entry outside them is an error), as a sparse matrix."""
+    coo = sp.coo_matrix(block)
+    if np.any(coo.row // 2 != coo.col // 2):
+        raise ValueError("not block diagonal in pairs")
+    blocks = np.zeros((block.shape[0] // 2, 2, 2))
+    np.add.at(blocks, (coo.row // 2, coo.row % 2, coo.col % 2), coo.data)
+    inv = np.linalg.inv(blocks)
+    m = blocks.shape[0]
+    return sp.bsr_matrix((inv, np.arange(m), np.arange(m + 1)), shape=block.shape).tocsr()
 
 
 def _split_unknowns(sets: list[CellSet], keys: list[tuple[int, int]]):
@@ -412,11 +496,22 @@ def solve_field(
     docstring; ``FieldSolution.prior_scale``); None: with the split."""
     import time
 
-    keys, data, lap, fixed, rhs, scale, edges = _assemble(sets, gauge, reference)
+    keys, data, lap, gauge_m, ridge, rhs, scale, edges = _assemble_parts(sets, gauge, reference)
+    fixed = gauge_m + ridge
     n_shift, incidence, columns = 2 * len(keys), _edge_incidence(edges, 2 * len(keys)), None
+
+    def factorise(lam: float):
+        return _factorise(data + lap * lam + fixed, 0)
+
     if sets and sets[0].shift_map is not None:  # the shifts stay the first unknowns, then t and c
-        data, lap, fixed, rhs, incidence, columns = _split_system(sets, keys, data, lap, fixed, rhs, scale, incidence,
-                                                                  common_constants)
+        plain = (data, lap, gauge_m, ridge)
+        data, lap, fixed, rhs, incidence, columns, E, common_m = _split_system(sets, keys, data, lap, fixed, rhs, scale,
+                                                                               incidence, common_constants)
+        data_z, lap_z, fixed_z, S = _split_reparametrised(E, *plain, common_m)
+
+        def factorise(lam: float):  # noqa: F811 (the split's: factorised in z, ``_split_reparametrised``)
+            return _Reparametrised(data_z + lap_z * lam + fixed_z, S, np.arange(n_shift, n_shift + 2 * len(sets)),
+                                   len(columns))
     c_total = sum(cs.c for cs in sets)
     dof = sum(cs.dof for cs in sets)
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
@@ -426,7 +521,7 @@ def solve_field(
     def solve(lam: float):
         if last.get("lam") == lam:
             return last["solved"]
-        lu = _factorise(data + lap * lam + fixed, 0 if columns is None else len(columns))
+        lu = factorise(lam)
         s = lu.solve(rhs)
         misfit = float(s @ (data @ s) - 2 * rhs @ s + c_total)
         last.update(lam=lam, solved=(lu, s, misfit))
@@ -443,9 +538,11 @@ def solve_field(
     kappa = 1.0
     if (columns is not None if prior_scale is None else prior_scale) and sds and scores is not None:
         unseen = 0 if columns is None else _unseen_directions(sets, len(columns), len(common_constants))
-        kappa = _prior_precision(lambda lam_p: solve(lam_p)[:2], lu, s, lam, scale,
-                                 lambda lu_p, y_p, lam_p: _prior_scale(lu_p, y_p, incidence, keys, edges, lam_p, n_probes,
-                                                                       seed, unseen))
+        kappa = _prior_precision_lanczos(lu, s, rhs, lam, incidence, keys, edges, n_probes, seed, unseen, scale)
+        if kappa is None:
+            kappa = _prior_precision(lambda lam_p: solve(lam_p)[:2], lu, s, lam, scale,
+                                     lambda lu_p, y_p, lam_p: _prior_scale(lu_p, y_p, incidence, keys, edges, lam_p,
+                                                                           n_probes, seed, unseen))
     if not sds:
         var, sd_method = np.full(s.size, np.nan), "not computed"
     elif scores is None:
@@ -491,22 +588,26 @@ class _BorderedLU:
         return np.concatenate([top - self.AiB @ bottom, bottom], axis=0)
 
     def inverse_sums(self, h=None) -> tuple[np.ndarray, np.ndarray | None]:
-        """As ``_Factor.inverse_sums``: diag(M^-1) and, with a sparse H, diag(M^-1 H H' M^-1), here by
-        block solves of the identity's and H's columns, ``block`` at a time."""
-        n, block = self.m + self.B.shape[1], 256
-        diag = np.empty(n)
-        for start in range(0, n, block):
-            cols = np.arange(start, min(n, start + block))
-            unit = np.zeros((n, cols.size))
-            unit[cols, np.arange(cols.size)] = 1.0
-            diag[cols] = self.solve(unit)[cols, np.arange(cols.size)]
-        if h is None:
-            return diag, None
-        h = sp.csc_matrix(h)
-        squares = np.zeros(n)
-        for start in range(0, h.shape[1], block):
-            squares += np.sum(self.solve(h[:, start:start + block].toarray()) ** 2, axis=1)
-        return diag, squares
+        """As ``_Factor.inverse_sums``, by block solves (``_inverse_sums_by_blocks``)."""
+        return _inverse_sums_by_blocks(self.solve, self.m + self.B.shape[1], h)
+
+
+def _inverse_sums_by_blocks(solve, n: int, h=None, block: int = 256) -> tuple[np.ndarray, np.ndarray | None]:
+    """As ``_Factor.inverse_sums``: diag(M^-1) and, with a sparse H, diag(M^-1 H H' M^-1), by
+    ``solve`` (M^-1 on a block of columns) of the identity's and H's columns, ``block`` at a time."""
+    diag = np.empty(n)
+    for start in range(0, n, block):
+        cols = np.arange(start, min(n, start + block))
+        unit = np.zeros((n, cols.size))
+        unit[cols, np.arange(cols.size)] = 1.0
+        diag[cols] = solve(unit)[cols, np.arange(cols.size)]
+    if h is None:
+        return diag, None
+    h = sp.csc_matrix(h)
+    squares = np.zeros(n)
+    for start in range(0, h.shape[1], block):
+        squares += np.sum(solve(h[:, start:start + block].toarray()) ** 2, axis=1)
+    return diag, squares
 
 
 def _prior_precision(factor, lu, y: np.ndarray, lam: float, scale: float, step, tol: float = 0.01,
@@ -563,18 +664,99 @@ def _prior_scale(lu, y: np.ndarray, incidence, keys: list, edges: tuple[np.ndarr
     directions, which the data do not see (``_unseen_directions``: their posterior is the prior's, each
     adding about 1 to lambda_p times the expectation whatever lambda_p), taken out of both: kappa =
     (lambda (u' L u + tr) - unseen) / (rank - unseen)."""
-    from scipy.sparse.csgraph import connected_components
-
-    n_keys = len(keys)
-    ia, ib = edges
-    graph = sp.csr_matrix((np.ones(ia.size), (ia, ib)), shape=(n_keys, n_keys))
-    n_comp = connected_components(graph, directed=False)[0]
-    rank_l = 2 * (n_keys - n_comp)
+    rank_l = _roughness_rank(keys, edges)
     roughness = float(np.sum(np.asarray(incidence.T @ y) ** 2))
     w = np.random.default_rng(seed + 3).choice([-1.0, 1.0], size=(incidence.shape[1], max(n_probes, 48)))
     z = np.asarray(incidence @ w)
     trace = float(np.mean(np.sum(z * lu.solve(z), axis=0)))
     return max(lam * (roughness + trace) - unseen, 0.0) / max(rank_l - unseen, 1)
+
+
+def _roughness_rank(keys: list, edges: tuple[np.ndarray, np.ndarray]) -> int:
+    """rank(L): twice the keys less the components of each radar's graph of neighbouring cells."""
+    from scipy.sparse.csgraph import connected_components
+
+    n_keys = len(keys)
+    ia, ib = edges
+    graph = sp.csr_matrix((np.ones(ia.size), (ia, ib)), shape=(n_keys, n_keys))
+    return 2 * (n_keys - connected_components(graph, directed=False)[0])
+
+
+def _prior_precision_lanczos(lu, y: np.ndarray, rhs: np.ndarray, lam: float, incidence, keys: list,
+                             edges: tuple[np.ndarray, np.ndarray], n_probes: int, seed: int, unseen: int, scale: float,
+                             tol: float = 0.01, max_steps: int = 40) -> float | None:
+    """kappa = lambda / lambda_p as ``_prior_precision`` (EM's fixed point of ``_prior_scale``, the same
+    probes), without a factorisation at lambda_p: ``M(mu) = M + (mu - lambda) L`` with ``L = B B'`` (B the
+    ``incidence``), so ``(M + sigma L)^-1 b = (I + sigma K)^-1 M^-1 b`` with ``K = M^-1 L``, self-adjoint
+    in the inner product of M. Lanczos on K from ``M^-1 b`` for the right-hand side (``M^-1 rhs = y``) and
+    for each probe ``b = B w`` (one block solve by the factor at lambda, ``lu``, per step; the M-norms
+    from the recurrence of ``M q``, no product with M) gives per column a tridiagonal T, and for every
+    mu at once by Gauss quadrature ``b' M(mu)^-1 b = |b|^2_{M^-1} e1' (I + sigma T)^-1 e1`` (the trace's
+    probes) and the roughness of ``y(mu)``, ``|b|^2_{M^-1} c' T c`` with ``c = (I + sigma T)^-1 e1``. The
+    fixed point is then found on these (the root of log10 of the EM step nearest log10 lambda, within
+    the lambda searches' range); Lanczos stops when two successive steps put it within ``tol``
+    decades. None when it does not within ``max_steps`` (the caller factorises instead)."""
+    rank_l = _roughness_rank(keys, edges)
+    w = np.random.default_rng(seed + 3).choice([-1.0, 1.0], size=(incidence.shape[1], max(n_probes, 48)))
+    Z = np.column_stack([rhs, np.asarray(incidence @ w)])
+    X = np.column_stack([y, lu.solve(np.ascontiguousarray(Z[:, 1:]))])
+    norm2 = np.sum(Z * X, axis=0)
+    if np.any(norm2 <= 0):
+        return None
+    q, Mq = X / np.sqrt(norm2), Z / np.sqrt(norm2)
+    q_prev = Mq_prev = np.zeros_like(q)
+    alphas, betas = [], []
+    beta_prev = np.zeros(q.shape[1])
+    lo, hi = np.log10(scale) - 8.0, np.log10(scale) + 3.0
+    grid = np.linspace(lo, hi, 221)
+    x0, last = np.log10(lam), None
+
+    def log_step(x: np.ndarray) -> np.ndarray:  # log10 of the EM step (``_prior_scale``) at lambda_p = 10**x
+        k = len(alphas)
+        T = np.zeros((q.shape[1], k, k))
+        idx = np.arange(k)
+        T[:, idx, idx] = np.array(alphas).T
+        if k > 1:
+            T[:, idx[1:], idx[:-1]] = T[:, idx[:-1], idx[1:]] = np.array(betas[:-1]).T
+        theta, vec = np.linalg.eigh(T)  # Gauss quadrature: nodes theta, weights vec[0]^2
+        weight = vec[:, 0, :] ** 2 * norm2[:, None]
+        sigma = (10.0 ** np.asarray(x) - lam)[:, None, None]
+        inverse = 1.0 / (1.0 + sigma * theta[None])  # (points, columns, nodes)
+        roughness = np.sum(weight[0] * theta[0] * inverse[:, 0] ** 2, axis=1)
+        trace = np.mean(np.sum(weight[1:] * inverse[:, 1:], axis=2), axis=1)
+        step = (10.0 ** np.asarray(x) * (roughness + trace) - unseen) / max(rank_l - unseen, 1)
+        return np.log10(np.maximum(step, 1e-12))
+
+    for _ in range(max_steps):
+        Lq = np.asarray(incidence @ np.asarray(incidence.T @ q))
+        alpha = np.sum(q * Lq, axis=0)
+        v = lu.solve(np.ascontiguousarray(Lq)) - alpha * q - beta_prev * q_prev
+        Mv = Lq - alpha * Mq - beta_prev * Mq_prev
+        beta = np.sqrt(np.maximum(np.sum(v * Mv, axis=0), 0.0))
+        alphas.append(alpha)
+        betas.append(beta)
+        f = log_step(grid)
+        near = None
+        for a in np.flatnonzero(np.sign(f[:-1]) != np.sign(f[1:])):
+            root = float(grid[a] - f[a] * (grid[a + 1] - grid[a]) / (f[a + 1] - f[a]))
+            near = root if near is None or abs(root - x0) < abs(near - x0) else near
+        if near is not None:
+            for _ in range(30):  # the secant on the model from the grid's root
+                f_near = log_step(np.array([near, near + 1e-4]))
+                slope = (f_near[1] - f_near[0]) / 1e-4
+                if slope == 0:
+                    break
+                step = float(np.clip(-f_near[0] / slope, -0.05, 0.05))
+                near += step
+                if abs(step) < 1e-6:
+                    break
+        if near is not None and last is not None and abs(near - last) < tol / 4 and len(alphas) >= 3:
+            return lam / 10**near
+        last = near
+        if np.any(beta <= 1e-14 * np.maximum(np.abs(alpha), 1e-300)):
+            break
+        q_prev, Mq_prev, q, Mq, beta_prev = q, Mq, v / beta, Mv / beta, beta
+    return None
 
 
 def _factorise(matrix, n_dense: int):

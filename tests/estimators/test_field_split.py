@@ -240,3 +240,62 @@ def test_split_sds_take_the_prior_scale_the_residual_shows_where_lambda_oversmoo
         z_scaled = float(np.sqrt(np.mean((err / scaled.sd) ** 2)))
         z_fixed = float(np.sqrt(np.mean((err / fixed.sd) ** 2)))
         assert 0.8 < z_scaled < 1.25 and z_fixed > 1.3, (seed, z_scaled, z_fixed, scaled.prior_scale)
+
+
+def test_split_factor_in_the_residual_is_the_split_system_and_costs_the_plain_factorisation():
+    # the split's system is factorised in (u, t, c), the cells' common shifts eliminated first
+    # (``_Reparametrised``): its solve must be M_y^-1 of the (s, t, c) system to rounding (against a
+    # direct sparse solve of M_y; the stiff gauge costs some digits, so 1e-8 of the largest), and the
+    # sparse block's factors must have exactly the plain system's entries (the same pattern: the
+    # common shifts fill nothing outside the cells' cliques).
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    from pipeline.estimators import field_solve as fs
+
+    sets, _, _ = _rough_residual_sets(1, 1.0 / 9.0)
+    lam = 1.0
+    keys, data, lap, gauge_m, ridge, rhs, scale, edges = fs._assemble_parts(sets, "mean", None)
+    incidence = fs._edge_incidence(edges, 2 * len(keys))
+    data_y, lap_y, fixed_y, rhs_y, incidence_y, columns, E, common_m = fs._split_system(
+        sets, keys, data, lap, gauge_m + ridge, rhs, scale, incidence, (1,))
+    data_z, lap_z, fixed_z, S = fs._split_reparametrised(E, data, lap, gauge_m, ridge, common_m)
+    t_cols = np.arange(2 * len(keys), 2 * len(keys) + 2 * len(sets))
+    factor = fs._Reparametrised(data_z + lap_z * lam + fixed_z, S, t_cols, len(columns))
+    # right-hand sides as the estimator's: its own, the roughness probes B_y w, scores on the shifts
+    rng = np.random.default_rng(0)
+    n_s = 2 * len(keys)
+    on_shifts = np.zeros((rhs_y.size, 2))
+    on_shifts[:n_s] = rng.normal(size=(n_s, 2))
+    b = np.column_stack([rhs_y, incidence_y @ rng.choice([-1.0, 1.0], size=(incidence_y.shape[1], 2)), on_shifts])
+    direct = spsolve(sp.csc_matrix(data_y + lap_y * lam + fixed_y), b)
+    # the shifts and the constants (the cells' common shifts are not published: their mean over all the
+    # cells is the direction the ridge holds, rounding-amplified in either solve)
+    x = factor.solve(b)
+    rows = np.r_[0:n_s, n_s + 2 * len(sets):rhs_y.size]
+    err, size = np.abs(x[rows] - direct[rows]).max(axis=0), np.abs(direct[rows]).max(axis=0)
+    assert np.all(err <= 1e-8 * size), err / size
+    plain = fs._factorise(data + lap * lam + gauge_m + ridge, 0)
+    reduced = factor.lu.lu.lu
+    assert reduced.L.nnz + reduced.U.nnz == plain.lu.L.nnz + plain.lu.U.nnz
+
+
+def test_split_prior_scale_by_lanczos_is_the_factorised_fixed_point(monkeypatch):
+    # kappa from the factor at lambda alone (Lanczos on K = M^-1 L, Gauss quadrature for every lambda_p)
+    # is the fixed point the secant finds by factorising at each lambda_p, with the same probes: within
+    # the secant's own tolerance (0.01 decades, 2.3 %), at a solve's lambda 10x and 0.1x lambda_p
+    # (kappa near 10 and near 0.1); the shifts identical.
+    from pipeline.estimators import field_solve as fs
+
+    lam_p = 1.0 / 9.0
+    sets, _, scores = _rough_residual_sets(1, lam_p)
+    for lam in (10 * lam_p, 0.1 * lam_p):
+        kwargs = dict(gauge="mean", reference=None, method="fixed", fallback=lam, n_probes=48, scores=scores,
+                      common_constants=(1,))
+        by_lanczos = solve_field(sets, **kwargs)
+        with monkeypatch.context() as m:
+            m.setattr(fs, "_prior_precision_lanczos", lambda *a, **k: None)
+            by_secant = solve_field(sets, **kwargs)
+        np.testing.assert_array_equal(by_lanczos.shift, by_secant.shift)
+        assert abs(np.log10(by_lanczos.prior_scale / by_secant.prior_scale)) < 0.01, (
+            lam, by_lanczos.prior_scale, by_secant.prior_scale)
