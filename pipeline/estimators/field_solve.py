@@ -143,33 +143,36 @@ def _assemble_parts(sets: list[CellSet], gauge: str, reference: int | None):
     return keys, data, lap, gauge_m * (1e4 * scale), ridge, rhs, scale, edges
 
 
-def _split_system(sets: list[CellSet], keys: list[tuple[int, int]], data, lap, fixed, rhs: np.ndarray, scale: float,
+def _split_system(sets: list[CellSet], keys: list[tuple[int, int]], data, fixed, rhs: np.ndarray, scale: float,
                   incidence, common: tuple[int, ...]):
     """The split solve's system from the plain one (``_assemble``; ``incidence``: B of its Laplacian
     B B'): over all the unknowns ``y = (s, t, c)`` of ``_split_unknowns``, the data and the gauge on
     the shifts s as before, the roughness and the ridge on the residual ``u = E y`` in place of s
-    (Laplacian E' L E, incidence E' B, ridge E' E), and for each term in ``common`` a gauge as stiff
-    as the cells' on the mean of its constants over the radars (``solve_field``). Returns the data
-    matrix, the Laplacian, the gauge plus ridge, the right-hand side, the incidence, the
-    constants' columns, E and the constants' gauge alone (``_split_reparametrised``)."""
+    (Laplacian E' L E = B_y B_y' with the incidence B_y = E' B, ridge E' E), and for each term in
+    ``common`` a gauge as stiff as the cells' on the mean of its constants over the radars
+    (``solve_field``). It is factorised in other unknowns (``_split_reparametrised``), so of its matrix
+    only what the rest uses: the data matrix, the diagonals of the Laplacian and of the gauge plus
+    ridge (the sds' floor), the right-hand side, the incidence, the constants' columns, E and the
+    constants' gauge (the whole of the gauge plus ridge: ``fixed`` padded, plus 1e-9 scale (E' E - the
+    shifts' identity), plus that gauge)."""
     E, columns = _split_unknowns(sets, keys)
     n_s, n = E.shape
-    Et = sp.csr_matrix(E.T)
     pad = sp.csr_matrix((n - n_s, n - n_s))
-    # the plain ridge (1e-9 scale on s) is the s-block of E' E's: add the rest
-    ridge = sp.csr_matrix(Et @ E) - sp.block_diag([sp.identity(n_s), pad], format="csr")
-    fixed = sp.block_diag([fixed, pad], format="csr") + ridge * (1e-9 * scale)
     first = n - len(columns)
     common_m = sp.csr_matrix((n, n))
     for j in common:  # the sum of term j's constants (in their units), a unit row over the scaled unknowns
         at = np.array([first + i for i, (_, term, _) in enumerate(columns) if term == j], dtype=np.int64)
         w = np.array([1.0 / c_scale for _, term, c_scale in columns if term == j])
         w /= np.linalg.norm(w)
-        gauge_j = sp.csr_matrix((np.outer(w, w).ravel() * (1e4 * scale), (np.repeat(at, at.size), np.tile(at, at.size))),
-                                shape=(n, n))
-        fixed, common_m = fixed + gauge_j, common_m + gauge_j
-    return (sp.block_diag([data, pad], format="csr"), sp.csr_matrix(Et @ lap @ E), fixed, np.r_[rhs, np.zeros(n - n_s)],
-            sp.csr_matrix(Et @ incidence), columns, E, common_m)
+        common_m = common_m + sp.csr_matrix((np.outer(w, w).ravel() * (1e4 * scale),
+                                             (np.repeat(at, at.size), np.tile(at, at.size))), shape=(n, n))
+    incidence_y = sp.csr_matrix(sp.csr_matrix(E.T) @ incidence)
+    lap_diagonal = np.asarray(incidence_y.multiply(incidence_y).sum(axis=1)).ravel()
+    # the plain ridge (1e-9 scale on s) is the s-block of E' E's: add the rest
+    ridge_rest = np.asarray(E.multiply(E).sum(axis=0)).ravel() - np.r_[np.ones(n_s), np.zeros(n - n_s)]
+    fixed_diagonal = np.r_[fixed.diagonal(), np.zeros(n - n_s)] + ridge_rest * (1e-9 * scale) + common_m.diagonal()
+    return (sp.block_diag([data, pad], format="csr"), lap_diagonal, fixed_diagonal, np.r_[rhs, np.zeros(n - n_s)],
+            incidence_y, columns, E, common_m)
 
 
 def _split_reparametrised(E, data, lap, gauge_m, ridge, common_m):
@@ -499,14 +502,15 @@ def solve_field(
     keys, data, lap, gauge_m, ridge, rhs, scale, edges = _assemble_parts(sets, gauge, reference)
     fixed = gauge_m + ridge
     n_shift, incidence, columns = 2 * len(keys), _edge_incidence(edges, 2 * len(keys)), None
+    lap_diagonal, fixed_diagonal = lap.diagonal(), fixed.diagonal()
 
     def factorise(lam: float):
         return _factorise(data + lap * lam + fixed, 0)
 
     if sets and sets[0].shift_map is not None:  # the shifts stay the first unknowns, then t and c
         plain = (data, lap, gauge_m, ridge)
-        data, lap, fixed, rhs, incidence, columns, E, common_m = _split_system(sets, keys, data, lap, fixed, rhs, scale,
-                                                                               incidence, common_constants)
+        data, lap_diagonal, fixed_diagonal, rhs, incidence, columns, E, common_m = _split_system(
+            sets, keys, data, fixed, rhs, scale, incidence, common_constants)
         data_z, lap_z, fixed_z, S = _split_reparametrised(E, *plain, common_m)
 
         def factorise(lam: float):  # noqa: F811 (the split's: factorised in z, ``_split_reparametrised``)
@@ -551,7 +555,7 @@ def solve_field(
         g = scores(s[:n_shift].reshape(-1, 2), {(sets[k].col, sets[k].row, r): i for i, (k, r) in enumerate(keys)})
         g = sp.vstack([g, sp.csr_matrix((s.size - n_shift, g.shape[1]))]) if s.size > n_shift else g
         var = _sandwich_diagonal(lu, sp.hstack([g, incidence * np.sqrt(kappa * lam)], format="csr"),
-                                 n_probes, seed, data.diagonal() + lam * lap.diagonal() + fixed.diagonal(),
+                                 n_probes, seed, data.diagonal() + lam * lap_diagonal + fixed_diagonal,
                                  floor_factor=min(1.0, kappa))
         sd_method = (f"sandwich by encounter ({g.shape[1]} encounters) with the smoothing prior, floored at the model's "
                      + ("inverse diagonal" if s.size <= EXACT_DIAGONAL_MAX else "1 / diagonal"))
@@ -579,13 +583,23 @@ class _BorderedLU:
         self.lu = _factorise(matrix[:m, :m], 0)
         self.B = matrix[:m, m:].toarray()
         self.AiB = self.lu.solve(self.B)
-        schur = matrix[m:, m:].toarray() - self.B.T @ self.AiB
-        self.chol = cho_factor(0.5 * (schur + schur.T))
+        with _one_blas_thread():
+            schur = matrix[m:, m:].toarray() - self.B.T @ self.AiB
+            self.chol = cho_factor(0.5 * (schur + schur.T))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         top = self.lu.solve(np.ascontiguousarray(rhs[: self.m]))
-        bottom = cho_solve(self.chol, rhs[self.m:] - self.B.T @ top)
-        return np.concatenate([top - self.AiB @ bottom, bottom], axis=0)
+        with _one_blas_thread():
+            bottom = cho_solve(self.chol, rhs[self.m:] - self.B.T @ top)
+            return np.concatenate([top - self.AiB @ bottom, bottom], axis=0)
+
+
+def _one_blas_thread():
+    """BLAS on one thread for the border's tall, thin products ((n x 16)' (n x 49)): on a thread pool
+    they took 10x the CPU, 0.2-0.3 s a solve with the machine loaded, against 0.02 s on one thread."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
 
     def inverse_sums(self, h=None) -> tuple[np.ndarray, np.ndarray | None]:
         """As ``_Factor.inverse_sums``, by block solves (``_inverse_sums_by_blocks``)."""

@@ -257,14 +257,21 @@ def test_split_factor_in_the_residual_is_the_split_system_and_costs_the_plain_fa
     lam = 1.0
     keys, data, lap, gauge_m, ridge, rhs, scale, edges = fs._assemble_parts(sets, "mean", None)
     incidence = fs._edge_incidence(edges, 2 * len(keys))
-    data_y, lap_y, fixed_y, rhs_y, incidence_y, columns, E, common_m = fs._split_system(
-        sets, keys, data, lap, gauge_m + ridge, rhs, scale, incidence, (1,))
+    data_y, lap_diagonal, fixed_diagonal, rhs_y, incidence_y, columns, E, common_m = fs._split_system(
+        sets, keys, data, gauge_m + ridge, rhs, scale, incidence, (1,))
+    # the (s, t, c) system by its definition (``_split_system``)
+    n_s, n = E.shape
+    pad = sp.csr_matrix((n - n_s, n - n_s))
+    lap_y = incidence_y @ incidence_y.T
+    fixed_y = (sp.block_diag([gauge_m + ridge, pad]) + (E.T @ E - sp.block_diag([sp.identity(n_s), pad])) * (1e-9 * scale)
+               + common_m)
+    np.testing.assert_allclose(lap_diagonal, lap_y.diagonal(), rtol=1e-12)
+    np.testing.assert_allclose(fixed_diagonal, fixed_y.diagonal(), rtol=1e-12)
     data_z, lap_z, fixed_z, S = fs._split_reparametrised(E, data, lap, gauge_m, ridge, common_m)
     t_cols = np.arange(2 * len(keys), 2 * len(keys) + 2 * len(sets))
     factor = fs._Reparametrised(data_z + lap_z * lam + fixed_z, S, t_cols, len(columns))
     # right-hand sides as the estimator's: its own, the roughness probes B_y w, scores on the shifts
     rng = np.random.default_rng(0)
-    n_s = 2 * len(keys)
     on_shifts = np.zeros((rhs_y.size, 2))
     on_shifts[:n_s] = rng.normal(size=(n_s, 2))
     b = np.column_stack([rhs_y, incidence_y @ rng.choice([-1.0, 1.0], size=(incidence_y.shape[1], 2)), on_shifts])
