@@ -47,10 +47,12 @@ network and nearly so on the spheroid, gauged by a stiff penalty on their mean o
 seen wherever its cells see it from more than one bearing, as the parametric fit's are
 (elsewhere the ridge holds them too). The misfit, its expected value and the discrepancy's
 rank are those of s, unchanged; the sds are those of the shifts within the whole inverse, the
-sandwich's prior part ``lambda E' L E`` (E the map from y to u). The system is factorised in ``z = (u, t, c)`` (``y = S z``, ``_split_reparametrised``),
-where a cell's common shift meets only its own cell: t's 2 x 2 blocks eliminated first, the rest has
-the plain system's pattern plus the constants' dense border, so the split factorises at the plain
-cost (``_Reparametrised``; in y, t sits in the roughness between cells and fills across them).
+sandwich's prior part ``lambda E' L E`` (E the map from y to u). The system is factorised in
+``z = (u, t, c)`` (``y = S z``, ``_split_reparametrised``), where a cell's common shift meets only
+its own cell: t's 2 x 2 blocks eliminated first, the rest has the plain system's pattern plus the
+constants' dense border, so the split factorises at the plain cost (``_Reparametrised``; in y, t
+sits in the roughness between cells and fills across them: 32.1M factor entries against 25.6M at
+600 km).
 
 The split's sds take the prior's scale the residual shows. The prior part ``lambda M^-1 L M^-1`` is the
 expected square of the smoothing's bias ``-M^-1 lambda L u`` only when u is as rough as the prior says,

@@ -263,8 +263,8 @@ def test_split_factor_in_the_residual_is_the_split_system_and_costs_the_plain_fa
     n_s, n = E.shape
     pad = sp.csr_matrix((n - n_s, n - n_s))
     lap_y = incidence_y @ incidence_y.T
-    fixed_y = (sp.block_diag([gauge_m + ridge, pad]) + (E.T @ E - sp.block_diag([sp.identity(n_s), pad])) * (1e-9 * scale)
-               + common_m)
+    ridge_rest = E.T @ E - sp.block_diag([sp.identity(n_s), pad])
+    fixed_y = sp.block_diag([gauge_m + ridge, pad]) + ridge_rest * (1e-9 * scale) + common_m
     np.testing.assert_allclose(lap_diagonal, lap_y.diagonal(), rtol=1e-12)
     np.testing.assert_allclose(fixed_diagonal, fixed_y.diagonal(), rtol=1e-12)
     data_z, lap_z, fixed_z, S = fs._split_reparametrised(E, data, lap, gauge_m, ridge, common_m)
