@@ -3,13 +3,15 @@
 benchmark's row "stage 2 alone" does (fixed lambda, sandwich sds by 48 probes), several times.
 
     PYTHONPATH=<tree> python jobs/stage2_timing.py [--side 60] [--repeats 3] [--no-sandwich]
+        [--split [--no-prior-scale]]
 
 Prints, per repeat, the factorise + solve seconds and the whole call's (with the sds; wall, and
 this process's CPU: all its threads), then the best and the median; the cells are built once,
 before, and not timed (by a tree without ``synthetic_system``, once per repeat by its
 ``synthetic_solve``, which times the solve alone as well). ``--side 21`` gives
 7,056 unknowns, under ``field_solve.EXACT_DIAGONAL_MAX``: the exact sds from every column of
-M^-1 (the network-day's case). Run it with PYTHONPATH pointing at two trees, back to back, to
+M^-1 (the network-day's case). ``--split``: the split stage 2 with its prior scale (as the estimators
+run it; ``--no-prior-scale`` without). Run it with PYTHONPATH pointing at two trees, back to back, to
 compare them; the first repeat includes any compilation the cache does not already hold.
 """
 
@@ -54,7 +56,7 @@ def main() -> None:
                              "nonparametric.constant_terms), its azimuth constants' mean gauged")
     parser.add_argument("--no-prior-scale", action="store_true",
                         help="with --split: the sandwich's prior part at lambda itself, not the scale the residual "
-                             "shows (field_solve._prior_precision: EM's fixed point, a factorisation per step)")
+                             "shows (field_solve._prior_precision_lanczos: EM's fixed point from the factor at lambda)")
     args = parser.parse_args()
 
     import pipeline
