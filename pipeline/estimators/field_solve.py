@@ -505,19 +505,19 @@ def solve_field(
     fixed = gauge_m + ridge
     n_shift, incidence, columns = 2 * len(keys), _edge_incidence(edges, 2 * len(keys)), None
     lap_diagonal, fixed_diagonal = lap.diagonal(), fixed.diagonal()
-
-    def factorise(lam: float):
-        return _factorise(data + lap * lam + fixed, 0)
-
     if sets and sets[0].shift_map is not None:  # the shifts stay the first unknowns, then t and c
         plain = (data, lap, gauge_m, ridge)
         data, lap_diagonal, fixed_diagonal, rhs, incidence, columns, E, common_m = _split_system(
             sets, keys, data, fixed, rhs, scale, incidence, common_constants)
         data_z, lap_z, fixed_z, S = _split_reparametrised(E, *plain, common_m)
+        t_cols = np.arange(n_shift, n_shift + 2 * len(sets))
 
-        def factorise(lam: float):  # noqa: F811 (the split's: factorised in z, ``_split_reparametrised``)
-            return _Reparametrised(data_z + lap_z * lam + fixed_z, S, np.arange(n_shift, n_shift + 2 * len(sets)),
-                                   len(columns))
+        def factorise(lam: float):  # the split's: factorised in z (``_split_reparametrised``)
+            return _Reparametrised(data_z + lap_z * lam + fixed_z, S, t_cols, len(columns))
+    else:
+        def factorise(lam: float):
+            return _factorise(data + lap * lam + fixed, 0)
+
     c_total = sum(cs.c for cs in sets)
     dof = sum(cs.dof for cs in sets)
     rank = sum(2 * len(cs.radars) - 2 for cs in sets)  # what free per-cell shifts absorb
