@@ -320,7 +320,7 @@ def report_base(warehouse: Warehouse, config: Config) -> ReportBase:
             if pool is None:
                 kept = HeightCache.read(source, heights).known()
             else:
-                kept = {e: f.values for e, f in encounter_heights(source, heights, pool)[0].items()}
+                kept = {e: f.values for e, f in encounter_heights(source, heights, pool, keep=False)[0].items()}
     known = fitted_heights(plots, geom, frame, heights, kept)
     before = synchronised_distances(plots, epochs, geom, frame, config.nonparametric, config.grid.cell_size_m, heights,
                                     known)

@@ -37,16 +37,19 @@ class Prepare:
     """How a task turns its first table's partition into what ``fn`` takes, ``fn(table, *args)``
     (an ``encounter_plots`` partition split into encounters): done once per process and kept
     (``dask.part_cache_mb``) for the passes after, keyed by the file and by ``key``, a hash
-    of ``fn`` and ``args``."""
+    of ``fn`` and ``args``. ``keep=False``: the last pass of an estimate that reads them takes a
+    partition kept before (and frees it) and keeps none it prepares itself, so that no partition
+    stays in a process after the estimate's last use of it (a field estimator's tuples or pairs)."""
 
     fn: Callable[..., Any]
     args: tuple = ()
     key: str = ""
+    keep: bool = True
 
     @classmethod
-    def of(cls, fn: Callable[..., Any], *args: Any) -> "Prepare":
+    def of(cls, fn: Callable[..., Any], *args: Any, keep: bool = True) -> "Prepare":
         digest = hashlib.sha256(pickle.dumps((fn.__module__, fn.__qualname__, args))).hexdigest()
-        return cls(fn, args, digest)
+        return cls(fn, args, digest, keep)
 
 
 class PartSource(Protocol):

@@ -184,20 +184,21 @@ def fitted_from_rows(rows, settings: FitSettings) -> dict[str, FittedHeights]:
     return out
 
 
-def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings | None = None
+def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings | None = None, keep: bool = True
                       ) -> tuple[dict[str, FittedHeights] | None, int, pl.DataFrame | None]:
     """Every encounter's fitted heights, by encounter id: those kept in ``encounter_heights`` for
     the same settings and plots, the others fitted now (one task per encounter_plots partition)
     and kept; how many were fitted now; and the encounters' spans (``ENCOUNTER_SPANS_SQL``).
     With ``pool``, the pooled prior's second pass of them (``pooled``; the first pass is what is
-    kept). (None, 0, None) without height unknowns. ``source`` is the estimator's PartSource."""
+    kept). (None, 0, None) without height unknowns. ``source`` is the estimator's PartSource; ``keep``:
+    the partitions it splits stay cached for the caller's pass that reads them next (``Prepare``)."""
     if settings is None or not settings.height_terms:
         return None, 0, None
     cache = HeightCache.read(source, settings)
     # the partitions split into encounters once per process and kept (the nonparametric tuples' next pass)
     new = [] if cache.complete else source.map_parts(
         "encounter_plots", fit_heights, source.geometry, settings, cache.valid_ids,
-        prepare=Prepare.of(encounters_from_table, source.geometry, source.frame))
+        prepare=Prepare.of(encounters_from_table, source.geometry, source.frame, keep=keep))
     heights, n_new = cache.add(source, new)
     if pool is not None:
         heights = pooled(heights, cache.spans, settings, pool)

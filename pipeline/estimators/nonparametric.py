@@ -165,8 +165,9 @@ class NonparametricEstimator(Estimator):
             cache = None if self.height_fit is None else HeightCache.read(source, self.height_fit)
             known = None if cache is None else cache.known()
             self.timings_["heights_s"] = time.perf_counter() - t0
-        solution, cell_rows, tuples = self._field(source, known, reference, cache)
-        for _ in range(cfg.height_refits if self.height_fit is not None else 0):
+        refits = cfg.height_refits if self.height_fit is not None else 0
+        solution, cell_rows, tuples = self._field(source, known, reference, cache, keep=refits > 0)
+        for k in range(refits):
             # the heights fitted again on the plots corrected by this field, the field again from them
             t3 = time.perf_counter()
             warnings = list(self.warnings_)
@@ -175,7 +176,7 @@ class NonparametricEstimator(Estimator):
             self.warnings_ = warnings  # the published solve's lambda warns, not this one's
             self.timings_["height_refit_s"] = self.timings_.get("height_refit_s", 0.0) + time.perf_counter() - t3
             known = {e: f.values for e, f in self.fitted_heights_.items()}
-            solution, cell_rows, tuples = self._field(source, known, reference, None)
+            solution, cell_rows, tuples = self._field(source, known, reference, None, keep=k + 1 < refits)
         source.write_stage("cell_sets", cell_sets_table(cell_rows, geom))
         self._store(source, solution, cell_rows, cfg.min_tuples)
         self.n_tuples_ = int(tuples.select(pl.struct("encounter_id", "epoch_s").n_unique()).item())
@@ -183,14 +184,17 @@ class NonparametricEstimator(Estimator):
         self.used_encounters_ = tuples["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
 
-    def _field(self, source: PartSource, known: dict | None, reference: int | None, cache: HeightCache | None):
+    def _field(self, source: PartSource, known: dict | None, reference: int | None, cache: HeightCache | None,
+               keep: bool = False):
         """The tuples of the plots placed at the heights ``known`` (the others fitted in the tuples
         tasks and kept in ``cache``), their cells' quadratics and stage 2 (with the within-cell
-        gradient's solves): (solution, cell rows, tuples); the tuples written as the stage table."""
+        gradient's solves): (solution, cell rows, tuples); the tuples written as the stage table.
+        ``keep``: a height refit reads the partitions next (else they leave the cache, ``Prepare``)."""
         geom, frame, cfg = source.geometry, source.frame, self.config
         t0 = time.perf_counter()
         results = source.map_parts(("encounter_plots", "epochs"), _tuples_part, geom, cfg, source.cell_size_m,
-                                   self.height_fit, known, self.compiled, prepare=Prepare.of(encounters_from_table, geom, frame))
+                                   self.height_fit, known, self.compiled,
+                                   prepare=Prepare.of(encounters_from_table, geom, frame, keep=keep))
         parts = [p for frames, _ in results for p in frames]
         t1 = time.perf_counter()
         if cache is not None:

@@ -299,8 +299,9 @@ class TimeRobustEstimator(NonparametricEstimator):
         source.progress(0, 3)
         self._fit_heights(source)
         min_pairs = self.time_robust.min_pairs
-        solution, cell_rows, pairs = self._pairs_field(source, reference)
-        for _ in range(self.config.height_refits if self.height_fit is not None else 0):
+        refits = self.config.height_refits if self.height_fit is not None else 0
+        solution, cell_rows, pairs = self._pairs_field(source, reference, keep=refits > 0)
+        for k in range(refits):
             # the heights fitted again on the plots corrected by this field, the field again from them
             t3 = time.perf_counter()
             warnings = list(self.warnings_)
@@ -308,7 +309,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             self._refit_heights(source, self._field_table())
             self.warnings_ = warnings  # the published solve's lambda warns, not this one's
             self.timings_["height_refit_s"] = self.timings_.get("height_refit_s", 0.0) + time.perf_counter() - t3
-            solution, cell_rows, pairs = self._pairs_field(source, reference)
+            solution, cell_rows, pairs = self._pairs_field(source, reference, keep=k + 1 < refits)
         self._store(source, solution, cell_rows, min_pairs)
         self.gauge_ += self._time_gauge
         self.n_pairs_ = pairs.height
@@ -316,10 +317,11 @@ class TimeRobustEstimator(NonparametricEstimator):
         self.used_encounters_ = pairs["encounter_id"].unique().sort().to_list()
         self.bias_field_ = self._field_table()
 
-    def _pairs_field(self, source: PartSource, reference: int | None):
+    def _pairs_field(self, source: PartSource, reference: int | None, keep: bool = False):
         """The segment pairs of the plots placed at ``fitted_heights_``, their cells' quadratics,
         stage 2 with the time biases and the second pass: (solution, cell rows, pairs); the pairs and
-        the cells' quadratics written as the stage tables."""
+        the cells' quadratics written as the stage tables. ``keep``: a height refit reads the
+        encounter_plots partitions next (else they leave the cache, ``Prepare``)."""
         geom, cfg = source.geometry, self.config
         t0 = time.perf_counter()  # the height pass has its own timing (heights_s)
         if self.fitted_heights_ is None:
@@ -329,7 +331,7 @@ class TimeRobustEstimator(NonparametricEstimator):
             known = {e: f.values for e, f in self.fitted_heights_.items()}
             parts = source.map_parts(("encounter_plots", "segment_plots"), placed_pairs_part, geom, source.frame,
                                      self.time_robust, source.cell_size_m, self.height_fit, known, self.compiled,
-                                     prepare=Prepare.of(encounters_from_table, geom, source.frame))
+                                     prepare=Prepare.of(encounters_from_table, geom, source.frame, keep=keep))
         if not parts:
             raise EstimationError(
                 "no segment pairs: the time-robust estimator needs straight flight seen by at least two radars over "

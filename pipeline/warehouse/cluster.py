@@ -86,14 +86,17 @@ _PREPARED: OrderedDict[tuple, tuple[int, Any]] = OrderedDict()
 
 def _prepared(path: str, prepare: Prepare, budget_bytes: float) -> Any:
     """``prepare.fn(table, *prepare.args)`` of the partition at ``path``, from this process's cache
-    when the same file (path, size, modification time) was prepared the same way before."""
+    when the same file (path, size, modification time) was prepared the same way before; kept for
+    the next pass unless ``prepare.keep`` is False (then one kept before is taken out of the cache)."""
     stat = os.stat(path)
     key = (path, stat.st_size, stat.st_mtime_ns, prepare.key)
     if key in _PREPARED:
+        if not prepare.keep:
+            return _PREPARED.pop(key)[1]
         _PREPARED.move_to_end(key)
         return _PREPARED[key][1]
     value = prepare.fn(pq.read_table(path), *prepare.args)
-    if stat.st_size <= budget_bytes:
+    if prepare.keep and stat.st_size <= budget_bytes:
         _PREPARED[key] = (stat.st_size, value)
         while sum(size for size, _ in _PREPARED.values()) > budget_bytes:
             _PREPARED.popitem(last=False)

@@ -39,3 +39,20 @@ def test_a_prepared_partition_is_reused_until_its_file_changes(tmp_path):
     cluster._PREPARED.clear()
     assert cluster._prepared(path, two, 0) == 14 and cluster._prepared(path, two, 0) == 14
     assert CALLS == [2, 3, 2, 2, 2] and not cluster._PREPARED  # a budget of 0 keeps nothing
+
+
+def test_a_last_pass_takes_a_kept_partition_out_and_keeps_none_of_its_own(tmp_path):
+    cluster._PREPARED.clear()
+    CALLS.clear()
+    first, second = str(tmp_path / "part-0.parquet"), str(tmp_path / "part-1.parquet")
+    pq.write_table(pa.table({"x": list(range(10))}), first)
+    pq.write_table(pa.table({"x": list(range(4))}), second)
+    budget = 1e6
+    kept, last = Prepare.of(_rows_times, 2), Prepare.of(_rows_times, 2, keep=False)
+    assert kept.key == last.key  # one way of preparing: the last pass finds what the one before kept
+    assert cluster._prepared(first, kept, budget) == 20
+    assert len(cluster._PREPARED) == 1
+    assert cluster._prepared(first, last, budget) == 20  # taken from the cache, not prepared again...
+    assert CALLS == [2] and not cluster._PREPARED  # ...and out of it
+    assert cluster._prepared(second, last, budget) == 8  # not kept before: prepared, and not kept
+    assert CALLS == [2, 2] and not cluster._PREPARED
