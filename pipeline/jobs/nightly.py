@@ -135,17 +135,22 @@ def run_nightly(
                 timings["stages_s"] = time.perf_counter() - t
             checkpoint("nightly-after-stages")
             versions, changes = {}, []
-            for algorithm in algorithms:
-                t = time.perf_counter()
-                outcome = run_estimate(warehouse, config, algorithm, scheduler=scheduler, client=client, window=window)
-                timings[f"{algorithm}_s"] = time.perf_counter() - t
-                versions[algorithm] = outcome.version
-                say(f"published version {outcome.version} ({algorithm})")
-                found = run_change_alarm(warehouse, config, outcome)
-                changes += found.to_dicts()
-                for c in found.iter_rows(named=True):
-                    say(f"change: {c['radar']} {c['term']} {c['delta']:+.4g} {c['unit']} (sd {c['delta_sd']:.2g}) "
-                        f"at {c['change_time']:%Y-%m-%d %H:%M} UTC, found by version {c['detected_in_version']}")
+            with contextlib.ExitStack() as stack:
+                # without a scheduler, one local cluster for every estimate: one each would start and close
+                # its own (seconds each), and no partition a worker split would serve the next estimate
+                shared = client if client is not None or scheduler else stack.enter_context(dask_client(config))
+                for algorithm in algorithms:
+                    t = time.perf_counter()
+                    outcome = run_estimate(warehouse, config, algorithm, scheduler=scheduler, client=shared,
+                                           window=window)
+                    timings[f"{algorithm}_s"] = time.perf_counter() - t
+                    versions[algorithm] = outcome.version
+                    say(f"published version {outcome.version} ({algorithm})")
+                    found = run_change_alarm(warehouse, config, outcome)
+                    changes += found.to_dicts()
+                    for c in found.iter_rows(named=True):
+                        say(f"change: {c['radar']} {c['term']} {c['delta']:+.4g} {c['unit']} (sd {c['delta_sd']:.2g}) "
+                            f"at {c['change_time']:%Y-%m-%d %H:%M} UTC, found by version {c['detected_in_version']}")
             record["changes"] = changes
             t = time.perf_counter()
             reports = run_reports(warehouse, config, list(versions.values())) if report else []
