@@ -56,3 +56,23 @@ def test_a_last_pass_takes_a_kept_partition_out_and_keeps_none_of_its_own(tmp_pa
     assert CALLS == [2] and not cluster._PREPARED  # ...and out of it
     assert cluster._prepared(second, last, budget) == 8  # not kept before: prepared, and not kept
     assert CALLS == [2, 2] and not cluster._PREPARED
+
+
+def test_a_field_estimate_leaves_no_partition_cached_where_the_parametric_keeps_all(tiny_network):
+    """In one process (serial source) on the tiny network: after a parametric estimate every
+    encounter_plots partition is kept (its passes reuse them); after a nonparametric estimate with a
+    height refit (its first tuples pass keeps them for the refit, the last one takes them out) none
+    is, nor after a time-robust estimate (its pairs pass, the only read: nothing kept)."""
+    from pipeline.estimators import make_estimator
+    from pipeline.warehouse.cluster import WarehouseParts
+
+    cfg = tiny_network["config"]
+    n_parts = len(WarehouseParts(tiny_network["warehouse"], cfg).part_files("encounter_plots"))
+    cluster._PREPARED.clear()
+    make_estimator("parametric", cfg).fit(WarehouseParts(tiny_network["warehouse"], cfg))
+    assert len(cluster._PREPARED) == n_parts > 0
+    refit = cfg.override(nonparametric__height_refits=1)
+    make_estimator("nonparametric", refit).fit(WarehouseParts(tiny_network["warehouse"], refit))
+    assert not cluster._PREPARED
+    make_estimator("time-robust", cfg).fit(WarehouseParts(tiny_network["warehouse"], cfg))
+    assert not cluster._PREPARED
