@@ -185,18 +185,20 @@ def fitted_from_rows(rows, settings: FitSettings) -> dict[str, FittedHeights]:
     return out
 
 
-def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings | None = None
+def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings | None = None, keep: bool = True
                       ) -> tuple[dict[str, FittedHeights] | None, int, pl.DataFrame | None]:
     """Every encounter's fitted heights, by encounter id: those kept in ``encounter_heights`` for
     the same settings and plots, the others fitted now (one task per encounter_plots partition)
     and kept; how many were fitted now; and the encounters' spans (``ENCOUNTER_SPANS_SQL``).
     With ``pool``, the pooled prior's second pass of them (``pooled``; the first pass is what is
-    kept). (None, 0, None) without height unknowns. ``source`` is the estimator's PartSource."""
+    kept). (None, 0, None) without height unknowns. ``source`` is the estimator's PartSource; ``keep``:
+    the partitions it splits stay cached for the caller's pass that reads them next (``Prepare``)."""
     if settings is None or not settings.height_terms:
         return None, 0, None
     # the partitions split into encounters once per process and kept (the nonparametric tuples' next pass)
     fit = lambda skip: source.start_parts("encounter_plots", fit_heights, source.geometry, settings, skip,  # noqa: E731
-                                          prepare=Prepare.of(encounters_from_table, source.geometry, source.frame))
+                                          prepare=Prepare.of(encounters_from_table, source.geometry, source.frame,
+                                                             keep=keep))
     kept = _kept(source)
     if kept.filter(pl.col("settings_key") == settings_key(settings, source.geometry)).height == 0:
         # none kept for these settings: every encounter is fitted, and the encounters' spans (to keep

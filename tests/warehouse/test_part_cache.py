@@ -72,3 +72,40 @@ def test_a_maps_arguments_are_unpickled_once_per_process_and_map(tmp_path):
     assert _Counted.loads == 2  # another map: its own
     cluster._run_packed((path,), _rows_times_arg, "map-c", packed)
     assert len(cluster._ARGS) == 2  # the oldest map's arguments let go
+
+
+def test_a_last_pass_takes_a_kept_partition_out_and_keeps_none_of_its_own(tmp_path):
+    cluster._PREPARED.clear()
+    CALLS.clear()
+    first, second = str(tmp_path / "part-0.parquet"), str(tmp_path / "part-1.parquet")
+    pq.write_table(pa.table({"x": list(range(10))}), first)
+    pq.write_table(pa.table({"x": list(range(4))}), second)
+    budget = 1e6
+    kept, last = Prepare.of(_rows_times, 2), Prepare.of(_rows_times, 2, keep=False)
+    assert kept.key == last.key  # one way of preparing: the last pass finds what the one before kept
+    assert cluster._prepared(first, kept, budget) == 20
+    assert len(cluster._PREPARED) == 1
+    assert cluster._prepared(first, last, budget) == 20  # taken from the cache, not prepared again...
+    assert CALLS == [2] and not cluster._PREPARED  # ...and out of it
+    assert cluster._prepared(second, last, budget) == 8  # not kept before: prepared, and not kept
+    assert CALLS == [2, 2] and not cluster._PREPARED
+
+
+def test_a_field_estimate_leaves_no_partition_cached_where_the_parametric_keeps_all(tiny_network):
+    """In one process (serial source) on the tiny network: after a parametric estimate every
+    encounter_plots partition is kept (its passes reuse them); after a nonparametric estimate with a
+    height refit (its first tuples pass keeps them for the refit, the last one takes them out) none
+    is, nor after a time-robust estimate (its pairs pass, the only read: nothing kept)."""
+    from pipeline.estimators import make_estimator
+    from pipeline.warehouse.cluster import WarehouseParts
+
+    cfg = tiny_network["config"]
+    n_parts = len(WarehouseParts(tiny_network["warehouse"], cfg).part_files("encounter_plots"))
+    cluster._PREPARED.clear()
+    make_estimator("parametric", cfg).fit(WarehouseParts(tiny_network["warehouse"], cfg))
+    assert len(cluster._PREPARED) == n_parts > 0
+    refit = cfg.override(nonparametric__height_refits=1)
+    make_estimator("nonparametric", refit).fit(WarehouseParts(tiny_network["warehouse"], refit))
+    assert not cluster._PREPARED
+    make_estimator("time-robust", cfg).fit(WarehouseParts(tiny_network["warehouse"], cfg))
+    assert not cluster._PREPARED
