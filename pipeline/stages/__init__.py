@@ -2,7 +2,8 @@
 
     graph       the order, from the files' ``-- Inputs:`` headers (a topological sort)
     registry    ``Stage`` and ``STAGES``: each file's parameters from the configuration
-    executor    build stages into the warehouse: COPY, swap in, define the view
+    executor    build stages into the warehouse: COPY (partitioned ones sorted in Arrow), swap in, define the view
+    row_order   DuckDB's ORDER BY order for Arrow rows, from their keys alone (the partitioned stages' sort)
     state       ``run_stages``: rebuild only when the input, the parameters or the window changed
 """
 

@@ -11,14 +11,25 @@ from __future__ import annotations
 
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from pipeline.config import Config
 from pipeline.faults import checkpoint
 from pipeline.stages.registry import Stage
+from pipeline.stages.row_order import order_of, sort_keys
 from pipeline.warehouse import Warehouse
-from pipeline.warehouse.layout import sql_str
+from pipeline.warehouse.layout import sql_str, write_parquet
+
+# the partitioned stage files' codec: they are rewritten by every ingest and read by every estimator
+# pass, so speed before size (encounter_plots, network-day: snappy 215 MB, written in 0.8 s CPU and
+# read in 0.7; the warehouse's zstd 191 MB, 1.2 and 1.0)
+STAGE_COMPRESSION = "snappy"
 
 
 def execute_stages(warehouse: Warehouse, stages: tuple[Stage, ...], config: Config, progress=None,
@@ -77,7 +88,9 @@ def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config, generat
             made = stage.transform(con.sql(query).pl(), warehouse, config)
             con.register("_stage_made", made.to_arrow())
             query = "SELECT * FROM _stage_made"
-        if stage.partition_by:
+        if stage.partition_by and stage.transform is None:
+            write_partitions(con, stage.unordered_sql(), stage.partition_by, built, stage.order_by())
+        elif stage.partition_by:  # a Python step's rows, in the order it made them
             write_partitions(con, query, stage.partition_by, built)
         else:
             con.execute(f"COPY ({query}) TO '{sql_str(str(built / 'part-0.parquet'))}' (FORMAT parquet)")
@@ -89,23 +102,41 @@ def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config, generat
     return con.execute(f"SELECT count(*) FROM {stage.name}").fetchone()[0]
 
 
-def write_partitions(con, query: str, partition_by: str, folder: Path) -> None:
-    """The rows of ``query``, in its order, as one file per value of ``partition_by``
-    (``folder/<column>=<value>/data_0.parquet``, the column kept in the files).
+def write_partitions(con, query: str, partition_by: str, folder: Path, order_by: str | None = None) -> None:
+    """The rows of ``query`` as one file per value of ``partition_by`` (``folder/<column>=<value>/
+    data_0.parquet``, the column kept in the files), each file's rows in the order of ``order_by``
+    (a stage's final ``ORDER BY`` columns; None: as ``query`` gives them).
 
-    Not ``COPY ... PARTITION_BY``: its threads write a file's row groups in whatever order they
-    finish them, so a sorted query's partitions come out unsorted (duckdb/duckdb#14349; on a 6-hour
-    network, 101,256 of encounter_plots' 718,982 rows out of place), and the per-day build, which
-    sorts each partition, wrote other files than the local one. The rows are kept in a temporary
-    table instead, in the query's order, and each partition copied from it (its rows stay in order)."""
-    con.execute(f"CREATE OR REPLACE TEMP TABLE _stage_rows AS {query}")
-    try:
-        values = [v for (v,) in con.execute(f"SELECT DISTINCT {partition_by} FROM _stage_rows ORDER BY 1").fetchall()]
-        for value in values:
-            literal = f"'{sql_str(value)}'" if isinstance(value, str) else repr(value)
-            target = folder / f"{partition_by}={value}"
-            target.mkdir()
-            con.execute(f"COPY (SELECT * FROM _stage_rows WHERE {partition_by} = {literal}) "
-                        f"TO '{sql_str(str(target / 'data_0.parquet'))}' (FORMAT parquet)")
-    finally:
-        con.execute("DROP TABLE IF EXISTS _stage_rows")
+    ``query`` is the stage's SELECT without its ORDER BY: its rows come to Arrow unsorted, and are
+    sorted here by their keys alone (``row_order``, DuckDB's order), partition by partition on the
+    connection's threads, each partition's columns gathered once and written by pyarrow. DuckDB's
+    own sort moved every column of the wide rows through it, and its writer cost more than the
+    sort (encounter_plots on the network-day: 6.2 s of CPU before, 3.9 after). Not ``COPY ...
+    PARTITION_BY`` either: its threads write a file's row groups in whatever order they finish
+    them (duckdb/duckdb#14349). The rows are held in memory while they are written (the network-
+    day's encounter_plots, 3.1M rows: about 0.5 GB; DuckDB's sort of them took 1.1 GB)."""
+    table = con.sql(query).to_arrow_table()
+    keys = sort_keys(table, [c.strip() for c in order_by.split(",")]) if order_by else []
+    by = sort_keys(table, [partition_by])
+    rows = order_of(by, np.arange(table.num_rows))  # grouped by partition, in the query's order within each
+    changes = np.zeros(max(len(rows) - 1, 0), bool)
+    for key in by:
+        changes |= key[rows[1:]] != key[rows[:-1]]
+    groups = np.split(rows, np.flatnonzero(changes) + 1) if len(rows) else []
+    # text as dictionaries (gathering their indices, not the strings; Parquet writes them so anyway),
+    # each column in one piece (a take from many pieces joins them all again, per partition)
+    table = pa.table({f.name: pc.dictionary_encode(table.column(f.name)) if pa.types.is_string(f.type)
+                      else table.column(f.name) for f in table.schema}).combine_chunks()
+    column = table.column(partition_by)
+
+    def write(group: np.ndarray) -> None:
+        value = column[int(group[0])].as_py()
+        target = folder / f"{partition_by}={value}"
+        target.mkdir()
+        # without the Arrow schema: readers see text as text, not as the dictionaries written here
+        write_parquet(table.take(order_of(keys, group)), target / "data_0.parquet", compression=STAGE_COMPRESSION,
+                      store_schema=False)
+
+    threads = int(con.execute("SELECT current_setting('threads')").fetchone()[0])
+    with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+        list(pool.map(write, groups))

@@ -77,13 +77,16 @@ def sql_str(text: str) -> str:
     return text.replace("'", "''")
 
 
-def write_parquet(table: pa.Table, path) -> None:
-    """Parquet as the warehouse writes it: dictionaries for text columns only, zstd level 1.
+def write_parquet(table: pa.Table, path, compression: str = "zstd", store_schema: bool = True) -> None:
+    """Parquet as the warehouse writes it: dictionaries for text columns only (and for columns that
+    are dictionaries already), zstd level 1 (or ``compression``, at its default level);
+    ``store_schema``: with the Arrow schema (pyarrow reads the columns back as their Arrow types).
 
     A failed write (a full disk, a file size limit) is a WarehouseError naming the file."""
-    text = [f.name for f in table.schema if pa.types.is_string(f.type)]
+    text = [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)]
     try:
-        pq.write_table(table, path, use_dictionary=text, compression="zstd", compression_level=1)
+        pq.write_table(table, path, use_dictionary=text, compression=compression,
+                       compression_level=1 if compression == "zstd" else None, store_schema=store_schema)
     except OSError as exc:
         raise WarehouseError(
             f"cannot write {path}: {exc.strerror or exc} (disk full?); this step made nothing visible, re-run it when there is room"
