@@ -114,7 +114,8 @@ def write_partitions(con, query: str, partition_by: str, folder: Path, order_by:
     sort (encounter_plots on the network-day: 6.2 s of CPU before, 3.9 after). Not ``COPY ...
     PARTITION_BY`` either: its threads write a file's row groups in whatever order they finish
     them (duckdb/duckdb#14349). The rows are held in memory while they are written (the network-
-    day's encounter_plots, 3.1M rows: about 0.5 GB; DuckDB's sort of them took 1.1 GB)."""
+    day's encounter_plots, 3.1M rows: about 0.5 GB; DuckDB's sort of them took 1.1 GB of its
+    buffer) and, unlike DuckDB's sort, do not spill: they grow with the table."""
     table = con.sql(query).to_arrow_table()
     keys = sort_keys(table, [c.strip() for c in order_by.split(",")]) if order_by else []
     by = sort_keys(table, [partition_by])
