@@ -140,6 +140,7 @@ class NonparametricConfig:
     gradient_radius_cells: int  # more solves: each tuple moved to its cell's centre by the field's gradient (0: not)
     constant_terms: str  # stage 2 split: each radar's constants of these terms plus a smooth residual ("": not)
     height_refits: int  # heights fitted again on the plots corrected by the field, the field again (0: not)
+    height_refit_correction: str  # what the refit corrects the plots by: "field" itself, or its "smooth" low-order part
 
     @property
     def constant_term_tuple(self) -> tuple[str, ...]:
@@ -364,6 +365,8 @@ def _check(config: Config) -> None:
     if config.nonparametric.height_refits < 0:
         raise ConfigError("nonparametric.height_refits must be 0 (the field from the first height pass) or a positive "
                           "number of refits")
+    if config.nonparametric.height_refit_correction not in ("field", "smooth"):
+        raise ConfigError('nonparametric.height_refit_correction must be "field" or "smooth"')
     if config.parametric.time_block_s < 0:
         raise ConfigError("parametric.time_block_s must be 0 (no time blocks) or a positive number of seconds")
     walks = {k: getattr(config.parametric, k) for k in ("block_walk_range_m", "block_walk_gain_ppm",

@@ -29,6 +29,7 @@ from pipeline.estimators.encounter_heights import (
     heights_row, pooled,
 )
 from pipeline.estimators.field_heights import fit_corrected_heights
+from pipeline.estimators.smooth_field import smooth_field
 from pipeline.estimators.field_solve import CellSet, solve_field, supported_keys, unknown_positions
 from pipeline.estimators.measurement import NetworkGeometry, constant_shift_map, local_view
 from pipeline.estimators.pooled_heights import PoolSettings
@@ -236,6 +237,8 @@ class NonparametricEstimator(Estimator):
         """Every encounter's heights fitted again on its plots corrected by ``field`` (``field_heights``;
         not kept: the kept rows stay the first pass's), pooled with ``height_pool``: ``fitted_heights_``."""
         settings, geom = self.height_fit, source.geometry
+        if self.config.height_refit_correction == "smooth":
+            field = smooth_field(field, {r: geom.position[i, :2] for i, r in enumerate(geom.radars)}, source.cell_size_m)
         rows = source.map_parts("encounter_plots", fit_corrected_heights, geom, settings,
                                 field.select("radar", "cell", "shift_east_m", "shift_north_m"), source.cell_size_m,
                                 prepare=Prepare.of(encounters_from_table, geom, source.frame))

@@ -1,0 +1,81 @@
+"""A field's low-order part in each radar's own polar coordinates (the field height refit's correction).
+
+The field height refit (``field_heights``) corrects each encounter's plots by a first field so that
+the encounter's own constants have nothing that varies along the track left to push into its
+height offset. Corrected by the field itself, the plots carry the field's cell-to-cell error
+too, the refitted heights follow it, and the field made again from them holds that error twice
+(on constant biases and pressure altitudes the refit is worse: README, "The field height refit").
+The correction needs only the part of the field that varies slowly along an encounter, and that
+part is well determined by the many cells: a few numbers per radar.
+
+The low-order model of each radar r (``POLAR_TERMS``), in its own ground range q (units of
+``RANGE_SCALE_M``) and azimuth theta: range bias and azimuth bias each
+
+    c0 + c1 q + c2 q^2 + c3 cos(theta) + c4 sin(theta) + c5 cos(2 theta) + c6 sin(2 theta)
+
+(a range bias, a gain and a range error growing with range; an azimuth error of the encoder's
+eccentricity and ellipticity, one and two periods over the turn), mapped to the horizontal
+shift of the radar's cell rows through each row's local Jacobian (``_d_rho_*``, ``_d_az_*``:
+range = d_rho . shift, azimuth = d_az . shift). The field is relative (each cell's shifts
+less their mean over its radars, the gauge), so the model's shifts are made relative the same
+way, cell by cell, before they are compared with the rows: one weighted least-squares fit of
+every radar's coefficients together, weights the rows' reported variances. What the model
+cannot follow stays in the refitted heights, as it does in the first pass's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+from pipeline.grid import cell_centres, parse_cells
+
+POLAR_TERMS = 7  # per radar and component: 1, q, q^2, cos, sin, cos 2, sin 2
+RANGE_SCALE_M = 100e3
+
+
+def polar_basis(ground_range_m: np.ndarray, azimuth_rad: np.ndarray) -> np.ndarray:
+    """(n, POLAR_TERMS): the low-order model's functions at the points."""
+    q = np.asarray(ground_range_m, float) / RANGE_SCALE_M
+    th = np.asarray(azimuth_rad, float)
+    return np.stack([np.ones_like(q), q, q * q, np.cos(th), np.sin(th), np.cos(2 * th), np.sin(2 * th)], axis=1)
+
+
+def smooth_field(field: pl.DataFrame, radar_xy: dict[str, np.ndarray], cell_size_m: float) -> pl.DataFrame:
+    """``field`` (rows: radar, cell, shift_east_m, shift_north_m, sd_east_m, sd_north_m and the
+    Jacobian columns ``_d_rho_e``, ``_d_rho_n``, ``_d_az_e``, ``_d_az_n``) with its shifts replaced
+    by the low-order model's relative shifts fitted to them (module docstring); ``radar_xy``: each
+    radar's east and north (m, network frame). Cells with one radar carry no relative shift: they
+    are not fitted and their rows' shifts are the model's relative shift, zero."""
+    radars = sorted(field["radar"].unique().to_list())
+    index = {r: i for i, r in enumerate(radars)}
+    k = np.array([index[r] for r in field["radar"].to_list()])
+    n, p = field.height, 2 * POLAR_TERMS
+    east, north = cell_centres(*parse_cells(field["cell"]), cell_size_m)
+    at = np.stack([radar_xy[r] for r in radars])[k]
+    dx, dy = east - at[:, 0], north - at[:, 1]
+    basis = polar_basis(np.hypot(dx, dy), np.arctan2(dx, dy))
+    jac = np.stack([np.stack([field["_d_rho_e"].to_numpy(), field["_d_rho_n"].to_numpy()], axis=1),
+                    np.stack([field["_d_az_e"].to_numpy(), field["_d_az_n"].to_numpy()], axis=1)], axis=1)
+    inv = np.linalg.inv(jac)  # (n, 2, 2): local (range m, azimuth deg) -> shift (east, north)
+    # (n, 2, p): each row's absolute shift per coefficient of its own radar
+    own = np.concatenate([inv[:, :, :1] * basis[:, None, :], inv[:, :, 1:] * basis[:, None, :]], axis=2)
+    design = np.zeros((n, 2, len(radars) * p))
+    for i in range(len(radars)):
+        sel = k == i
+        design[sel, :, i * p:(i + 1) * p] = own[sel]
+    cells = field["cell"].to_numpy()
+    _, group = np.unique(cells, return_inverse=True)
+    count = np.bincount(group)
+    mean = np.zeros((count.size, 2, design.shape[2]))
+    np.add.at(mean, group, design)
+    relative = design - mean[group] / count[group, None, None]  # the gauge: less the cell's mean over radars
+    shift = np.stack([field["shift_east_m"].to_numpy(), field["shift_north_m"].to_numpy()], axis=1)
+    sd = np.stack([field["sd_east_m"].to_numpy(), field["sd_north_m"].to_numpy()], axis=1)
+    fitted = (count[group] >= 2) & np.all(np.isfinite(sd) & (sd > 0), axis=1)
+    w = 1.0 / sd[fitted]
+    A = (relative[fitted] * w[:, :, None]).reshape(-1, design.shape[2])
+    b = (shift[fitted] * w).reshape(-1)
+    coef = np.linalg.lstsq(A, b, rcond=1e-10)[0]
+    model = np.einsum("nij,j->ni", relative, coef)
+    return field.with_columns(pl.Series("shift_east_m", model[:, 0]), pl.Series("shift_north_m", model[:, 1]))
