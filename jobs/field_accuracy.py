@@ -2,7 +2,7 @@
 
     python jobs/field_accuracy.py [--workdir DIR] [--seed N] [--scenarios a,b] [--fields-only]
         [--algorithms nonparametric,time-robust] [--nonparametric-radius 0,3] [--pooled on,off]
-        [--height-refits 0,1]
+        [--height-refits 0,1] [--refit-correction field,smooth]
 
 For the scenarios `position` (azimuth sinusoids of 0.15-0.25 deg, range errors growing
 with range to 200-300 m), `constant`, `time` (time-stamp biases of +1.5 s and -2 s) and
@@ -19,7 +19,9 @@ estimates the nonparametric field once per within-cell gradient radius
 same simulation: the before and after in one run. `--pooled on,off` estimates each field once per
 setting of the pooled height prior (`heights.pooled_prior`) on the same simulation.
 `--height-refits 0,1` does the same for the field height refit (`nonparametric.height_refits`,
-both field estimators: the heights fitted again on the plots corrected by the first field).
+both field estimators: the heights fitted again on the plots corrected by the first field), and
+`--refit-correction field,smooth` for what that refit corrects the plots by
+(`nonparametric.height_refit_correction`; only estimates with a refit differ).
 `--constant-terms "none;range,azimuth"` does the same for the split stage 2
 (`nonparametric.constant_terms`, both field estimators), and on `constant` compares every field
 with the parametric estimate per (cell, radar).
@@ -82,10 +84,15 @@ def main() -> int:
     parser.add_argument("--height-refits", default=None,
                         help="comma-separated nonparametric.height_refits (both field estimators), one estimate of each field "
                              "estimator each, e.g. 0,1 (default: the configured one)")
+    parser.add_argument("--refit-correction", default=None,
+                        help="comma-separated nonparametric.height_refit_correction (field, smooth), one estimate of each "
+                             "field estimator each with a height refit (default: the configured one)")
     parser.add_argument("--constant-terms", default=None,
                         help='";"-separated nonparametric.constant_terms ("none": the plain stage 2), one estimate '
                              'of each field estimator each, e.g. "none;range,azimuth" (default: the configured one)')
     args = parser.parse_args()
+    if args.refit_correction is not None and not set(args.refit_correction.split(",")) <= {"field", "smooth"}:
+        parser.error("--refit-correction: comma-separated field, smooth")
     wanted = args.algorithms.split(",")
     pooled = None if args.pooled is None else args.pooled.split(",")
     if pooled is not None and not set(pooled) <= {"on", "off"}:
@@ -112,12 +119,18 @@ def main() -> int:
                       else ["" if v.strip() == "none" else v.strip() for v in args.constant_terms.split(";")])
             refits = ([cfg.nonparametric.height_refits] if args.height_refits is None
                       else [int(r) for r in args.height_refits.split(",")])
-            for setting, terms, refit in [(p, t, r) for p in pooled or [None] for t in splits for r in refits]:
-                pcfg = cfg.override(nonparametric__constant_terms=terms, nonparametric__height_refits=refit)
+            corrections = ([cfg.nonparametric.height_refit_correction] if args.refit_correction is None
+                           else args.refit_correction.split(","))
+            runs = [(p, t, r, c) for p in pooled or [None] for t in splits for r in refits
+                    for c in (corrections if r > 0 else corrections[:1])]
+            for setting, terms, refit, correction in runs:
+                pcfg = cfg.override(nonparametric__constant_terms=terms, nonparametric__height_refits=refit,
+                                    nonparametric__height_refit_correction=correction)
                 pcfg = pcfg if setting is None else pcfg.override(heights__pooled_prior=setting == "on")
                 tail = ("" if setting is None else f", pooled {setting}") + (
                     "" if args.constant_terms is None else f", constants {terms or 'none'}") + (
-                    "" if args.height_refits is None else f", height refits {refit}")
+                    "" if args.height_refits is None else f", height refits {refit}") + (
+                    "" if args.refit_correction is None or refit == 0 else f", correction {correction}")
                 if "nonparametric" in wanted:
                     radii = ([cfg.nonparametric.gradient_radius_cells] if args.nonparametric_radius is None
                              else [int(r) for r in args.nonparametric_radius.split(",")])

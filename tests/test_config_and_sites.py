@@ -43,6 +43,9 @@ def test_user_file_overrides_and_errors(tmp_path):
     user.write_text("[nonparametric]\nheight_refits = -1\n")
     with pytest.raises(ConfigError, match="nonparametric.height_refits must be 0"):
         load_config(user)
+    user.write_text('[nonparametric]\nheight_refit_correction = "plane"\n')
+    with pytest.raises(ConfigError, match="nonparametric.height_refit_correction must be"):
+        load_config(user)
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "missing.toml")
 
