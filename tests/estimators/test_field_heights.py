@@ -101,3 +101,28 @@ def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
         z = np.concatenate([(refit[c] - plain[c]).to_numpy() / plain[s].to_numpy()
                             for c, s in (("shift_east_m", "sd_east_m"), ("shift_north_m", "sd_north_m"))])
         assert np.all(np.isfinite(z)) and np.sqrt(np.mean(z ** 2)) > 0
+
+
+def test_the_smooth_correction_moves_a_constant_field_less(tiny_network):
+    """On constant biases there is nothing along the track for the refit to remove: corrected by the
+    field's varying low-order part (``height_refit_correction = "smooth"``), the refitted field stays
+    closer to the first pass's than corrected by the field itself (which carries the field's
+    constants and cell-to-cell error into the heights): by less than half as much. Nonparametric,
+    tiny network."""
+    from pipeline.estimators import make_estimator
+
+    cfg = tiny_network["config"]
+    runs = {"plain": (0, "field"), "field": (1, "field"), "smooth": (1, "smooth")}
+    fields = {k: make_estimator("nonparametric", cfg.override(nonparametric__height_refits=n,
+                                                              nonparametric__height_refit_correction=c)).fit(
+        WarehouseParts(tiny_network["warehouse"], cfg, None)).bias_field_.sort("cell", "radar") for k, (n, c) in runs.items()}
+    plain = fields["plain"]
+
+    def moved(refit):
+        assert refit.select("cell", "radar").equals(plain.select("cell", "radar"))
+        z = np.concatenate([(refit[c] - plain[c]).to_numpy() / plain[s].to_numpy()
+                            for c, s in (("shift_east_m", "sd_east_m"), ("shift_north_m", "sd_north_m"))])
+        return float(np.sqrt(np.mean(z ** 2)))
+
+    # measured: 0.95 sd RMS with the field, 0.16 sd with its varying part
+    assert 0 < moved(fields["smooth"]) < 0.5 * moved(fields["field"])
