@@ -15,6 +15,9 @@ between its radar's supported cell centres, as ``correct`` does, its range and a
 moved position on the same height surface) leave the per-encounter constants only the field's
 error to absorb, and the heights fitted from them (``fit_corrected_heights``) no longer carry the
 misfit. The field is then estimated again from the original plots placed at those heights.
+With ``nonparametric.height_refit_correction = "smooth"`` the field passed here is not the first
+field but the part of it that varies along an encounter in the usual radar error model
+(``smooth_field``), so that the refitted heights do not follow the first field's own errors.
 """
 
 from __future__ import annotations

@@ -24,11 +24,11 @@ mapped to the horizontal shift of the radar's cell rows through each row's local
 relative the same way, cell by cell, before they are compared with the rows: one weighted
 least-squares fit of every radar's coefficients together, weights the rows' reported variances.
 No term couples range and azimuth (a range error periodic in azimuth, an azimuth error growing
-with range): fitted, such terms take up the first field's own smooth errors (of the height pass
-and the smoothing, about 10 m on constant biases), and the heights refitted on them follow those
-errors (measured: README, "The field height refit"). The constant terms and the gain change no
-refitted height (the encounter's own constants take them up); they are in the model so that the
-varying terms are fitted beside them. What the model
+with range): they are not a radar's errors. The constant terms and the gain would change no
+refitted height if the encounter's own constants took them up exactly; applied, they moved the
+refitted heights on constant biases by 57 m RMS and cost the field 0.1 points, so the refit
+corrects by the ``VARYING`` terms alone (``varying_only``; 9 m RMS, no cost: README, "The refit's
+smooth correction"); they are fitted so that the varying terms are fitted beside them. What the model
 cannot follow stays in the refitted heights, as it does in the first pass's.
 """
 

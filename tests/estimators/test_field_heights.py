@@ -82,8 +82,8 @@ def test_a_radar_without_field_rows_is_left_as_it_was(tiny_network):
 
 
 def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
-    """Both field estimators with ``height_refits = 1`` on the tiny network (constant biases, true
-    heights reported): the heights fitted again (every encounter with height unknowns, none kept
+    """Both field estimators with ``height_refits = 1``, the plots corrected by the field itself, on the
+    tiny network (constant biases, true heights reported): the heights fitted again (every encounter with height unknowns, none kept
     from the first pass), the same published (cell, radar)s, and a field that moved. How far is not
     bounded here: measured 0.95 sd RMS (7 sd at most) nonparametric and 1.9 sd RMS (13 sd)
     time-robust on this thin network, the cost on constant biases the README's table shows
@@ -92,7 +92,8 @@ def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
 
     cfg = tiny_network["config"]
     for algorithm in ("nonparametric", "time-robust"):
-        fits = [make_estimator(algorithm, cfg.override(nonparametric__height_refits=n)).fit(
+        fits = [make_estimator(algorithm, cfg.override(nonparametric__height_refits=n,
+                                                       nonparametric__height_refit_correction="field")).fit(
             WarehouseParts(tiny_network["warehouse"], cfg, None)) for n in (0, 1)]
         plain, refit = (f.bias_field_.sort("cell", "radar") for f in fits)
         assert fits[1].timings_["height_refit_s"] > 0 and "height_refit_s" not in fits[0].timings_
