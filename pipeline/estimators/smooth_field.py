@@ -3,8 +3,8 @@
 The field height refit (``field_heights``) corrects each encounter's plots by a first field so that
 the encounter's own constants have nothing that varies along the track left to push into its
 height offset. Corrected by the field itself, the plots carry the field's cell-to-cell error
-too, the refitted heights follow it, and the field made again from them holds that error twice
-(on constant biases and pressure altitudes the refit is worse: README, "The field height refit").
+too, and the refitted heights likely follow it (on constant biases and pressure altitudes that
+refit is worse than none: README, "The field height refit").
 The correction needs only the part of the field that varies slowly along an encounter, and that
 part is well determined by the many cells: a few numbers per radar.
 
