@@ -238,8 +238,8 @@ class NonparametricEstimator(Estimator):
         not kept: the kept rows stay the first pass's), pooled with ``height_pool``: ``fitted_heights_``."""
         settings, geom = self.height_fit, source.geometry
         if self.config.height_refit_correction == "smooth":
-            field = smooth_field(field, {r: geom.position[i, :2] for i, r in enumerate(geom.radars)}, source.cell_size_m,
-                                 varying_only=True)
+            sites = {r: geom.position[i, :2] for i, r in enumerate(geom.radars)}
+            field = smooth_field(field, sites, source.cell_size_m, varying_only=True)
         rows = source.map_parts("encounter_plots", fit_corrected_heights, geom, settings,
                                 field.select("radar", "cell", "shift_east_m", "shift_north_m"), source.cell_size_m,
                                 prepare=Prepare.of(encounters_from_table, geom, source.frame))

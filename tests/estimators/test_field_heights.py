@@ -83,9 +83,9 @@ def test_a_radar_without_field_rows_is_left_as_it_was(tiny_network):
 
 def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
     """Both field estimators with ``height_refits = 1``, the plots corrected by the field itself, on the
-    tiny network (constant biases, true heights reported): the heights fitted again (every encounter with height unknowns, none kept
-    from the first pass), the same published (cell, radar)s, and a field that moved. How far is not
-    bounded here: measured 0.95 sd RMS (7 sd at most) nonparametric and 1.9 sd RMS (13 sd)
+    tiny network (constant biases, true heights reported): the heights fitted again (every encounter
+    with height unknowns, none kept from the first pass), the same published (cell, radar)s, and a
+    field that moved. How far is not bounded here: measured 0.95 sd RMS (7 sd at most) nonparametric and 1.9 sd RMS (13 sd)
     time-robust on this thin network, the cost on constant biases the README's table shows
     ("The field height refit"), why the refit is off by default."""
     from pipeline.estimators import make_estimator
@@ -114,9 +114,11 @@ def test_the_smooth_correction_moves_a_constant_field_less(tiny_network):
 
     cfg = tiny_network["config"]
     runs = {"plain": (0, "field"), "field": (1, "field"), "smooth": (1, "smooth")}
-    fields = {k: make_estimator("nonparametric", cfg.override(nonparametric__height_refits=n,
-                                                              nonparametric__height_refit_correction=c)).fit(
-        WarehouseParts(tiny_network["warehouse"], cfg, None)).bias_field_.sort("cell", "radar") for k, (n, c) in runs.items()}
+    fields = {}
+    for k, (n, c) in runs.items():
+        est = make_estimator("nonparametric", cfg.override(nonparametric__height_refits=n,
+                                                           nonparametric__height_refit_correction=c))
+        fields[k] = est.fit(WarehouseParts(tiny_network["warehouse"], cfg, None)).bias_field_.sort("cell", "radar")
     plain = fields["plain"]
 
     def moved(refit):
