@@ -82,17 +82,18 @@ def test_a_radar_without_field_rows_is_left_as_it_was(tiny_network):
 
 
 def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
-    """Both field estimators with ``height_refits = 1`` on the tiny network (constant biases, true
-    heights reported): the heights fitted again (every encounter with height unknowns, none kept
-    from the first pass), the same published (cell, radar)s, and a field that moved. How far is not
-    bounded here: measured 0.95 sd RMS (7 sd at most) nonparametric and 1.9 sd RMS (13 sd)
+    """Both field estimators with ``height_refits = 1``, the plots corrected by the field itself, on the
+    tiny network (constant biases, true heights reported): the heights fitted again (every encounter
+    with height unknowns, none kept from the first pass), the same published (cell, radar)s, and a
+    field that moved. How far is not bounded here: measured 0.95 sd RMS (7 sd at most) nonparametric and 1.9 sd RMS (13 sd)
     time-robust on this thin network, the cost on constant biases the README's table shows
     ("The field height refit"), why the refit is off by default."""
     from pipeline.estimators import make_estimator
 
     cfg = tiny_network["config"]
     for algorithm in ("nonparametric", "time-robust"):
-        fits = [make_estimator(algorithm, cfg.override(nonparametric__height_refits=n)).fit(
+        fits = [make_estimator(algorithm, cfg.override(nonparametric__height_refits=n,
+                                                       nonparametric__height_refit_correction="field")).fit(
             WarehouseParts(tiny_network["warehouse"], cfg, None)) for n in (0, 1)]
         plain, refit = (f.bias_field_.sort("cell", "radar") for f in fits)
         assert fits[1].timings_["height_refit_s"] > 0 and "height_refit_s" not in fits[0].timings_
@@ -101,3 +102,30 @@ def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
         z = np.concatenate([(refit[c] - plain[c]).to_numpy() / plain[s].to_numpy()
                             for c, s in (("shift_east_m", "sd_east_m"), ("shift_north_m", "sd_north_m"))])
         assert np.all(np.isfinite(z)) and np.sqrt(np.mean(z ** 2)) > 0
+
+
+def test_the_smooth_correction_moves_a_constant_field_less(tiny_network):
+    """On constant biases there is nothing along the track for the refit to remove: corrected by the
+    field's varying low-order part (``height_refit_correction = "smooth"``), the refitted field stays
+    closer to the first pass's than corrected by the field itself (which carries the field's
+    constants and cell-to-cell error into the heights): by less than half as much. Nonparametric,
+    tiny network."""
+    from pipeline.estimators import make_estimator
+
+    cfg = tiny_network["config"]
+    runs = {"plain": (0, "field"), "field": (1, "field"), "smooth": (1, "smooth")}
+    fields = {}
+    for k, (n, c) in runs.items():
+        est = make_estimator("nonparametric", cfg.override(nonparametric__height_refits=n,
+                                                           nonparametric__height_refit_correction=c))
+        fields[k] = est.fit(WarehouseParts(tiny_network["warehouse"], cfg, None)).bias_field_.sort("cell", "radar")
+    plain = fields["plain"]
+
+    def moved(refit):
+        assert refit.select("cell", "radar").equals(plain.select("cell", "radar"))
+        z = np.concatenate([(refit[c] - plain[c]).to_numpy() / plain[s].to_numpy()
+                            for c, s in (("shift_east_m", "sd_east_m"), ("shift_north_m", "sd_north_m"))])
+        return float(np.sqrt(np.mean(z ** 2)))
+
+    # measured: 0.95 sd RMS with the field, 0.16 sd with its varying part
+    assert 0 < moved(fields["smooth"]) < 0.5 * moved(fields["field"])
