@@ -195,7 +195,7 @@ def encounter_heights(source, settings: FitSettings | None, pool: PoolSettings |
     the partitions it splits stay cached for the caller's pass that reads them next (``Prepare``)."""
     if settings is None or not settings.height_terms:
         return None, 0, None
-    # the partitions split into encounters once per process and kept (the nonparametric tuples' next pass)
+    # the partitions split into encounters once per process, kept with ``keep`` (the caller's next pass)
     fit = lambda skip: source.start_parts("encounter_plots", fit_heights, source.geometry, settings, skip,  # noqa: E731
                                           prepare=Prepare.of(encounters_from_table, source.geometry, source.frame,
                                                              keep=keep))

@@ -185,7 +185,7 @@ def _split_reparametrised(E, data, lap, gauge_m, ridge, common_m):
     and the data and the gauge on ``s = F z`` (F: S's shift rows) couple a cell's u, t and the constants
     only: a cell's common shift t meets no other cell, so its elimination fills nothing outside the
     cell's clique and the sparse block factorises at the plain system's cost (in y, t sits in the
-    roughness between neighbouring cells, which fills across them: 2x the plain factorisation at
+    roughness between neighbouring cells, which fills across them: 1.25x the plain factor's entries at
     600 km). The constants stay the few dense last columns (``_BorderedLU``). ``M_y^-1 = S M_z^-1 S'``
     (``_Reparametrised``). Given the plain pieces (``_assemble_parts``), E and the constants' gauge
     (``_split_system``); returns the data matrix, the Laplacian and the gauge plus ridge in z (M_z =
@@ -595,6 +595,10 @@ class _BorderedLU:
             bottom = cho_solve(self.chol, rhs[self.m:] - self.B.T @ top)
             return np.concatenate([top - self.AiB @ bottom, bottom], axis=0)
 
+    def inverse_sums(self, h=None) -> tuple[np.ndarray, np.ndarray | None]:
+        """As ``_Factor.inverse_sums``, by block solves (``_inverse_sums_by_blocks``)."""
+        return _inverse_sums_by_blocks(self.solve, self.m + self.B.shape[1], h)
+
 
 def _one_blas_thread():
     """BLAS on one thread for the border's tall, thin products ((n x 16)' (n x 49)): on a thread pool
@@ -602,10 +606,6 @@ def _one_blas_thread():
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=1, user_api="blas")
-
-    def inverse_sums(self, h=None) -> tuple[np.ndarray, np.ndarray | None]:
-        """As ``_Factor.inverse_sums``, by block solves (``_inverse_sums_by_blocks``)."""
-        return _inverse_sums_by_blocks(self.solve, self.m + self.B.shape[1], h)
 
 
 def _inverse_sums_by_blocks(solve, n: int, h=None, block: int = 256) -> tuple[np.ndarray, np.ndarray | None]:

@@ -409,8 +409,8 @@ def _tuples_part(encounters: list[EncounterData], epochs: pa.Table | None, geom:
                  known: dict | None, compiled: bool = True) -> list[tuple[list[pl.DataFrame], list[dict]]]:
     """One encounter partition's tuples (``synchronised_positions``, its kernels ``compiled`` or not;
     with their ``cell`` and ``cell_group``;
-    its plots split into encounters, prepared once per process and kept for the height pass's map,
-    or the next estimate's) and the ``encounter_heights`` rows of the encounters whose heights it
+    its plots split into encounters once per process, kept for a height refit's pass or else let go:
+    ``Prepare``'s ``keep``) and the ``encounter_heights`` rows of the encounters whose heights it
     fitted (those not in ``known``)."""
     fitted: dict = {}
     frames = synchronised_positions(encounters, epochs, geom, cfg, cell_size_m, height_fit, known, fitted, compiled)

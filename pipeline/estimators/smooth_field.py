@@ -20,8 +20,8 @@ function of range and an azimuth error that is a function of azimuth, in its own
 
 mapped to the horizontal shift of the radar's cell rows through each row's local Jacobian
 (``_d_rho_*``, ``_d_az_*``: range = d_rho . shift, azimuth = d_az . shift). The field is relative
-(each cell's shifts less their mean over its radars, the gauge), so the model's shifts are made
-relative the same way, cell by cell, before they are compared with the rows: one weighted
+(its gauge), so the model's shifts and the rows are both made relative to their mean over the
+cell's rows, cell by cell, before they are compared (whatever the solve's gauge): one weighted
 least-squares fit of every radar's coefficients together, weights the rows' reported variances.
 No term couples range and azimuth (a range error periodic in azimuth, an azimuth error growing
 with range): they are not a radar's errors. The constant terms and the gain would change no
@@ -89,8 +89,13 @@ def smooth_field(field: pl.DataFrame, radar_xy: dict[str, np.ndarray], cell_size
     np.add.at(mean, group, design)
     relative = design - mean[group] / count[group, None, None]  # the gauge: less the cell's mean over radars
     shift = np.stack([field["shift_east_m"].to_numpy(), field["shift_north_m"].to_numpy()], axis=1)
+    # the rows less their cell's mean over the same rows, as the model: independent of the solve's
+    # gauge (a reference radar, or a mean over radars some of which are not published)
+    total = np.zeros((count.size, 2))
+    np.add.at(total, group, shift)
+    shift = shift - total[group] / count[group, None]
     sd = np.stack([field["sd_east_m"].to_numpy(), field["sd_north_m"].to_numpy()], axis=1)
-    fitted = (count[group] >= 2) & np.all(np.isfinite(sd) & (sd > 0), axis=1)
+    fitted = (count[group] >= 2) & np.all(np.isfinite(sd) & (sd > 0) & np.isfinite(shift), axis=1)
     w = 1.0 / sd[fitted]
     A = (relative[fitted] * w[:, :, None]).reshape(-1, design.shape[2])
     b = (shift[fitted] * w).reshape(-1)

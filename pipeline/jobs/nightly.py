@@ -137,7 +137,8 @@ def run_nightly(
             versions, changes = {}, []
             with contextlib.ExitStack() as stack:
                 # without a scheduler, one local cluster for every estimate: one each would start and close
-                # its own (seconds each), and no partition a worker split would serve the next estimate
+                # its own (seconds each), and the partitions the parametric split would not serve the
+                # first field estimate (a field estimate's last read lets them go)
                 shared = client if client is not None or scheduler else stack.enter_context(dask_client(config))
                 for algorithm in algorithms:
                     t = time.perf_counter()

@@ -125,7 +125,7 @@ def _run_packed(paths: tuple[str | None, ...], fn: Callable[..., list], token: s
     args = _ARGS.get(token)
     if args is None:
         args = _ARGS[token] = pickle.loads(packed)
-        while len(_ARGS) > 2:  # a map's tasks are done before the next map starts: two are plenty
+        while len(_ARGS) > 2:  # at most two maps run at once here (``start_parts``); an evicted one is only unpickled again
             _ARGS.popitem(last=False)
     return _run_part(paths, fn, args, prepare, budget_bytes)
 
@@ -191,7 +191,9 @@ class WarehouseParts:
                    for paths, where in zip(work, placed)]
 
         def gather() -> list:
-            return [item for part in self.client.gather(futures) for item in part]
+            results = self.client.gather(futures)
+            futures.clear()  # the results are the caller's now: none left pinned on the workers
+            return [item for part in results for item in part]
 
         return gather
 
