@@ -31,6 +31,12 @@ from pipeline.warehouse.layout import sql_str, write_parquet
 # read in 0.7; the warehouse's zstd 191 MB, 1.2 and 1.0)
 STAGE_COMPRESSION = "snappy"
 
+# a partitioned stage's rows are sorted in memory (``write_partitions``) while the plots it is built
+# over are at most this many (the network-day, 3.2M plots: encounter_plots' rows about 0.5 GB, and as
+# much again while they are written; 4 days took the stages to a 4.4 GiB peak); over more, DuckDB
+# sorts them, within its memory limit and spilling past it (``write_partitions_spilling``)
+IN_MEMORY_PLOTS = 4_000_000
+
 
 def execute_stages(warehouse: Warehouse, stages: tuple[Stage, ...], config: Config, progress=None,
                    window: tuple[datetime, datetime] | None = None) -> dict[str, dict]:
@@ -88,7 +94,9 @@ def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config, generat
             made = stage.transform(con.sql(query).pl(), warehouse, config)
             con.register("_stage_made", made.to_arrow())
             query = "SELECT * FROM _stage_made"
-        if stage.partition_by and stage.transform is None:
+        if stage.partition_by and stage.transform is None and _plots(con) > IN_MEMORY_PLOTS:
+            write_partitions_spilling(con, query, stage.partition_by, built)
+        elif stage.partition_by and stage.transform is None:
             write_partitions(con, stage.unordered_sql(), stage.partition_by, built, stage.order_by())
         elif stage.partition_by:  # a Python step's rows, in the order it made them
             write_partitions(con, query, stage.partition_by, built)
@@ -100,6 +108,32 @@ def build_stage(warehouse: Warehouse, con, stage: Stage, config: Config, generat
         warehouse.replace_stage(stage.name, built, generation)
     con.execute(warehouse.stage_view(stage.name, generation))
     return con.execute(f"SELECT count(*) FROM {stage.name}").fetchone()[0]
+
+
+def _plots(con) -> int:
+    """The plots the stages are built over (the window's, when restricted)."""
+    return con.execute("SELECT count(*) FROM plots").fetchall()[0][0]
+
+
+def write_partitions_spilling(con, query: str, partition_by: str, folder: Path) -> None:
+    """As ``write_partitions``, the sort DuckDB's (``query`` with its ORDER BY), within the
+    connection's memory limit and spilling past it: the rows kept in a temporary table in the
+    query's order, each partition copied from it (its rows stay in order; not ``COPY ...
+    PARTITION_BY``, whose threads write a file's row groups in whatever order they finish them,
+    duckdb/duckdb#14349). Slower than the in-memory sort (encounter_plots on the network-day: 6.2 s
+    of CPU against 3.9), for stages over more than ``IN_MEMORY_PLOTS`` plots."""
+    con.execute(f"CREATE OR REPLACE TEMP TABLE _stage_rows AS {query}")
+    try:
+        values = [v for (v,) in con.execute(f"SELECT DISTINCT {partition_by} FROM _stage_rows ORDER BY 1").fetchall()]
+        for value in values:
+            literal = f"'{sql_str(value)}'" if isinstance(value, str) else repr(value)
+            target = folder / f"{partition_by}={value}"
+            target.mkdir()
+            con.execute(f"COPY (SELECT * FROM _stage_rows WHERE {partition_by} = {literal}) "
+                        f"TO '{sql_str(str(target / 'data_0.parquet'))}' "
+                        f"(FORMAT parquet, COMPRESSION {STAGE_COMPRESSION})")
+    finally:
+        con.execute("DROP TABLE IF EXISTS _stage_rows")
 
 
 def write_partitions(con, query: str, partition_by: str, folder: Path, order_by: str | None = None) -> None:
@@ -115,7 +149,8 @@ def write_partitions(con, query: str, partition_by: str, folder: Path, order_by:
     PARTITION_BY`` either: its threads write a file's row groups in whatever order they finish
     them (duckdb/duckdb#14349). The rows are held in memory while they are written (the network-
     day's encounter_plots, 3.1M rows: about 0.5 GB; DuckDB's sort of them took 1.1 GB of its
-    buffer) and, unlike DuckDB's sort, do not spill: they grow with the table."""
+    buffer) and, unlike DuckDB's sort, do not spill: they grow with the table, so stages over more
+    than ``IN_MEMORY_PLOTS`` plots are written by ``write_partitions_spilling``."""
     table = con.sql(query).to_arrow_table()
     keys = sort_keys(table, [c.strip() for c in order_by.split(",")]) if order_by else []
     by = sort_keys(table, [partition_by])

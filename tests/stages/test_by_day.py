@@ -77,6 +77,19 @@ def test_the_per_day_build_on_two_workers_equals_the_local_build(midnight, dask_
     assert {"day_task", "whole_task", "gather_part"} <= set(prefixes)  # built on the workers
 
 
+def test_stages_over_more_plots_than_sorted_in_memory_are_sorted_by_duckdb_into_the_same_files(midnight, monkeypatch):
+    from pipeline.stages import executor
+
+    def in_memory(*args, **kwargs):
+        raise AssertionError("the in-memory sort ran past IN_MEMORY_PLOTS")
+
+    monkeypatch.setattr(executor, "IN_MEMORY_PLOTS", 0)  # every build over more plots than it
+    monkeypatch.setattr(executor, "write_partitions", in_memory)
+    stats = run_stages(midnight["warehouse"], midnight["config"], force=True)
+    assert_same_tables(midnight)  # every table, and each partition's file row for row
+    assert {k: v["rows"] for k, v in stats.items()} == {k: v["rows"] for k, v in midnight["stats"].items()}
+
+
 def test_encounter_plots_have_the_cells_of_grid(midnight):
     # encounter_plots computes each plot's cell itself (the macro grid.sql uses), not by a join with grid:
     # the same cell for every plot, the linked primary plots (placed by their link) among them
