@@ -14,6 +14,7 @@ import dataclasses
 import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
+import pytest
 
 from pipeline.estimators.encounter_heights import field_height_settings, fit_heights
 from pipeline.estimators.field_heights import corrected_encounter, fit_corrected_heights
@@ -81,20 +82,33 @@ def test_a_radar_without_field_rows_is_left_as_it_was(tiny_network):
     assert corrected_encounter(d, geom, {}, size) is d
 
 
-def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
+@pytest.fixture(scope="module")
+def field_fit(tiny_network):
+    """A field estimator fitted on the tiny network with ``height_refits`` n and its correction c,
+    each (algorithm, n, c) once for this module's tests."""
+    from pipeline.estimators import make_estimator
+
+    cfg, fitted = tiny_network["config"], {}
+
+    def fit(algorithm: str, n: int, c: str):
+        if (algorithm, n, c) not in fitted:
+            est = make_estimator(algorithm, cfg.override(nonparametric__height_refits=n,
+                                                         nonparametric__height_refit_correction=c))
+            fitted[algorithm, n, c] = est.fit(WarehouseParts(tiny_network["warehouse"], cfg, None))
+        return fitted[algorithm, n, c]
+
+    return fit
+
+
+def test_the_refit_estimates_again_from_refitted_heights(field_fit):
     """Both field estimators with ``height_refits = 1``, the plots corrected by the field itself, on the
     tiny network (constant biases, true heights reported): the heights fitted again (every encounter
     with height unknowns, none kept from the first pass), the same published (cell, radar)s, and a
     field that moved. How far is not bounded here: measured 0.95 sd RMS (7 sd at most) nonparametric and 1.9 sd RMS (13 sd)
     time-robust on this thin network, the cost on constant biases the README's table shows
     ("The field height refit"), why the refit is off by default."""
-    from pipeline.estimators import make_estimator
-
-    cfg = tiny_network["config"]
     for algorithm in ("nonparametric", "time-robust"):
-        fits = [make_estimator(algorithm, cfg.override(nonparametric__height_refits=n,
-                                                       nonparametric__height_refit_correction="field")).fit(
-            WarehouseParts(tiny_network["warehouse"], cfg, None)) for n in (0, 1)]
+        fits = [field_fit(algorithm, n, "field") for n in (0, 1)]
         plain, refit = (f.bias_field_.sort("cell", "radar") for f in fits)
         assert fits[1].timings_["height_refit_s"] > 0 and "height_refit_s" not in fits[0].timings_
         assert fits[1].n_heights_fitted_ == len(fits[1].fitted_heights_) > 0
@@ -104,21 +118,14 @@ def test_the_refit_estimates_again_from_refitted_heights(tiny_network):
         assert np.all(np.isfinite(z)) and np.sqrt(np.mean(z ** 2)) > 0
 
 
-def test_the_smooth_correction_moves_a_constant_field_less(tiny_network):
+def test_the_smooth_correction_moves_a_constant_field_less(field_fit):
     """On constant biases there is nothing along the track for the refit to remove: corrected by the
     field's varying low-order part (``height_refit_correction = "smooth"``), the refitted field stays
     closer to the first pass's than corrected by the field itself (which carries the field's
     constants and cell-to-cell error into the heights): by less than half as much. Nonparametric,
     tiny network."""
-    from pipeline.estimators import make_estimator
-
-    cfg = tiny_network["config"]
     runs = {"plain": (0, "field"), "field": (1, "field"), "smooth": (1, "smooth")}
-    fields = {}
-    for k, (n, c) in runs.items():
-        est = make_estimator("nonparametric", cfg.override(nonparametric__height_refits=n,
-                                                           nonparametric__height_refit_correction=c))
-        fields[k] = est.fit(WarehouseParts(tiny_network["warehouse"], cfg, None)).bias_field_.sort("cell", "radar")
+    fields = {k: field_fit("nonparametric", n, c).bias_field_.sort("cell", "radar") for k, (n, c) in runs.items()}
     plain = fields["plain"]
 
     def moved(refit):
